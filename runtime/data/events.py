@@ -1,0 +1,278 @@
+"""Load and validate car-following events.
+
+An event is a float64 matrix of shape (T, 4) at dt = 0.1 s with the columns of
+``COLUMNS``: spacing (m), follower speed (m/s), relative speed = leader - follower
+(m/s, positive: gap opening) and leader speed (m/s).
+
+Readers: the authors' MATLAB ``.mat`` (a cell array; the variable is found, not named),
+``.npy`` object arrays, and the project's tidy long table (``.csv``, ``.parquet``) with
+the columns ``event_id, step`` + ``COLUMNS``. A file is loaded whole or not at all: any
+bad event raises one :class:`EventDataError` naming the file and the event index.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+COLUMNS: tuple[str, ...] = ("spacing_m", "follower_speed_mps", "relative_speed_mps", "leader_speed_mps")
+TIDY_COLUMNS: tuple[str, ...] = ("event_id", "step", *COLUMNS)
+SPACING, FOLLOWER_SPEED, RELATIVE_SPEED, LEADER_SPEED = range(4)
+
+RELATIVE_SPEED_TOL_MPS = 1e-3
+"""|relative - (leader - follower)| allowed; the NGSIM files agree exactly."""
+SUFFIXES = (".mat", ".npy", ".csv", ".parquet")
+
+
+class EventDataError(ValueError):
+    """A file or event that cannot be used; the message names the file and event."""
+
+
+def event_hash(matrix: np.ndarray) -> str:
+    """sha256 of the event's float64 values (C order, little-endian): its identity."""
+    m = np.ascontiguousarray(matrix, dtype="<f8")
+    return hashlib.sha256(m.tobytes() + str(m.shape).encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class Event:
+    """One car-following event and where it came from."""
+
+    matrix: np.ndarray
+    source: str
+    index: int
+    hash: str = field(default="", compare=False)
+
+    def __post_init__(self) -> None:
+        if not self.hash:
+            object.__setattr__(self, "hash", event_hash(self.matrix))
+
+    @property
+    def steps(self) -> int:
+        return int(self.matrix.shape[0])
+
+    @property
+    def spacing_m(self) -> np.ndarray:
+        return self.matrix[:, SPACING]
+
+    @property
+    def follower_speed_mps(self) -> np.ndarray:
+        return self.matrix[:, FOLLOWER_SPEED]
+
+    @property
+    def relative_speed_mps(self) -> np.ndarray:
+        return self.matrix[:, RELATIVE_SPEED]
+
+    @property
+    def leader_speed_mps(self) -> np.ndarray:
+        return self.matrix[:, LEADER_SPEED]
+
+
+@dataclass
+class EventSet:
+    """Distinct events, in load order, with what loading them found."""
+
+    events: list[Event]
+    per_file: dict[str, int] = field(default_factory=dict)
+    """Events read from each file, before duplicates were removed."""
+    duplicates_removed: int = 0
+
+    def __len__(self) -> int:
+        return len(self.events)
+
+    def __getitem__(self, i: int) -> Event:
+        return self.events[i]
+
+    def __iter__(self):
+        return iter(self.events)
+
+    @property
+    def hashes(self) -> list[str]:
+        return [e.hash for e in self.events]
+
+    @property
+    def total_steps(self) -> int:
+        return sum(e.steps for e in self.events)
+
+    def select(self, hashes: Iterable[str]) -> EventSet:
+        """The events with these hashes, in this set's order; unknown hashes are ignored."""
+        wanted = set(hashes)
+        return EventSet([e for e in self.events if e.hash in wanted], dict(self.per_file), self.duplicates_removed)
+
+    def padded(self) -> tuple[np.ndarray, np.ndarray]:
+        """All events as one array (N, T_max, 4), padded with the last row, and lengths (N,)."""
+        lengths = np.array([e.steps for e in self.events], dtype=np.int64)
+        out = np.empty((len(self.events), int(lengths.max(initial=0)), 4), dtype=np.float64)
+        for i, e in enumerate(self.events):
+            out[i, : e.steps] = e.matrix
+            out[i, e.steps :] = e.matrix[-1]
+        return out, lengths
+
+
+def validate_event(matrix: object, source: str, index: int) -> np.ndarray:
+    """Return the event as a float64 (T, 4) array, or raise naming file and event."""
+    where = f"{source}: event {index}"
+    try:
+        m = np.array(matrix, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise EventDataError(f"{where}: not a numeric matrix ({exc})") from None
+    if m.ndim != 2 or m.shape[1] != 4:
+        raise EventDataError(f"{where}: shape {m.shape}, expected (T, 4) with columns {', '.join(COLUMNS)}")
+    if m.shape[0] < 2:
+        raise EventDataError(f"{where}: {m.shape[0]} step(s), need at least 2")
+    if not np.isfinite(m).all():
+        row = int(np.argwhere(~np.isfinite(m))[0, 0])
+        raise EventDataError(f"{where}: non-finite value at step {row}")
+    for col in (FOLLOWER_SPEED, LEADER_SPEED):
+        if (m[:, col] < 0).any():
+            row = int(np.argmax(m[:, col] < 0))
+            raise EventDataError(f"{where}: negative {COLUMNS[col]} {m[row, col]:.3f} at step {row}")
+    err = np.abs(m[:, RELATIVE_SPEED] - (m[:, LEADER_SPEED] - m[:, FOLLOWER_SPEED]))
+    if (err > RELATIVE_SPEED_TOL_MPS).any():
+        row = int(np.argmax(err))
+        raise EventDataError(
+            f"{where}: relative speed is not leader minus follower speed at step {row} "
+            f"(off by {err[row]:.4f} m/s; expected sign: positive when the gap opens)"
+        )
+    return m
+
+
+def _read_mat(path: Path) -> list[object]:
+    import scipy.io
+
+    try:
+        content = scipy.io.loadmat(str(path))
+    except Exception as exc:  # scipy raises several types for a bad file
+        raise EventDataError(f"{path}: not a readable MATLAB .mat file ({exc})") from None
+    cells = [
+        (name, value)
+        for name, value in content.items()
+        if not name.startswith("__") and isinstance(value, np.ndarray) and value.dtype == object
+    ]
+    if len(cells) != 1:
+        names = ", ".join(n for n, _ in cells) or "none"
+        raise EventDataError(f"{path}: expected exactly one cell array of events, found {len(cells)} ({names})")
+    return list(cells[0][1].ravel())
+
+
+def _read_npy(path: Path) -> list[object]:
+    # allow_pickle: the published .npy is an object array, which numpy can only read by
+    # unpickling. Unpickling runs code from the file, so treat .npy input as trusted.
+    try:
+        arr = np.load(path, allow_pickle=True)
+    except Exception as exc:
+        raise EventDataError(f"{path}: not a readable .npy file ({exc})") from None
+    if arr.dtype == object:
+        return list(arr.ravel())
+    if arr.ndim == 3:
+        return list(arr)
+    raise EventDataError(f"{path}: expected an object array of (T, 4) events or an (N, T, 4) array, got {arr.shape}")
+
+
+def _read_tidy_columns(path: Path) -> dict[str, np.ndarray]:
+    if path.suffix == ".parquet":
+        try:
+            import pyarrow.parquet as pq
+        except ImportError:
+            raise EventDataError(f"{path}: reading Parquet needs pyarrow (pip install pyarrow)") from None
+        try:
+            table = pq.read_table(path)
+        except Exception as exc:
+            raise EventDataError(f"{path}: not a readable Parquet file ({exc})") from None
+        cols = {name: table.column(name).to_numpy() for name in table.column_names}
+    else:
+        try:
+            data = np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding="utf-8")
+        except Exception as exc:
+            raise EventDataError(f"{path}: not a readable CSV file ({exc})") from None
+        if data.dtype.names is None:
+            raise EventDataError(f"{path}: no header row")
+        cols = {name: np.atleast_1d(data[name]) for name in data.dtype.names}
+    missing = [c for c in TIDY_COLUMNS if c not in cols]
+    if missing:
+        raise EventDataError(f"{path}: missing column(s) {', '.join(missing)}; expected {', '.join(TIDY_COLUMNS)}")
+    return cols
+
+
+def _read_tidy(path: Path) -> list[object]:
+    cols = _read_tidy_columns(path)
+    ids = cols["event_id"]
+    _, first, inverse = np.unique(ids, return_index=True, return_inverse=True)
+    events: list[object] = []
+    for k in np.argsort(first):  # events in order of first appearance
+        rows = np.flatnonzero(inverse == k)
+        steps = np.asarray(cols["step"][rows])
+        order = np.argsort(steps, kind="stable")
+        rows, steps = rows[order], steps[order]
+        if not np.array_equal(steps, np.arange(len(steps))):
+            raise EventDataError(f"{path}: event {len(events)} (event_id {ids[rows[0]]}): steps are not 0..T-1")
+        try:
+            events.append(np.column_stack([np.asarray(cols[c][rows], dtype=np.float64) for c in COLUMNS]))
+        except (TypeError, ValueError):
+            raise EventDataError(f"{path}: event {len(events)} (event_id {ids[rows[0]]}): non-numeric values") from None
+    return events
+
+
+_READERS = {".mat": _read_mat, ".npy": _read_npy, ".csv": _read_tidy, ".parquet": _read_tidy}
+
+
+def load_event_file(path: str | Path) -> list[Event]:
+    """Every event of one file, validated; raises :class:`EventDataError` on any bad one."""
+    path = Path(path)
+    reader = _READERS.get(path.suffix.lower())
+    if reader is None:
+        raise EventDataError(f"{path}: unknown event file type; use one of {', '.join(SUFFIXES)}")
+    if not path.is_file():
+        raise EventDataError(f"{path}: no such file")
+    raw = reader(path)
+    if not raw:
+        raise EventDataError(f"{path}: holds no events")
+    return [Event(validate_event(m, str(path), i), path.name, i) for i, m in enumerate(raw)]
+
+
+def load_events(paths: Sequence[str | Path]) -> EventSet:
+    """Distinct events of several files: an event found in an earlier file is dropped later."""
+    seen: set[str] = set()
+    kept: list[Event] = []
+    per_file: dict[str, int] = {}
+    duplicates = 0
+    for path in paths:
+        events = load_event_file(path)
+        per_file[str(path)] = len(events)
+        for e in events:
+            if e.hash in seen:
+                duplicates += 1
+                continue
+            seen.add(e.hash)
+            kept.append(e)
+    return EventSet(kept, per_file, duplicates)
+
+
+def write_tidy(events: Iterable[Event | np.ndarray], path: str | Path) -> Path:
+    """Write events as the tidy long table (CSV or Parquet by suffix), atomically."""
+    path = Path(path)
+    mats = [e.matrix if isinstance(e, Event) else np.asarray(e, dtype=np.float64) for e in events]
+    ids = np.concatenate([np.full(len(m), i, dtype=np.int64) for i, m in enumerate(mats)]) if mats else np.empty(0)
+    steps = np.concatenate([np.arange(len(m), dtype=np.int64) for m in mats]) if mats else np.empty(0)
+    values = np.concatenate(mats) if mats else np.empty((0, 4))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    if path.suffix == ".parquet":
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        table = pa.table({"event_id": ids, "step": steps, **{c: values[:, j] for j, c in enumerate(COLUMNS)}})
+        pq.write_table(table, tmp)
+    elif path.suffix == ".csv":
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(",".join(TIDY_COLUMNS) + "\n")
+            for i, s, row in zip(ids, steps, values):
+                f.write(f"{i},{s}," + ",".join(repr(float(x)) for x in row) + "\n")
+    else:
+        raise EventDataError(f"{path}: the tidy table is written as .csv or .parquet")
+    tmp.replace(path)
+    return path
