@@ -1,0 +1,33 @@
+"""`cf-bench`: benchmarks that print figures and ratios (never run by the test suite).
+
+    cf-bench train      our DDPG trainer against Stable-Baselines3's, env steps/s
+    cf-bench inference  onnxruntime against the torch actor, per-call latency
+    cf-bench runtime    the 10 Hz loop on the virtual CAN bus, jitter and compute time
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+SUBCOMMANDS = {
+    "train": ("train.bench_train", "DDPG trainer: ours vs Stable-Baselines3, environment steps per second"),
+    "inference": ("train.bench_inference", "policy inference: onnxruntime vs torch, one-state latency and batch throughput"),
+    "runtime": ("runtime.bench_runtime", "runtime loop: real-time jitter, compute time, overruns, replay steps/s"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(prog="cf-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("benchmark", choices=sorted(SUBCOMMANDS), help="which benchmark to run")
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in SUBCOMMANDS:
+        parser.parse_args(argv[:1])
+        return 2
+    module = importlib.import_module(SUBCOMMANDS[argv[0]][0])
+    return int(module.main(argv[1:]) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
