@@ -21,12 +21,18 @@ Deviations from the paper, all in this module (README "Deviations from the paper
 
 from __future__ import annotations
 
+import json
 import math
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from runtime import constants as C
+
+_FLOAT_MAX = float(np.finfo(np.float64).max)
 
 
 def time_to_collision_s(spacing_m: np.ndarray, relative_speed_mps: np.ndarray) -> np.ndarray:
@@ -37,7 +43,7 @@ def time_to_collision_s(spacing_m: np.ndarray, relative_speed_mps: np.ndarray) -
     """
     spacing_m = np.asarray(spacing_m, dtype=np.float64)
     closing_mps = -np.asarray(relative_speed_mps, dtype=np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # overflow is a huge TTC: +inf, fine
         ttc = np.where(closing_mps > 0.0, spacing_m / np.where(closing_mps > 0.0, closing_mps, 1.0), np.inf)
     return np.where(spacing_m <= 0.0, 0.0, ttc)
 
@@ -47,7 +53,8 @@ def time_headway_s(spacing_m: np.ndarray, follower_speed_mps: np.ndarray) -> np.
     spacing_m = np.asarray(spacing_m, dtype=np.float64)
     speed = np.asarray(follower_speed_mps, dtype=np.float64)
     moving = speed > 0.0
-    return np.where(moving, spacing_m / np.where(moving, speed, 1.0), np.inf)
+    with np.errstate(over="ignore"):  # a crawling follower far behind: headway +inf, F_headway 0
+        return np.where(moving, spacing_m / np.where(moving, speed, 1.0), np.inf)
 
 
 def jerk_mps3(accel_mps2: np.ndarray, accel_prev_mps2: np.ndarray, dt_s: float = C.DT_S) -> np.ndarray:
@@ -68,14 +75,17 @@ def f_headway(
     """Efficiency feature: the lognormal pdf of the headway (0 for headway <= 0 or +inf)."""
     h = np.asarray(headway_s, dtype=np.float64)
     valid = np.isfinite(h) & (h > 0.0)
-    hv = np.where(valid, h, 1.0)
-    pdf = np.exp(-((np.log(hv) - mu) ** 2) / (2.0 * sigma**2)) / (hv * sigma * math.sqrt(2.0 * math.pi))
-    return np.where(valid, pdf, 0.0)
+    log_h = np.log(np.where(valid, h, 1.0))
+    # The pdf in log space: the direct form divides 0 by a product that underflows to 0
+    # for sub-normal headways (0/0 = NaN); exp of a very negative number is just 0.
+    log_pdf = -((log_h - mu) ** 2) / (2.0 * sigma**2) - log_h - math.log(sigma * math.sqrt(2.0 * math.pi))
+    return np.where(valid, np.exp(log_pdf), 0.0)
 
 
 def f_jerk(jerk: np.ndarray, base: float = C.JERK_BASE_M2PS6) -> np.ndarray:
-    """Comfort feature: jerk^2 / 3600."""
-    return np.asarray(jerk, dtype=np.float64) ** 2 / base
+    """Comfort feature: jerk^2 / 3600 (capped at the largest float, never +inf)."""
+    with np.errstate(over="ignore"):  # |jerk| > 1e154 squares to inf; the cap keeps it finite
+        return np.minimum(np.square(np.asarray(jerk, dtype=np.float64)) / base, _FLOAT_MAX)
 
 
 @dataclass(frozen=True)
@@ -97,6 +107,59 @@ class RewardConfig:
     """Subtracted at the step of a collision (S <= 0). The paper has none (0)."""
     ttc_floor_s: float = C.TTC_FLOOR_S
     """TTC is floored here before the log so F_TTC stays finite (deviation)."""
+
+    def __post_init__(self) -> None:
+        for name, value in self.to_dict().items():
+            if not math.isfinite(value):
+                raise ValueError(f"RewardConfig.{name} must be finite, got {value}")
+        positive = ("ttc_threshold_s", "headway_sigma", "jerk_base_m2ps6", "ttc_floor_s")
+        for name in positive:
+            if getattr(self, name) <= 0.0:
+                raise ValueError(f"RewardConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.ttc_floor_s >= self.ttc_threshold_s:
+            raise ValueError(
+                f"RewardConfig.ttc_floor_s ({self.ttc_floor_s}) must be below ttc_threshold_s ({self.ttc_threshold_s})"
+            )
+
+    def to_dict(self) -> dict[str, float]:
+        """The constants as a flat dict of floats, the shape ``from_dict`` and JSON use."""
+        return {f.name: float(getattr(self, f.name)) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any], source: str = "reward config") -> RewardConfig:
+        """Build from a dict of field names (missing fields keep the paper's value)."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"{source}: unknown reward key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        try:
+            return cls(**{k: float(v) for k, v in values.items()})
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{source}: {exc}") from None
+
+    @classmethod
+    def from_json(cls, path: str | Path) -> RewardConfig:
+        """Read the JSON that ``cf-calibrate --write-config`` writes (or ``to_json``)."""
+        path = Path(path)
+        try:
+            values = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{path}: not a readable reward config JSON ({exc})") from None
+        if not isinstance(values, dict):
+            raise ValueError(f"{path}: a reward config is a JSON object of reward constants")
+        return cls.from_dict(values, str(path))
+
+    def to_json(self, path: str | Path) -> Path:
+        """Write ``to_dict()`` as JSON, atomically (temporary file, then rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        try:
+            tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n", encoding="utf-8")
+            tmp.replace(path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        return path
 
 
 @dataclass(frozen=True)
@@ -120,7 +183,10 @@ def reward_terms(
     ttc = f_ttc(time_to_collision_s(spacing_m, relative_speed_mps), config.ttc_threshold_s, config.ttc_floor_s)
     hw = f_headway(time_headway_s(spacing_m, follower_speed_mps), config.headway_mu, config.headway_sigma)
     jk = f_jerk(jerk, config.jerk_base_m2ps6)
-    r = config.w_ttc * ttc + config.w_headway * hw - config.w_jerk * jk
-    if config.collision_penalty:
-        r = r - config.collision_penalty * (np.asarray(spacing_m) <= 0.0)
-    return RewardTerms(r, ttc, hw, jk)
+    with np.errstate(over="ignore"):
+        r = config.w_ttc * ttc + config.w_headway * hw - config.w_jerk * jk
+        if config.collision_penalty:
+            r = r - config.collision_penalty * (np.asarray(spacing_m, dtype=np.float64) <= 0.0)
+    # Every feature is finite, but weights times an absurd jerk can still overflow: the
+    # reward is promised finite for finite input, so clamp (NaN input stays NaN).
+    return RewardTerms(np.clip(r, -_FLOAT_MAX, _FLOAT_MAX), ttc, hw, jk)

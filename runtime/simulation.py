@@ -201,7 +201,7 @@ def rollout(controller: Controller, events: Sequence[Event | np.ndarray], reward
         t = sim.t.copy()
         res = sim.step(accel)
         idx = rows[res.stepped]
-        commands[idx, t[idx]] = np.clip(accel[idx], C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2)
+        commands[idx, t[idx]] = np.clip(np.nan_to_num(accel[idx], nan=0.0), C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2)  # as step() applied it
         spacing[idx, t[idx] + 1] = sim.spacing_m[idx]
         speed[idx, t[idx] + 1] = sim.follower_speed_mps[idx]
         lengths[idx] = t[idx] + 2

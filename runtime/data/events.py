@@ -40,16 +40,23 @@ def event_hash(matrix: np.ndarray) -> str:
 
 @dataclass(frozen=True)
 class Event:
-    """One car-following event and where it came from."""
+    """One car-following event and where it came from.
 
-    matrix: np.ndarray
+    Equality and hashing go by ``source``, ``index`` and the content ``hash`` (never by
+    comparing arrays), and ``matrix`` is read-only, so the hash stays the event's identity.
+    """
+
+    matrix: np.ndarray = field(compare=False, repr=False)
     source: str
     index: int
-    hash: str = field(default="", compare=False)
+    hash: str = ""
 
     def __post_init__(self) -> None:
+        matrix = np.array(self.matrix, dtype=np.float64)  # own copy: the caller's array may change
+        matrix.flags.writeable = False
+        object.__setattr__(self, "matrix", matrix)
         if not self.hash:
-            object.__setattr__(self, "hash", event_hash(self.matrix))
+            object.__setattr__(self, "hash", event_hash(matrix))
 
     @property
     def steps(self) -> int:
@@ -148,15 +155,24 @@ def _read_mat(path: Path) -> list[object]:
         content = scipy.io.loadmat(str(path))
     except Exception as exc:  # scipy raises several types for a bad file
         raise EventDataError(f"{path}: not a readable MATLAB .mat file ({exc})") from None
+    # The authors' file holds one cell array (named validationData there); other files may
+    # name it differently or carry other variables, so take the cell array(s) whose cells
+    # look like events: numeric matrices with 4 columns.
     cells = [
         (name, value)
         for name, value in content.items()
         if not name.startswith("__") and isinstance(value, np.ndarray) and value.dtype == object
     ]
+    if len(cells) > 1:
+        cells = [(n, v) for n, v in cells if v.size and all(_looks_like_event(c) for c in v.ravel())] or cells
     if len(cells) != 1:
         names = ", ".join(n for n, _ in cells) or "none"
         raise EventDataError(f"{path}: expected exactly one cell array of events, found {len(cells)} ({names})")
     return list(cells[0][1].ravel())
+
+
+def _looks_like_event(cell: object) -> bool:
+    return isinstance(cell, np.ndarray) and cell.ndim == 2 and cell.shape[1] == 4 and cell.dtype.kind in "fiu"
 
 
 def _read_npy(path: Path) -> list[object]:
@@ -200,20 +216,29 @@ def _read_tidy_columns(path: Path) -> dict[str, np.ndarray]:
 
 def _read_tidy(path: Path) -> list[object]:
     cols = _read_tidy_columns(path)
-    ids = cols["event_id"]
+    ids = np.asarray(cols["event_id"])
+    if ids.size == 0:
+        return []
     _, first, inverse = np.unique(ids, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))  # events in order of first appearance
+    group = rank[inverse]
+    try:
+        steps_all = np.asarray(cols["step"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise EventDataError(f"{path}: column step is not numeric") from None
+    rows_sorted = np.lexsort((steps_all, group))  # by event, then by step
+    bounds = np.searchsorted(group[rows_sorted], np.arange(len(first) + 1))
     events: list[object] = []
-    for k in np.argsort(first):  # events in order of first appearance
-        rows = np.flatnonzero(inverse == k)
-        steps = np.asarray(cols["step"][rows])
-        order = np.argsort(steps, kind="stable")
-        rows, steps = rows[order], steps[order]
-        if not np.array_equal(steps, np.arange(len(steps))):
-            raise EventDataError(f"{path}: event {len(events)} (event_id {ids[rows[0]]}): steps are not 0..T-1")
+    for k in range(len(first)):
+        rows = rows_sorted[bounds[k] : bounds[k + 1]]
+        if not np.array_equal(steps_all[rows], np.arange(len(rows))):
+            raise EventDataError(f"{path}: event {k} (event_id {ids[rows[0]]}): steps are not 0..T-1")
         try:
             events.append(np.column_stack([np.asarray(cols[c][rows], dtype=np.float64) for c in COLUMNS]))
         except (TypeError, ValueError):
-            raise EventDataError(f"{path}: event {len(events)} (event_id {ids[rows[0]]}): non-numeric values") from None
+            raise EventDataError(f"{path}: event {k} (event_id {ids[rows[0]]}): non-numeric values") from None
     return events
 
 
@@ -255,24 +280,32 @@ def load_events(paths: Sequence[str | Path]) -> EventSet:
 def write_tidy(events: Iterable[Event | np.ndarray], path: str | Path) -> Path:
     """Write events as the tidy long table (CSV or Parquet by suffix), atomically."""
     path = Path(path)
-    mats = [e.matrix if isinstance(e, Event) else np.asarray(e, dtype=np.float64) for e in events]
+    if path.suffix not in (".csv", ".parquet"):
+        raise EventDataError(f"{path}: the tidy table is written as .csv or .parquet")
+    # Validate first: a file the loader would refuse is never written.
+    mats = [validate_event(e.matrix if isinstance(e, Event) else e, f"{path} (writing)", i) for i, e in enumerate(events)]
     ids = np.concatenate([np.full(len(m), i, dtype=np.int64) for i, m in enumerate(mats)]) if mats else np.empty(0)
     steps = np.concatenate([np.arange(len(m), dtype=np.int64) for m in mats]) if mats else np.empty(0)
     values = np.concatenate(mats) if mats else np.empty((0, 4))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
-    if path.suffix == ".parquet":
-        import pyarrow as pa
-        import pyarrow.parquet as pq
+    try:
+        if path.suffix == ".parquet":
+            try:
+                import pyarrow as pa
+                import pyarrow.parquet as pq
+            except ImportError:
+                raise EventDataError(f"{path}: writing Parquet needs pyarrow (pip install pyarrow)") from None
 
-        table = pa.table({"event_id": ids, "step": steps, **{c: values[:, j] for j, c in enumerate(COLUMNS)}})
-        pq.write_table(table, tmp)
-    elif path.suffix == ".csv":
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(",".join(TIDY_COLUMNS) + "\n")
-            for i, s, row in zip(ids, steps, values):
-                f.write(f"{i},{s}," + ",".join(repr(float(x)) for x in row) + "\n")
-    else:
-        raise EventDataError(f"{path}: the tidy table is written as .csv or .parquet")
-    tmp.replace(path)
+            table = pa.table({"event_id": ids, "step": steps, **{c: values[:, j] for j, c in enumerate(COLUMNS)}})
+            pq.write_table(table, tmp)
+        else:
+            with open(tmp, "w", encoding="utf-8") as f:
+                f.write(",".join(TIDY_COLUMNS) + "\n")
+                for i, s, row in zip(ids, steps, values):
+                    # repr of a float round-trips exactly, so hashes survive CSV
+                    f.write(f"{i},{s}," + ",".join(repr(float(x)) for x in row) + "\n")
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)  # only left when writing failed
     return path

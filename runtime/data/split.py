@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +20,7 @@ from runtime.data.events import EventDataError, EventSet
 
 TRAIN_FRACTION = 0.7
 """Paper, section "Training the DDPG Velocity Control Model": 70 % train, 30 % test."""
+_HEX64 = re.compile(r"[0-9a-f]{64}")
 DEFAULT_SPLIT_FILE = Path(__file__).resolve().parents[1] / "assets" / "ngsim_split.json"
 
 
@@ -57,8 +59,11 @@ class Split:
             "test": list(self.test),
         }
         tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(body, indent=1) + "\n", encoding="utf-8")
-        tmp.replace(path)
+        try:
+            tmp.write_text(json.dumps(body, indent=1) + "\n", encoding="utf-8")
+            tmp.replace(path)
+        finally:
+            tmp.unlink(missing_ok=True)  # only left when writing failed
         return path
 
 
@@ -74,13 +79,22 @@ def make_split(hashes: Sequence[str], seed: int = 0, train_fraction: float = TRA
 
 
 def load_split(path: str | Path = DEFAULT_SPLIT_FILE) -> Split:
+    """Read a split saved by :meth:`Split.save`; an edited or damaged file is refused."""
     path = Path(path)
     try:
-        body = json.loads(Path(path).read_text(encoding="utf-8"))
+        body = json.loads(path.read_text(encoding="utf-8"))
         split = Split(tuple(body["train"]), tuple(body["test"]), int(body["seed"]), float(body["train_fraction"]))
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise EventDataError(f"{path}: not a split file ({exc})") from None
-    if body.get("split_sha256") not in (None, split.sha256):
+        recorded = body["split_sha256"]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise EventDataError(f"{path}: not a split file ({type(exc).__name__}: {exc})") from None
+    bad = [h for h in split.train + split.test if not (isinstance(h, str) and _HEX64.fullmatch(h))]
+    if bad:
+        raise EventDataError(f"{path}: {len(bad)} entry(ies) are not event hashes (first: {bad[0]!r})")
+    if len(set(split.train)) != len(split.train) or len(set(split.test)) != len(split.test):
+        raise EventDataError(f"{path}: an event hash is listed twice")
+    if set(split.train) & set(split.test):
+        raise EventDataError(f"{path}: {len(set(split.train) & set(split.test))} event(s) are in both train and test")
+    if recorded != split.sha256:
         raise EventDataError(f"{path}: split_sha256 does not match its hashes (edited by hand?)")
     return split
 

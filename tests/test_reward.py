@@ -1,0 +1,175 @@
+"""Reward features of the paper (eqs. ttc, ttcfeature, lognormal, hdwfeature, jerkfeature, totalfeature)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from runtime import constants as C
+from runtime.reward import (
+    RewardConfig,
+    f_headway,
+    f_jerk,
+    f_ttc,
+    jerk_mps3,
+    reward_terms,
+    time_headway_s,
+    time_to_collision_s,
+)
+
+finite = st.floats(allow_nan=False, allow_infinity=False)  # every finite float, sub-normals included
+
+
+@given(finite, finite, finite, finite)
+def test_reward_is_never_nan_or_minus_inf(spacing_m, speed_mps, rel_mps, jerk):
+    terms = reward_terms(spacing_m, speed_mps, rel_mps, jerk)
+    for x in (terms.reward, terms.f_ttc, terms.f_headway, terms.f_jerk):
+        assert np.isfinite(x), (spacing_m, speed_mps, rel_mps, jerk, terms)
+    assert C.F_TTC_MIN <= terms.f_ttc <= 0.0
+    assert 0.0 <= terms.f_headway <= 0.66
+    assert terms.f_jerk >= 0.0
+
+
+@given(st.floats(-1e3, 0.0), st.floats(0.0, 50.0), st.floats(-50.0, 50.0), st.floats(-100.0, 100.0))
+def test_zero_or_negative_spacing_and_zero_speed_stay_finite(spacing_m, speed_mps, rel_mps, jerk):
+    for v in (speed_mps, 0.0):
+        terms = reward_terms(spacing_m, v, rel_mps, jerk)
+        assert np.isfinite(terms.reward)
+        assert terms.f_ttc == pytest.approx(C.F_TTC_MIN)  # a collision gets the floor
+
+
+def test_headway_feature_peaks_near_1_26_s_at_about_0_66():
+    h = np.linspace(0.05, 6.0, 200_001)
+    f = f_headway(h)
+    assert h[f.argmax()] == pytest.approx(math.exp(C.HEADWAY_LOGNORM_MU - C.HEADWAY_LOGNORM_SIGMA**2), abs=1e-4)
+    assert h[f.argmax()] == pytest.approx(1.26, abs=0.01)
+    assert f.max() == pytest.approx(0.66, abs=0.005)
+    # the paper's description: short and long headways both score low
+    assert f_headway(0.5) < 0.2 and f_headway(4.0) < 0.1
+
+
+def test_headway_feature_is_the_lognormal_pdf():
+    from scipy.stats import lognorm
+
+    h = np.array([0.3, 0.9, 1.26, 2.0, 5.0])
+    want = lognorm.pdf(h, s=C.HEADWAY_LOGNORM_SIGMA, scale=math.exp(C.HEADWAY_LOGNORM_MU))
+    np.testing.assert_allclose(f_headway(h), want, rtol=1e-12)
+
+
+def test_headway_feature_is_zero_for_undefined_headways():
+    assert f_headway(np.array([0.0, -1.0, np.inf, 5e-324])).tolist() == [0.0, 0.0, 0.0, 0.0]
+
+
+@given(st.floats(7.0, 1e300, exclude_min=True))
+def test_ttc_feature_is_zero_above_7_s(ttc_s):
+    assert f_ttc(ttc_s) == 0.0
+
+
+@given(st.floats(0.0, 7.0, exclude_max=True))
+def test_ttc_feature_is_negative_below_7_s_and_floored(ttc_s):
+    value = f_ttc(ttc_s)
+    assert C.F_TTC_MIN <= value < 0.0
+    assert value == pytest.approx(math.log(max(ttc_s, C.TTC_FLOOR_S) / 7.0))
+
+
+def test_ttc_feature_floor_and_boundary_values():
+    assert f_ttc(7.0) == 0.0
+    assert f_ttc(np.inf) == 0.0
+    assert f_ttc(0.0) == pytest.approx(math.log(0.01 / 7.0))
+    assert f_ttc(0.001) == pytest.approx(math.log(0.01 / 7.0))
+    assert f_ttc(3.5) == pytest.approx(math.log(0.5))
+    assert C.F_TTC_MIN == pytest.approx(-6.551, abs=1e-3)
+
+
+@given(st.floats(0.01, 500.0), st.floats(0.01, 30.0))
+def test_ttc_sign_closing_is_finite_opening_is_inf(spacing_m, speed_diff_mps):
+    # closing: the follower is faster, so relative speed (leader - follower) is negative
+    assert time_to_collision_s(spacing_m, -speed_diff_mps) == pytest.approx(spacing_m / speed_diff_mps)
+    assert time_to_collision_s(spacing_m, speed_diff_mps) == np.inf
+    assert time_to_collision_s(spacing_m, 0.0) == np.inf
+
+
+def test_ttc_by_hand_and_at_collision():
+    assert time_to_collision_s(20.0, -4.0) == pytest.approx(5.0)
+    assert time_to_collision_s(0.0, -4.0) == 0.0
+    assert time_to_collision_s(-1.0, 4.0) == 0.0
+
+
+def test_headway_by_hand_and_at_standstill():
+    assert time_headway_s(30.0, 15.0) == pytest.approx(2.0)
+    assert time_headway_s(5.0, 0.0) == np.inf  # a standing follower: no headway, F_headway 0
+    assert f_headway(time_headway_s(5.0, 0.0)) == 0.0
+
+
+def test_jerk_and_its_feature_by_hand():
+    assert jerk_mps3(1.0, -0.5, 0.1) == pytest.approx(15.0)
+    assert f_jerk(60.0) == pytest.approx(1.0)  # the paper's largest jerk (3 - (-3)) / 0.1
+    assert f_jerk(-30.0) == pytest.approx(0.25)
+    assert C.JERK_BASE_M2PS6 == pytest.approx(3600.0)
+
+
+def test_reward_by_hand_with_the_papers_weights():
+    # S = 20, v = 16 (headway 1.25 s), closing at 4 m/s (TTC 5 s), jerk 6 m/s^3
+    terms = reward_terms(20.0, 16.0, -4.0, 6.0)
+    want_ttc = math.log(5.0 / 7.0)
+    want_hw = math.exp(-((math.log(1.25) - 0.4226) ** 2) / (2 * 0.4365**2)) / (1.25 * 0.4365 * math.sqrt(2 * math.pi))
+    want_jerk = 36.0 / 3600.0
+    assert terms.f_ttc == pytest.approx(want_ttc)
+    assert terms.f_headway == pytest.approx(want_hw)
+    assert terms.f_jerk == pytest.approx(want_jerk)
+    assert terms.reward == pytest.approx(want_ttc + want_hw - want_jerk)
+
+
+def test_weights_are_applied():
+    cfg = RewardConfig(w_ttc=2.0, w_headway=0.5, w_jerk=3.0)
+    base = reward_terms(20.0, 16.0, -4.0, 6.0)
+    terms = reward_terms(20.0, 16.0, -4.0, 6.0, cfg)
+    assert terms.reward == pytest.approx(2.0 * base.f_ttc + 0.5 * base.f_headway - 3.0 * base.f_jerk)
+
+
+def test_scalar_and_array_give_the_same_numbers():
+    rng = np.random.default_rng(7)
+    s = np.concatenate([rng.uniform(-2, 80, 200), [0.0, 1e-9]])
+    v = np.concatenate([rng.uniform(0, 30, 200), [0.0, 0.0]])
+    dv = np.concatenate([rng.normal(0, 3, 200), [-1.0, 1.0]])
+    j = np.concatenate([rng.normal(0, 20, 200), [0.0, 100.0]])
+    cfg = RewardConfig(collision_penalty=10.0)
+    batch = reward_terms(s, v, dv, j, cfg)
+    grid = reward_terms(s.reshape(2, -1), v.reshape(2, -1), dv.reshape(2, -1), j.reshape(2, -1), cfg)
+    for i in range(len(s)):
+        one = reward_terms(float(s[i]), float(v[i]), float(dv[i]), float(j[i]), cfg)
+        for name in ("reward", "f_ttc", "f_headway", "f_jerk"):
+            assert float(getattr(one, name)) == float(getattr(batch, name)[i])
+    np.testing.assert_array_equal(grid.reward.ravel(), batch.reward)
+
+
+def test_collision_penalty_only_at_or_below_zero_spacing():
+    cfg = RewardConfig(collision_penalty=100.0)
+    s = np.array([-0.5, 0.0, 1e-6, 0.5, 30.0])
+    with_pen = reward_terms(s, 10.0, -2.0, 0.0, cfg).reward
+    without = reward_terms(s, 10.0, -2.0, 0.0).reward
+    np.testing.assert_allclose(without - with_pen, [100.0, 100.0, 0.0, 0.0, 0.0])
+
+
+def test_config_round_trip_and_validation(tmp_path):
+    cfg = RewardConfig(ttc_threshold_s=7.1, headway_mu=0.40, headway_sigma=0.43, collision_penalty=5.0)
+    path = cfg.to_json(tmp_path / "reward.json")
+    assert json.loads(path.read_text())["headway_mu"] == 0.40
+    assert RewardConfig.from_json(path) == cfg
+    assert RewardConfig.from_dict({"headway_mu": 0.5}) == RewardConfig(headway_mu=0.5)
+    assert set(RewardConfig().to_dict()) >= {"ttc_threshold_s", "headway_mu", "headway_sigma", "jerk_base_m2ps6"}
+    with pytest.raises(ValueError, match="unknown reward key.*headway_mu_typo"):
+        RewardConfig.from_dict({"headway_mu_typo": 0.5})
+    with pytest.raises(ValueError, match="headway_sigma must be > 0"):
+        RewardConfig(headway_sigma=0.0)
+    with pytest.raises(ValueError, match="ttc_floor_s"):
+        RewardConfig(ttc_floor_s=8.0)
+    bad = tmp_path / "bad.json"
+    bad.write_text("[1, 2]")
+    with pytest.raises(ValueError, match="bad.json"):
+        RewardConfig.from_json(bad)
