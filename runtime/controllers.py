@@ -28,6 +28,9 @@ ControllerFactory = Callable[..., Controller]
 CONTROLLERS: dict[str, str | ControllerFactory] = {
     "ddpg": "runtime.controllers:make_ddpg",
     "idm": "runtime.controllers:make_idm",
+    "idm-calibrated": "runtime.controllers:make_idm_calibrated",
+    "acc": "runtime.acc:make_acc",
+    "mpc": "runtime.mpc:make_mpc",
 }
 """name -> factory, or "module:function" of a factory (resolved lazily)."""
 
@@ -77,3 +80,16 @@ def make_idm(model_path: str | None = None, **kwargs) -> Controller:
     if kwargs:
         params = IdmParams.from_dict(params.to_dict() | kwargs)
     return IdmController(params, name=name)
+
+
+IDM_CALIBRATED_FILE = "assets/idm_calibrated.json"
+"""IDM parameters calibrated on the training split (train/calibrate_baselines.py)."""
+
+
+def make_idm_calibrated(model_path: str | None = None, **kwargs) -> Controller:
+    """IDM with the parameters calibrated on the training split (the shipped JSON unless
+    ``model_path`` names another); ``kwargs`` as for :func:`make_idm`."""
+    from importlib import resources
+
+    path = model_path or str(resources.files("runtime").joinpath(IDM_CALIBRATED_FILE))
+    return make_idm(model_path=path, **{"name": "idm-calibrated", **kwargs})
