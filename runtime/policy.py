@@ -1,0 +1,206 @@
+"""The learned controller at run time: an exported actor run by onnxruntime (no torch).
+
+The model contract (written by ``train/export.py``, checked here on load):
+
+* one input ``state``: float32 [N, 3], columns (spacing_m, follower_speed_mps,
+  relative_speed_mps), the runtime's order and SI units; N is dynamic;
+* one output ``accel_mps2``: float32 [N, 1], bounded to [-3, 3] m/s^2 inside the graph;
+* metadata_props with at least ``REQUIRED_METADATA`` (the column order, the control
+  period, the bounds, the project version); the rest (reward, training run, data
+  hashes, test metrics) is provenance, exposed as ``OnnxPolicy.metadata``.
+
+The session runs on the CPU provider with one intra-op and one inter-op thread,
+sequentially and with deterministic compute, so a command sequence is bit-reproducible
+and one control step never competes with itself for the 10 Hz loop's core.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime import constants as C
+from runtime.simulation import Controller
+
+INPUT_NAME = "state"
+OUTPUT_NAME = "accel_mps2"
+STATE_COLUMNS = ("spacing_m", "follower_speed_mps", "relative_speed_mps")
+STATE_UNITS = ("m", "m/s", "m/s")
+OUTPUT_UNITS = "m/s^2"
+FORMAT_VERSION = "1"
+"""Bumped when the contract above changes incompatibly."""
+
+REQUIRED_METADATA: tuple[str, ...] = (
+    "cf_format_version",
+    "input_name",
+    "input_columns",
+    "input_units",
+    "output_name",
+    "output_units",
+    "dt_s",
+    "accel_min_mps2",
+    "accel_max_mps2",
+    "project_version",
+)
+
+DEFAULT_MODEL = "ddpg_default.onnx"
+
+# States that probe the loaded model once: zero speed, gap 0 and 200 m, large closing
+# and opening speeds. A model whose output leaves its declared bounds is refused.
+_PROBE_STATES = np.array(
+    [[0.0, 0.0, 0.0], [200.0, 0.0, 0.0], [0.0, 40.0, -40.0], [200.0, 40.0, 40.0], [30.0, 15.0, 0.0],
+     [5.0, 30.0, -30.0], [1000.0, 60.0, 60.0], [-10.0, 0.0, 0.0]],
+    dtype=np.float32,
+)
+
+
+class PolicyLoadError(ValueError):
+    """The file is not a model this runtime can run; the message names the file and why."""
+
+
+def default_model_path() -> Path:
+    """The shipped model, runtime/assets/ddpg_default.onnx, found through the installed package
+    (works from any working directory, editable or not)."""
+    return Path(str(resources.files("runtime").joinpath("assets", DEFAULT_MODEL)))
+
+
+def _session_options():
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.use_deterministic_compute = True
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.log_severity_level = 3  # errors only: warnings would go to stderr of the runtime
+    return so
+
+
+class OnnxPolicy(Controller):
+    """An exported actor as a runtime controller: ``act`` for a batch, ``act_one`` per tick."""
+
+    name = "ddpg"
+
+    def __init__(self, path: str | Path | None = None, name: str | None = None) -> None:
+        import onnxruntime as ort
+
+        self.path = Path(path) if path is not None else default_model_path()
+        if name:
+            self.name = name
+        try:
+            blob = self.path.read_bytes()
+        except FileNotFoundError:
+            raise PolicyLoadError(f"{self.path}: model file not found") from None
+        except OSError as exc:
+            raise PolicyLoadError(f"{self.path}: cannot read model file: {exc}") from None
+        if not blob:
+            raise PolicyLoadError(f"{self.path}: model file is empty")
+        self.model_sha256 = hashlib.sha256(blob).hexdigest()
+        try:
+            self._session = ort.InferenceSession(blob, sess_options=_session_options(),
+                                                 providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own pybind exception types
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise PolicyLoadError(
+                f"{self.path}: not a loadable ONNX model (not an ONNX file, or truncated/corrupt): {first}") from None
+        self._check_signature()
+        self.metadata: dict[str, str] = dict(self._session.get_modelmeta().custom_metadata_map)
+        self._check_metadata()
+        self.dt_s = float(self.metadata["dt_s"])
+        self.accel_min_mps2 = float(self.metadata["accel_min_mps2"])
+        self.accel_max_mps2 = float(self.metadata["accel_max_mps2"])
+        # the per-tick path: one preallocated input row, the feed dict and output list built once
+        self._one = np.zeros((1, 3), dtype=np.float32)
+        self._feed = {INPUT_NAME: self._one}
+        self._outputs = [OUTPUT_NAME]
+        self._run = self._session.run
+        self._probe()
+
+    # --- checks -------------------------------------------------------------------------
+    def _check_signature(self) -> None:
+        inputs, outputs = self._session.get_inputs(), self._session.get_outputs()
+        if len(inputs) != 1 or len(outputs) != 1:
+            raise PolicyLoadError(f"{self.path}: expected 1 input and 1 output, got "
+                                  f"{[i.name for i in inputs]} -> {[o.name for o in outputs]}")
+        inp, out = inputs[0], outputs[0]
+        if inp.name != INPUT_NAME or out.name != OUTPUT_NAME:
+            raise PolicyLoadError(f"{self.path}: expected input {INPUT_NAME!r} and output {OUTPUT_NAME!r}, "
+                                  f"got {inp.name!r} and {out.name!r}")
+        for what, arg, width in (("input", inp, 3), ("output", out, 1)):
+            if arg.type != "tensor(float)":
+                raise PolicyLoadError(f"{self.path}: {what} {arg.name!r} must be float32 (tensor(float)), got {arg.type}")
+            shape = list(arg.shape)
+            # the batch dimension must be symbolic (dynamic) on the input; the output's follows from it
+            if len(shape) != 2 or shape[1] != width or (what == "input" and isinstance(shape[0], int)):
+                raise PolicyLoadError(f"{self.path}: {what} {arg.name!r} must have shape [N, {width}] with a "
+                                      f"dynamic batch N, got {shape}")
+
+    def _check_metadata(self) -> None:
+        md = self.metadata
+        missing = [k for k in REQUIRED_METADATA if k not in md]
+        if missing:
+            raise PolicyLoadError(f"{self.path}: missing model metadata {', '.join(missing)} "
+                                  f"(export it with cf-export)")
+        if md["cf_format_version"] != FORMAT_VERSION:
+            raise PolicyLoadError(f"{self.path}: model format version {md['cf_format_version']!r}, "
+                                  f"this runtime reads {FORMAT_VERSION!r}")
+        if md["input_columns"] != ",".join(STATE_COLUMNS):
+            raise PolicyLoadError(f"{self.path}: model input columns {md['input_columns']!r}, "
+                                  f"expected {','.join(STATE_COLUMNS)!r}")
+        if md["input_units"] != ",".join(STATE_UNITS) or md["output_units"] != OUTPUT_UNITS:
+            raise PolicyLoadError(f"{self.path}: model units {md['input_units']!r} -> {md['output_units']!r}, "
+                                  f"expected {','.join(STATE_UNITS)!r} -> {OUTPUT_UNITS!r}")
+        try:
+            dt, lo, hi = (float(md[k]) for k in ("dt_s", "accel_min_mps2", "accel_max_mps2"))
+        except ValueError as exc:
+            raise PolicyLoadError(f"{self.path}: bad numeric model metadata: {exc}") from None
+        if not (dt > 0 and C.ACCEL_MIN_MPS2 <= lo < hi <= C.ACCEL_MAX_MPS2):
+            raise PolicyLoadError(f"{self.path}: model metadata out of range: dt_s={dt}, accel bounds [{lo}, {hi}] "
+                                  f"(must lie within [{C.ACCEL_MIN_MPS2}, {C.ACCEL_MAX_MPS2}])")
+
+    def _probe(self) -> None:
+        try:
+            out = self._session.run(self._outputs, {INPUT_NAME: _PROBE_STATES})[0]
+        except Exception as exc:
+            raise PolicyLoadError(f"{self.path}: model fails on a probe batch: {exc}") from None
+        if out.shape != (len(_PROBE_STATES), 1) or not np.isfinite(out).all() or \
+                out.min() < self.accel_min_mps2 - 1e-6 or out.max() > self.accel_max_mps2 + 1e-6:
+            raise PolicyLoadError(f"{self.path}: model output {out.ravel().tolist()} (shape {out.shape}) is not "
+                                  f"finite within [{self.accel_min_mps2}, {self.accel_max_mps2}] on probe states")
+
+    # --- inference ----------------------------------------------------------------------
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """(N, 3) rows (spacing_m, follower_speed_mps, relative_speed_mps) -> (N,) m/s^2, float32."""
+        x = np.ascontiguousarray(obs, dtype=np.float32).reshape(-1, 3)
+        return self._run(self._outputs, {INPUT_NAME: x})[0].reshape(-1)
+
+    def act_one(self, spacing_m: float, follower_speed_mps: float, relative_speed_mps: float) -> float:
+        """One state -> acceleration in m/s^2 (the runtime's per-tick path)."""
+        one = self._one
+        one[0, 0] = spacing_m
+        one[0, 1] = follower_speed_mps
+        one[0, 2] = relative_speed_mps
+        return float(self._run(self._outputs, self._feed)[0][0, 0])
+
+    # --- provenance ---------------------------------------------------------------------
+    def metadata_json(self, key: str, default: Any = None) -> Any:
+        """A metadata value that the exporter stored as JSON (e.g. ``test_metrics``), parsed."""
+        if key not in self.metadata:
+            return default
+        try:
+            return json.loads(self.metadata[key])
+        except json.JSONDecodeError:
+            return self.metadata[key]
+
+    def describe(self) -> dict[str, Any]:
+        """What a log or summary should record about the model that ran."""
+        return {"controller": self.name, "model_path": str(self.path), "model_sha256": self.model_sha256,
+                "dt_s": self.dt_s, "training_preset": self.metadata.get("training_preset"),
+                "training_seed": self.metadata.get("training_seed"),
+                "project_version": self.metadata.get("project_version")}

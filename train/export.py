@@ -1,0 +1,542 @@
+"""`cf-export`: the trained actor as an ONNX model the torch-free runtime can run.
+
+    cf-export --checkpoint runs/NAME/best.pt --out runtime/assets/ddpg_default.onnx \\
+              --model-card runtime/assets/MODEL_CARD.md
+
+Only the actor is exported (``train.networks.Actor``, from the checkpoint's ``"actor"``
+state_dict, loaded with ``weights_only=True``). The graph is built directly with
+``onnx.helper`` from the weights rather than traced with ``torch.onnx.export``: the
+actor is eight operators (Sub, Div, Gemm, Relu, Gemm, Tanh, Mul, Clip), building them by
+hand names every tensor, keeps the graph free of exporter scaffolding (shape ops, casts,
+which differ between the TorchScript and dynamo exporters of torch 2.x), needs no
+onnxscript, and gives the same bytes for the same checkpoint (no timestamps), so the
+shipped model's sha256 is reproducible. Parity with the torch actor is then measured,
+not assumed (``parity_max_abs_diff``), and the export fails above ``PARITY_TOL_MPS2``.
+
+The model contract (names, shapes, required metadata) is ``runtime.policy``'s; this
+module writes it, ``runtime.policy.OnnxPolicy`` checks it.
+
+Metadata (``metadata_props``, all strings; JSON where structured): the contract keys,
+the reward constants and weights, the training preset, seed and config, the split's
+sha256, the data files' sha256, the project version, the checkpoint's sha256, the
+parity figure, and the test-split metrics, computed here closed loop by
+``runtime.metrics.score`` on the ONNX model itself when the events are available (or
+taken from ``--metrics-json`` / the run folder otherwise).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime import __version__
+from runtime import constants as C
+from runtime.policy import (FORMAT_VERSION, INPUT_NAME, OUTPUT_NAME, OUTPUT_UNITS, STATE_COLUMNS, STATE_UNITS,
+                            OnnxPolicy)
+from runtime.reward import RewardConfig
+
+OPSET = 17
+IR_VERSION = 8
+"""IR 8 is the version of opset 17, readable by every onnxruntime since 1.11."""
+PARITY_TOL_MPS2 = 1e-5
+PARITY_RANDOM_STATES = 100_000
+PARITY_SEED = 0
+
+
+class ExportError(Exception):
+    """Bad input to the exporter; the message names the file or option."""
+
+
+# --- checkpoint -> torch actor -------------------------------------------------------------
+def load_actor(checkpoint: str | Path):
+    """The Actor of a checkpoint ``{"actor": state_dict, ...}`` (or a bare actor state_dict)."""
+    import torch
+
+    from train.networks import Actor
+
+    path = Path(checkpoint)
+    if not path.is_file():
+        raise ExportError(f"{path}: checkpoint not found")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ExportError(f"{path}: not a torch checkpoint loadable with weights_only=True: {exc}") from None
+    state = ckpt.get("actor", ckpt) if isinstance(ckpt, dict) else None
+    if not isinstance(state, dict) or "body.0.weight" not in state:
+        raise ExportError(f"{path}: no actor state_dict (expected key 'actor' holding train.networks.Actor weights)")
+    hidden = int(state["body.0.weight"].shape[0])
+    actor = Actor(hidden=hidden)
+    try:
+        actor.load_state_dict(state)
+    except RuntimeError as exc:
+        raise ExportError(f"{path}: actor weights do not fit train.networks.Actor: {exc}") from None
+    return actor.eval()
+
+
+# --- torch actor -> ONNX graph -------------------------------------------------------------
+def build_model(actor, metadata: dict[str, str], opset: int = OPSET):
+    """The actor as an ``onnx.ModelProto``: state [N,3] -> accel_mps2 [N,1] in [-3, 3]."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    if opset < 17:
+        raise ExportError(f"--opset {opset}: must be >= 17")
+
+    def const(name: str, value) -> onnx.TensorProto:
+        return numpy_helper.from_array(np.asarray(value, dtype=np.float32), name)
+
+    sd = {k: v.detach().cpu().numpy() for k, v in actor.state_dict().items()}
+    bound = float(actor.accel_bound_mps2)
+    initializers = [
+        const("obs_offset", sd["obs_offset"].reshape(1, 3)),
+        const("obs_scale", sd["obs_scale"].reshape(1, 3)),
+        const("hidden_weight", sd["body.0.weight"]),  # (H, 3), torch Linear layout: Gemm transB=1
+        const("hidden_bias", sd["body.0.bias"]),
+        const("out_weight", sd["body.2.weight"]),  # (1, H)
+        const("out_bias", sd["body.2.bias"]),
+        const("accel_bound_mps2", bound),
+        const("accel_min_mps2", C.ACCEL_MIN_MPS2),
+        const("accel_max_mps2", C.ACCEL_MAX_MPS2),
+    ]
+    nodes = [
+        # the same operations, in the same order, as Actor.forward, so float32 rounding matches
+        helper.make_node("Sub", [INPUT_NAME, "obs_offset"], ["state_centred"], name="scale_sub"),
+        helper.make_node("Div", ["state_centred", "obs_scale"], ["state_scaled"], name="scale_div"),
+        helper.make_node("Gemm", ["state_scaled", "hidden_weight", "hidden_bias"], ["hidden_pre"], name="hidden",
+                         transB=1),
+        helper.make_node("Relu", ["hidden_pre"], ["hidden_act"], name="hidden_relu"),
+        helper.make_node("Gemm", ["hidden_act", "out_weight", "out_bias"], ["out_pre"], name="out", transB=1),
+        helper.make_node("Tanh", ["out_pre"], ["out_tanh"], name="out_tanh"),
+        helper.make_node("Mul", ["out_tanh", "accel_bound_mps2"], ["accel_raw"], name="out_scale"),
+        # tanh * 3 is already in [-3, 3]; the Clip states the bound in the graph itself
+        helper.make_node("Clip", ["accel_raw", "accel_min_mps2", "accel_max_mps2"], [OUTPUT_NAME], name="bound"),
+    ]
+    graph = helper.make_graph(
+        nodes, "cf_ddpg_actor",
+        [helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["N", 3])],
+        [helper.make_tensor_value_info(OUTPUT_NAME, TensorProto.FLOAT, ["N", 1])],
+        initializer=initializers,
+    )
+    graph.input[0].doc_string = "rows (" + ", ".join(STATE_COLUMNS) + ") in " + ", ".join(STATE_UNITS)
+    graph.output[0].doc_string = f"acceleration command in {OUTPUT_UNITS}, bounded to [{C.ACCEL_MIN_MPS2}, {C.ACCEL_MAX_MPS2}]"
+    model = helper.make_model(graph, producer_name="cf-velocity-control train.export", producer_version=__version__,
+                              opset_imports=[helper.make_opsetid("", opset)], ir_version=IR_VERSION,
+                              doc_string="DDPG car-following actor (Zhu et al. 2020)")
+    helper.set_model_props(model, {k: str(v) for k, v in sorted(metadata.items())})
+    onnx.checker.check_model(model, full_check=True)
+    return model
+
+
+def write_model(model, out: str | Path) -> Path:
+    """Serialise atomically (temporary file, then rename)."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    try:
+        tmp.write_bytes(model.SerializeToString())
+        tmp.replace(out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out
+
+
+# --- parity ----------------------------------------------------------------------------------
+def random_states(n: int = PARITY_RANDOM_STATES, seed: int = PARITY_SEED) -> np.ndarray:
+    """States across and beyond the operating range: gap 0-200 m, speed 0-40 m/s, relative
+    speed -40..40 m/s, with exact zeros (zero gap, zero speed, zero relative speed) mixed in."""
+    rng = np.random.default_rng(seed)
+    s = rng.uniform([0.0, 0.0, -40.0], [200.0, 40.0, 40.0], size=(n, 3))
+    k = n // 10
+    s[:k, 1] = 0.0  # standing follower
+    s[k:2 * k, 0] = 0.0  # zero gap
+    s[2 * k:3 * k, 2] = 0.0  # equal speeds
+    s[3 * k:4 * k] *= rng.uniform(0.0, 0.05, size=(k, 1))  # near the origin
+    return s.astype(np.float32)
+
+
+def event_states(events) -> np.ndarray:
+    """Every recorded state (spacing, follower speed, relative speed) of the events."""
+    return np.concatenate([e.matrix[:, :3] for e in events]).astype(np.float32)
+
+
+def parity_max_abs_diff(actor, policy: OnnxPolicy, states: np.ndarray, chunk: int = 65536) -> float:
+    """max |onnxruntime - torch| over ``states``, in m/s^2."""
+    import torch
+
+    worst = 0.0
+    with torch.no_grad():
+        for i in range(0, len(states), chunk):
+            x = states[i:i + chunk]
+            ref = actor(torch.from_numpy(x)).numpy().reshape(-1)
+            worst = max(worst, float(np.max(np.abs(policy.act(x).astype(np.float64) - ref))))
+    return worst
+
+
+# --- provenance from the run folder --------------------------------------------------------------
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def _read_metrics_csv(path: Path) -> list[dict[str, str]]:
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            return list(csv.DictReader(f))
+    except (OSError, csv.Error):
+        return []
+
+
+def _find_first(d: Any, keys: tuple[str, ...]) -> Any:
+    """The first of ``keys`` found in a dict or one level of nested dicts."""
+    if not isinstance(d, dict):
+        return None
+    for k in keys:
+        if k in d:
+            return d[k]
+    for v in d.values():
+        if isinstance(v, dict):
+            found = _find_first(v, keys)
+            if found is not None:
+                return found
+    return None
+
+
+def run_provenance(run_dir: Path | None) -> dict[str, Any]:
+    """What the run folder says about the training: config, preset, seed, split, data, wall time.
+
+    Tolerant by design: takes what exists (config.json, split.json, metrics.csv or any
+    *.csv, run.json / summary.json), and leaves the rest out."""
+    out: dict[str, Any] = {}
+    if run_dir is None or not run_dir.is_dir():
+        return out
+    config = _read_json(run_dir / "config.json")
+    if isinstance(config, dict):
+        out["training_config"] = config
+        for key, names in (("training_preset", ("preset", "preset_name")), ("training_seed", ("seed",)),
+                           ("train_command", ("command", "argv")), ("data_sha256", ("data_sha256", "events_sha256"))):
+            value = _find_first(config, names)
+            if value is not None:
+                out[key] = value
+    for name in ("run.json", "summary.json", "train_summary.json"):
+        summary = _read_json(run_dir / name)
+        if isinstance(summary, dict):
+            for key, names in (("training_preset", ("preset",)), ("training_seed", ("seed",)),
+                               ("train_command", ("command", "argv")), ("train_wall_time_s", ("wall_time_s", "wall_s")),
+                               ("data_sha256", ("data_sha256", "events_sha256")),
+                               ("best_episode", ("best_episode",))):
+                value = _find_first(summary, names)
+                if value is not None and key not in out:
+                    out[key] = value
+    if (run_dir / "split.json").is_file():
+        split = _read_json(run_dir / "split.json")
+        if isinstance(split, dict) and "split_sha256" in split:
+            out["split_sha256"] = split["split_sha256"]
+            out["split_file"] = str(run_dir / "split.json")
+    csvs = [run_dir / "metrics.csv"] if (run_dir / "metrics.csv").is_file() else sorted(run_dir.glob("*.csv"))
+    if csvs:
+        rows = _read_metrics_csv(csvs[0])
+        if rows:
+            out["training_metrics_file"] = csvs[0].name
+            out["training_episodes_recorded"] = len(rows)
+            wall_cols = [c for c in rows[-1] if "wall" in c.lower()]
+            if wall_cols and "train_wall_time_s" not in out:
+                try:
+                    out["train_wall_time_s"] = float(rows[-1][wall_cols[0]])
+                except ValueError:
+                    pass
+            reward_cols = [c for c in rows[0] if "test" in c.lower() and "reward" in c.lower()]
+            if reward_cols:
+                try:
+                    best = max(rows, key=lambda r: float(r[reward_cols[0]]))
+                    out["training_best_row"] = best
+                except ValueError:
+                    pass
+    if isinstance(out.get("train_command"), list):
+        out["train_command"] = shlex.join(str(a) for a in out["train_command"])
+    return out
+
+
+# --- closed-loop test-split metrics of the exported model ---------------------------------------
+def score_test_split(policy: OnnxPolicy, events, split_file: Path | None) -> dict[str, Any]:
+    """Model and human metrics on the test split (all events when the split does not cover them)."""
+    from runtime.data.split import split_for
+    from runtime.metrics import score
+    from runtime.simulation import Trajectories, rollout
+
+    split = split_for(events, split_file)
+    _, test = split.apply(events)
+    human = Trajectories.human(list(test))
+    return {"split_sha256": split.sha256, "events": len(test),
+            "model": score(rollout(policy, list(test)), human), "human": score(human)}
+
+
+# --- model card ----------------------------------------------------------------------------------
+_CARD_KEYS = ("collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "headway_p1_s", "headway_p99_s",
+              "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio", "spacing_rmse_m")
+# the quality bar of the training issue, shown beside the figures
+_BAR = {"collisions": "0", "min_ttc_below_5s_share": "<= 0.10", "headway_1_2s_share": ">= 0.90",
+        "jerk_abs_p99_mps3": "<= 5", "mean_step_reward": ">= 0.60"}
+_PAPER = {"min_ttc_below_5s_share": "0.08", "collisions": "0"}
+
+
+def _fmt(x: Any) -> str:
+    if isinstance(x, float):
+        return "nan" if x != x else f"{x:.4g}"
+    return "" if x is None else str(x)
+
+
+def _wall(seconds: Any) -> str:
+    try:
+        return f"{float(seconds):.0f} s ({float(seconds) / 60:.1f} min)"
+    except (TypeError, ValueError):
+        return "not recorded"
+
+
+def model_card(meta: dict[str, str], export_command: str, placeholder: str | None) -> str:
+    """The markdown model card, from the model's own metadata (so card and model agree)."""
+    j = {k: json.loads(v) for k, v in meta.items() if k in ("test_metrics", "human_test_metrics", "data_sha256",
+                                                            "training_config", "reward") and v}
+    lines = ["# Model card: the shipped DDPG car-following actor", ""]
+    if placeholder:
+        lines += [f"> **PLACEHOLDER MODEL.** {placeholder}", ""]
+    lines += [
+        "Actor of DDPG (Zhu et al. 2020), one hidden layer of 30 ReLU units, tanh output times 3 m/s^2, exported "
+        "to ONNX by `cf-export` (graph built with onnx.helper; input scaling and the [-3, 3] m/s^2 bound inside "
+        "the graph).", "",
+        "| | |", "|---|---|",
+        f"| file | `{meta.get('file_name', 'ddpg_default.onnx')}` |",
+        f"| input | `{INPUT_NAME}` float32 [N, 3]: {meta['input_columns']} ({meta['input_units']}) |",
+        f"| output | `{OUTPUT_NAME}` float32 [N, 1], {meta['output_units']}, in [{meta['accel_min_mps2']}, "
+        f"{meta['accel_max_mps2']}] |",
+        f"| control period | {meta['dt_s']} s |",
+        f"| opset / IR | {meta.get('onnx_opset')} / {IR_VERSION} |",
+        f"| project version | {meta['project_version']} |",
+        f"| training preset / seed | {meta.get('training_preset', 'unknown')} / {meta.get('training_seed', 'unknown')} |",
+        f"| training wall time | {_wall(meta.get('train_wall_time_s'))} |",
+        f"| checkpoint sha256 | `{meta.get('checkpoint_sha256', '')}` |",
+        f"| split sha256 | `{meta.get('split_sha256', 'unknown')}` |",
+    ]
+    for name, sha in (j.get("data_sha256") or {}).items():
+        lines.append(f"| data `{name}` sha256 | `{sha}` |")
+    lines += [f"| parity, max abs(onnxruntime - torch) | {meta.get('parity_max_abs_diff_mps2')} m/s^2 over "
+              f"{meta.get('parity_states')} |", ""]
+    lines += ["## Reproduce", "", "```sh"]
+    if meta.get("train_command"):
+        lines.append(meta["train_command"])
+    else:
+        lines.append("# training command not recorded in the run folder")
+    lines += [export_command, "```", ""]
+    tm, hm = j.get("test_metrics"), j.get("human_test_metrics")
+    if tm:
+        n = tm.get("events", "")
+        lines += [f"## Test split ({n} events), closed loop, `runtime.metrics.score`", "",
+                  "| metric | this model | human drivers | quality bar | paper |", "|---|---|---|---|---|"]
+        for k in _CARD_KEYS:
+            lines.append(f"| {k} | {_fmt(tm.get(k))} | {_fmt((hm or {}).get(k))} | {_BAR.get(k, '')} | "
+                         f"{_PAPER.get(k, '')} |")
+        lines += ["", f"Source of these figures: {meta.get('test_metrics_source', 'unknown')}.", ""]
+    else:
+        lines += ["## Test split", "", "No test-split metrics were available at export time "
+                  "(no events found and no --metrics-json).", ""]
+    lines += ["## Metadata keys", "", ", ".join(f"`{k}`" for k in sorted(meta) if k != "file_name"), ""]
+    return "\n".join(lines)
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+# --- the command -------------------------------------------------------------------------------
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="cf-export", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Export a trained DDPG actor to ONNX (input `state` float32 [N,3]: spacing_m, "
+                    "follower_speed_mps, relative_speed_mps; output `accel_mps2` float32 [N,1] in [-3,3]), check it, "
+                    "measure parity with torch, score it on the test split and record provenance in its metadata.",
+        epilog="Example: cf-export --checkpoint runs/fast/best.pt --out runtime/assets/ddpg_default.onnx "
+               "--model-card runtime/assets/MODEL_CARD.md")
+    p.add_argument("--checkpoint", required=True, type=Path,
+                   help="torch checkpoint holding {'actor': state_dict, ...} (e.g. runs/NAME/best.pt)")
+    p.add_argument("--out", required=True, type=Path, help="ONNX file to write (atomically)")
+    p.add_argument("--run-dir", type=Path, default=None,
+                   help="training run folder with config.json, split.json, metrics CSV (default: the checkpoint's folder)")
+    p.add_argument("--events", type=Path, nargs="+", default=None,
+                   help="event files for the parity check and the test-split metrics (default: the NGSIM files in "
+                        "$CF_DATA_DIR or ./data/ngsim, if present)")
+    p.add_argument("--split", type=Path, default=None,
+                   help="split JSON for the test metrics (default: the run's split.json, else the shipped split)")
+    p.add_argument("--metrics-json", type=Path, default=None,
+                   help="test-split metrics to record instead of computing them (a JSON object of metric keys)")
+    p.add_argument("--model-card", type=Path, default=None, help="also write a markdown model card here")
+    p.add_argument("--placeholder", default=None,
+                   help="mark the model card as a placeholder with this explanation (e.g. an untrained actor)")
+    p.add_argument("--train-command", default=None, help="the cf-train command that produced the checkpoint, "
+                   "for the card (default: from the run folder if recorded)")
+    p.add_argument("--opset", type=int, default=OPSET, help=f"ONNX opset, >= 17 (default {OPSET})")
+    p.add_argument("--random-states", type=int, default=PARITY_RANDOM_STATES,
+                   help=f"random states in the parity check (default {PARITY_RANDOM_STATES})")
+    p.add_argument("--no-eval", action="store_true", help="skip the closed-loop test-split evaluation")
+    return p
+
+
+def export(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
+    import onnx
+    import torch
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    actor = load_actor(args.checkpoint)
+    run_dir = args.run_dir or args.checkpoint.parent
+    if args.run_dir is not None and not run_dir.is_dir():
+        raise ExportError(f"--run-dir {run_dir}: not a folder")
+    prov = run_provenance(run_dir)
+
+    events = None
+    event_files: list[Path] = []
+    if args.events:
+        event_files = list(args.events)
+    else:
+        from runtime.data.ngsim import NGSIM_FILES, default_event_files
+        found = default_event_files()
+        event_files = found if len(found) == len(NGSIM_FILES) else []
+    if event_files:
+        from runtime.data import EventDataError, load_events
+        try:
+            events = load_events(event_files)
+        except (EventDataError, OSError) as exc:
+            raise ExportError(f"--events: {exc}") from None
+
+    meta: dict[str, Any] = {
+        "cf_format_version": FORMAT_VERSION,
+        "input_name": INPUT_NAME,
+        "input_columns": ",".join(STATE_COLUMNS),
+        "input_units": ",".join(STATE_UNITS),
+        "output_name": OUTPUT_NAME,
+        "output_units": OUTPUT_UNITS,
+        "dt_s": repr(C.DT_S),
+        "accel_min_mps2": repr(C.ACCEL_MIN_MPS2),
+        "accel_max_mps2": repr(C.ACCEL_MAX_MPS2),
+        "project_version": __version__,
+        "onnx_opset": str(args.opset),
+        "exporter": "train.export (onnx.helper graph from the actor weights)",
+        "checkpoint_sha256": _sha256_file(args.checkpoint),
+        "checkpoint_name": args.checkpoint.name,
+        "reward": json.dumps(RewardConfig().to_dict(), sort_keys=True),
+    }
+    for key in ("training_preset", "training_seed", "train_wall_time_s", "split_sha256", "best_episode"):
+        if key in prov:
+            meta[key] = str(prov[key])
+    if "training_config" in prov:
+        meta["training_config"] = json.dumps(prov["training_config"], sort_keys=True)
+    train_command = args.train_command or prov.get("train_command")
+    if train_command:
+        meta["train_command"] = str(train_command)
+    data_sha = prov.get("data_sha256")
+    if not isinstance(data_sha, dict) and event_files:
+        data_sha = {p.name: _sha256_file(p) for p in event_files}
+    if isinstance(data_sha, dict):
+        meta["data_sha256"] = json.dumps(data_sha, sort_keys=True)
+
+    def build_and_load(m: dict[str, Any]) -> OnnxPolicy:
+        write_model(build_model(actor, {k: str(v) for k, v in m.items()}, args.opset), args.out)
+        return OnnxPolicy(args.out)
+
+    # 1. parity: the graph's weights do not depend on the metadata, so measure it on a first write
+    policy = build_and_load(meta)
+    states = [random_states(args.random_states)]
+    if events is not None:
+        states.append(event_states(events))
+    states = np.concatenate(states)
+    parity = parity_max_abs_diff(actor, policy, states)
+    if not parity <= PARITY_TOL_MPS2:
+        args.out.unlink(missing_ok=True)
+        raise ExportError(f"{args.out}: parity {parity:.3g} m/s^2 above {PARITY_TOL_MPS2} (onnxruntime vs torch); "
+                          "model not written")
+    meta["parity_max_abs_diff_mps2"] = f"{parity:.3g}"
+    meta["parity_states"] = (f"{len(states)} states ({args.random_states} random"
+                             + (f" + {len(states) - args.random_states} of the events)" if events is not None else ")"))
+
+    # 2. test-split metrics: computed closed loop on the ONNX model, else given, else from the run
+    metrics_source = None
+    if args.metrics_json is not None:
+        given = _read_json(args.metrics_json)
+        if not isinstance(given, dict):
+            raise ExportError(f"--metrics-json {args.metrics_json}: not a readable JSON object")
+        test = given.get("model", given.get("test", given))
+        meta["test_metrics"] = json.dumps(test, sort_keys=True)
+        if isinstance(given.get("human"), dict):
+            meta["human_test_metrics"] = json.dumps(given["human"], sort_keys=True)
+        metrics_source = f"--metrics-json {args.metrics_json.name}"
+    elif events is not None and not args.no_eval:
+        split_file = args.split or (Path(prov["split_file"]) if "split_file" in prov else None)
+        result = score_test_split(policy, events, split_file)
+        meta["test_metrics"] = json.dumps(result["model"], sort_keys=True)
+        meta["human_test_metrics"] = json.dumps(result["human"], sort_keys=True)
+        meta["split_sha256"] = result["split_sha256"]
+        metrics_source = (f"closed-loop rollout of this ONNX model on the {result['events']} test events, "
+                          "runtime.simulation.rollout + runtime.metrics.score, at export time")
+    elif "training_best_row" in prov:
+        meta["test_metrics"] = json.dumps(prov["training_best_row"], sort_keys=True)
+        metrics_source = f"best test-reward row of the run's {prov['training_metrics_file']}"
+    if metrics_source:
+        meta["test_metrics_source"] = metrics_source
+    if args.placeholder:
+        meta["placeholder"] = args.placeholder
+
+    # 3. the final model, with every metadata key, reloaded through the runtime's checks
+    policy = build_and_load(meta)
+    onnx.checker.check_model(onnx.load(str(args.out)), full_check=True)
+    export_command = "cf-export " + shlex.join(argv)
+    if args.model_card is not None:
+        card_meta = dict(policy.metadata, file_name=args.out.name)
+        _write_text_atomic(args.model_card, model_card(card_meta, export_command, args.placeholder))
+    return {"out": str(args.out), "model_sha256": policy.model_sha256, "parity_max_abs_diff_mps2": parity,
+            "parity_states": len(states), "test_metrics": json.loads(meta.get("test_metrics", "null")),
+            "seconds": time.perf_counter() - t0}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = _parser().parse_args(argv)
+    try:
+        summary = export(args, argv)
+    except ExportError as exc:
+        print(f"cf-export: error: {exc}", file=sys.stderr)
+        return 2
+    tm = summary["test_metrics"] or {}
+    print(f"wrote {summary['out']} (sha256 {summary['model_sha256'][:16]}...)")
+    print(f"parity max |onnxruntime - torch| = {summary['parity_max_abs_diff_mps2']:.3g} m/s^2 over "
+          f"{summary['parity_states']} states")
+    if tm:
+        print("test split: " + ", ".join(f"{k}={_fmt(tm.get(k))}" for k in _CARD_KEYS if k in tm))
+    print(f"done in {summary['seconds']:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
