@@ -1,0 +1,62 @@
+"""Closed-loop replay of one car-following event: the ``replay`` source.
+
+The leader's speed comes from the event; the follower is moved from the commanded
+acceleration by the project's one simulator (``runtime.simulation.BatchSimulator`` with
+one slot), so a replay through the runtime drives exactly like ``rollout`` in training
+and evaluation. Readings carry the simulator's float32 observation (what the policy was
+trained on) and the true leader speed for logging.
+
+One ``read()`` then one ``send()`` per period: ``send`` steps the simulator. The source
+is ``finished`` after the event's last data row or a collision (``collided``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from interfaces.base import Command, SensorReading, Source
+from runtime.data.events import Event
+from runtime.simulation import BatchSimulator
+
+
+class ReplaySource(Source):
+    """One NGSIM (or scenario) event, replayed closed loop."""
+
+    name = "replay"
+
+    def __init__(self, event: Event | np.ndarray, label: str | None = None) -> None:
+        matrix = event.matrix if isinstance(event, Event) else np.asarray(event, dtype=np.float64)
+        self.label = label or (f"{event.source}#{event.index}" if isinstance(event, Event) else "event")
+        self._sim = BatchSimulator([matrix], n_slots=1)
+        self._sim.load([0], [0])
+        self.steps_total = int(len(matrix) - 1)
+        """Commands the event takes (one per data row but the last)."""
+        self.collided = False
+        self._sent_for_step = -1
+        self._closed = False
+
+    @property
+    def finished(self) -> bool:
+        return self._closed or not bool(self._sim.active[0])
+
+    @property
+    def step_index(self) -> int:
+        return int(self._sim.t[0])
+
+    def read(self) -> SensorReading:
+        obs = self._sim.observation()[0]
+        return SensorReading(
+            spacing_m=float(obs[0]),
+            follower_speed_mps=float(obs[1]),
+            relative_speed_mps=float(obs[2]),
+            leader_speed_mps=float(self._sim.leader_speed_mps()[0]),
+        )
+
+    def send(self, command: Command) -> None:
+        if self.finished:
+            return
+        res = self._sim.step(np.array([command.accel_mps2], dtype=np.float64))
+        self.collided = self.collided or bool(res.terminated[0])
+
+    def close(self) -> None:
+        self._closed = True

@@ -1,0 +1,299 @@
+"""The fixed-step control loop: read, control, supervise, send, log.
+
+Each step of a run:
+
+1. step the in-process peers (``peers``, e.g. the vehicle simulator on a virtual bus),
+2. ``source.read()`` one observation,
+3. ``supervisor.check_input`` it; run the controller on it when it is usable
+   (the controller call is timed on its own),
+4. ``supervisor.decide`` the command; ``source.send`` it,
+5. book-keeping (command hash, TTC, collisions) and the Rerun row, then
+6. ``ratekeeper.keep_time()`` waits for the next deadline (real time) or returns at once
+   (as fast as possible).
+
+Steps 2-4 are the *compute* time of a step. Inside the loop time is the step count
+times dt (dt from the controller's metadata, ``DT_S`` otherwise); the wall clock only
+paces the loop and measures it. Nothing the loop computes depends on the wall clock, so
+the same event with the same controller gives bit-identical commands in every run and
+in both pacings; ``command_sha256`` in the summary is the sha256 of the sent commands
+as little-endian float32 bytes, in order.
+
+Memory stays flat however long a run is: timing samples go to fixed-size ring buffers
+(percentiles over the last ``TIMING_WINDOW`` steps; the maxima and counts are over the
+whole run), the command hash is incremental, and the commands themselves are kept only
+when ``keep_commands`` is set (tests).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import struct
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
+
+import numpy as np
+
+from interfaces.base import Command, ControllerState, SensorReading, Source
+from runtime import constants as C
+from runtime.ratekeeper import Ratekeeper
+from runtime.supervisor import Supervisor
+
+TIMING_WINDOW = 1 << 17
+"""Steps kept for timing percentiles: 131072 steps = 3.6 h at 10 Hz."""
+
+ActOne = Callable[[float, float, float], float]
+
+
+class Peer(Protocol):
+    """Something stepped once per period inside the loop's process (the vehicle simulator)."""
+
+    def step(self) -> object: ...
+
+
+class RingStats:
+    """Fixed-memory samples: exact count and max, percentiles over the last ``capacity``."""
+
+    def __init__(self, capacity: int = TIMING_WINDOW) -> None:
+        self._buf = np.zeros(capacity)
+        self.count = 0
+        self.max = float("nan")
+
+    def add(self, x: float) -> None:
+        self._buf[self.count % len(self._buf)] = x
+        self.count += 1
+        if not x <= self.max:  # also replaces the initial NaN
+            self.max = x
+
+    def values(self) -> np.ndarray:
+        return self._buf[: min(self.count, len(self._buf))]
+
+    def percentile(self, q: float) -> float:
+        v = self.values()
+        return float(np.percentile(v, q)) if len(v) else float("nan")
+
+
+def controller_call(controller: Any) -> ActOne:
+    """The controller's one-state call: ``act_one`` where it has one, else ``act`` on one row."""
+    act_one = getattr(controller, "act_one", None)
+    if callable(act_one):
+        return act_one
+
+    def call(spacing_m: float, follower_speed_mps: float, relative_speed_mps: float) -> float:
+        obs = np.array([[spacing_m, follower_speed_mps, relative_speed_mps]], dtype=np.float32)
+        return float(np.asarray(controller.act(obs)).reshape(-1)[0])
+
+    return call
+
+
+def controller_dt_s(controller: Any) -> float:
+    """dt of the controller: its ``dt_s`` (the ONNX model's metadata), else the paper's DT_S."""
+    dt = getattr(controller, "dt_s", None)
+    return float(dt) if dt else C.DT_S
+
+
+def _ms(x: float) -> float | None:
+    return None if math.isnan(x) else round(x * 1e3, 4)
+
+
+class Loop:
+    """Runs sources (one event or one bus each) and accumulates one summary over all runs."""
+
+    def __init__(
+        self,
+        controller: Any,
+        supervisor: Supervisor | None = None,
+        *,
+        realtime: bool = False,
+        dt_s: float | None = None,
+        log: Any | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+        sleep: Callable[[float], None] = time.sleep,
+        keep_commands: bool = False,
+    ) -> None:
+        self.controller = controller
+        self.dt_s = dt_s or controller_dt_s(controller)
+        self.supervisor = supervisor or Supervisor(dt_s=self.dt_s)
+        self._act = controller_call(controller)
+        self.realtime = realtime
+        self.ratekeeper = Ratekeeper(1.0 / self.dt_s if realtime else None, clock=clock, sleep=sleep)
+        self.log = log
+        self._clock = clock
+        self.keep_commands = keep_commands
+        self.commands: list[float] = []
+        self.states: list[int] = []
+        self._sha = hashlib.sha256()
+        self.steps = 0
+        self.runs = 0
+        self.collisions = 0
+        self.min_ttc_s = math.inf
+        self.source_errors: Counter[str] = Counter()
+        self.controller_errors = 0
+        self.not_fresh = 0
+        self.compute = RingStats()
+        self.controller_time = RingStats()
+        self.period = RingStats()
+        self.jitter = RingStats()
+        self.wake_lag = RingStats()
+        self.overruns = 0
+        self.wall_s = 0.0
+        self.transitions: list[tuple[int, str, str | None]] = []
+        """(step, new state name, reason) of every state change (rare; bounded by faults)."""
+
+    # -- one run ---------------------------------------------------------------------
+    def run(self, source: Source, max_steps: int | None = None, peers: Sequence[Peer] = (),
+            on_step: Callable[[int], None] | None = None) -> int:
+        """Drive ``source`` until it is finished or ``max_steps`` steps; returns the steps run."""
+        sup = self.supervisor
+        sup.reset()
+        reset = getattr(self.controller, "reset", None)
+        if callable(reset):
+            reset(1)
+        rk = self.ratekeeper
+        rk.reset()
+        clock = self._clock
+        act = self._act
+        dt = self.dt_s
+        log = self.log
+        pack = struct.Struct("<f").pack
+        prev_cmd = math.nan
+        prev_state = ControllerState.ACTIVE
+        prev_wake = math.nan
+        collided = False
+        n = 0
+        t_run0 = clock()
+        self.runs += 1
+        if log is not None:
+            log.text(self.steps, "run/events", f"run {self.runs}: {getattr(source, 'label', source.name)}")
+        while (max_steps is None or n < max_steps) and not source.finished:
+            wake = clock()
+            for peer in peers:
+                peer.step()
+            # ---- timed work: read, control, supervise, send --------------------------
+            t0 = clock()
+            try:
+                reading = source.read()
+            except Exception as exc:  # a dead bus must not stop the supervisor from acting
+                self.source_errors[f"read:{type(exc).__name__}"] += 1
+                reading = SensorReading(math.nan, math.nan, math.nan, fresh=False, fault="source_error")
+            obs = sup.check_input(reading)
+            tc0 = clock()
+            raw: float | None = None
+            if obs is not None:
+                try:
+                    raw = float(act(*obs))
+                except Exception:
+                    self.controller_errors += 1
+                    raw = math.nan
+            tc1 = clock()
+            decision = sup.decide(raw, obs)
+            try:
+                source.send(Command(decision.accel_mps2, decision.state))
+            except Exception as exc:
+                self.source_errors[f"send:{type(exc).__name__}"] += 1
+            t1 = clock()
+            # ---- book-keeping, outside the timed work -------------------------------
+            cmd32 = pack(decision.accel_mps2)
+            self._sha.update(cmd32)
+            cmd = struct.unpack("<f", cmd32)[0]
+            if self.keep_commands:
+                self.commands.append(cmd)
+                self.states.append(int(decision.state))
+            if not reading.fresh:
+                self.not_fresh += 1
+            gap, rel = reading.spacing_m, reading.relative_speed_mps
+            if reading.fault is None and reading.fresh and math.isfinite(gap) and math.isfinite(rel):
+                if gap <= 0.0:
+                    collided = True
+                    self.min_ttc_s = 0.0
+                elif rel < 0.0:
+                    self.min_ttc_s = min(self.min_ttc_s, gap / -rel)
+            compute_s, ctrl_s = t1 - t0, tc1 - tc0
+            self.compute.add(compute_s)
+            self.controller_time.add(ctrl_s)
+            if not math.isnan(prev_wake):
+                period_s = wake - prev_wake
+                self.period.add(period_s)
+                if self.realtime:
+                    self.jitter.add(abs(period_s - dt))
+            else:
+                period_s = math.nan
+            if decision.state != prev_state:
+                self.transitions.append((self.steps, decision.state.name, decision.reason))
+                if log is not None:
+                    log.text(self.steps, "supervisor/events",
+                             f"{prev_state.name} -> {decision.state.name} ({decision.reason or 'recovered'})",
+                             level="WARN" if decision.state != ControllerState.ACTIVE else "INFO")
+            if log is not None:
+                leader = reading.leader_speed_mps
+                if leader is None:
+                    leader = reading.follower_speed_mps + reading.relative_speed_mps
+                jerk = (cmd - prev_cmd) / dt if not math.isnan(prev_cmd) else 0.0
+                log.log_step(self.steps, (
+                    reading.follower_speed_mps, leader, reading.relative_speed_mps, reading.spacing_m,
+                    math.nan if raw is None else raw, cmd, jerk, float(decision.state),
+                    compute_s * 1e3, ctrl_s * 1e3, period_s * 1e3,
+                ))
+            prev_cmd, prev_state, prev_wake = cmd, decision.state, wake
+            self.steps += 1
+            n += 1
+            if on_step is not None:
+                on_step(n)
+            if not self.realtime and clock() - wake > dt:
+                self.overruns += 1  # as fast as possible: this step's work would not fit a period
+            rk.keep_time()
+            if self.realtime:
+                self.wake_lag.add(rk.lag_s)
+        if self.realtime:
+            self.overruns += rk.overruns
+        collided = collided or bool(getattr(source, "collided", False))
+        self.collisions += int(collided)
+        self.wall_s += clock() - t_run0
+        return n
+
+    # -- results ---------------------------------------------------------------------
+    @property
+    def command_sha256(self) -> str:
+        return self._sha.hexdigest()
+
+    def summary(self, **extra: Any) -> dict[str, Any]:
+        """The run's figures (JSON-ready); ``extra`` entries are added as they are."""
+        sup = self.supervisor
+        out: dict[str, Any] = {
+            "steps": self.steps,
+            "runs": self.runs,
+            "collisions": self.collisions,
+            "min_ttc_s": None if math.isinf(self.min_ttc_s) else round(self.min_ttc_s, 6),
+            "command_sha256": self.command_sha256,
+            "pacing": "realtime" if self.realtime else "fast",
+            "dt_s": self.dt_s,
+            "sim_time_s": round(self.steps * self.dt_s, 6),
+            "wall_s": round(self.wall_s, 4),
+            "steps_per_s": round(self.steps / self.wall_s, 1) if self.wall_s > 0 else None,
+            "period_jitter_p50_ms": _ms(self.jitter.percentile(50)) if self.realtime else None,
+            "period_jitter_p99_ms": _ms(self.jitter.percentile(99)) if self.realtime else None,
+            "period_jitter_max_ms": _ms(self.jitter.max) if self.realtime else None,
+            "wake_lag_p99_ms": _ms(self.wake_lag.percentile(99)) if self.realtime else None,
+            "period_mean_ms": _ms(float(np.mean(self.period.values()))) if self.period.count else None,
+            "compute_p50_ms": _ms(self.compute.percentile(50)),
+            "compute_p99_ms": _ms(self.compute.percentile(99)),
+            "compute_max_ms": _ms(self.compute.max),
+            "controller_p50_ms": _ms(self.controller_time.percentile(50)),
+            "controller_p99_ms": _ms(self.controller_time.percentile(99)),
+            "controller_max_ms": _ms(self.controller_time.max),
+            "overruns": self.overruns,
+            "interventions": dict(sorted(sup.interventions.items())),
+            "fallback_entries": sup.fallback_entries,
+            "fallback_steps": sup.fallback_steps,
+            "override_steps": sup.override_steps,
+            "not_fresh_steps": self.not_fresh,
+            "source_errors": dict(sorted(self.source_errors.items())),
+            "controller_errors": self.controller_errors,
+            "controller": getattr(self.controller, "name", type(self.controller).__name__),
+        }
+        if self.log is not None:
+            out["log_flush_s"] = round(self.log.flush_s_total, 4)
+        out.update(extra)
+        return out

@@ -1,0 +1,211 @@
+"""Safety supervisor: between the controller and the actuator, whatever either does.
+
+Guarantee: the command it returns is always finite and within
+[ACCEL_MIN_MPS2, ACCEL_MAX_MPS2] = [-3, 3] m/s^2.
+
+Each period the loop calls :meth:`Supervisor.check_input` with the source's reading, runs
+the controller only when that says the observation is usable, and passes the controller's
+raw command to :meth:`Supervisor.decide`. The rules, in order:
+
+* **Fault** (``SensorReading.fault``: CRC, counter, DLC, decode errors, reported by the
+  source) -> FALLBACK at once, reason = the fault name.
+* **Bad input**: a non-finite value (``nonfinite``), a negative gap (``negative_gap``) or
+  speed (``negative_speed``), a value outside the physical range of
+  :class:`SupervisorConfig` (``out_of_range``), no leader in sight (``no_lead``)
+  -> FALLBACK at once.
+* **Stale input**: no new valid frame this period (``fresh=False``). For fewer than
+  ``stale_periods`` (3) consecutive periods the controller keeps running on the last
+  valid observation (a single lost frame at 10 Hz is not a reason to brake); at the 3rd
+  period without a valid frame -> FALLBACK, reason ``stale``.
+* **Bad command**: a non-finite controller output -> FALLBACK, reason ``policy_nonfinite``;
+  a finite one outside [-3, 3] is clipped, reason ``clamp`` (no fallback).
+* **Collision override** (optional, off by default): the stopping-distance rule of
+  :meth:`Supervisor.stopping_distance_violated`; while violated the command is
+  ACCEL_MIN_MPS2 (full braking), state OVERRIDE, reason ``collision_override``.
+
+**Fallback** is a bounded deceleration ramp: from the last command sent, the command
+falls toward ``fallback_accel_mps2`` = -2 m/s^2 by at most ``fallback_jerk_mps3`` * dt
+(5 m/s^3 * 0.1 s = 0.5 m/s^2) per period, so a car cruising at 0 m/s^2 reaches -2 m/s^2
+in 0.4 s without a jerk spike; a command already braking harder than -2 m/s^2 is held,
+not released. **Recovery**: after ``recovery_frames`` (3) consecutive valid fresh frames
+the state returns to ACTIVE and the controller's command is used again (the frames in
+between still get the ramp: one good frame after an outage is not yet trusted).
+
+Every period in which a rule fires is one *intervention*, counted by reason in
+:attr:`Supervisor.interventions`; entries into the fallback and periods spent in it are
+counted too.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+from interfaces.base import ControllerState, SensorReading
+from runtime import constants as C
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    """Thresholds of the supervisor; the defaults are the documented behaviour."""
+
+    stale_periods: int = 3
+    """Consecutive periods without a valid fresh frame that make the input stale."""
+    recovery_frames: int = 3
+    """Consecutive valid fresh frames needed to leave the fallback."""
+    fallback_accel_mps2: float = -2.0
+    """Target of the fallback ramp: firm but not emergency braking."""
+    fallback_jerk_mps3: float = 5.0
+    """Largest change of the command per second while ramping into the fallback."""
+    max_spacing_m: float = 250.0
+    """Beyond any radar's car-following range (NGSIM spacings stay under 120 m)."""
+    max_speed_mps: float = 70.0
+    """252 km/h: anything faster is a sensor error."""
+    max_relative_speed_mps: float = 70.0
+    collision_override: bool = False
+    """Enable the stopping-distance override (``cf-runtime --collision-override``)."""
+    override_brake_mps2: float = -C.ACCEL_MIN_MPS2
+    """Braking both cars are assumed able to do in the stopping-distance rule (3 m/s^2)."""
+    override_reaction_s: float = C.DT_S
+    """Reaction time of the rule: one control period."""
+    override_min_gap_m: float = 2.0
+    """Gap that must remain when both cars have stopped."""
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What the supervisor sends this period, and why."""
+
+    accel_mps2: float
+    state: ControllerState
+    reason: str | None
+    """The rule that fired this period (None: the controller's command passed through)."""
+
+
+Observation = tuple[float, float, float]
+
+
+class Supervisor:
+    """Stateful checker for one vehicle; :meth:`reset` between events."""
+
+    def __init__(self, config: SupervisorConfig = SupervisorConfig(), dt_s: float = C.DT_S) -> None:
+        self.config = config
+        self.dt_s = dt_s
+        self.interventions: Counter[str] = Counter()
+        self.fallback_entries = 0
+        self.fallback_steps = 0
+        self.override_steps = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new drive: ACTIVE, nothing known yet (the counters keep adding up)."""
+        self.state = ControllerState.ACTIVE
+        self.last_command_mps2 = 0.0
+        self._last_valid: Observation | None = None
+        self._periods_without_valid = 0
+        self._valid_streak = 0
+        self._input_reason: str | None = None
+
+    # -- input ---------------------------------------------------------------------
+    def _bad_input(self, r: SensorReading) -> str | None:
+        cfg = self.config
+        try:
+            values = (float(r.spacing_m), float(r.follower_speed_mps), float(r.relative_speed_mps))
+        except (TypeError, ValueError):
+            return "nonfinite"
+        if not all(math.isfinite(v) for v in values):
+            return "nonfinite"
+        if r.spacing_m < 0.0:
+            return "negative_gap"
+        if r.follower_speed_mps < 0.0:
+            return "negative_speed"
+        if (r.spacing_m > cfg.max_spacing_m or r.follower_speed_mps > cfg.max_speed_mps
+                or abs(r.relative_speed_mps) > cfg.max_relative_speed_mps):
+            return "out_of_range"
+        if not r.lead_valid:
+            return "no_lead"
+        return None
+
+    def check_input(self, reading: SensorReading) -> Observation | None:
+        """The observation the controller may use this period, or None (fallback)."""
+        reason: str | None
+        if reading.fault is not None:
+            reason = str(reading.fault)
+        elif reading.fresh:
+            reason = self._bad_input(reading)
+        else:
+            reason = None
+        if reason is None and reading.fresh:
+            self._last_valid = (float(reading.spacing_m), float(reading.follower_speed_mps),
+                                float(reading.relative_speed_mps))
+            self._periods_without_valid = 0
+            self._valid_streak += 1
+        else:
+            self._periods_without_valid += 1
+            self._valid_streak = 0
+            if reason is None and (self._last_valid is None
+                                   or self._periods_without_valid >= self.config.stale_periods):
+                reason = "stale"
+        self._input_reason = reason
+        if reason is not None:
+            return None
+        if self.state == ControllerState.FALLBACK and self._valid_streak < self.config.recovery_frames:
+            return None  # recovering: valid, but not yet trusted
+        return self._last_valid
+
+    # -- command ---------------------------------------------------------------------
+    def stopping_distance_violated(self, obs: Observation) -> bool:
+        """True when the follower could not stop behind the leader if both braked now.
+
+        With both cars braking at b = ``override_brake_mps2`` and the follower reacting after
+        tau = ``override_reaction_s``, the follower stops behind the leader's stopping point
+        with ``override_min_gap_m`` left iff
+        gap + v_l^2 / (2 b) >= v_f tau + v_f^2 / (2 b) + s_min.
+        """
+        cfg = self.config
+        gap_m, v_f, rel = obs
+        v_l = max(v_f + rel, 0.0)
+        b = cfg.override_brake_mps2
+        need = v_f * cfg.override_reaction_s + v_f * v_f / (2 * b) + cfg.override_min_gap_m
+        have = gap_m + v_l * v_l / (2 * b)
+        return have < need
+
+    def _ramp(self) -> float:
+        cfg = self.config
+        prev = self.last_command_mps2
+        if prev <= cfg.fallback_accel_mps2:
+            return prev  # already braking at least as hard: hold, do not release
+        return max(cfg.fallback_accel_mps2, prev - cfg.fallback_jerk_mps3 * self.dt_s)
+
+    def decide(self, raw_accel_mps2: float | None, obs: Observation | None = None) -> Decision:
+        """The command to send, given the controller's raw command (None: not run)."""
+        reason = self._input_reason
+        cfg = self.config
+        if reason is None and raw_accel_mps2 is not None and not math.isfinite(raw_accel_mps2):
+            reason = "policy_nonfinite"
+        if reason is not None or raw_accel_mps2 is None:
+            if self.state != ControllerState.FALLBACK:
+                self.fallback_entries += 1
+            self.state = ControllerState.FALLBACK
+            accel = self._ramp()
+            self.fallback_steps += 1
+        else:
+            accel = float(raw_accel_mps2)
+            if not C.ACCEL_MIN_MPS2 <= accel <= C.ACCEL_MAX_MPS2:
+                reason = "clamp"
+                accel = min(max(accel, C.ACCEL_MIN_MPS2), C.ACCEL_MAX_MPS2)
+            self.state = ControllerState.ACTIVE
+            if cfg.collision_override and obs is not None and self.stopping_distance_violated(obs):
+                reason = "collision_override"
+                accel = C.ACCEL_MIN_MPS2
+                self.state = ControllerState.OVERRIDE
+                self.override_steps += 1
+        # belt and braces: whatever happened above, the actuator gets a bounded finite number
+        if not math.isfinite(accel):
+            accel = cfg.fallback_accel_mps2
+        accel = min(max(accel, C.ACCEL_MIN_MPS2), C.ACCEL_MAX_MPS2)
+        if reason is not None:
+            self.interventions[reason] += 1
+        self.last_command_mps2 = accel
+        return Decision(accel, self.state, reason)
