@@ -117,8 +117,12 @@ def write_txt(path: Path, rows: list[list[float]]) -> Path:
     return path
 
 
+def summary_of(e) -> tuple[int, int, int, int, int]:
+    return (e.follower_id, e.leader_id, e.lane_id, e.first_frame - 1000, e.steps)
+
+
 def summary(result) -> list[tuple[int, int, int, int, int]]:
-    return sorted((e.follower_id, e.leader_id, e.lane_id, e.first_frame - 1000, e.steps) for e in result.events)
+    return sorted(summary_of(e) for e in result.events)
 
 
 @pytest.fixture(scope="module")
@@ -190,7 +194,7 @@ def test_periods_are_kept_apart_and_duplicate_rows_dropped(tmp_path):
     result = extract_file(write_csv(tmp_path / "two_periods.csv", rows))
     assert result.periods == 2
     assert result.duplicate_rows == 50
-    found = sorted((e.period, e.follower_id, e.leader_id, e.lane_id, e.first_frame - 1000, e.steps) for e in result.events)
+    found = sorted((e.period, *summary_of(e)) for e in result.events)
     assert found == sorted((p, *x) for p in (0, 1) for x in EXPECTED)
 
 
