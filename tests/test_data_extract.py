@@ -150,7 +150,8 @@ def test_si_values_come_from_the_right_rows(raw_csv):
         np.testing.assert_allclose(m[:, 1], speed_mps(follower)[frames], rtol=0, atol=1e-9)
         np.testing.assert_allclose(m[:, 3], speed_mps(leader)[frames], rtol=0, atol=1e-9)
         np.testing.assert_allclose(m[:, 2], m[:, 3] - m[:, 1], rtol=0, atol=1e-12)
-        gap = position_m(leader)[frames] - position_m(follower)[frames]
+        # default spacing: bumper-to-bumper gap = front-to-front headway minus the leader's length
+        gap = position_m(leader)[frames] - position_m(follower)[frames] - VEHICLES[leader][2] * FT_TO_M
         np.testing.assert_allclose(m[:, 0], gap, rtol=0, atol=1e-9)
         assert e.duration_s == pytest.approx(n * DT_S)
 
@@ -162,9 +163,9 @@ def test_spacing_follows_the_paper_kinematics(raw_csv):
         np.testing.assert_allclose(np.diff(s), (dv[1:] + dv[:-1]) / 2 * DT_S, rtol=0, atol=1e-9)
 
 
-def test_gap_mode_subtracts_the_leader_length(raw_csv):
-    headway = {(e.follower_id, e.first_frame): e.matrix for e in extract_file(raw_csv).events}
-    gap = {(e.follower_id, e.first_frame): e.matrix for e in extract_file(raw_csv, spacing="gap").events}
+def test_headway_mode_keeps_the_leader_length(raw_csv):
+    headway = {(e.follower_id, e.first_frame): e.matrix for e in extract_file(raw_csv, spacing="headway").events}
+    gap = {(e.follower_id, e.first_frame): e.matrix for e in extract_file(raw_csv).events}
     assert headway.keys() == gap.keys()
     for (follower, first), m in gap.items():
         leader = next(ld for f, ld, _, fr, _ in EXPECTED if f == follower and fr == first - 1000)
@@ -178,6 +179,24 @@ def test_min_duration_is_a_strict_bound(raw_csv):
     # 150 frames = 15.0 s appears once 14.9 s is the bound, 100 frames (10 s) never
     lengths = sorted(e.steps for e in extract_events(table, min_duration_s=14.9).events)
     assert lengths == sorted([n for *_, n in EXPECTED] + [150])
+
+
+def test_min_speed_ends_events_at_slow_frames(raw_csv):
+    table = read_raw_table(raw_csv)
+    assert summary(extract_events(table, min_speed_mps=5.0)) == sorted(EXPECTED)  # every speed is above 6 m/s
+    assert extract_events(table, min_speed_mps=30.0).events == []
+    floor = 9.0  # cuts the lane-2 followers (9.1 +- 0.8 m/s) into pieces, keeps lane 1 (10.1 +- 0.8)
+    result = extract_events(table, min_speed_mps=floor, min_duration_s=1.0)
+    assert {(e.follower_id, e.first_frame) for e in result.events} >= {(11, 1000), (11, 1205)}
+    for e in result.events:
+        assert e.matrix[:, 1].min() >= floor
+        first, last = e.first_frame - 1000, e.first_frame - 1000 + e.steps - 1
+        parent = next(x for x in EXPECTED if x[:2] == (e.follower_id, e.leader_id) and x[3] <= first < x[3] + x[4])
+        v = speed_mps(e.follower_id)
+        # maximal: the run stops only where the parent event stops or the speed drops below the floor
+        assert first == parent[3] or v[first - 1] < floor
+        assert last == parent[3] + parent[4] - 1 or v[last + 1] < floor
+    assert any(e.follower_id == 21 and e.steps < 180 for e in result.events)
 
 
 def test_headerless_whitespace_layout_gives_the_same_events(tmp_path, raw_csv):

@@ -102,8 +102,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--spacing",
         choices=("headway", "gap"),
-        default="headway",
-        help="headway: NGSIM Space_Headway, front to front (default); gap: minus the leader's v_Length",
+        default="gap",
+        help="gap (default): bumper to bumper, NGSIM Space_Headway minus the leader's v_Length; "
+        "headway: Space_Headway as it is, front to front",
+    )
+    p.add_argument(
+        "--min-speed-mps",
+        type=float,
+        default=0.0,
+        help="end an event where the follower is slower than this (default 0: off; 5 reproduces the "
+        "published events, whose follower speeds never go below 5 m/s)",
     )
     p.add_argument(
         "--location",
@@ -189,6 +197,7 @@ def cmd_extract(args: argparse.Namespace) -> int:
         args.raw,
         min_duration_s=args.min_duration_s,
         spacing=args.spacing,
+        min_speed_mps=args.min_speed_mps,
         location=args.location,
         progress=sys.stderr.isatty(),
         log=print,

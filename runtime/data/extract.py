@@ -15,18 +15,25 @@ car-following event is a run of rows of one follower in which
   frame says so): a lane change of either ends the event;
 - the frames are consecutive: a gap in the follower's frames, or a frame where the
   leader has no row, ends the event (it would break the 0.1 s step of the kinematics);
+- optionally (``min_speed_mps``, default 0: off) the follower drives at least that
+  fast; a slower frame ends the event. The paper does not list this criterion, but the
+  published events look cut at 5 m/s: no follower speed in them is below 5.0 m/s and
+  130 of the 557 events touch it. ``min_speed_mps=5`` reproduces that.
 - it lasts more than ``min_duration_s`` = 15 s, counting each frame as 0.1 s
   (151 frames = 15.1 s is kept, 150 frames = 15.0 s is not). The shortest published
   event has 151 steps, which this definition keeps.
 
 Event columns (SI, see ``runtime.data.events.COLUMNS``):
 
-- spacing_m: ``Space_Headway`` in metres. NGSIM defines it front-centre to front-centre
-  (it includes the leader's length). ``spacing="gap"`` subtracts the leader's
-  ``v_Length`` instead, giving the bumper-to-bumper gap. Both change by the relative
-  speed integrated over time (the leader's length is constant), so both satisfy the
-  paper's kinematic update; the default keeps NGSIM's own headway, the "spacing" the
-  paper names.
+- spacing_m: the bumper-to-bumper gap, ``Space_Headway - v_Length`` of the leader, in
+  metres (``spacing="gap"``, the default). NGSIM's ``Space_Headway`` runs front-centre
+  to front-centre, so it includes the leader's length; ``spacing="headway"`` keeps it
+  as it is. Both change by the relative speed integrated over time (the leader's length
+  is constant), so both satisfy the paper's kinematic update S(t+1) = S(t) + mean(dV) dt;
+  the gap is chosen because (1) the paper calls S "the following gap" in its TTC, (2) the
+  project's simulator counts a collision at S <= 0, which only the gap makes right, and
+  (3) the published events cannot be front-to-front: 1.6 % of their steps (in 12.9 % of
+  the events) have a spacing below 4.5 m, shorter than a car, at speeds >= 5 m/s.
 - follower_speed_mps: the follower's ``v_Vel``.
 - leader_speed_mps: ``v_Vel`` of the leader's own row at the same frame (not a value
   derived from the follower's row).
@@ -216,7 +223,8 @@ def _is_number(text: str) -> bool:
 def extract_events(
     table: dict[str, np.ndarray],
     min_duration_s: float = MIN_DURATION_S,
-    spacing: str = "headway",
+    spacing: str = "gap",
+    min_speed_mps: float = 0.0,
 ) -> ExtractResult:
     """Apply the car-following filter to a raw table (see the module docstring)."""
     if spacing not in SPACING_MODES:
@@ -260,7 +268,8 @@ def extract_events(
     if spacing == "gap":
         spacing_m = spacing_m - length_m[pos]
     # Negative speeds (never in NGSIM, possible in a user's table) would fail event validation.
-    valid = found & (lane[pos] == lane) & (spacing_m > 0) & (speed_mps >= 0) & (leader_speed_mps >= 0)
+    valid = found & (lane[pos] == lane) & (spacing_m > 0) & (speed_mps >= max(min_speed_mps, 0.0))
+    valid &= leader_speed_mps >= 0
 
     # A row continues the previous row's run when it is valid and only the frame moved on by one.
     cont = np.zeros(n_rows - duplicates, dtype=bool)
@@ -292,7 +301,8 @@ def extract_events(
 def extract_file(
     path: str | Path,
     min_duration_s: float = MIN_DURATION_S,
-    spacing: str = "headway",
+    spacing: str = "gap",
+    min_speed_mps: float = 0.0,
     location: str | None = None,
     progress: bool = False,
     log: Callable[[str], None] | None = None,
@@ -302,7 +312,7 @@ def extract_file(
     if not len(table["Vehicle_ID"]):
         where = f" with Location {location}" if location else ""
         raise EventDataError(f"{path}: no trajectory rows{where}")
-    result = extract_events(table, min_duration_s=min_duration_s, spacing=spacing)
+    result = extract_events(table, min_duration_s=min_duration_s, spacing=spacing, min_speed_mps=min_speed_mps)
     if log:
         log(
             f"{path}: {result.rows} rows ({result.duplicate_rows} duplicates dropped), "
