@@ -253,3 +253,14 @@ def test_extracted_events_pass_validation_via_the_tidy_table(tmp_path, raw_csv):
     assert len(loaded) == len(EXPECTED)
     for e, back in zip(events, loaded):
         np.testing.assert_array_equal(e.matrix, back.matrix)
+
+
+def test_chunked_reading_gives_the_same_table(raw_csv, monkeypatch):
+    import runtime.data.extract as extract
+
+    whole = read_raw_table(raw_csv)
+    monkeypatch.setattr(extract, "CHUNK_ROWS", 7)  # many chunks and a ragged last one
+    chunked = read_raw_table(raw_csv)
+    assert whole.keys() == chunked.keys()
+    for k in whole:
+        np.testing.assert_array_equal(whole[k], chunked[k])

@@ -98,6 +98,7 @@ NEEDED: tuple[str, ...] = (
     "Space_Headway",
 )
 SPACING_MODES = ("headway", "gap")
+CHUNK_ROWS = 100_000
 
 
 @dataclass(frozen=True)
@@ -185,6 +186,9 @@ def read_raw_table(
             loc_idx = names.index("location")
             location = location.strip().lower()
         width = max(idx + ([loc_idx] if loc_idx is not None else [])) + 1
+        # Rows go into float64 chunks: a list of Python floats costs ~8x the memory, too
+        # much for the 11.8-million-row combined file.
+        chunks: list[np.ndarray] = []
         values: list[list[float]] = []
         lines = [] if has_header else [first]
         line_no = 1 if has_header else 0
@@ -208,7 +212,11 @@ def read_raw_table(
                 values.append([float(fields[i]) for i in idx])
             except ValueError:
                 raise EventDataError(f"{path}: line {line_no}: a non-numeric value in {', '.join(wanted)}") from None
-    arr = np.array(values, dtype=np.float64).reshape(-1, len(wanted))
+            if len(values) == CHUNK_ROWS:
+                chunks.append(np.array(values, dtype=np.float64))
+                values = []
+    chunks.append(np.array(values, dtype=np.float64).reshape(-1, len(wanted)))
+    arr = np.concatenate(chunks)
     return {c: arr[:, j] for j, c in enumerate(wanted)}
 
 
