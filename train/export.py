@@ -69,7 +69,8 @@ def load_actor(checkpoint: str | Path):
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise ExportError(f"{path}: not a torch checkpoint loadable with weights_only=True: {exc}") from None
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise ExportError(f"{path}: not a torch checkpoint loadable with weights_only=True: {first}") from None
     state = ckpt.get("actor", ckpt) if isinstance(ckpt, dict) else None
     if not isinstance(state, dict) or "body.0.weight" not in state:
         raise ExportError(f"{path}: no actor state_dict (expected key 'actor' holding train.networks.Actor weights)")
@@ -178,6 +179,22 @@ def parity_max_abs_diff(actor, policy: OnnxPolicy, states: np.ndarray, chunk: in
             x = states[i:i + chunk]
             ref = actor(torch.from_numpy(x)).numpy().reshape(-1)
             worst = max(worst, float(np.max(np.abs(policy.act(x).astype(np.float64) - ref))))
+    return worst
+
+
+def float32_floor_mps2(actor, states: np.ndarray, chunk: int = 65536) -> float:
+    """max |torch float32 - torch float64| over ``states``: the rounding floor any float32
+    runtime sits on, printed beside the parity figure so the two can be compared."""
+    import copy
+
+    import torch
+
+    exact = copy.deepcopy(actor).double()
+    worst = 0.0
+    with torch.no_grad():
+        for i in range(0, len(states), chunk):
+            x = torch.from_numpy(states[i:i + chunk])
+            worst = max(worst, float((actor(x).double() - exact(x.double())).abs().max()))
     return worst
 
 
@@ -338,7 +355,8 @@ def model_card(meta: dict[str, str], export_command: str, placeholder: str | Non
     for name, sha in (j.get("data_sha256") or {}).items():
         lines.append(f"| data `{name}` sha256 | `{sha}` |")
     lines += [f"| parity, max abs(onnxruntime - torch) | {meta.get('parity_max_abs_diff_mps2')} m/s^2 over "
-              f"{meta.get('parity_states')} |", ""]
+              f"{meta.get('parity_states')} (torch float32 vs float64 on the same states: "
+              f"{meta.get('parity_float32_floor_mps2')} m/s^2) |", ""]
     lines += ["## Reproduce", "", "```sh"]
     if meta.get("train_command"):
         lines.append(meta["train_command"])
@@ -477,7 +495,9 @@ def export(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
         args.out.unlink(missing_ok=True)
         raise ExportError(f"{args.out}: parity {parity:.3g} m/s^2 above {PARITY_TOL_MPS2} (onnxruntime vs torch); "
                           "model not written")
+    floor = float32_floor_mps2(actor, states)
     meta["parity_max_abs_diff_mps2"] = f"{parity:.3g}"
+    meta["parity_float32_floor_mps2"] = f"{floor:.3g}"
     meta["parity_states"] = (f"{len(states)} states ({args.random_states} random"
                              + (f" + {len(states) - args.random_states} of the events)" if events is not None else ")"))
 
@@ -516,6 +536,7 @@ def export(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
         card_meta = dict(policy.metadata, file_name=args.out.name)
         _write_text_atomic(args.model_card, model_card(card_meta, export_command, args.placeholder))
     return {"out": str(args.out), "model_sha256": policy.model_sha256, "parity_max_abs_diff_mps2": parity,
+            "float32_floor_mps2": floor,
             "parity_states": len(states), "test_metrics": json.loads(meta.get("test_metrics", "null")),
             "seconds": time.perf_counter() - t0}
 
@@ -531,7 +552,8 @@ def main(argv: list[str] | None = None) -> int:
     tm = summary["test_metrics"] or {}
     print(f"wrote {summary['out']} (sha256 {summary['model_sha256'][:16]}...)")
     print(f"parity max |onnxruntime - torch| = {summary['parity_max_abs_diff_mps2']:.3g} m/s^2 over "
-          f"{summary['parity_states']} states")
+          f"{summary['parity_states']} states (tolerance {PARITY_TOL_MPS2}; torch float32 vs float64: "
+          f"{summary['float32_floor_mps2']:.3g})")
     if tm:
         print("test split: " + ", ".join(f"{k}={_fmt(tm.get(k))}" for k in _CARD_KEYS if k in tm))
     print(f"done in {summary['seconds']:.1f} s")

@@ -1,0 +1,174 @@
+"""cf-export: a tiny checkpoint made here -> ONNX; check_model, contract, metadata, parity, card."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from runtime.data import load_events
+from runtime.data.events import write_tidy
+from runtime.data.split import make_split
+from runtime.policy import OnnxPolicy
+from train import export
+from train.networks import Actor
+
+torch.set_num_threads(1)
+
+GAIN = 1.0
+"""Output-layer gain of the random test actors (1: torch's default initialisation)."""
+
+
+def make_checkpoint(path: Path, seed: int = 0, scaled: bool = True) -> Actor:
+    """A random actor (torch default initialisation), with non-trivial input scaling."""
+    torch.manual_seed(seed)
+    actor = Actor(obs_offset=[15.0, 9.0, 0.0] if scaled else None, obs_scale=[10.0, 5.0, 1.0] if scaled else None)
+    with torch.no_grad():
+        actor.body[2].weight.mul_(GAIN)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"actor": actor.state_dict(), "critic": {}, "episode": 3}, path)
+    return actor.eval()
+
+
+def synthetic_events(n: int = 12, steps: int = 120, seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    events = []
+    for _ in range(n):
+        leader = np.clip(10 + np.cumsum(rng.normal(0, 0.05, steps)), 0, None)
+        follower = np.clip(leader + rng.normal(0, 0.3), 0, None) * np.ones(steps)
+        spacing = 20 + np.concatenate([[0.0], np.cumsum((leader - follower)[:-1] * 0.1)])
+        events.append(np.stack([spacing, follower, leader - follower, leader], axis=1))
+    return events
+
+
+@pytest.fixture
+def run_dir(tmp_path) -> Path:
+    run = tmp_path / "runs" / "tiny"
+    make_checkpoint(run / "best.pt")
+    (run / "config.json").write_text(json.dumps({"preset": "fast", "seed": 7, "config": {"actor_lr": 1e-4}}))
+    with open(run / "metrics.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["episode", "train_reward", "test_reward", "wall_time_s"])
+        w.writeheader()
+        w.writerow({"episode": 1, "train_reward": 0.1, "test_reward": 0.2, "wall_time_s": 10.0})
+        w.writerow({"episode": 2, "train_reward": 0.3, "test_reward": 0.5, "wall_time_s": 21.5})
+    return run
+
+
+def test_export_contract_metadata_and_card(tmp_path, run_dir):
+    events_file = write_tidy(synthetic_events(), tmp_path / "events.csv")
+    events = load_events([events_file])
+    split = make_split(events.hashes, seed=3)
+    split.save(run_dir / "split.json")
+    out, card = tmp_path / "m.onnx", tmp_path / "CARD.md"
+    rc = export.main(["--checkpoint", str(run_dir / "best.pt"), "--out", str(out), "--model-card", str(card),
+                      "--events", str(events_file), "--random-states", "20000"])
+    assert rc == 0
+
+    model = onnx.load(str(out))
+    onnx.checker.check_model(model, full_check=True)
+    assert model.opset_import[0].version >= 17
+    (inp,), (outp,) = model.graph.input, model.graph.output
+    assert inp.name == "state" and outp.name == "accel_mps2"
+    assert inp.type.tensor_type.elem_type == onnx.TensorProto.FLOAT == outp.type.tensor_type.elem_type
+    in_dims = [d.dim_param or d.dim_value for d in inp.type.tensor_type.shape.dim]
+    out_dims = [d.dim_param or d.dim_value for d in outp.type.tensor_type.shape.dim]
+    assert in_dims == ["N", 3] and out_dims == ["N", 1]
+    ops = [n.op_type for n in model.graph.node]
+    assert ops == ["Sub", "Div", "Gemm", "Relu", "Gemm", "Tanh", "Mul", "Clip"]  # scaling and bound in the graph
+
+    p = OnnxPolicy(out)
+    md = p.metadata
+    assert md["training_preset"] == "fast" and md["training_seed"] == "7"
+    assert md["split_sha256"] == split.sha256
+    assert json.loads(md["data_sha256"]) == {"events.csv": export._sha256_file(events_file)}
+    assert md["project_version"] == "0.1.0" and md["dt_s"] == "0.1"
+    assert json.loads(md["reward"])["ttc_threshold_s"] == 7.0
+    assert float(md["train_wall_time_s"]) == 21.5
+    assert float(md["parity_max_abs_diff_mps2"]) <= 1e-5
+    tm, hm = json.loads(md["test_metrics"]), json.loads(md["human_test_metrics"])
+    assert tm["events"] == len(split.test) == hm["events"]
+    assert "closed-loop" in md["test_metrics_source"]
+
+    # dynamic batch: any N, output within the bound, saturating for this large output layer
+    for n in (1, 7, 1000):
+        a = p.act(np.random.default_rng(n).uniform([0, 0, -40], [200, 40, 40], (n, 3)).astype(np.float32))
+        assert a.shape == (n,) and np.abs(a).max() <= 3.0
+    text = card.read_text()
+    assert "| min_ttc_below_5s_share |" in text and "human drivers" in text and md["split_sha256"] in text
+    assert "cf-export --checkpoint" in text
+
+
+def test_parity_on_shared_events_and_random_states(tmp_path, ngsim_events):
+    """max |onnxruntime - torch| <= 1e-5 m/s^2 on every state of the shared events + 100,000 random states."""
+    actor = make_checkpoint(tmp_path / "best.pt", seed=1)
+    assert export.main(["--checkpoint", str(tmp_path / "best.pt"), "--out", str(tmp_path / "p.onnx"), "--no-eval",
+                        "--random-states", "1000"]) == 0
+    policy = OnnxPolicy(tmp_path / "p.onnx")
+    random = export.random_states(100_000)
+    assert (random[:, 0] == 0).any() and (random[:, 1] == 0).any() and random[:, 0].max() > 190
+    assert random[:, 2].min() < -35 and random[:, 2].max() > 35
+    states = np.concatenate([export.event_states(ngsim_events), random])
+    assert len(states) == ngsim_events.total_steps + 100_000
+    diff = export.parity_max_abs_diff(actor, policy, states)
+    assert diff <= 1e-5, diff
+    # the two agree on the states where the actor is far from saturation as well (not only at +-3)
+    with torch.no_grad():
+        ref = actor(torch.from_numpy(states)).numpy().ravel()
+    assert (np.abs(ref) < 2.5).mean() > 0.1
+
+
+def test_unscaled_actor_and_reproducible_bytes(tmp_path):
+    ckpt = tmp_path / "best.pt"
+    make_checkpoint(ckpt, seed=2, scaled=False)
+    a, b = tmp_path / "a.onnx", tmp_path / "b.onnx"
+    for out in (a, b):
+        assert export.main(["--checkpoint", str(ckpt), "--out", str(out), "--no-eval", "--random-states", "1000"]) == 0
+    assert a.read_bytes() == b.read_bytes()  # no timestamps: the same checkpoint gives the same model
+
+
+def test_bare_state_dict_checkpoint(tmp_path):
+    torch.manual_seed(0)
+    actor = Actor(hidden=8).eval()  # the hidden width is read from the weights
+    torch.save(actor.state_dict(), tmp_path / "bare.pt")
+    assert export.main(["--checkpoint", str(tmp_path / "bare.pt"), "--out", str(tmp_path / "m.onnx"), "--no-eval",
+                        "--random-states", "1000"]) == 0
+    with torch.no_grad():
+        ref = float(actor(torch.tensor([[10.0, 5.0, 0.0]])))
+    assert OnnxPolicy(tmp_path / "m.onnx").act_one(10.0, 5.0, 0.0) == pytest.approx(ref, abs=1e-6)
+
+
+@pytest.mark.parametrize("content, match", [
+    (b"not a checkpoint", "not a torch checkpoint"),
+    (None, "checkpoint not found"),
+])
+def test_bad_checkpoint_exits_2(tmp_path, capsys, content, match):
+    ckpt = tmp_path / "bad.pt"
+    if content is not None:
+        ckpt.write_bytes(content)
+    assert export.main(["--checkpoint", str(ckpt), "--out", str(tmp_path / "m.onnx"), "--no-eval"]) == 2
+    err = capsys.readouterr().err
+    assert match in err and "bad.pt" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_checkpoint_without_actor_exits_2(tmp_path, capsys):
+    torch.save({"critic": {"w": torch.zeros(1)}}, tmp_path / "c.pt")
+    assert export.main(["--checkpoint", str(tmp_path / "c.pt"), "--out", str(tmp_path / "m.onnx"), "--no-eval"]) == 2
+    assert "no actor state_dict" in capsys.readouterr().err
+
+
+def test_metrics_json_is_recorded(tmp_path):
+    ckpt = tmp_path / "best.pt"
+    make_checkpoint(ckpt)
+    mj = tmp_path / "metrics.json"
+    mj.write_text(json.dumps({"model": {"collisions": 0, "mean_step_reward": 0.61}, "human": {"collisions": 0}}))
+    assert export.main(["--checkpoint", str(ckpt), "--out", str(tmp_path / "m.onnx"), "--metrics-json", str(mj),
+                        "--random-states", "1000"]) == 0
+    p = OnnxPolicy(tmp_path / "m.onnx")
+    assert p.metadata_json("test_metrics") == {"collisions": 0, "mean_step_reward": 0.61}
+    assert p.metadata_json("human_test_metrics") == {"collisions": 0}
