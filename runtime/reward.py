@@ -16,7 +16,11 @@ Deviations from the paper, all in this module (README "Deviations from the paper
   the reward stays finite (F_TTC >= -6.55). A collision (S <= 0) gets that floor value
   too, plus the optional ``collision_penalty`` (0 in the paper).
 * Headway at standstill. Time headway S / v is undefined at v = 0; it is +inf there
-  (a stopped follower is never "too close in time"), so F_headway = 0.
+  (a stopped follower is never "too close in time"), so F_headway = 0: standing still
+  earns no efficiency reward. A non-positive spacing gives a headway <= 0, F_headway = 0.
+* Finite for any finite input. F_jerk is capped at the largest float and the reward is
+  clamped to +-float max, so no input (however absurd) yields NaN or -inf; the
+  lognormal pdf is computed in log space so sub-normal headways give 0, not 0/0.
 """
 
 from __future__ import annotations
