@@ -115,9 +115,18 @@ class OnnxPolicy(Controller):
         self.dt_s = float(self.metadata["dt_s"])
         self.accel_min_mps2 = float(self.metadata["accel_min_mps2"])
         self.accel_max_mps2 = float(self.metadata["accel_max_mps2"])
-        # the per-tick path: one preallocated input row, the feed dict and output list built once
+        # The per-tick path: the input row and the output cell are preallocated and bound
+        # once (IOBinding over OrtValues that share the numpy buffers), so act_one only
+        # writes three floats and runs: ~4 us instead of ~7 us for session.run with a feed
+        # dict, which builds and converts its arguments every call.
         self._one = np.zeros((1, 3), dtype=np.float32)
-        self._feed = {INPUT_NAME: self._one}
+        self._one_out = np.zeros((1, 1), dtype=np.float32)
+        self._binding = self._session.io_binding()
+        self._one_value = ort.OrtValue.ortvalue_from_numpy(self._one)
+        self._one_out_value = ort.OrtValue.ortvalue_from_numpy(self._one_out)
+        self._binding.bind_ortvalue_input(INPUT_NAME, self._one_value)
+        self._binding.bind_ortvalue_output(OUTPUT_NAME, self._one_out_value)
+        self._run_bound = self._session.run_with_iobinding
         self._outputs = [OUTPUT_NAME]
         self._run = self._session.run
         self._probe()
@@ -181,12 +190,14 @@ class OnnxPolicy(Controller):
         return self._run(self._outputs, {INPUT_NAME: x})[0].reshape(-1)
 
     def act_one(self, spacing_m: float, follower_speed_mps: float, relative_speed_mps: float) -> float:
-        """One state -> acceleration in m/s^2 (the runtime's per-tick path)."""
+        """One state -> acceleration in m/s^2 (the runtime's per-tick path; not reentrant:
+        one OnnxPolicy per thread)."""
         one = self._one
         one[0, 0] = spacing_m
         one[0, 1] = follower_speed_mps
         one[0, 2] = relative_speed_mps
-        return float(self._run(self._outputs, self._feed)[0][0, 0])
+        self._run_bound(self._binding)
+        return float(self._one_out[0, 0])
 
     # --- provenance ---------------------------------------------------------------------
     def metadata_json(self, key: str, default: Any = None) -> Any:

@@ -186,3 +186,10 @@ def test_default_model_loads_from_another_cwd_without_torch(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert Path(out.stdout.strip()).resolve() == default_model_path().resolve()
+
+
+def test_act_one_equals_batch_over_many_states(tmp_path):
+    p = OnnxPolicy()
+    obs = np.random.default_rng(2).uniform([0, 0, -30], [200, 40, 30], size=(2000, 3)).astype(np.float32)
+    one = np.array([p.act_one(*map(float, row)) for row in obs], dtype=np.float32)
+    np.testing.assert_array_equal(one, p.act(obs))
