@@ -10,7 +10,7 @@ import pytest
 
 from runtime.data.cli import main
 from runtime.data.events import load_events
-from runtime.data.split import load_split
+from runtime.data.split import DEFAULT_SPLIT_FILE, load_split
 
 from test_data_extract import EXPECTED, raw_rows, write_csv
 
@@ -68,6 +68,7 @@ def test_split_writes_a_loadable_file(capsys, tmp_path, ngsim_files, ngsim_event
     assert (len(split.train), len(split.test)) == (390, 167)
     assert set(split.train) | set(split.test) == set(ngsim_events.hashes)
     assert json.loads(out_file.read_text())["seed"] == 0
+    assert split.sha256 == load_split(DEFAULT_SPLIT_FILE).sha256  # seed 0 remakes the shipped split
     # a different seed gives a different split of the same sizes, reported by info --split
     other = tmp_path / "split7.json"
     assert run(capsys, "split", "--events", *map(str, ngsim_files), "--seed", "7", "--out", str(other))[0] == 0

@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="URL",
         help="fetch every file as URL/<name> from a mirror instead of its public URL (the sha256 is still checked)",
     )
-    p.add_argument("--timeout-s", type=float, default=30.0, help="network timeout per connect/read in s (default 30)")
+    p.add_argument("--timeout-s", type=float, default=30.0, metavar="S", help="network timeout per connect/read in s (default 30)")
 
     p = sub.add_parser(
         "info",
@@ -97,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--min-duration-s",
         type=float,
         default=15.0,
+        metavar="S",
         help="keep events longer than this, counting 0.1 s per frame (default 15, the paper's filter)",
     )
     p.add_argument(
@@ -110,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--min-speed-mps",
         type=float,
         default=0.0,
+        metavar="MPS",
         help="end an event where the follower is slower than this (default 0: off; 5 reproduces the "
         "published events, whose follower speeds never go below 5 m/s)",
     )
@@ -127,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _events_arg(p)
     p.add_argument("--seed", type=int, default=0, help="shuffle seed (default 0)")
-    p.add_argument("--train-fraction", type=float, default=0.7, help="share of events for training (default 0.7)")
+    p.add_argument("--train-fraction", type=float, default=0.7, metavar="F", help="share of events for training (default 0.7)")
     p.add_argument("--out", type=Path, required=True, metavar="FILE", help="split file to write (.json)")
 
     p = sub.add_parser(
