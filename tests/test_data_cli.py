@@ -12,7 +12,10 @@ from runtime.data.cli import main
 from runtime.data.events import load_events
 from runtime.data.split import DEFAULT_SPLIT_FILE, load_split
 
-from test_data_extract import EXPECTED, raw_rows, write_csv
+try:  # the raw-table fixture lives with the extraction tests (tests/ is on sys.path under pytest)
+    from test_data_extract import EXPECTED, raw_rows, write_csv
+except ImportError:  # tests/ made a package
+    from tests.test_data_extract import EXPECTED, raw_rows, write_csv
 
 
 def run(capsys, *argv: str) -> tuple[int, str, str]:
