@@ -1,0 +1,125 @@
+"""`cf-train`: train the DDPG velocity controller on the NGSIM events.
+
+    cf-train --preset fast --out runs/fast-seed1
+    cf-train --preset paper --out runs/paper --episodes 60
+    cf-train --out runs/paper --resume          # after Ctrl-C: continue from the last finished episode
+
+The run folder gets config.json and split.json (what was trained on), metrics.csv (one
+row per evaluation: train and test mean step reward and features, collisions, and the
+quality-bar metrics of the deterministic policy on both splits), timing.csv (wall times),
+best.pt / last.pt (state_dicts: {"actor", "critic", "config", "episode", "metrics"}),
+state.pt (for --resume) and reward_curve.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from train.config import PRESETS, dumps, from_dict, preset
+
+EXIT_BAD_INPUT = 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="cf-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=sorted(PRESETS), default="paper",
+                   help="hyperparameter preset: 'paper' is Table I exactly; 'fast' adds the documented deviations "
+                        "(input scaling, lower actor lr, gradient clipping, 4 evaluations per episode, "
+                        "selection on the quality bar). Default: paper")
+    p.add_argument("--out", required=True, type=Path, help="run folder to create (or to continue with --resume)")
+    p.add_argument("--events", nargs="+", type=Path, default=None, metavar="FILE",
+                   help="event files (.mat/.npy/.csv/.parquet); default: the NGSIM files in data/ngsim or $CF_DATA_DIR")
+    p.add_argument("--split", type=Path, default=None, metavar="FILE",
+                   help="train/test split JSON (event hashes); default: the shipped NGSIM split when it covers "
+                        "the events, else a new seeded 70/30 split")
+    p.add_argument("--seed", type=int, default=None, help="seed of initialisation, noise, sampling and event order "
+                                                          "(default: the preset's, 1)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="episodes to train (one episode = every training event once); default: the preset's "
+                        "(paper 60, fast 6). With --resume: the new total")
+    p.add_argument("--n-envs", type=int, default=None, help="events driven in parallel (default: the preset's, 1)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its last finished episode (its config.json is used)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _error(msg: str) -> int:
+    print(f"cf-train: error: {msg}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    # Import the heavy parts after --help has been answered.
+    import torch
+
+    from runtime.data import EventDataError, load_events
+    from runtime.data.ngsim import require_event_files
+    from runtime.data.split import load_split, split_for
+    from train import ddpg
+
+    # Two cores: one thread avoids oversubscription; the nets are far too small to gain from more.
+    torch.set_num_threads(1)
+    out: Path = args.out
+    overrides = {k: v for k, v in (("seed", args.seed), ("episodes", args.episodes), ("n_envs", args.n_envs))
+                 if v is not None}
+    for k, v in overrides.items():
+        if v < (0 if k == "seed" else 1):
+            return _error(f"--{k.replace('_', '-')} must be >= {0 if k == 'seed' else 1}, got {v}")
+    try:
+        if args.resume:
+            cfg_path = out / "config.json"
+            if not cfg_path.is_file() or not (out / ddpg.STATE_FILE).is_file():
+                return _error(f"{out}: nothing to resume (needs config.json and {ddpg.STATE_FILE})")
+            cfg = from_dict(json.loads(cfg_path.read_text(encoding="utf-8")))
+            if set(overrides) - {"episodes"}:
+                return _error("--resume keeps the run's config; only --episodes may be given")
+            if "episodes" in overrides:
+                cfg = from_dict({**json.loads(cfg_path.read_text(encoding="utf-8")), "episodes": args.episodes})
+            split = load_split(out / "split.json")
+        else:
+            if (out / ddpg.STATE_FILE).exists():
+                return _error(f"{out}: already holds a run; use --resume to continue it or choose another --out")
+            cfg = preset(args.preset, **overrides)
+            split = None
+        files = args.events or require_event_files()
+        for f in files:
+            if not Path(f).is_file():
+                return _error(f"{f}: no such event file")
+        events = load_events(files)
+        if split is None:
+            split = load_split(args.split) if args.split else split_for(events)
+        train_set, test_set = split.apply(events)
+    except (EventDataError, FileNotFoundError, ValueError) as exc:
+        return _error(str(exc))
+    if not len(train_set) or not len(test_set):
+        return _error("the split leaves no training or no test events for these files")
+
+    out.mkdir(parents=True, exist_ok=True)
+    ddpg.write_text_atomic(out / "config.json", dumps(cfg))
+    if not args.resume:
+        split.save(out / "split.json")
+    print(f"cf-train: {len(train_set)} training / {len(test_set)} test events, preset "
+          f"{'(resumed)' if args.resume else args.preset}, seed {cfg.seed}, {cfg.episodes} episodes -> {out}",
+          file=sys.stderr)
+    res = ddpg.train(cfg, list(train_set), list(test_set), out, resume=args.resume, progress=not args.no_progress)
+    if res.interrupted:
+        print(f"cf-train: interrupted; {res.episodes_done} episode(s) finished and saved. "
+              f"Continue with: cf-train --out {out} --resume", file=sys.stderr)
+        return 130
+    if res.best is not None:
+        b = res.best
+        print(f"cf-train: best model {out / ddpg.BEST_FILE} (episode {b['episode']}, eval {b['eval']}): test mean "
+              f"step reward {b['test_mean_step_reward']:.4f}, collisions {b['test_collisions']}, min-TTC<5s share "
+              f"{b['test_min_ttc_below_5s_share']:.3f}, headway 1-2 s share {b['test_headway_1_2s_share']:.3f}, "
+              f"|jerk| p99 {b['test_jerk_abs_p99_mps3']:.2f} m/s^3, quality bar "
+              f"{'met' if b['test_passes_quality_bar'] else 'NOT met'}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
