@@ -15,6 +15,7 @@ speed = st.floats(0.0, 40.0)
 accel = st.floats(-3.0, 3.0)
 
 
+@settings(deadline=None)  # a busy shared CPU must not make it flaky
 @given(spacing, speed, accel)
 def test_equal_speeds_keep_the_spacing(spacing_m, leader_mps, accel_mps2):
     # follower at the leader's speed now and the leader moving exactly as the follower will:
@@ -25,6 +26,7 @@ def test_equal_speeds_keep_the_spacing(spacing_m, leader_mps, accel_mps2):
     assert out.spacing_m == pytest.approx(spacing_m, abs=1e-9)
 
 
+@settings(deadline=None)  # a busy shared CPU must not make it flaky
 @given(spacing, speed, st.floats(0.01, 10.0), st.floats(0.0, 10.0))
 def test_positive_relative_speed_opens_the_gap(spacing_m, follower_mps, rel_now_mps, rel_next_extra_mps):
     # leader faster than the follower at both ends of the step (constant follower speed)
@@ -32,6 +34,7 @@ def test_positive_relative_speed_opens_the_gap(spacing_m, follower_mps, rel_now_
     assert out.spacing_m > spacing_m
 
 
+@settings(deadline=None)  # a busy shared CPU must not make it flaky
 @given(spacing, speed, st.floats(-10.0, -0.01), accel)
 def test_closing_shrinks_the_gap(spacing_m, follower_mps, rel_mps, accel_mps2):
     follower_next = max(follower_mps + accel_mps2 * DT_S, 0.0)
@@ -42,6 +45,7 @@ def test_closing_shrinks_the_gap(spacing_m, follower_mps, rel_mps, accel_mps2):
     assert out.spacing_m < spacing_m
 
 
+@settings(deadline=None)  # a busy shared CPU must not make it flaky
 @given(spacing, speed, st.floats(-10.0, 10.0), speed, st.floats(-100.0, 100.0))
 def test_speed_never_below_zero_and_realised_accel_matches(spacing_m, follower_mps, rel_mps, leader_next, accel_mps2):
     out = kinematic_step(spacing_m, follower_mps, rel_mps, leader_next, accel_mps2)

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from runtime import constants as C
@@ -25,6 +25,7 @@ from runtime.reward import (
 finite = st.floats(allow_nan=False, allow_infinity=False)  # every finite float, sub-normals included
 
 
+@settings(deadline=None)  # a busy shared CPU must not make it flaky
 @given(finite, finite, finite, finite)
 def test_reward_is_never_nan_or_minus_inf(spacing_m, speed_mps, rel_mps, jerk):
     terms = reward_terms(spacing_m, speed_mps, rel_mps, jerk)
@@ -35,6 +36,7 @@ def test_reward_is_never_nan_or_minus_inf(spacing_m, speed_mps, rel_mps, jerk):
     assert terms.f_jerk >= 0.0
 
 
+@settings(deadline=None)  # a busy shared CPU must not make it flaky
 @given(st.floats(-1e3, 0.0), st.floats(0.0, 50.0), st.floats(-50.0, 50.0), st.floats(-100.0, 100.0))
 def test_zero_or_negative_spacing_and_zero_speed_stay_finite(spacing_m, speed_mps, rel_mps, jerk):
     for v in (speed_mps, 0.0):
@@ -65,11 +67,13 @@ def test_headway_feature_is_zero_for_undefined_headways():
     assert f_headway(np.array([0.0, -1.0, np.inf, 5e-324])).tolist() == [0.0, 0.0, 0.0, 0.0]
 
 
+@settings(deadline=None)  # a busy shared CPU must not make it flaky
 @given(st.floats(7.0, 1e300, exclude_min=True))
 def test_ttc_feature_is_zero_above_7_s(ttc_s):
     assert f_ttc(ttc_s) == 0.0
 
 
+@settings(deadline=None)  # a busy shared CPU must not make it flaky
 @given(st.floats(0.0, 7.0, exclude_max=True))
 def test_ttc_feature_is_negative_below_7_s_and_floored(ttc_s):
     value = f_ttc(ttc_s)
@@ -86,6 +90,7 @@ def test_ttc_feature_floor_and_boundary_values():
     assert C.F_TTC_MIN == pytest.approx(-6.551, abs=1e-3)
 
 
+@settings(deadline=None)  # a busy shared CPU must not make it flaky
 @given(st.floats(0.01, 500.0), st.floats(0.01, 30.0))
 def test_ttc_sign_closing_is_finite_opening_is_inf(spacing_m, speed_diff_mps):
     # closing: the follower is faster, so relative speed (leader - follower) is negative
