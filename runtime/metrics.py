@@ -88,8 +88,11 @@ def score(traj: Trajectories, human: Trajectories | None = None, reward: RewardC
         "spacing_rmse_m": float("nan"),
     }
     if human is not None:
-        both = valid & _valid_mask(human.lengths, width)
-        out["spacing_rmse_m"] = float(np.sqrt(((s - human.spacing_m[:, :width]) ** 2)[both].mean()))
+        # over the steps both have (a rollout may stop early, or be cut shorter than the data)
+        w = min(width, human.spacing_m.shape[1])
+        both = valid[:, :w] & _valid_mask(human.lengths, w)
+        diff2 = (s[:, :w] - human.spacing_m[:, :w]) ** 2
+        out["spacing_rmse_m"] = float(np.sqrt(diff2[both].mean())) if both.any() else float("nan")
     return out
 
 

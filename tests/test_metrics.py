@@ -90,3 +90,17 @@ def test_human_baseline_on_the_shared_events(ngsim_events):
     # SOURCES.md: about 6 % of events already start below 5 s of TTC
     first = np.array([time_to_collision_s(e.matrix[0, 0], e.matrix[0, 2]) for e in ngsim_events])
     assert (first < 5.0).mean() == pytest.approx(0.06, abs=0.01)
+
+
+def test_spacing_rmse_when_the_rollout_is_shorter_than_the_data(hand):
+    # a rollout cut to 3 steps against the full human trajectories (5 steps wide)
+    short = Trajectories(hand.spacing_m[:, :3] - 2.0, hand.follower_speed_mps[:, :3], hand.leader_speed_mps[:, :3],
+                         np.array([3, 3]), hand.collided)
+    assert score(short, hand)["spacing_rmse_m"] == pytest.approx(2.0)
+
+
+def test_two_step_events_have_no_jerk_but_still_score():
+    m = np.column_stack([[20.0, 20.0], [10.0, 10.0], [0.0, 0.0], [10.0, 10.0]])
+    out = score(Trajectories.human([m]))
+    assert out["steps"] == 2 and out["headway_1_2s_share"] == 1.0
+    assert np.isnan(out["jerk_abs_p99_mps3"]) and np.isnan(out["mean_step_reward"])
