@@ -45,4 +45,10 @@ F_TTC_MIN: float = math.log(TTC_FLOOR_S / TTC_THRESHOLD_S)
 MIN_TTC_DANGER_S: float = 5.0  # "minimum TTC below 5 s" share
 HEADWAY_BAND_S: tuple[float, float] = (1.0, 2.0)  # "headways within 1-2 s"
 
+# Results the paper reports (section "Results"), for side-by-side tables.
+PAPER_HUMAN_MIN_TTC_BELOW_5S_SHARE: float = 0.35  # "Nearly 35% of NGSIM minimum TTCs were lower than 5s"
+PAPER_DDPG_MIN_TTC_BELOW_5S_SHARE: float = 0.08  # "only about 8% of DDPG minimum TTCs"
+PAPER_DDPG_STEP_REWARD: float = 0.64  # average step reward once training converges (Fig. "train")
+PAPER_EVENTS: int = 1341  # car-following events the paper extracted from NGSIM I-80
+
 # Table I and section "Exploration Noise of Action" live in train/config.py (torch side).

@@ -43,7 +43,7 @@ PAPER = {
     "ttc_p10_s": C.TTC_THRESHOLD_S,
     "headway_lognorm_mu": C.HEADWAY_LOGNORM_MU,
     "headway_lognorm_sigma": C.HEADWAY_LOGNORM_SIGMA,
-    "min_ttc_below_5s_share": 0.35,  # section "Safe Driving": "Nearly 35 % of NGSIM minimum TTCs"
+    "min_ttc_below_5s_share": C.PAPER_HUMAN_MIN_TTC_BELOW_5S_SHARE,
 }
 
 
