@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from runtime.data import EventDataError, load_events
     from runtime.data.ngsim import require_event_files
-    from runtime.data.split import load_split, split_for
+    from runtime.data.split import Split, load_split, split_for
     from train import ddpg
 
     # Two cores: one thread avoids oversubscription; the nets are far too small to gain from more.
@@ -72,29 +72,36 @@ def main(argv: list[str] | None = None) -> int:
             return _error(f"--{k.replace('_', '-')} must be >= {0 if k == 'seed' else 1}, got {v}")
     try:
         if args.resume:
-            cfg_path = out / "config.json"
+            cfg_path, run_path = out / "config.json", out / "run.json"
             if not cfg_path.is_file() or not (out / ddpg.STATE_FILE).is_file():
                 return _error(f"{out}: nothing to resume (needs config.json and {ddpg.STATE_FILE})")
-            cfg = from_dict(json.loads(cfg_path.read_text(encoding="utf-8")))
             if set(overrides) - {"episodes"}:
                 return _error("--resume keeps the run's config; only --episodes may be given")
-            if "episodes" in overrides:
-                cfg = from_dict({**json.loads(cfg_path.read_text(encoding="utf-8")), "episodes": args.episodes})
+            body = json.loads(cfg_path.read_text(encoding="utf-8"))
+            cfg = from_dict({**body, **overrides})
             split = load_split(out / "split.json")
+            files = args.events or [Path(f) for f in json.loads(run_path.read_text(encoding="utf-8"))["event_files"]]
         else:
             if (out / ddpg.STATE_FILE).exists():
                 return _error(f"{out}: already holds a run; use --resume to continue it or choose another --out")
             cfg = preset(args.preset, **overrides)
             split = None
-        files = args.events or require_event_files()
+            files = args.events or require_event_files()
         for f in files:
             if not Path(f).is_file():
                 return _error(f"{f}: no such event file")
         events = load_events(files)
         if split is None:
-            split = load_split(args.split) if args.split else split_for(events)
-        train_set, test_set = split.apply(events)
-    except (EventDataError, FileNotFoundError, ValueError) as exc:
+            full = load_split(args.split) if args.split else split_for(events)
+            train_set, test_set = full.apply(events)
+            # The run's split.json lists exactly the events trained and tested on.
+            split = Split(tuple(train_set.hashes), tuple(test_set.hashes), full.seed, full.train_fraction)
+        else:
+            train_set, test_set = events.select(split.train), events.select(split.test)
+            if len(train_set) != len(split.train) or len(test_set) != len(split.test):
+                return _error(f"{out / 'split.json'}: the event files lack some of the run's events; "
+                              "pass the run's files with --events")
+    except (EventDataError, FileNotFoundError, ValueError, KeyError) as exc:
         return _error(str(exc))
     if not len(train_set) or not len(test_set):
         return _error("the split leaves no training or no test events for these files")
@@ -103,6 +110,9 @@ def main(argv: list[str] | None = None) -> int:
     ddpg.write_text_atomic(out / "config.json", dumps(cfg))
     if not args.resume:
         split.save(out / "split.json")
+        ddpg.write_text_atomic(out / "run.json", json.dumps({
+            "preset": args.preset, "event_files": [str(Path(f).resolve()) for f in files],
+            "argv": list(sys.argv[1:] if argv is None else argv)}, indent=1) + "\n")
     print(f"cf-train: {len(train_set)} training / {len(test_set)} test events, preset "
           f"{'(resumed)' if args.resume else args.preset}, seed {cfg.seed}, {cfg.episodes} episodes -> {out}",
           file=sys.stderr)
