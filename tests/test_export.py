@@ -16,6 +16,7 @@ from runtime.data.events import write_tidy
 from runtime.data.split import make_split
 from runtime.policy import OnnxPolicy
 from train import export
+from train.config import dumps, preset
 from train.networks import Actor
 
 torch.set_num_threads(1)
@@ -48,14 +49,22 @@ def synthetic_events(n: int = 12, steps: int = 120, seed: int = 0) -> list[np.nd
 
 @pytest.fixture
 def run_dir(tmp_path) -> Path:
+    """A run folder as cf-train writes it: config.json (the config's fields), metrics.csv
+    (``best`` = 1 where the best model was replaced), timing.csv, best.pt."""
     run = tmp_path / "runs" / "tiny"
     make_checkpoint(run / "best.pt")
-    (run / "config.json").write_text(json.dumps({"preset": "fast", "seed": 7, "config": {"actor_lr": 1e-4}}))
+    (run / "config.json").write_text(dumps(preset("fast", seed=7)))
     with open(run / "metrics.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["episode", "train_reward", "test_reward", "wall_time_s"])
+        w = csv.DictWriter(f, fieldnames=["episode", "eval", "test_mean_step_reward", "test_collisions", "best"])
         w.writeheader()
-        w.writerow({"episode": 1, "train_reward": 0.1, "test_reward": 0.2, "wall_time_s": 10.0})
-        w.writerow({"episode": 2, "train_reward": 0.3, "test_reward": 0.5, "wall_time_s": 21.5})
+        w.writerow({"episode": 1, "eval": 1, "test_mean_step_reward": 0.2, "test_collisions": 3, "best": 1})
+        w.writerow({"episode": 1, "eval": 2, "test_mean_step_reward": 0.5, "test_collisions": 0, "best": 1})
+        w.writerow({"episode": 2, "eval": 1, "test_mean_step_reward": 0.4, "test_collisions": 0, "best": 0})
+    with open(run / "timing.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["episode", "eval", "train_wall_s"])
+        w.writeheader()
+        w.writerow({"episode": 1, "eval": 1, "train_wall_s": 10.0})
+        w.writerow({"episode": 2, "eval": 1, "train_wall_s": 21.5})
     return run
 
 
@@ -84,6 +93,8 @@ def test_export_contract_metadata_and_card(tmp_path, run_dir):
     p = OnnxPolicy(out)
     md = p.metadata
     assert md["training_preset"] == "fast" and md["training_seed"] == "7"
+    assert md["train_command"] == f"cf-train --preset fast --out {run_dir} --seed 7"
+    assert p.metadata_json("trainer_test_metrics") == {"mean_step_reward": 0.5, "collisions": 0}
     assert md["split_sha256"] == split.sha256
     assert json.loads(md["data_sha256"]) == {"events.csv": export._sha256_file(events_file)}
     assert md["project_version"] == "0.1.0" and md["dt_s"] == "0.1"
@@ -172,3 +183,12 @@ def test_metrics_json_is_recorded(tmp_path):
     p = OnnxPolicy(tmp_path / "m.onnx")
     assert p.metadata_json("test_metrics") == {"collisions": 0, "mean_step_reward": 0.61}
     assert p.metadata_json("human_test_metrics") == {"collisions": 0}
+
+
+def test_infer_preset_from_saved_config():
+    from train.config import to_dict
+
+    assert export.infer_preset(json.loads(dumps(preset("paper", seed=3, episodes=5)))) == ("paper", {})
+    assert export.infer_preset(to_dict(preset("fast"))) == ("fast", {})
+    name, diff = export.infer_preset(json.loads(dumps(preset("fast", actor_lr=0.5))))
+    assert name == "fast" and diff == {"actor_lr": 0.5}

@@ -57,11 +57,9 @@ class ExportError(Exception):
 
 
 # --- checkpoint -> torch actor -------------------------------------------------------------
-def load_actor(checkpoint: str | Path):
-    """The Actor of a checkpoint ``{"actor": state_dict, ...}`` (or a bare actor state_dict)."""
+def load_checkpoint(checkpoint: str | Path) -> dict:
+    """The checkpoint's dict (``weights_only=True``: plain tensors and containers only)."""
     import torch
-
-    from train.networks import Actor
 
     path = Path(checkpoint)
     if not path.is_file():
@@ -71,15 +69,26 @@ def load_actor(checkpoint: str | Path):
     except Exception as exc:
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
         raise ExportError(f"{path}: not a torch checkpoint loadable with weights_only=True: {first}") from None
-    state = ckpt.get("actor", ckpt) if isinstance(ckpt, dict) else None
+    if not isinstance(ckpt, dict):
+        raise ExportError(f"{path}: checkpoint holds a {type(ckpt).__name__}, expected a dict")
+    return ckpt
+
+
+def load_actor(checkpoint: str | Path):
+    """The Actor of a checkpoint ``{"actor": state_dict, ...}`` (or a bare actor state_dict)."""
+    from train.networks import Actor
+
+    path = Path(checkpoint)
+    ckpt = load_checkpoint(path)
+    state = ckpt.get("actor", ckpt)
     if not isinstance(state, dict) or "body.0.weight" not in state:
         raise ExportError(f"{path}: no actor state_dict (expected key 'actor' holding train.networks.Actor weights)")
-    hidden = int(state["body.0.weight"].shape[0])
-    actor = Actor(hidden=hidden)
+    actor = Actor(hidden=int(state["body.0.weight"].shape[0]))
     try:
         actor.load_state_dict(state)
     except RuntimeError as exc:
-        raise ExportError(f"{path}: actor weights do not fit train.networks.Actor: {exc}") from None
+        first = (str(exc).strip().splitlines() or ["mismatch"])[0]
+        raise ExportError(f"{path}: actor weights do not fit train.networks.Actor: {first}") from None
     return actor.eval()
 
 
@@ -222,74 +231,94 @@ def _read_metrics_csv(path: Path) -> list[dict[str, str]]:
         return []
 
 
-def _find_first(d: Any, keys: tuple[str, ...]) -> Any:
-    """The first of ``keys`` found in a dict or one level of nested dicts."""
-    if not isinstance(d, dict):
-        return None
-    for k in keys:
-        if k in d:
-            return d[k]
-    for v in d.values():
-        if isinstance(v, dict):
-            found = _find_first(v, keys)
-            if found is not None:
-                return found
-    return None
+def infer_preset(config: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+    """The ``train.config`` preset a saved config came from, and the fields that differ.
+
+    The trainer saves the config's fields, not the preset's name, so it is recovered
+    here as the preset with the fewest differing fields (``seed``, ``episodes`` and
+    ``n_envs`` are command-line overrides and do not count as differences)."""
+    from train.config import PRESETS, to_dict
+
+    overridable = {"seed", "episodes", "n_envs"}
+    best: tuple[int, str, dict[str, Any]] | None = None
+    for name, cfg in PRESETS.items():
+        ref = to_dict(cfg)
+        diff = {k: v for k, v in config.items() if k in ref and k not in overridable
+                and (list(ref[k]) if isinstance(ref[k], tuple) else ref[k]) != v}
+        if best is None or len(diff) < best[0]:
+            best = (len(diff), name, diff)
+    assert best is not None
+    return best[1], best[2]
 
 
-def run_provenance(run_dir: Path | None) -> dict[str, Any]:
-    """What the run folder says about the training: config, preset, seed, split, data, wall time.
+def _train_command(preset_name: str, config: dict[str, Any], run_dir: Path) -> str:
+    from train.config import PRESETS, to_dict
 
-    Tolerant by design: takes what exists (config.json, split.json, metrics.csv or any
-    *.csv, run.json / summary.json), and leaves the rest out."""
+    ref = to_dict(PRESETS[preset_name])
+    cmd = ["cf-train", "--preset", preset_name, "--out", str(run_dir)]
+    for key, flag in (("seed", "--seed"), ("episodes", "--episodes"), ("n_envs", "--n-envs")):
+        if key in config and config[key] != ref.get(key):
+            cmd += [flag, str(config[key])]
+    return shlex.join(cmd)
+
+
+def run_provenance(run_dir: Path | None, checkpoint: dict | None = None) -> dict[str, Any]:
+    """What the run folder (and the checkpoint) say about the training.
+
+    Reads what ``cf-train`` writes (config.json: the config's fields; split.json;
+    metrics.csv: one row per evaluation with ``best`` = 1 where the best model was
+    replaced; timing.csv: ``train_wall_s``), tolerantly: whatever is missing is left out."""
     out: dict[str, Any] = {}
-    if run_dir is None or not run_dir.is_dir():
-        return out
-    config = _read_json(run_dir / "config.json")
+    config = None
+    if run_dir is not None and run_dir.is_dir():
+        config = _read_json(run_dir / "config.json")
+    if not isinstance(config, dict) and isinstance(checkpoint, dict) and isinstance(checkpoint.get("config"), dict):
+        config = checkpoint["config"]
     if isinstance(config, dict):
         out["training_config"] = config
-        for key, names in (("training_preset", ("preset", "preset_name")), ("training_seed", ("seed",)),
-                           ("train_command", ("command", "argv")), ("data_sha256", ("data_sha256", "events_sha256"))):
-            value = _find_first(config, names)
-            if value is not None:
-                out[key] = value
-    for name in ("run.json", "summary.json", "train_summary.json"):
-        summary = _read_json(run_dir / name)
-        if isinstance(summary, dict):
-            for key, names in (("training_preset", ("preset",)), ("training_seed", ("seed",)),
-                               ("train_command", ("command", "argv")), ("train_wall_time_s", ("wall_time_s", "wall_s")),
-                               ("data_sha256", ("data_sha256", "events_sha256")),
-                               ("best_episode", ("best_episode",))):
-                value = _find_first(summary, names)
-                if value is not None and key not in out:
-                    out[key] = value
-    if (run_dir / "split.json").is_file():
-        split = _read_json(run_dir / "split.json")
-        if isinstance(split, dict) and "split_sha256" in split:
-            out["split_sha256"] = split["split_sha256"]
-            out["split_file"] = str(run_dir / "split.json")
-    csvs = [run_dir / "metrics.csv"] if (run_dir / "metrics.csv").is_file() else sorted(run_dir.glob("*.csv"))
-    if csvs:
-        rows = _read_metrics_csv(csvs[0])
-        if rows:
-            out["training_metrics_file"] = csvs[0].name
-            out["training_episodes_recorded"] = len(rows)
-            wall_cols = [c for c in rows[-1] if "wall" in c.lower()]
-            if wall_cols and "train_wall_time_s" not in out:
-                try:
-                    out["train_wall_time_s"] = float(rows[-1][wall_cols[0]])
-                except ValueError:
-                    pass
-            reward_cols = [c for c in rows[0] if "test" in c.lower() and "reward" in c.lower()]
-            if reward_cols:
-                try:
-                    best = max(rows, key=lambda r: float(r[reward_cols[0]]))
-                    out["training_best_row"] = best
-                except ValueError:
-                    pass
-    if isinstance(out.get("train_command"), list):
-        out["train_command"] = shlex.join(str(a) for a in out["train_command"])
+        if "preset" in config:  # a config that names its preset
+            out["training_preset"] = str(config["preset"])
+        else:
+            try:
+                name, diff = infer_preset(config)
+                out["training_preset"] = name if not diff else f"{name} (modified: {', '.join(sorted(diff))})"
+                if not diff and run_dir is not None:
+                    out["train_command"] = _train_command(name, config, run_dir)
+            except Exception:  # an unknown config layout: keep it, name no preset
+                pass
+        if "seed" in config:
+            out["training_seed"] = config["seed"]
+    if isinstance(checkpoint, dict):
+        if "episode" in checkpoint:
+            out["best_episode"] = checkpoint["episode"] if not checkpoint.get("eval") else \
+                f"{checkpoint['episode']} (evaluation {checkpoint['eval']} of the episode)"
+    if run_dir is None or not run_dir.is_dir():
+        return out
+    split = _read_json(run_dir / "split.json")
+    if isinstance(split, dict) and "split_sha256" in split:
+        out["split_sha256"] = split["split_sha256"]
+        out["split_file"] = str(run_dir / "split.json")
+    rows = _read_metrics_csv(run_dir / "metrics.csv")
+    if rows:
+        out["training_evaluations"] = len(rows)
+        chosen = [r for r in rows if r.get("best") in ("1", "True", "true")]
+        best = chosen[-1] if chosen else None
+        if best is not None:
+            out["trainer_test_metrics"] = {k[len("test_"):]: _number(v) for k, v in best.items() if k.startswith("test_")}
+    timing = _read_metrics_csv(run_dir / "timing.csv")
+    walls = [_number(r.get("train_wall_s")) for r in timing]
+    walls = [w for w in walls if isinstance(w, float)]
+    if walls:
+        out["train_wall_time_s"] = max(walls)
     return out
+
+
+def _number(text: Any) -> Any:
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        return text
+    return int(value) if value.is_integer() and "." not in str(text) and "e" not in str(text).lower() else value
 
 
 # --- closed-loop test-split metrics of the exported model ---------------------------------------
@@ -331,7 +360,7 @@ def _wall(seconds: Any) -> str:
 def model_card(meta: dict[str, str], export_command: str, placeholder: str | None) -> str:
     """The markdown model card, from the model's own metadata (so card and model agree)."""
     j = {k: json.loads(v) for k, v in meta.items() if k in ("test_metrics", "human_test_metrics", "data_sha256",
-                                                            "training_config", "reward") and v}
+                                                            "training_config", "reward", "trainer_test_metrics") and v}
     lines = ["# Model card: the shipped DDPG car-following actor", ""]
     if placeholder:
         lines += [f"> **PLACEHOLDER MODEL.** {placeholder}", ""]
@@ -371,7 +400,13 @@ def model_card(meta: dict[str, str], export_command: str, placeholder: str | Non
         for k in _CARD_KEYS:
             lines.append(f"| {k} | {_fmt(tm.get(k))} | {_fmt((hm or {}).get(k))} | {_BAR.get(k, '')} | "
                          f"{_PAPER.get(k, '')} |")
-        lines += ["", f"Source of these figures: {meta.get('test_metrics_source', 'unknown')}.", ""]
+        lines += ["", f"Source of these figures: {meta.get('test_metrics_source', 'unknown')}."]
+        trainer = j.get("trainer_test_metrics")
+        if trainer and "closed-loop" in meta.get("test_metrics_source", ""):
+            lines.append(f"Cross-check: the trainer's own evaluation of this checkpoint (metrics.csv) gave mean step "
+                         f"reward {_fmt(trainer.get('mean_step_reward'))}, collisions {_fmt(trainer.get('collisions'))}, "
+                         f"min-TTC<5s share {_fmt(trainer.get('min_ttc_below_5s_share'))}.")
+        lines.append("")
     else:
         lines += ["## Test split", "", "No test-split metrics were available at export time "
                   "(no events found and no --metrics-json).", ""]
@@ -432,7 +467,8 @@ def export(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
     run_dir = args.run_dir or args.checkpoint.parent
     if args.run_dir is not None and not run_dir.is_dir():
         raise ExportError(f"--run-dir {run_dir}: not a folder")
-    prov = run_provenance(run_dir)
+    ckpt = load_checkpoint(args.checkpoint)
+    prov = run_provenance(run_dir, ckpt)
 
     events = None
     event_files: list[Path] = []
@@ -520,9 +556,11 @@ def export(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
         meta["split_sha256"] = result["split_sha256"]
         metrics_source = (f"closed-loop rollout of this ONNX model on the {result['events']} test events, "
                           "runtime.simulation.rollout + runtime.metrics.score, at export time")
-    elif "training_best_row" in prov:
-        meta["test_metrics"] = json.dumps(prov["training_best_row"], sort_keys=True)
-        metrics_source = f"best test-reward row of the run's {prov['training_metrics_file']}"
+    elif "trainer_test_metrics" in prov:
+        meta["test_metrics"] = json.dumps(prov["trainer_test_metrics"], sort_keys=True)
+        metrics_source = "the trainer's evaluation of the best model (run folder metrics.csv)"
+    if "trainer_test_metrics" in prov:
+        meta["trainer_test_metrics"] = json.dumps(prov["trainer_test_metrics"], sort_keys=True)
     if metrics_source:
         meta["test_metrics_source"] = metrics_source
     if args.placeholder:
