@@ -244,7 +244,7 @@ def infer_preset(config: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     for name, cfg in PRESETS.items():
         ref = to_dict(cfg)
         diff = {k: v for k, v in config.items() if k in ref and k not in overridable
-                and (list(ref[k]) if isinstance(ref[k], tuple) else ref[k]) != v}
+                and (list(ref[k]) if isinstance(ref[k], tuple) else ref[k]) != (list(v) if isinstance(v, tuple) else v)}
         if best is None or len(diff) < best[0]:
             best = (len(diff), name, diff)
     assert best is not None
