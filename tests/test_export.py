@@ -54,6 +54,9 @@ def run_dir(tmp_path) -> Path:
     run = tmp_path / "runs" / "tiny"
     make_checkpoint(run / "best.pt")
     (run / "config.json").write_text(dumps(preset("fast", seed=7)))
+    events_file = write_tidy(synthetic_events(), tmp_path / "events.csv")
+    (run / "run.json").write_text(json.dumps({"preset": "fast", "event_files": [str(events_file)],
+                                              "argv": ["--preset", "fast", "--out", "runs/tiny", "--seed", "7"]}))
     with open(run / "metrics.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=["episode", "eval", "test_mean_step_reward", "test_collisions", "best"])
         w.writeheader()
@@ -69,7 +72,7 @@ def run_dir(tmp_path) -> Path:
 
 
 def test_export_contract_metadata_and_card(tmp_path, run_dir):
-    events_file = write_tidy(synthetic_events(), tmp_path / "events.csv")
+    events_file = tmp_path / "events.csv"
     events = load_events([events_file])
     split = make_split(events.hashes, seed=3)
     split.save(run_dir / "split.json")
@@ -93,7 +96,7 @@ def test_export_contract_metadata_and_card(tmp_path, run_dir):
     p = OnnxPolicy(out)
     md = p.metadata
     assert md["training_preset"] == "fast" and md["training_seed"] == "7"
-    assert md["train_command"] == f"cf-train --preset fast --out {run_dir} --seed 7"
+    assert md["train_command"] == "cf-train --preset fast --out runs/tiny --seed 7"  # from run.json's argv
     assert p.metadata_json("trainer_test_metrics") == {"mean_step_reward": 0.5, "collisions": 0}
     assert md["split_sha256"] == split.sha256
     assert json.loads(md["data_sha256"]) == {"events.csv": export._sha256_file(events_file)}
@@ -192,3 +195,13 @@ def test_infer_preset_from_saved_config():
     assert export.infer_preset(to_dict(preset("fast"))) == ("fast", {})
     name, diff = export.infer_preset(json.loads(dumps(preset("fast", actor_lr=0.5))))
     assert name == "fast" and diff == {"actor_lr": 0.5}
+
+
+def test_run_folder_without_run_json(tmp_path, run_dir):
+    """Older run folders: the preset is inferred from config.json and the command rebuilt."""
+    (run_dir / "run.json").unlink()
+    prov = export.run_provenance(run_dir, {"episode": 2, "eval": 1})
+    assert prov["training_preset"] == "fast" and prov["training_seed"] == 7
+    assert prov["train_command"] == f"cf-train --preset fast --out {run_dir} --seed 7"
+    assert prov["train_wall_time_s"] == 21.5 and "data_sha256" not in prov
+    assert export.run_provenance(tmp_path / "nowhere") == {}

@@ -265,7 +265,8 @@ def _train_command(preset_name: str, config: dict[str, Any], run_dir: Path) -> s
 def run_provenance(run_dir: Path | None, checkpoint: dict | None = None) -> dict[str, Any]:
     """What the run folder (and the checkpoint) say about the training.
 
-    Reads what ``cf-train`` writes (config.json: the config's fields; split.json;
+    Reads what ``cf-train`` writes (config.json: the config's fields; run.json: preset,
+    event files and argv; split.json;
     metrics.csv: one row per evaluation with ``best`` = 1 where the best model was
     replaced; timing.csv: ``train_wall_s``), tolerantly: whatever is missing is left out."""
     out: dict[str, Any] = {}
@@ -294,6 +295,15 @@ def run_provenance(run_dir: Path | None, checkpoint: dict | None = None) -> dict
                 f"{checkpoint['episode']} (evaluation {checkpoint['eval']} of the episode)"
     if run_dir is None or not run_dir.is_dir():
         return out
+    run = _read_json(run_dir / "run.json")  # cf-train: {"preset", "event_files", "argv"}
+    if isinstance(run, dict):
+        if isinstance(run.get("preset"), str):
+            out["training_preset"] = run["preset"]
+        if isinstance(run.get("argv"), list):
+            out["train_command"] = "cf-train " + shlex.join(str(a) for a in run["argv"])
+        files = [Path(f) for f in run.get("event_files") or [] if isinstance(f, str)]
+        if files and all(f.is_file() for f in files):
+            out["data_sha256"] = {f.name: _sha256_file(f) for f in files}
     split = _read_json(run_dir / "split.json")
     if isinstance(split, dict) and "split_sha256" in split:
         out["split_sha256"] = split["split_sha256"]
