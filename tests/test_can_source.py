@@ -1,0 +1,251 @@
+"""CanSource on a real python-can virtual bus, with faults injected by interfaces.faults.
+
+Every fault kind is injected on the vehicle sim's sending bus; the receiver's counters
+must match what the injector did, exactly, and the readings must say what happened.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import can
+import numpy as np
+import pytest
+
+from interfaces.base import Command, ControllerState
+from interfaces.can_codec import COMMAND_FRAME_ID, SENSOR_FRAME_ID, RxChecker, default_codec
+from interfaces.can_source import BusUnavailableError, CanSource, open_bus
+from interfaces.faults import Fault, FaultyBus, seconds_to_frames
+from interfaces.vehicle_sim import VehicleSim
+
+_channels = itertools.count()
+
+
+def channel() -> str:
+    """A fresh virtual channel per test (virtual buses of one name see each other)."""
+    return f"test-can-source-{next(_channels)}"
+
+
+def event(rows: int = 400, speed_mps: float = 15.0) -> np.ndarray:
+    """A leader at a steady speed with a slow wave; the follower starts 25 m behind, same speed."""
+    t = np.arange(rows) * 0.1
+    leader = speed_mps + 2.0 * np.sin(2 * np.pi * t / 20.0)
+    follower = np.full(rows, speed_mps)
+    rel = leader - follower
+    spacing = 25.0 + np.concatenate([[0.0], np.cumsum(0.5 * (rel[1:] + rel[:-1]) * 0.1)])
+    return np.column_stack([spacing, follower, rel, leader])
+
+
+def run(faults: list[Fault], steps: int = 300, seed: int = 0, rows: int = 400):
+    """Drive the sim and a CanSource for ``steps`` periods; return (source, faulty bus, readings)."""
+    ch = channel()
+    faulty = FaultyBus(can.Bus(channel=ch, interface="virtual"), faults, seed=seed)
+    readings = []
+    with VehicleSim(ch, "virtual", event(rows), bus=faulty) as sim, CanSource(ch, "virtual") as src:
+        for _ in range(steps):
+            sim.step()
+            r = src.read()
+            readings.append(r)
+            src.send(Command(0.0 if math.isnan(r.spacing_m) else 0.1 * (r.spacing_m - 25.0)))
+    return src, faulty, readings
+
+
+def counts_of(src: CanSource) -> dict[str, int]:
+    c = src.counts.as_dict()
+    return {k: c[k] for k in ("accepted", "crc", "dlc", "repeated", "late", "range", "frames_lost", "unknown_id")}
+
+
+def test_clean_run_accepts_every_frame():
+    src, faulty, readings = run([])
+    assert counts_of(src) == faulty.expected_rx_counts() == {
+        "accepted": 300, "crc": 0, "dlc": 0, "repeated": 0, "late": 0, "range": 0, "frames_lost": 0, "unknown_id": 0}
+    assert all(r.fresh and r.fault is None for r in readings)
+    assert readings[0].spacing_m == pytest.approx(25.0, abs=0.005)
+    assert readings[10].leader_speed_mps == pytest.approx(readings[10].follower_speed_mps
+                                                          + readings[10].relative_speed_mps)
+    assert src.summary()["tx_commands"] == 300 and src.stale is False
+
+
+def test_ten_percent_dropped_frames_are_counted_exactly():
+    src, faulty, readings = run([Fault.drop(0.10, start=0, frames=290)], seed=3)
+    n = faulty.injected
+    assert 15 <= n.dropped <= 45  # ~10 % of 290, seeded
+    assert src.counts.frames_lost == n.dropped
+    assert counts_of(src) == faulty.expected_rx_counts()
+    assert sum(not r.fresh for r in readings) == n.dropped
+    assert all(r.fault is None for r in readings)  # a missing frame is no fault, only not fresh
+
+
+def test_one_second_outage_goes_stale_and_recovers():
+    outage = seconds_to_frames(1.0)
+    src, faulty, readings = run([Fault.outage(start=100, frames=outage)])
+    assert outage == 10 and src.counts.frames_lost == 10
+    assert [r.fresh for r in readings[99:112]] == [True] + [False] * 10 + [True, True]
+    assert readings[105].spacing_m == readings[99].spacing_m  # held values while nothing arrives
+    c = src.counts
+    assert (c.stale_events, c.stale_periods, c.resyncs) == (1, 8, 0)
+    assert counts_of(src) == faulty.expected_rx_counts()
+
+
+def test_long_outage_resynchronises_the_counter():
+    src, faulty, readings = run([Fault.outage(start=100, frames=40)])
+    assert src.counts.resyncs == 1 and src.counts.stale_events == 1 and src.counts.stale_periods == 38
+    assert readings[140].fresh and src.counts.frames_lost == 0  # documented: loss unknown after a resync
+
+
+@pytest.mark.parametrize("by", [1, 2])
+def test_delayed_frames_arrive_late_and_are_rejected(by):
+    src, faulty, readings = run([Fault.delay(start=50, by=by), Fault.delay(start=120, by=by)])
+    assert faulty.injected.late == 2
+    assert (src.counts.late, src.counts.frames_lost) == (2, 0)
+    assert counts_of(src) == faulty.expected_rx_counts()
+    # the newer frame was used, not the late one: gap values advance monotonically in time
+    assert readings[50 + by].fresh
+
+
+def test_duplicated_frames_are_repeats():
+    src, faulty, readings = run([Fault.duplicate(start=60, frames=3)])
+    assert (src.counts.repeated, src.counts.accepted) == (3, 300)
+    assert all(r.fresh and r.fault is None for r in readings)  # the original arrived in the same period
+    assert counts_of(src) == faulty.expected_rx_counts()
+
+
+def test_corrupt_crc_is_a_fault_for_that_period():
+    src, faulty, readings = run([Fault.corrupt_crc(start=70), Fault.corrupt_crc(start=200, frames=2)])
+    assert (src.counts.crc, src.counts.frames_lost) == (3, 0)
+    assert [(r.fresh, r.fault) for r in readings[69:72]] == [(True, None), (False, "crc"), (True, None)]
+    assert [r.fault for r in readings[200:203]] == ["crc", "crc", None]
+    assert counts_of(src) == faulty.expected_rx_counts()
+
+
+def test_frozen_counter_is_rejected_for_the_whole_freeze():
+    src, faulty, readings = run([Fault.freeze_counter(start=80, frames=6)])
+    assert (src.counts.repeated, src.counts.frames_lost, src.counts.accepted) == (6, 0, 294)
+    assert [r.fault for r in readings[80:86]] == ["counter"] * 6 and readings[86].fresh
+    assert src.counts.stale_events == 1  # 6 periods without a valid frame
+    assert counts_of(src) == faulty.expected_rx_counts()
+
+
+def test_nan_payload_is_rejected_as_out_of_range():
+    src, faulty, readings = run([Fault.nan_payload(start=90, frames=2)])
+    assert (src.counts.range, src.counts.frames_lost) == (2, 0)
+    assert [r.fault for r in readings[90:93]] == ["range", "range", None]
+    assert all(math.isfinite(r.spacing_m) for r in readings)  # no NaN ever reaches the reading
+    assert counts_of(src) == faulty.expected_rx_counts()
+
+
+@pytest.mark.parametrize("dlc", [None, 0, 4])
+def test_wrong_dlc(dlc):
+    src, faulty, readings = run([Fault.wrong_dlc(start=95, dlc=dlc)])
+    assert (src.counts.dlc, src.counts.frames_lost) == (1, 0) and readings[95].fault == "dlc"
+    assert counts_of(src) == faulty.expected_rx_counts()
+
+
+def test_unknown_ids_are_ignored_and_counted():
+    src, faulty, readings = run([Fault.unknown_id(start=10, frames=5), Fault.unknown_id(start=30, arbitration_id=0x1)])
+    assert (src.counts.unknown_id, src.counts.accepted) == (6, 300)
+    assert all(r.fresh and r.fault is None for r in readings)
+    assert counts_of(src) == faulty.expected_rx_counts()
+
+
+def test_all_faults_in_one_run_match_the_injected_counts():
+    faults = [Fault.drop(0.10, start=0, frames=40), Fault.outage(start=50, frames=10), Fault.delay(start=70),
+              Fault.duplicate(start=80), Fault.corrupt_crc(start=90), Fault.freeze_counter(start=100, frames=4),
+              Fault.nan_payload(start=110), Fault.wrong_dlc(start=120), Fault.unknown_id(start=130),
+              Fault.drop(0.10, start=140, frames=100)]
+    src, faulty, _ = run(faults, steps=260, seed=11)
+    expected = faulty.expected_rx_counts()
+    assert counts_of(src) == expected
+    assert expected["frames_lost"] > 10 and all(expected[k] >= 1 for k in expected)
+
+
+def test_sim_bus_closed_mid_run():
+    src, faulty, readings = run([Fault.close_bus(at=150)], steps=200)
+    assert faulty.injected.closed == 1 and faulty.injected.offered == 150
+    assert all(r.fresh for r in readings[:150]) and not any(r.fresh for r in readings[150:])
+    assert src.stale and src.counts.stale_events == 1 and src.counts.accepted == 150
+    assert all(r.fault is None for r in readings)  # the receiver's bus is fine: it just hears nothing
+
+
+def test_receiver_bus_closed_mid_run_never_raises():
+    ch = channel()
+    own = FaultyBus(can.Bus(channel=ch, interface="virtual"), [Fault.close_bus(at=40)], target_id=COMMAND_FRAME_ID)
+    with VehicleSim(ch, "virtual", event(), bus=FaultyBus(can.Bus(channel=ch, interface="virtual"))) as sim, \
+            CanSource(ch, bus=own) as src:
+        faults = []
+        for _ in range(60):
+            sim.step()
+            r = src.read()
+            faults.append(r.fault)
+            src.send(Command(0.0))
+    assert faults[:41] == [None] * 41 and faults[41:] == ["bus"] * 19
+    assert (src.commands_sent, src.send_errors, src.bus_errors) == (40, 20, 19)
+    assert own.inner._is_shutdown and own._is_shutdown
+
+
+def test_commands_on_the_bus_carry_counter_and_crc():
+    ch = channel()
+    with can.Bus(channel=ch, interface="virtual") as listener, CanSource(ch, "virtual") as src:
+        chk = RxChecker(COMMAND_FRAME_ID)
+        sent = [(-3.0, ControllerState.ACTIVE), (0.1234, ControllerState.FALLBACK), (2.5, ControllerState.OVERRIDE)]
+        for k in range(20):
+            accel, state = sent[k % 3]
+            src.send(Command(accel, state))
+            msg = listener.recv(timeout=1.0)
+            assert msg.arbitration_id == COMMAND_FRAME_ID and not msg.is_extended_id
+            res = chk.check(msg.arbitration_id, msg.data)
+            chk.end_period()
+            assert res.ok and res.frame.counter == k % 16 and res.frame.state is state
+            assert res.frame.accel_mps2 == pytest.approx(accel, abs=5e-4)
+        src.send(Command(math.nan))  # never sent as a number: SNA, rejected by the vehicle
+        assert chk.check(COMMAND_FRAME_ID, listener.recv(timeout=1.0).data).status == "range"
+    assert chk.counts.accepted == 20
+
+
+def test_frames_of_other_nodes_and_other_messages_are_ignored():
+    ch = channel()
+    with can.Bus(channel=ch, interface="virtual") as other, CanSource(ch, "virtual") as src:
+        other.send(can.Message(arbitration_id=COMMAND_FRAME_ID, data=default_codec().encode_command(1.0),
+                               is_extended_id=False))
+        other.send(can.Message(arbitration_id=0x18FF0000, data=bytes(8), is_extended_id=True))
+        other.send(can.Message(arbitration_id=SENSOR_FRAME_ID, data=default_codec().encode_sensor(30, 10, 1),
+                               is_extended_id=False))
+        r = src.read()
+        assert r.fresh and r.spacing_m == pytest.approx(30.0) and r.fault is None
+        assert (src.counts.ignored, src.counts.unknown_id, src.counts.accepted) == (1, 1, 1)
+
+
+def test_bounded_wait_for_the_first_frame():
+    ch = channel()
+    with can.Bus(channel=ch, interface="virtual") as other, CanSource(ch, "virtual", rx_wait_s=0.05) as src:
+        r = src.read()  # nothing comes: waits at most rx_wait_s
+        assert not r.fresh and math.isnan(r.spacing_m) and not r.lead_valid and r.fault is None
+        other.send(can.Message(arbitration_id=SENSOR_FRAME_ID, data=default_codec().encode_sensor(5, 1, 0, False),
+                               is_extended_id=False))
+        r = src.read()
+        assert r.fresh and not r.lead_valid
+
+
+def test_with_block_shuts_the_bus_down_and_close_is_idempotent():
+    ch = channel()
+    with CanSource(ch, "virtual") as src:
+        bus = src.bus
+        assert ch in can.interfaces.virtual.channels
+    assert bus._is_shutdown and ch not in can.interfaces.virtual.channels
+    src.close()
+    given = can.Bus(channel=ch, interface="virtual")
+    with CanSource(bus=given, own_bus=False):
+        pass
+    assert not given._is_shutdown
+    given.shutdown()
+
+
+def test_missing_socketcan_channel_says_how_to_create_it():
+    with pytest.raises(BusUnavailableError) as e:
+        CanSource("cfnone0", "socketcan")
+    msg = str(e.value)
+    assert "'cfnone0'" in msg and "sudo ip link add dev cfnone0 type vcan && sudo ip link set up cfnone0" in msg
+    assert "--can-interface virtual" in msg
+    with pytest.raises(BusUnavailableError, match="check --can-interface"):
+        open_bus("x", "no-such-interface")
