@@ -1,0 +1,74 @@
+"""The constant-time-gap linear ACC: the control law, its bounds, convergence, its parameter files."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from runtime import constants as C
+from runtime.acc import ACC_TUNED_FILE, AccController, AccParams, load_acc_params, make_acc
+from runtime.controllers import make_controller
+from runtime.simulation import rollout
+
+
+def constant_leader_event(leader_mps: float, follower_mps: float, spacing_m: float, seconds: float) -> np.ndarray:
+    n = int(seconds / C.DT_S) + 1
+    m = np.empty((n, 4))
+    m[:, 0] = spacing_m
+    m[:, 1] = follower_mps
+    m[:, 3] = leader_mps
+    m[:, 2] = m[:, 3] - m[:, 1]
+    return m
+
+
+def test_law_matches_hand_computation_and_bounds():
+    p = AccParams(time_gap_s=1.5, standstill_gap_m=3.0, gap_gain_per_s2=0.2, speed_gain_per_s=0.5)
+    ctrl = AccController(p)
+    obs = np.array([[30.0, 10.0, -1.0], [10.0, 20.0, -5.0], [200.0, 5.0, 3.0], [np.nan, 1.0, 0.0]], np.float32)
+    a = ctrl.act(obs)
+    # 0.2 * (30 - 3 - 15) + 0.5 * (-1) = 1.9; the others saturate at the paper's bounds
+    np.testing.assert_allclose(a, [1.9, C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2, 0.0], atol=1e-6)
+    for row, expected in zip(obs, a):
+        assert ctrl.act_one(*row) == pytest.approx(expected, abs=1e-6)
+
+
+@pytest.mark.parametrize("params", [AccParams(), AccParams(time_gap_s=2.0, standstill_gap_m=4.0,
+                                                           gap_gain_per_s2=0.5, speed_gain_per_s=1.0)])
+def test_converges_to_the_desired_time_gap_behind_a_constant_speed_leader(params):
+    leader = 15.0
+    event = constant_leader_event(leader, follower_mps=11.0, spacing_m=45.0, seconds=120.0)
+    traj = rollout(AccController(params), [event])
+    assert not traj.collided[0]
+    n = traj.lengths[0]
+    gap_m = traj.spacing_m[0, n - 1]
+    speed = traj.follower_speed_mps[0, n - 1]
+    assert speed == pytest.approx(leader, abs=0.05)
+    assert gap_m == pytest.approx(params.standstill_gap_m + params.time_gap_s * leader, abs=0.2)
+    # and it got there from far away: the start was 45 m, not the target
+    assert abs(traj.spacing_m[0, 0] - gap_m) > 5
+
+
+def test_params_validate_and_round_trip(tmp_path):
+    with pytest.raises(ValueError, match="time_gap_s"):
+        AccParams(time_gap_s=-1.0)
+    with pytest.raises(ValueError, match="unknown"):
+        AccParams.from_dict({"gain": 1.0})
+    p = AccParams(time_gap_s=1.3, standstill_gap_m=2.5, gap_gain_per_s2=0.3, speed_gain_per_s=0.8)
+    path = tmp_path / "acc.json"
+    path.write_text(json.dumps({"params": p.to_dict()}))
+    assert load_acc_params(path) == p
+    assert make_controller("acc", model_path=str(path)).params == p
+    assert make_acc(str(path), time_gap_s=2.0).params.time_gap_s == 2.0
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match="bad.json"):
+        load_acc_params(bad)
+
+
+def test_shipped_tuned_params_are_used_by_the_registry():
+    assert ACC_TUNED_FILE.is_file(), "runtime/assets/acc_tuned.json is written by train/calibrate_baselines.py"
+    shipped = load_acc_params()
+    assert make_controller("acc").params == shipped
+    assert shipped != AccParams()  # tuned, not the textbook gains

@@ -1,0 +1,103 @@
+"""cf-eval end to end on a few shared events: the JSON's exact keys, figures, report, errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from runtime.data.events import write_tidy
+from runtime.metrics import score
+from runtime.simulation import Trajectories
+from train import eval as cf_eval
+
+EXPECTED_KEYS = {"events", "steps", "collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "headway_p1_s",
+                 "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio", "spacing_rmse_m"}
+ALL = "ddpg,idm,idm-calibrated,acc,mpc,human"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def few_events_file(ngsim_events, tmp_path_factory):
+    path = tmp_path_factory.mktemp("events") / "few.csv"
+    write_tidy([ngsim_events[i] for i in (0, 7, 50, 300, 450, 556)], path)
+    return path
+
+
+def test_end_to_end_writes_json_figures_and_report(few_events_file, tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    rows = ["episode,eval,train_mean_step_reward,test_mean_step_reward,explore_mean_step_reward"]
+    rows += [f"{e},1,{0.3 + 0.05 * e},{0.28 + 0.05 * e},{0.2 + 0.04 * e}" for e in range(1, 7)]
+    (run_dir / "metrics.csv").write_text("\n".join(rows) + "\n")
+    out, figs, report = tmp_path / "eval.json", tmp_path / "figs", tmp_path / "report" / "report.md"
+    rc = cf_eval.main(["--events", str(few_events_file), "--controllers", ALL, "--json", str(out), "--figures",
+                       str(figs), "--report", str(report), "--run-dir", str(run_dir), "--no-progress"])
+    assert rc == 0
+    body = json.loads(out.read_text())
+    assert set(body) == {"events", "controllers"} and body["events"] == 6
+    assert list(body["controllers"]) == ALL.split(",")
+    for name, m in body["controllers"].items():
+        assert set(m) == EXPECTED_KEYS, name
+        assert m["events"] == 6
+    human = body["controllers"]["human"]
+    assert human["spacing_rmse_m"] == 0.0 and human["collisions"] == 0
+    assert body["controllers"]["mpc"]["spacing_rmse_m"] > 0
+    for name in ("min_ttc_cdf", "headway_hist", "jerk_hist", "example_events", "reward_curve"):
+        assert (figs / f"{name}.png").read_bytes()[:8] == PNG_MAGIC, name
+    text = report.read_text()
+    assert "| mpc | 6 |" in text and "| human | 6 |" in text
+    assert "8 %" in text and "35 %" in text and "0.64" in text  # the paper beside ours
+    assert "beats (or ties) every classical controller on:" in text and "It does not on:" in text
+    assert "MPC solve time" in text
+    assert "../figs/min_ttc_cdf.png" in text  # figures linked relative to the report
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_metrics_are_the_metric_module_s_on_the_same_rollout(few_events_file, tmp_path):
+    from runtime.data import load_events
+
+    events = load_events([few_events_file])
+    ev = cf_eval.evaluate(events, ["acc", "human"], progress=False)
+    human = Trajectories.human(list(events))
+    assert ev.metrics["human"] == score(human, human)
+    np.testing.assert_array_equal(ev.trajectories["human"].spacing_m, human.spacing_m)
+    assert ev.metrics["acc"]["steps"] > 0
+
+
+def test_default_events_use_the_test_split(ngsim_files, tmp_path):
+    out = tmp_path / "t.json"
+    assert cf_eval.main(["--controllers", "acc,human", "--json", str(out), "--no-progress"]) == 0
+    assert json.loads(out.read_text())["events"] == 167
+    assert cf_eval.main(["--controllers", "human", "--split", "all", "--json", str(out), "--no-progress"]) == 0
+    assert json.loads(out.read_text())["events"] == 557
+
+
+@pytest.mark.parametrize("case", ["missing_events", "bad_events", "bad_model", "unknown_controller",
+                                  "model_without_ddpg"])
+def test_bad_input_is_one_line_and_exit_2(case, few_events_file, tmp_path, capsys):
+    out = tmp_path / "x.json"
+    args = ["--events", str(few_events_file), "--controllers", "acc,human", "--json", str(out), "--no-progress"]
+    if case == "missing_events":
+        args[1] = str(tmp_path / "nope.csv")
+    elif case == "bad_events":
+        bad = tmp_path / "bad.csv"
+        bad.write_text("event_id,step,spacing_m\n0,0,1.0\n")
+        args[1] = str(bad)
+    elif case == "bad_model":
+        model = tmp_path / "m.onnx"
+        model.write_bytes(b"not an onnx model")
+        args += ["--model", str(model)]
+        args[3] = "ddpg,human"
+    elif case == "unknown_controller":
+        args[3] = "acc,pid"
+    elif case == "model_without_ddpg":
+        args += ["--model", str(few_events_file)]
+    assert cf_eval.main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("cf-eval: error:") and "\n" not in err
+    assert not out.exists()
+    needle = {"missing_events": "nope.csv", "bad_events": "bad.csv", "bad_model": "m.onnx",
+              "unknown_controller": "pid", "model_without_ddpg": "ddpg"}[case]
+    assert needle in err
