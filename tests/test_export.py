@@ -205,3 +205,17 @@ def test_run_folder_without_run_json(tmp_path, run_dir):
     assert prov["train_command"] == f"cf-train --preset fast --out {run_dir} --seed 7"
     assert prov["train_wall_time_s"] == 21.5 and "data_sha256" not in prov
     assert export.run_provenance(tmp_path / "nowhere") == {}
+
+
+def test_failed_parity_keeps_the_previous_model(tmp_path, capsys):
+    ckpt = tmp_path / "best.pt"
+    make_checkpoint(ckpt)
+    out = tmp_path / "m.onnx"
+    assert export.main(["--checkpoint", str(ckpt), "--out", str(out), "--no-eval", "--random-states", "1000"]) == 0
+    before = out.read_bytes()
+    make_checkpoint(ckpt, seed=5)  # a different model that must not replace it
+    assert export.main(["--checkpoint", str(ckpt), "--out", str(out), "--no-eval", "--random-states", "1000",
+                        "--parity-tol", "1e-12"]) == 2
+    assert "parity" in capsys.readouterr().err
+    assert out.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["best.pt", "m.onnx"]  # no candidate left behind

@@ -463,12 +463,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--opset", type=int, default=OPSET, help=f"ONNX opset, >= 17 (default {OPSET})")
     p.add_argument("--random-states", type=int, default=PARITY_RANDOM_STATES,
                    help=f"random states in the parity check (default {PARITY_RANDOM_STATES})")
+    p.add_argument("--parity-tol", type=float, default=PARITY_TOL_MPS2,
+                   help=f"largest allowed max |onnxruntime - torch| in m/s^2; above it nothing is written "
+                        f"(default {PARITY_TOL_MPS2}, the issue's bound)")
     p.add_argument("--no-eval", action="store_true", help="skip the closed-loop test-split evaluation")
     return p
 
 
 def export(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
-    import onnx
     import torch
 
     torch.set_num_threads(1)
@@ -526,26 +528,43 @@ def export(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
     if isinstance(data_sha, dict):
         meta["data_sha256"] = json.dumps(data_sha, sort_keys=True)
 
+    # Everything is checked on a candidate file beside --out; --out is replaced (atomically)
+    # only by a model that passed, so a failed export never destroys the previous model.
+    candidate = args.out.with_name(f".{args.out.name}.candidate")
+
     def build_and_load(m: dict[str, Any]) -> OnnxPolicy:
-        write_model(build_model(actor, {k: str(v) for k, v in m.items()}, args.opset), args.out)
-        return OnnxPolicy(args.out)
+        write_model(build_model(actor, {k: str(v) for k, v in m.items()}, args.opset), candidate)
+        return OnnxPolicy(candidate)
+
+    try:
+        return _export_checked(args, argv, actor, meta, events, prov, build_and_load, candidate, t0)
+    finally:
+        candidate.unlink(missing_ok=True)
+
+
+def _export_checked(args, argv, actor, meta, events, prov, build_and_load, candidate: Path, t0: float) -> dict:
+    import onnx
 
     # 1. parity: the graph's weights do not depend on the metadata, so measure it on a first write
     policy = build_and_load(meta)
-    states = [random_states(args.random_states)]
-    if events is not None:
-        states.append(event_states(events))
-    states = np.concatenate(states)
-    parity = parity_max_abs_diff(actor, policy, states)
-    if not parity <= PARITY_TOL_MPS2:
-        args.out.unlink(missing_ok=True)
-        raise ExportError(f"{args.out}: parity {parity:.3g} m/s^2 above {PARITY_TOL_MPS2} (onnxruntime vs torch); "
-                          "model not written")
-    floor = float32_floor_mps2(actor, states)
+    rand = random_states(args.random_states)
+    parity_random = parity_max_abs_diff(actor, policy, rand)
+    parity_events = parity_max_abs_diff(actor, policy, event_states(events)) if events is not None else None
+    parity = max(parity_random, parity_events or 0.0)
+    n_states = len(rand) + (events.total_steps if events is not None else 0)
+    floor = max(float32_floor_mps2(actor, rand),
+                float32_floor_mps2(actor, event_states(events)) if events is not None else 0.0)
+    if not parity <= args.parity_tol:
+        raise ExportError(f"{args.checkpoint}: parity {parity:.3g} m/s^2 above --parity-tol {args.parity_tol} "
+                          f"(onnxruntime vs torch; torch float32 vs float64 alone: {floor:.3g}); {args.out} not written")
     meta["parity_max_abs_diff_mps2"] = f"{parity:.3g}"
+    meta["parity_random_max_abs_diff_mps2"] = f"{parity_random:.3g}"
+    if parity_events is not None:
+        meta["parity_events_max_abs_diff_mps2"] = f"{parity_events:.3g}"
     meta["parity_float32_floor_mps2"] = f"{floor:.3g}"
-    meta["parity_states"] = (f"{len(states)} states ({args.random_states} random"
-                             + (f" + {len(states) - args.random_states} of the events)" if events is not None else ")"))
+    meta["parity_states"] = (f"{n_states} states ({len(rand)} random, max {parity_random:.3g}"
+                             + (f"; {events.total_steps} of the events, max {parity_events:.3g})"
+                                if events is not None else ")"))
 
     # 2. test-split metrics: computed closed loop on the ONNX model, else given, else from the run
     metrics_source = None
@@ -578,14 +597,16 @@ def export(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
 
     # 3. the final model, with every metadata key, reloaded through the runtime's checks
     policy = build_and_load(meta)
-    onnx.checker.check_model(onnx.load(str(args.out)), full_check=True)
+    onnx.checker.check_model(onnx.load(str(candidate)), full_check=True)
+    candidate.replace(args.out)
+    policy.path = args.out
     export_command = "cf-export " + shlex.join(argv)
     if args.model_card is not None:
         card_meta = dict(policy.metadata, file_name=args.out.name)
         _write_text_atomic(args.model_card, model_card(card_meta, export_command, args.placeholder))
     return {"out": str(args.out), "model_sha256": policy.model_sha256, "parity_max_abs_diff_mps2": parity,
             "float32_floor_mps2": floor,
-            "parity_states": len(states), "test_metrics": json.loads(meta.get("test_metrics", "null")),
+            "parity_states": n_states, "test_metrics": json.loads(meta.get("test_metrics", "null")),
             "seconds": time.perf_counter() - t0}
 
 
@@ -600,7 +621,7 @@ def main(argv: list[str] | None = None) -> int:
     tm = summary["test_metrics"] or {}
     print(f"wrote {summary['out']} (sha256 {summary['model_sha256'][:16]}...)")
     print(f"parity max |onnxruntime - torch| = {summary['parity_max_abs_diff_mps2']:.3g} m/s^2 over "
-          f"{summary['parity_states']} states (tolerance {PARITY_TOL_MPS2}; torch float32 vs float64: "
+          f"{summary['parity_states']} states (tolerance {args.parity_tol}; torch float32 vs float64: "
           f"{summary['float32_floor_mps2']:.3g})")
     if tm:
         print("test split: " + ", ".join(f"{k}={_fmt(tm.get(k))}" for k in _CARD_KEYS if k in tm))
