@@ -79,6 +79,8 @@ class VehicleState:
 
     step: int
     """Index of the step that produced this state (0: the first)."""
+    event_number: int
+    """Position of the event being driven in ``VehicleSim.events``."""
     row: int
     """The event's data row the state corresponds to."""
     time_s: float
@@ -97,27 +99,42 @@ class VehicleState:
     command_timed_out: bool
     frame_sent: bool
     collided: bool
+    """The current event ended in a collision (gap <= 0)."""
     finished: bool
+    """The last event is over: further steps do nothing."""
 
 
-def resolve_event(events: object = None, event_index: int = 0) -> Event:
-    """The event to drive: an Event, a (T, 4) matrix, a sequence/EventSet (indexed), a
-    file path, or None for the downloaded NGSIM data (FileNotFoundError without it)."""
+def resolve_events(events: object = None, event_index: int | None = 0) -> list[Event]:
+    """The events to drive, in order: one (``event_index``) or all (``event_index=None``).
+
+    ``events``: an Event, a (T, 4) matrix, a sequence of them or an EventSet, a file
+    path, or None for the downloaded NGSIM data (FileNotFoundError without it).
+    """
     if isinstance(events, Event):
-        return events
+        return [events]
     if isinstance(events, np.ndarray):
-        return Event(validate_event(events, "array", 0), "array", 0)
+        return [Event(validate_event(events, "array", 0), "array", 0)]
     if events is None or isinstance(events, (str, os.PathLike)):
         from runtime.data import load_events
         from runtime.data.ngsim import require_event_files
 
         files = require_event_files() if events is None else [Path(events)]
         events = load_events(files)
-    seq: Sequence[Event] = events.events if isinstance(events, EventSet) else events  # type: ignore[assignment]
-    if not -len(seq) <= event_index < len(seq):
+    seq: Sequence[object] = events.events if isinstance(events, EventSet) else list(events)  # type: ignore[arg-type]
+    if not seq:
+        raise IndexError("no events to drive")
+    if event_index is None:
+        picked = list(enumerate(seq))
+    elif -len(seq) <= event_index < len(seq):
+        picked = [(event_index % len(seq), seq[event_index])]
+    else:
         raise IndexError(f"event {event_index} does not exist: the data has {len(seq)} events (0..{len(seq) - 1})")
-    ev = seq[event_index]
-    return ev if isinstance(ev, Event) else Event(validate_event(ev, "events", event_index), "events", event_index)
+    return [e if isinstance(e, Event) else Event(validate_event(e, "events", i), "events", i) for i, e in picked]
+
+
+def resolve_event(events: object = None, event_index: int = 0) -> Event:
+    """The one event ``event_index`` of ``events`` (see :func:`resolve_events`)."""
+    return resolve_events(events, event_index)[0]
 
 
 class VehicleSim:
@@ -128,7 +145,7 @@ class VehicleSim:
         channel: str = "vcan0",
         interface: str = "socketcan",
         events: object = None,
-        event_index: int = 0,
+        event_index: int | None = 0,
         *,
         period_s: float = C.DT_S,
         bus: can.BusABC | None = None,
@@ -139,15 +156,13 @@ class VehicleSim:
         codec: CanCodec | None = None,
         **bus_kwargs: object,
     ) -> None:
-        self.event = resolve_event(events, event_index)
+        self.events = resolve_events(events, event_index)
         self.codec = codec or default_codec()
         self.period_s = period_s
         self.wait_for_command = wait_for_command
         self.command_timeout_periods = max(1, int(round(command_timeout_s / period_s)))
         self.timeout_decel_mps2 = timeout_decel_mps2
         self.gap_max_m = self.codec.spec(SENSOR_FRAME_ID, "GAP_M").maximum
-        self._sim = BatchSimulator([self.event], n_slots=1, dt_s=period_s)
-        self._sim.load([0], [0])
         self.bus = bus if bus is not None else open_bus(channel, interface, **bus_kwargs)
         self._own_bus = own_bus
         self.channel = channel
@@ -162,30 +177,56 @@ class VehicleSim:
         self.rx_errors = 0
         self.timeout_periods = 0
         """Steps driven by the command timeout's braking."""
-        self.collided = False
+        self.collisions = 0
+        self.rows_driven = 0
         self.min_gap_m = math.inf
         self._closed = False
+        self.event_number = -1
+        """Position in ``events`` of the event being driven."""
+        self._start_next_event()
         self.state = self._state(-1, accel=0.0, moved=False, fresh=False, timed_out=False, sent=False)
         """The latest state (step -1: before the first step)."""
 
     # -- one period ----------------------------------------------------------------------
+    def _start_next_event(self) -> None:
+        self.event_number += 1
+        self.event = self.events[self.event_number]
+        self._sim = BatchSimulator([self.event], n_slots=1, dt_s=self.period_s)
+        self._sim.load([0], [0])
+        self.collided = False
+        """The current event ended in a collision."""
+        self._event_fresh = True  # its first row is sent before anything moves
+
+    @property
+    def event_over(self) -> bool:
+        """The current event has reached its last row or collided."""
+        return not bool(self._sim.active[0])
+
     @property
     def finished(self) -> bool:
-        return self._closed or not bool(self._sim.active[0])
+        """The last event is over (or the sim is closed)."""
+        return self._closed or (self.event_over and self.event_number == len(self.events) - 1)
 
     def step(self) -> VehicleState:
-        """Read the commands, move one dt (after the first step), send one sensor frame."""
+        """Read the commands, move one dt (or start the next event), send one sensor frame."""
         if self.finished:
             self.state = self._state(self.steps, 0.0, False, False, False, False)
             return self.state
         fresh = self._receive()
         moved, accel, timed_out = False, 0.0, False
-        if self.steps > 0 and (self._command is not None or not self.wait_for_command):
+        if self.event_over:
+            self._start_next_event()
+        if self._event_fresh:
+            self._event_fresh = False  # this step sends the event's first row, nothing moves
+        elif self._command is not None or not self.wait_for_command:
             accel, timed_out = self._accel()
             res = self._sim.step(np.array([accel], dtype=np.float64))
-            self.collided = self.collided or bool(res.terminated[0])
+            if res.terminated[0]:
+                self.collided = True
+                self.collisions += 1
             moved = True
             self.moved_steps += 1
+            self.rows_driven += 1
             self.timeout_periods += timed_out
         sent = self._send_frame()
         self.min_gap_m = min(self.min_gap_m, float(self._sim.spacing_m[0]))
@@ -236,7 +277,7 @@ class VehicleSim:
         s = self._sim
         row = int(s.t[0])
         return VehicleState(
-            step=step,
+            step=step, event_number=self.event_number,
             row=row, time_s=row * self.period_s,
             spacing_m=float(s.spacing_m[0]), follower_speed_mps=float(s.follower_speed_mps[0]),
             relative_speed_mps=float(s.relative_speed_mps[0]), leader_speed_mps=float(s.leader_speed_mps()[0]),
@@ -254,12 +295,14 @@ class VehicleSim:
     def summary(self) -> dict[str, object]:
         return {
             "event": f"{self.event.source}#{self.event.index}",
-            "event_rows": self.event.steps,
+            "events": len(self.events),
+            "events_started": self.event_number + 1,
+            "event_rows": sum(e.steps for e in self.events),
             "steps": self.steps,
             "moved_steps": self.moved_steps,
-            "rows_driven": int(self._sim.t[0]),
-            "finished": bool(not self._sim.active[0]),
-            "collided": self.collided,
+            "rows_driven": self.rows_driven,
+            "finished": self.finished,
+            "collisions": self.collisions,
             "min_gap_m": None if math.isinf(self.min_gap_m) else self.min_gap_m,
             "frames_sent": self.frames_sent,
             "tx_errors": self.tx_errors,
@@ -290,7 +333,7 @@ def run_realtime(sim: VehicleSim, seconds: float | None = None, progress: bool =
     from runtime.ratekeeper import Ratekeeper
 
     max_steps = None if seconds is None else max(1, int(round(seconds / sim.period_s)))
-    total = max_steps if max_steps is not None else sim.event.steps
+    total = max_steps if max_steps is not None else sum(e.steps for e in sim.events)
     rk = Ratekeeper(1.0 / sim.period_s)
     interrupted = False
     bar = tqdm(total=total, unit="step", disable=not progress, desc=f"vehicle sim {sim.channel}")
@@ -338,7 +381,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--events", type=Path, default=None,
                    help="event file (.mat/.npy/.csv/.parquet); default: the downloaded NGSIM data, else the "
                         "bundled scenarios")
-    p.add_argument("--event", type=int, default=0, help="index of the event in the file (default 0)")
+    p.add_argument("--event", default="0", metavar="N|all",
+                   help="index of the event in the data (default 0), or 'all' to drive every event in turn")
     p.add_argument("--seconds", type=float, default=None,
                    help="stop after this many seconds of running (default: until the event ends or Ctrl-C)")
     p.add_argument("--command-timeout", type=float, default=COMMAND_TIMEOUT_S, metavar="S",
@@ -371,9 +415,17 @@ def main(argv: list[str] | None = None) -> int:
     if not args.command_timeout > 0:
         print("cf-vehicle-sim: --command-timeout must be positive", file=sys.stderr)
         return 2
+    if args.event == "all":
+        event_index = None
+    else:
+        try:
+            event_index = int(args.event)
+        except ValueError:
+            print(f"cf-vehicle-sim: --event: expected an index or 'all', got {args.event!r}", file=sys.stderr)
+            return 2
     try:
         events = args.events if args.events is not None else _default_events()
-        sim = VehicleSim(args.channel, args.can_interface, events, args.event, wait_for_command=not args.no_wait,
+        sim = VehicleSim(args.channel, args.can_interface, events, event_index, wait_for_command=not args.no_wait,
                          command_timeout_s=args.command_timeout)
     except (FileNotFoundError, EventDataError, IndexError, BusUnavailableError) as exc:
         where = f"--events {args.events}: " if isinstance(exc, (FileNotFoundError, EventDataError)) and args.events \
@@ -381,13 +433,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cf-vehicle-sim: {where}{exc}", file=sys.stderr)
         return 2
     with sim:
-        print(f"cf-vehicle-sim: event {sim.event.source}#{sim.event.index} ({sim.event.steps} rows) on "
-              f"{args.can_interface}:{args.channel}", file=sys.stderr)
+        what = (f"event {sim.event.source}#{sim.event.index} ({sim.event.steps} rows)" if len(sim.events) == 1
+                else f"{len(sim.events)} events ({sum(e.steps for e in sim.events)} rows)")
+        print(f"cf-vehicle-sim: {what} on {args.can_interface}:{args.channel}", file=sys.stderr)
         summary = run_realtime(sim, args.seconds, progress=not args.quiet)
     summary.update(channel=args.channel, interface=args.can_interface)
     c = summary["commands"]
-    print(f"steps {summary['steps']}, rows driven {summary['rows_driven']}/{summary['event_rows'] - 1}, "
-          f"collided {summary['collided']}, min gap {summary['min_gap_m']:.2f} m, "
+    min_gap = summary["min_gap_m"]
+    print(f"steps {summary['steps']}, events {summary['events_started']}/{summary['events']}, rows driven "
+          f"{summary['rows_driven']}, collisions {summary['collisions']}, min gap "
+          f"{'-' if min_gap is None else f'{min_gap:.2f} m'}, "
           f"commands accepted {c['accepted']} (crc {c['crc']}, counter {c['repeated'] + c['late']}, "
           f"lost {c['frames_lost']}), timeout periods {summary['command_timeout_periods']}, "
           f"overruns {summary['overruns']}")
@@ -400,4 +455,4 @@ if __name__ == "__main__":
     sys.exit(main())
 
 __all__ = ["COMMAND_TIMEOUT_S", "TIMEOUT_DECEL_MPS2", "VehicleSim", "VehicleState", "main", "resolve_event",
-           "run_realtime"]
+           "resolve_events", "run_realtime"]

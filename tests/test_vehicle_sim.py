@@ -16,7 +16,7 @@ from interfaces.base import Command, ControllerState
 from interfaces.can_codec import COMMAND_FRAME_ID, SENSOR_FRAME_ID, RxChecker, default_codec
 from interfaces.can_source import CanSource
 from interfaces.faults import Fault, FaultyBus
-from interfaces.vehicle_sim import TIMEOUT_DECEL_MPS2, VehicleSim, main, resolve_event
+from interfaces.vehicle_sim import TIMEOUT_DECEL_MPS2, VehicleSim, main, resolve_event, resolve_events
 from runtime.data.events import write_tidy
 from runtime.simulation import BatchSimulator
 
@@ -62,7 +62,7 @@ def check_following(events, event_index=0):
     states, readings, received, summary = drive(events, event_index)
     matrix = resolve_event(events, event_index).matrix
     rows = len(matrix)
-    assert len(states) == rows and summary["finished"] and not summary["collided"]
+    assert len(states) == rows and summary["finished"] and summary["collisions"] == 0
     assert [s.row for s in states] == list(range(rows)) and states[-1].finished
     assert summary["commands"]["accepted"] == rows - 1 and summary["frames_sent"] == rows
     # every reading is the sim's state of that period, to the frame's resolution
@@ -92,8 +92,23 @@ def test_follower_follows_the_leader_over_the_bus():
     assert np.corrcoef(speeds[100:, 0], speeds[100:, 1])[0, 1] > 0.9
 
 
+@pytest.mark.ngsim
 def test_follower_follows_an_ngsim_leader(ngsim_events):
     check_following(ngsim_events, 3)
+
+
+def test_all_events_in_turn():
+    events = [wave_event(60), wave_event(40, speed_mps=8.0, spacing0_m=12.0), wave_event(50)]
+    states, readings, received, summary = drive(events, None)
+    assert len(states) == 150 and summary["events_started"] == summary["events"] == 3
+    assert summary["rows_driven"] == 147 and summary["finished"] and summary["collisions"] == 0
+    numbers = [s.event_number for s in states]
+    assert numbers == [0] * 60 + [1] * 40 + [2] * 50
+    for first in (0, 60, 100):  # each event starts at its first row, sent before anything moves
+        assert states[first].row == 0 and not states[first].moved
+        assert readings[first].spacing_m == pytest.approx(events[numbers[first]][0, 0], abs=0.005)
+    assert all(s.moved for k, s in enumerate(states) if k not in (0, 60, 100))
+    assert states[-1].finished and not any(s.finished for s in states[:-1])
 
 
 def test_sim_waits_for_the_first_command_then_holds_and_times_out():
@@ -182,6 +197,7 @@ def test_resolve_event_inputs(tmp_path):
     assert resolve_event(path, 1).steps == 30
     with pytest.raises(IndexError, match="event 5 does not exist: the data has 2 events"):
         resolve_event(path, 5)
+    assert [e.steps for e in resolve_events(path, None)] == [20, 30]
 
 
 # --- CLI ---------------------------------------------------------------------------------
@@ -201,6 +217,7 @@ def test_cli_help_and_bad_input(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "sudo ip link add dev cfnone0 type vcan" in err and err.count("\n") == 1
     assert main(["--events", str(path), "--seconds", "0"]) == 2
+    assert main(["--events", str(path), "--event", "first"]) == 2
 
 
 def test_cli_runs_in_real_time_against_a_controller(tmp_path):
@@ -227,5 +244,5 @@ def test_cli_runs_in_real_time_against_a_controller(tmp_path):
     summary = json.loads(out.read_text())
     assert summary["steps"] == 15 and 1.3 < elapsed < 5.0  # paced at 10 Hz
     assert summary["moved_steps"] >= 10 and summary["commands"]["accepted"] >= 10
-    assert summary["commands"]["crc"] == 0 and not summary["collided"] and fresh >= 14
+    assert summary["commands"]["crc"] == 0 and summary["collisions"] == 0 and fresh >= 14
     assert math.isfinite(summary["min_gap_m"])
