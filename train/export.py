@@ -387,7 +387,9 @@ def model_card(meta: dict[str, str], export_command: str, placeholder: str | Non
         f"| opset / IR | {meta.get('onnx_opset')} / {IR_VERSION} |",
         f"| project version | {meta['project_version']} |",
         f"| training preset / seed | {meta.get('training_preset', 'unknown')} / {meta.get('training_seed', 'unknown')} |",
-        f"| training wall time | {_wall(meta.get('train_wall_time_s'))} |",
+        f"| training wall time | {_wall(meta.get('train_wall_time_s'))} (the whole run) |",
+        f"| best model | episode {meta.get('best_episode', 'unknown')}, selected on the "
+        f"{(j.get('training_config') or {}).get('select_on', 'unknown')} split |",
         f"| checkpoint sha256 | `{meta.get('checkpoint_sha256', '')}` |",
         f"| split sha256 | `{meta.get('split_sha256', 'unknown')}` |",
     ]
@@ -408,7 +410,8 @@ def model_card(meta: dict[str, str], export_command: str, placeholder: str | Non
         lines += [f"## Test split ({n} events), closed loop, `runtime.metrics.score`", "",
                   "| metric | this model | human drivers | quality bar | paper |", "|---|---|---|---|---|"]
         for k in _CARD_KEYS:
-            lines.append(f"| {k} | {_fmt(tm.get(k))} | {_fmt((hm or {}).get(k))} | {_BAR.get(k, '')} | "
+            human = "n/a" if k == "spacing_rmse_m" else _fmt((hm or {}).get(k))  # RMSE against the humans themselves
+            lines.append(f"| {k} | {_fmt(tm.get(k))} | {human} | {_BAR.get(k, '')} | "
                          f"{_PAPER.get(k, '')} |")
         lines += ["", f"Source of these figures: {meta.get('test_metrics_source', 'unknown')}."]
         trainer = j.get("trainer_test_metrics")
