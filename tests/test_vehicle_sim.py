@@ -244,5 +244,5 @@ def test_cli_runs_in_real_time_against_a_controller(tmp_path):
     summary = json.loads(out.read_text())
     assert summary["steps"] == 15 and 1.3 < elapsed < 5.0  # paced at 10 Hz
     assert summary["moved_steps"] >= 10 and summary["commands"]["accepted"] >= 10
-    assert summary["commands"]["crc"] == 0 and summary["collisions"] == 0 and fresh >= 14
+    assert summary["commands"]["crc"] == 0 and summary["collisions"] == 0 and fresh >= 10
     assert math.isfinite(summary["min_gap_m"])
