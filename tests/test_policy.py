@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
-from onnx import TensorProto, helper, numpy_helper
+from onnx import helper, numpy_helper
 
 from runtime.policy import (INPUT_NAME, OUTPUT_NAME, REQUIRED_METADATA, OnnxPolicy, PolicyLoadError,
                             default_model_path)
