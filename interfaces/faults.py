@@ -160,7 +160,7 @@ class InjectedCounts:
     late: int = 0
     """Delayed frames that went out after a newer one."""
     held: int = 0
-    """Delayed frames still held when the bus closed (never sent)."""
+    """Delayed frames not sent yet (after a close: never)."""
     duplicated: int = 0
     corrupt_crc: int = 0
     frozen: int = 0
@@ -170,7 +170,7 @@ class InjectedCounts:
     closed: int = 0
     """1 once a ``close_bus`` fault fired."""
     after_close: int = 0
-    """Send calls refused after the close."""
+    """Send and recv calls refused once closed (the closing send included)."""
     passthrough: int = 0
     """Frames of other ids sent unchanged."""
 
@@ -197,7 +197,8 @@ class FaultyBus(can.BusABC):
         if target_id not in self.codec.frame_ids:
             raise ValueError(f"target id 0x{target_id:X} is not in {self.codec.path}")
         self._own_bus = own_bus
-        self._rng = random.Random(seed)
+        self._rng = random.Random(seed)  # drop decisions only
+        self._payload_rng = random.Random(seed + 1)  # unknown-id payloads: never shifts the drops
         self.injected = InjectedCounts()
         self._index = 0
         self._held: list[_Held] = []
@@ -268,17 +269,16 @@ class FaultyBus(can.BusABC):
             elif kind == "unknown_id":
                 n.unknown_id += 1
                 self.inner.send(can.Message(arbitration_id=fault.arbitration_id, is_extended_id=False,
-                                            data=bytes(self._rng.randrange(256) for _ in range(8))), timeout)
+                                            data=bytes(self._payload_rng.randrange(256) for _ in range(8))), timeout)
         for held in [h for h in self._held if h.release_at <= i]:
             self._held.remove(held)
             n.late += self._max_emitted > held.index
             self._emit(held.index, held.msg, timeout)
+        n.held = len(self._held)
 
     def shutdown(self) -> None:
         if not self._is_shutdown:
-            self.injected.held = len(self._held)
-            self._held.clear()
-            self._close_inner()
+            self._close_inner()  # frames still held are never sent (counted in ``held``)
         super().shutdown()
 
     # -- what the receiver must count --------------------------------------------------------

@@ -249,3 +249,28 @@ def test_missing_socketcan_channel_says_how_to_create_it():
     assert "--can-interface virtual" in msg
     with pytest.raises(BusUnavailableError, match="check --can-interface"):
         open_bus("x", "no-such-interface")
+
+
+def test_drop_hits_do_not_depend_on_other_faults():
+    def lost_periods(faults):
+        _, faulty, readings = run(faults, steps=120, seed=5)
+        return faulty.injected.dropped, [k for k, r in enumerate(readings) if not r.fresh]
+
+    drop = Fault.drop(0.2, start=0, frames=100)
+    alone = lost_periods([drop])
+    assert alone[0] > 5
+    # the unknown-id frames (on the frames the drop spares) draw their payloads elsewhere
+    assert lost_periods([drop, Fault.unknown_id(start=0, frames=100)]) == alone
+
+
+def test_fault_specs_are_validated():
+    with pytest.raises(ValueError, match="unknown fault kind"):
+        Fault("meteor")
+    with pytest.raises(ValueError):
+        Fault.drop(1.5)
+    with pytest.raises(ValueError):
+        Fault.outage(start=-1, frames=3)
+    with pytest.raises(ValueError):
+        Fault.wrong_dlc(start=0, dlc=9)
+    with can.Bus(channel=channel(), interface="virtual") as bus, pytest.raises(ValueError, match="not in"):
+        FaultyBus(bus, target_id=0x7FF)
