@@ -181,7 +181,8 @@ class CanCodec:
         for msg in self.db.messages:
             names = [s.name for s in msg.signals]
             if names[-1] != CRC_SIGNAL or COUNTER_SIGNAL not in names:
-                raise ValueError(f"{self.path}: {msg.name} must end with a {CRC_SIGNAL} byte and have a {COUNTER_SIGNAL}")
+                raise ValueError(f"{self.path}: {msg.name} must end with a {CRC_SIGNAL} byte and have a "
+                                 f"{COUNTER_SIGNAL}")
             crc = msg.get_signal_by_name(CRC_SIGNAL)
             if crc.start != 8 * (msg.length - 1) or crc.length != 8:
                 raise ValueError(f"{self.path}: {msg.name}.{CRC_SIGNAL} must be the last byte")

@@ -71,7 +71,8 @@ def test_frame_crc_covers_the_id_and_every_bit():
 def test_sensor_round_trip_within_resolution(gap, speed, rel, lead, counter):
     f = codec.decode_sensor(codec.encode_sensor(gap, speed, rel, lead, counter))
     half = 0.005 + 1e-9
-    assert abs(f.gap_m - gap) <= half and abs(f.ego_speed_mps - speed) <= half and abs(f.relative_speed_mps - rel) <= half
+    assert abs(f.gap_m - gap) <= half and abs(f.ego_speed_mps - speed) <= half
+    assert abs(f.relative_speed_mps - rel) <= half
     assert f.lead_valid == lead and f.counter == counter % 16
 
 
