@@ -219,3 +219,26 @@ def test_failed_parity_keeps_the_previous_model(tmp_path, capsys):
     assert "parity" in capsys.readouterr().err
     assert out.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["best.pt", "m.onnx"]  # no candidate left behind
+
+
+def test_real_training_run_exports_with_matching_metrics(tmp_path):
+    """cf-train (1 episode on synthetic events) -> cf-export: the run folder is read as the
+    trainer writes it, and the exported model's closed-loop test metrics equal the trainer's."""
+    from train import cli
+
+    events = write_tidy(synthetic_events(), tmp_path / "events.csv")
+    run = tmp_path / "run"
+    assert cli.main(["--preset", "fast", "--out", str(run), "--events", str(events), "--episodes", "1",
+                     "--no-progress"]) == 0
+    out = tmp_path / "m.onnx"
+    assert export.main(["--checkpoint", str(run / "best.pt"), "--out", str(out), "--events", str(events),
+                        "--random-states", "10000"]) == 0
+    p = OnnxPolicy(out)
+    md = p.metadata
+    assert md["training_preset"] == "fast" and md["training_seed"] == "1"
+    assert md["train_command"].startswith("cf-train --preset fast --out ")
+    assert json.loads(md["data_sha256"]) == {"events.csv": export._sha256_file(events)}
+    assert md["split_sha256"] == json.loads((run / "split.json").read_text())["split_sha256"]
+    ours, trainer = p.metadata_json("test_metrics"), p.metadata_json("trainer_test_metrics")
+    for key in ("collisions", "min_ttc_below_5s_share", "mean_step_reward", "headway_1_2s_share"):
+        assert ours[key] == pytest.approx(trainer[key], abs=1e-4), key
