@@ -22,8 +22,10 @@ Timing of a step: step 0 sends the event's first row and does not move. Every la
 step first applies the newest valid command received since the previous step, moving
 the follower one dt, then sends the new state; so the command computed from frame k
 moves the car to frame k+1, exactly as the ``replay`` source does. The step that reaches
-the event's last row (or a collision, gap <= 0) still sends its frame and makes the sim
-``finished``; later steps do nothing.
+an event's last row (or a collision, gap <= 0) still sends its frame. With
+``event_index=None`` the sim drives every event in turn: the next step starts the next
+event at its first row (sent, not moved). After the last event the sim is ``finished``
+and later steps do nothing.
 
 Commands: until the first valid command arrives the sim waits (keeps sending the first
 row; ``wait_for_command=False`` starts at once with 0 m/s^2). After that it holds the last
@@ -156,6 +158,8 @@ class VehicleSim:
         codec: CanCodec | None = None,
         **bus_kwargs: object,
     ) -> None:
+        if not period_s > 0 or not command_timeout_s > 0:
+            raise ValueError("period_s and command_timeout_s must be positive")
         self.events = resolve_events(events, event_index)
         self.codec = codec or default_codec()
         self.period_s = period_s
