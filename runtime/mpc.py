@@ -38,8 +38,8 @@ import scipy.sparse as sp
 from runtime import constants as C
 from runtime.simulation import Controller
 
-MPC_PARAMS_FILE = Path(__file__).resolve().parent / "assets" / "mpc_params.json"
-"""Optional tuned parameters (written by train/calibrate_baselines.py when present)."""
+MPC_TUNED_FILE = Path(__file__).resolve().parent / "assets" / "mpc_tuned.json"
+"""The time gap and standstill gap tuned on the training split (train/calibrate_baselines.py)."""
 
 
 @dataclass(frozen=True)
@@ -92,7 +92,8 @@ class MpcParams:
         return cls(**{k: (int(v) if k == "horizon_steps" else float(v)) for k, v in body.items()})
 
 
-def load_mpc_params(path: str | Path = MPC_PARAMS_FILE) -> MpcParams:
+def load_mpc_params(path: str | Path = MPC_TUNED_FILE) -> MpcParams:
+    """Parameters from a JSON file ``{"params": {...}}``; missing fields keep their defaults."""
     path = Path(path)
     try:
         return MpcParams.from_dict(json.loads(path.read_text(encoding="utf-8"))["params"])
@@ -175,7 +176,7 @@ class MpcController(Controller):
 
     name = "mpc"
 
-    def __init__(self, params: MpcParams | None = None, dt_s: float = C.DT_S, eps: float = 1e-5,
+    def __init__(self, params: MpcParams | None = None, dt_s: float = C.DT_S, eps: float = 1e-4,
                  max_iter: int = 4000) -> None:
         self.params = params or MpcParams()
         self.dt_s = dt_s
@@ -189,7 +190,7 @@ class MpcController(Controller):
         self._solver = None
 
     @classmethod
-    def tuned(cls, path: str | Path = MPC_PARAMS_FILE) -> MpcController:
+    def tuned(cls, path: str | Path = MPC_TUNED_FILE) -> MpcController:
         """The MPC with tuned parameters when the asset exists, else the defaults."""
         return cls(load_mpc_params(path)) if Path(path).is_file() else cls()
 
@@ -272,9 +273,9 @@ class MpcController(Controller):
 
 def make_mpc(model_path: str | Path | None = None, **kwargs) -> MpcController:
     """Registry factory (``runtime.controllers``): the MPC with parameters from a JSON file
-    (``{"params": {...}}``, default the shipped ``assets/mpc_params.json`` when present,
+    (``{"params": {...}}``, default the shipped ``assets/mpc_tuned.json`` when present,
     else :class:`MpcParams` defaults); ``kwargs`` override single fields."""
-    path = Path(model_path) if model_path else MPC_PARAMS_FILE
+    path = Path(model_path) if model_path else MPC_TUNED_FILE
     params = load_mpc_params(path) if (model_path or path.is_file()) else MpcParams()
     if kwargs:
         params = MpcParams.from_dict(params.to_dict() | kwargs)

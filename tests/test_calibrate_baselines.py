@@ -12,6 +12,7 @@ from runtime.acc import AccController, AccParams, load_acc_params
 from runtime.controllers import make_controller
 from runtime.data.split import split_for
 from runtime.idm import IdmController, IdmParams
+from runtime.mpc import MpcController, MpcParams
 from runtime.simulation import Trajectories, rollout
 from train import calibrate_baselines as cb
 
@@ -57,9 +58,21 @@ def test_acc_tuning_raises_the_reward_without_collisions(train_events):
     assert m["collisions"] == 0
 
 
+def test_mpc_grid_picks_the_best_gap_policy(train_events):
+    events = short(train_events, n_events=6, steps=100)
+    fit = cb.tune_mpc(events, time_gaps_s=(1.0, 2.5), standstill_gaps_m=(1.0,))
+    assert fit.params["time_gap_s"] in (1.0, 2.5) and fit.params["standstill_gap_m"] == 1.0
+    chosen = cb.acc_objective(MpcController(MpcParams.from_dict(fit.params)), events)[0]
+    other = MpcParams.from_dict(fit.params | {"time_gap_s": 3.5 - fit.params["time_gap_s"]})
+    assert chosen == pytest.approx(fit.objective)
+    assert chosen <= cb.acc_objective(MpcController(other), events)[0]
+
+
 def test_main_writes_parameter_files_the_registry_reads(ngsim_files, tmp_path):
-    rc = cb.main(["--out-dir", str(tmp_path), "--max-events", "6", "--maxiter", "0", "--polish-iter", "2"])
-    assert rc == 0
+    for only in ("idm", "acc"):
+        rc = cb.main(["--only", only, "--out-dir", str(tmp_path), "--max-events", "6", "--maxiter", "0",
+                      "--polish-iter", "2"])
+        assert rc == 0
     idm = json.loads((tmp_path / "idm_calibrated.json").read_text())
     assert idm["train_events"] == 6 and idm["train_spacing_rmse_m"] <= idm["textbook_train_spacing_rmse_m"]
     ctrl = make_controller("idm-calibrated", model_path=str(tmp_path / "idm_calibrated.json"))

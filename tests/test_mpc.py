@@ -124,3 +124,10 @@ def test_params_validate_and_registry(tmp_path):
     # one state at a time (the runtime's path) and NaN input holding speed
     assert np.isfinite(ctrl.act_one(20.0, 10.0, 0.0))
     assert ctrl.act(np.array([[np.nan, 10.0, 0.0], [20.0, 10.0, 0.0]]))[0] == 0.0
+
+
+def test_shipped_tuned_params_are_used_by_the_registry():
+    from runtime.mpc import MPC_TUNED_FILE, load_mpc_params
+
+    assert MPC_TUNED_FILE.is_file(), "runtime/assets/mpc_tuned.json is written by train/calibrate_baselines.py"
+    assert make_controller("mpc").params == load_mpc_params()

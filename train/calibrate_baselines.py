@@ -18,8 +18,13 @@
 
 Both run every candidate closed loop through ``runtime.simulation.rollout`` (all training
 events at once) and search with scipy's ``differential_evolution`` (seeded, so the
-result is reproducible) followed by a bounded Nelder-Mead polish. The MPC baseline keeps
-the authors' notebook parameters (``runtime.mpc``); it is not tuned here.
+result is reproducible) followed by a bounded Nelder-Mead polish.
+
+* ``mpc``: the MPC keeps the cost scales, horizon and bounds of the authors' notebook
+  (``runtime.mpc``); only its gap policy, the time gap and standstill gap of the
+  gap-error term (the two parameters the ACC's gap policy has too), is chosen on the
+  training split for the paper's reward, over a small grid (one MPC rollout of the
+  training split takes seconds, too slow for a population search).
 """
 
 from __future__ import annotations
@@ -41,6 +46,7 @@ from runtime.data.ngsim import require_event_files
 from runtime.data.split import load_split, split_for
 from runtime.idm import IdmController, IdmParams
 from runtime.metrics import score
+from runtime.mpc import MPC_TUNED_FILE, MpcController, MpcParams
 from runtime.simulation import Controller, Trajectories, rollout
 
 ASSETS_DIR = Path(__file__).resolve().parents[1] / "runtime" / "assets"
@@ -54,6 +60,11 @@ IDM_BOUNDS = ((5.0, 45.0), (0.1, 4.0), (0.1, 10.0), (0.1, 4.0), (0.1, 6.0))
 ACC_FIELDS = ("time_gap_s", "standstill_gap_m", "gap_gain_per_s2", "speed_gain_per_s")
 ACC_BOUNDS = ((0.5, 3.0), (0.5, 8.0), (0.01, 2.0), (0.01, 3.0))
 """Search box of the ACC: time gaps of production ACCs and beyond, gains from sluggish to stiff."""
+
+MPC_TIME_GAPS_S = (1.0, 1.1, 1.2, 1.3, 1.4)
+MPC_STANDSTILL_GAPS_M = (0.5, 1.0, 2.0)
+"""The MPC's grid: time gaps around the reward's preferred headway (the lognormal mode,
+exp(mu - sigma^2) = 1.26 s) and standstill gaps within the ACC's search box."""
 
 COLLISION_COST = 1.0
 """ACC objective: reward units lost per colliding training event."""
@@ -150,6 +161,24 @@ def tune_acc(events: Sequence[Event], maxiter: int = 25, popsize: int = 8, polis
     return FitResult(params.to_dict(), objective(best), objective(start), calls, time.perf_counter() - t0)
 
 
+def tune_mpc(events: Sequence[Event], time_gaps_s: Sequence[float] = MPC_TIME_GAPS_S,
+             standstill_gaps_m: Sequence[float] = MPC_STANDSTILL_GAPS_M, progress: bool = False) -> FitResult:
+    """The MPC's (time gap, standstill gap) from a grid, maximising the reward on ``events``."""
+    from tqdm import tqdm
+
+    textbook = MpcParams()
+    grid = [(t, s) for t in time_gaps_s for s in standstill_gaps_m]
+    t0 = time.perf_counter()
+    scores = {}
+    for t, s in tqdm(grid, desc="MPC grid", disable=not progress, leave=False):
+        p = MpcParams.from_dict(textbook.to_dict() | {"time_gap_s": t, "standstill_gap_m": s})
+        scores[(t, s)] = acc_objective(MpcController(p), events)[0]
+    best = min(scores, key=scores.get)
+    params = MpcParams.from_dict(textbook.to_dict() | {"time_gap_s": best[0], "standstill_gap_m": best[1]})
+    textbook_obj = acc_objective(MpcController(textbook), events)[0]
+    return FitResult(params.to_dict(), scores[best], textbook_obj, len(grid) + 1, time.perf_counter() - t0)
+
+
 def _write_json(path: Path, body: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
@@ -170,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train/test split JSON; default: the shipped split (or a seeded one for other events)")
     p.add_argument("--out-dir", type=Path, default=ASSETS_DIR, metavar="DIR",
                    help=f"where idm_calibrated.json and acc_tuned.json are written (default {ASSETS_DIR})")
-    p.add_argument("--only", choices=("idm", "acc"), help="fit only one of the two")
+    p.add_argument("--only", choices=("idm", "acc", "mpc"), help="fit only one of the three")
     p.add_argument("--maxiter", type=int, default=25, help="differential-evolution generations (default 25)")
     p.add_argument("--popsize", type=int, default=8, help="population per parameter (default 8)")
     p.add_argument("--polish-iter", type=int, default=150, help="Nelder-Mead iterations after it (default 150)")
@@ -201,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         "event_files": [Path(f).name for f in files],
         "optimizer": {"method": "scipy differential_evolution then Nelder-Mead", "maxiter": args.maxiter,
                       "popsize": args.popsize, "polish_iter": args.polish_iter, "seed": args.seed},
-        "command": "python -m train.calibrate_baselines " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": " ".join(["python -m train.calibrate_baselines", *(argv if argv is not None else sys.argv[1:])]),
     }
     ev = list(train)
     if args.only in (None, "idm"):
@@ -225,6 +254,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"acc: mean step reward {textbook_m['mean_step_reward']:.4f} ({textbook_m['collisions']} collisions, "
               f"textbook) -> {tuned_m['mean_step_reward']:.4f} ({tuned_m['collisions']} collisions) on {len(ev)} "
               f"training events; {r.params}; wrote {path}")
+    if args.only in (None, "mpc"):
+        r = tune_mpc(ev, progress=True)
+        _, tuned_m = acc_objective(MpcController(MpcParams.from_dict(r.params)), ev)
+        _, textbook_m = acc_objective(MpcController(MpcParams()), ev)
+        body = {"controller": "mpc", "params": r.params, "textbook_params": MpcParams().to_dict(),
+                "objective": f"maximise mean step reward (paper) - {COLLISION_COST} x collisions on the training split, "
+                f"grid time_gap_s {list(MPC_TIME_GAPS_S)} x standstill_gap_m {list(MPC_STANDSTILL_GAPS_M)}",
+                "train_metrics": tuned_m, "textbook_train_metrics": textbook_m,
+                "evaluations": r.evaluations, "wall_s": round(r.wall_s, 1), **provenance}
+        path = _write_json(args.out_dir / MPC_TUNED_FILE.name, body)
+        print(f"mpc: mean step reward {textbook_m['mean_step_reward']:.4f} (defaults) -> "
+              f"{tuned_m['mean_step_reward']:.4f} ({tuned_m['collisions']} collisions) on {len(ev)} training events; "
+              f"time gap {r.params['time_gap_s']} s, standstill gap {r.params['standstill_gap_m']} m; wrote {path}")
     return 0
 
 
