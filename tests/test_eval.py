@@ -101,3 +101,30 @@ def test_bad_input_is_one_line_and_exit_2(case, few_events_file, tmp_path, capsy
     needle = {"missing_events": "nope.csv", "bad_events": "bad.csv", "bad_model": "m.onnx",
               "unknown_controller": "pid", "model_without_ddpg": "ddpg"}[case]
     assert needle in err
+
+
+def _m(**kw):
+    base = {"collisions": 0, "min_ttc_below_5s_share": 0.1, "headway_1_2s_share": 0.9, "jerk_abs_p99_mps3": 3.0,
+            "mean_step_reward": 0.6}
+    return base | kw
+
+
+def test_verdict_says_where_ddpg_wins_and_loses():
+    lines = "\n".join(cf_eval.comparison_lines({"ddpg": _m(), "acc": _m(mean_step_reward=0.7, jerk_abs_p99_mps3=4.0),
+                                                 "idm": _m(min_ttc_below_5s_share=0.3)}))
+    assert "beats (or ties) every classical controller on: collisions, events with min TTC < 5 s, " \
+           "steps with headway in 1-2 s, abs jerk p99 (m/s^3)." in lines
+    assert "It does not on: mean step reward." in lines
+    assert "No classical controller is at least as good as DDPG on every one" in lines
+    assert "| acc | same (0 vs 0) |" in lines and "worse (0.600 vs 0.700)" in lines
+    dominated = "\n".join(cf_eval.comparison_lines({"ddpg": _m(), "mpc": _m(mean_step_reward=0.65)}))
+    assert "mpc is at least as good as DDPG on every one of these metrics" in dominated
+    assert "not evaluated" in cf_eval.comparison_lines({"acc": _m()})[0]
+
+
+def test_evaluation_is_deterministic(few_events_file):
+    from runtime.data import load_events
+
+    events = load_events([few_events_file])
+    first = cf_eval.evaluate(events, ["mpc", "ddpg"], progress=False).as_json()
+    assert cf_eval.evaluate(events, ["mpc", "ddpg"], progress=False).as_json() == first

@@ -61,7 +61,7 @@ BETTER = {"collisions": -1, "min_ttc_below_5s_share": -1, "headway_1_2s_share": 
           "mean_step_reward": +1}
 LABELS = {
     "collisions": "collisions", "min_ttc_below_5s_share": "events with min TTC < 5 s",
-    "headway_1_2s_share": "steps with headway in 1-2 s", "jerk_abs_p99_mps3": "|jerk| p99 (m/s^3)",
+    "headway_1_2s_share": "steps with headway in 1-2 s", "jerk_abs_p99_mps3": "abs jerk p99 (m/s^3)",
     "mean_step_reward": "mean step reward",
 }
 
@@ -158,6 +158,7 @@ def evaluate(events: EventSet, controllers: Sequence[str], model_path: Path | No
                 except ValueError as exc:  # e.g. an ONNX model whose input does not fit
                     raise CliError(f"{name}: the controller failed on these events: {exc}") from None
                 out.mpc_solve_s = list(getattr(ctrl, "solve_times_s", [])) or out.mpc_solve_s
+                bar.update(steps_each * (list(built).index(name) + 1) - bar.n)
             out.trajectories[name] = traj
             out.metrics[name] = score(traj, human)
             out.wall_s[name] = time.perf_counter() - t0
@@ -202,24 +203,45 @@ def comparison_lines(metrics: dict[str, dict]) -> list[str]:
     beats, loses = [], []
     lines = []
     for key, sign in BETTER.items():
+        fmt = _pct if key.endswith("share") else _num
         wins = [k for k in classical if sign * (d[key] - metrics[k][key]) > 1e-12]
         worse = [k for k in classical if sign * (metrics[k][key] - d[key]) > 1e-12]
         best = max(classical, key=lambda k: sign * metrics[k][key])
         if not worse:
             beats.append(LABELS[key])
             tied = [k for k in classical if k not in wins]
-            lines.append(f"- **{LABELS[key]}**: DDPG {_num(d[key])} is the best"
+            lines.append(f"- **{LABELS[key]}**: DDPG {fmt(d[key])} is the best"
                          + (f" (tied with {', '.join(tied)})" if tied else "")
-                         + f"; best classical {best} {_num(metrics[best][key])}.")
+                         + f"; best classical {best} {fmt(metrics[best][key])}.")
         else:
             loses.append(LABELS[key])
-            lines.append(f"- **{LABELS[key]}**: DDPG {_num(d[key])} is beaten by "
-                         + ", ".join(f"{k} ({_num(metrics[k][key])})" for k in worse) + ".")
+            lines.append(f"- **{LABELS[key]}**: DDPG {fmt(d[key])} is beaten by "
+                         + ", ".join(f"{k} ({fmt(metrics[k][key])})" for k in worse) + ".")
     summary = []
     summary.append("The learned controller beats (or ties) every classical controller on: "
                    + (", ".join(beats) if beats else "nothing") + ".")
     summary.append("It does not on: " + (", ".join(loses) if loses else "nothing") + ".")
-    return summary + [""] + lines
+    dominating = [k for k in classical
+                  if all(sign * (metrics[k][key] - d[key]) >= -1e-12 for key, sign in BETTER.items())
+                  and any(sign * (metrics[k][key] - d[key]) > 1e-12 for key, sign in BETTER.items())]
+    if dominating:
+        summary.append(f"{', '.join(dominating)} is at least as good as DDPG on every one of these metrics and better "
+                       "on some: on these events the learned controller is not worth shipping over it.")
+    else:
+        summary.append("No classical controller is at least as good as DDPG on every one of these metrics: each "
+                       "one that beats it somewhere loses to it elsewhere (table below).")
+    # one row per classical controller: is DDPG better, worse or the same on each metric
+    table = ["", "DDPG against each classical controller (DDPG's value first):", "",
+             "| DDPG vs | " + " | ".join(LABELS[k] for k in BETTER) + " |", "|---" * (len(BETTER) + 1) + "|"]
+    for k in classical:
+        cells = []
+        for key, sign in BETTER.items():
+            diff = sign * (d[key] - metrics[k][key])
+            verdict = "better" if diff > 1e-12 else ("worse" if diff < -1e-12 else "same")
+            fmt = _pct if key.endswith("share") else _num
+            cells.append(f"{verdict} ({fmt(d[key])} vs {fmt(metrics[k][key])})")
+        table.append(f"| {k} | " + " | ".join(cells) + " |")
+    return summary + table + [""] + lines
 
 
 def write_report(path: Path, ev: Evaluation, command: str, split_desc: str, figures: dict[str, Path],
@@ -248,8 +270,10 @@ def write_report(path: Path, ev: Evaluation, command: str, split_desc: str, figu
     lines.append("| human headway | 0-6 s, many < 1 s and > 3 s | "
                  + (f"{_pct(h['headway_1_2s_share'])} of steps in 1-2 s; p1-p99 {_num(h['headway_p1_s'], 2)}-"
                     f"{_num(h['headway_p99_s'], 2)} s" if h else "n/a") + " |")
-    lines.append(f"| DDPG jerk | within +-5 m/s^3 | {'|jerk| p99 ' + _num(d['jerk_abs_p99_mps3'], 2) if d else 'n/a'} |")
-    lines.append(f"| human jerk | within +-10 m/s^3 | {'|jerk| p99 ' + _num(h['jerk_abs_p99_mps3'], 2) if h else 'n/a'} |")
+    lines.append(f"| DDPG jerk | within +-5 m/s^3 | "
+                 f"{'abs jerk p99 ' + _num(d['jerk_abs_p99_mps3'], 2) + ' m/s^3' if d else 'n/a'} |")
+    lines.append(f"| human jerk | within +-10 m/s^3 | "
+                 f"{'abs jerk p99 ' + _num(h['jerk_abs_p99_mps3'], 2) + ' m/s^3' if h else 'n/a'} |")
     lines.append(f"| DDPG mean step reward (converged) | about 0.64 | {_num(d['mean_step_reward']) if d else 'n/a'} |")
     lines += ["", "The paper's DDPG was trained on 1,341 NGSIM events (its own 70/30 split); ours on the 557 public "
               "ones, so the shares are comparable in kind, not to the digit.", "",

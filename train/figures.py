@@ -187,7 +187,8 @@ def read_metrics_csv(run_dir: Path) -> list[dict[str, float]]:
             try:
                 row[k] = float(v)
             except (TypeError, ValueError):
-                continue
+                if v in ("True", "False"):  # the trainer's "best" flag
+                    row[k] = float(v == "True")
         rows.append(row)
     if not rows or "episode" not in rows[0] or not any(k.endswith("mean_step_reward") for k in rows[0]):
         raise ValueError(f"{path}: needs an 'episode' column and at least one '*mean_step_reward' column")
@@ -207,6 +208,9 @@ def plot_reward_curve(run_dir: Path, path: Path) -> Path:
         y = np.array([r.get(key, np.nan) for r in rows])
         if np.isfinite(y).any():
             ax.plot(x, y, label=label, **style)
+    best = [(xi, r["test_mean_step_reward"]) for xi, r in zip(x, rows) if r.get("best") and "test_mean_step_reward" in r]
+    if best:
+        ax.plot(*best[-1], marker="*", ms=12, color="C3", ls="none", label="selected model")
     ax.axhline(0.64, color="C3", ls="--", lw=1, label="paper, converged (~0.64)")
     ax.set_xlabel("training episode")
     ax.set_ylabel("average step reward")
