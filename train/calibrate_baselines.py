@@ -259,8 +259,8 @@ def main(argv: list[str] | None = None) -> int:
         _, tuned_m = acc_objective(MpcController(MpcParams.from_dict(r.params)), ev)
         _, textbook_m = acc_objective(MpcController(MpcParams()), ev)
         body = {"controller": "mpc", "params": r.params, "textbook_params": MpcParams().to_dict(),
-                "objective": f"maximise mean step reward (paper) - {COLLISION_COST} x collisions on the training split, "
-                f"grid time_gap_s {list(MPC_TIME_GAPS_S)} x standstill_gap_m {list(MPC_STANDSTILL_GAPS_M)}",
+                "objective": f"maximise mean step reward (paper) - {COLLISION_COST} x collisions on the training "
+                f"split, grid time_gap_s {list(MPC_TIME_GAPS_S)} x standstill_gap_m {list(MPC_STANDSTILL_GAPS_M)}",
                 "train_metrics": tuned_m, "textbook_train_metrics": textbook_m,
                 "evaluations": r.evaluations, "wall_s": round(r.wall_s, 1), **provenance}
         path = _write_json(args.out_dir / MPC_TUNED_FILE.name, body)

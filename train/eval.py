@@ -245,25 +245,37 @@ def comparison_lines(metrics: dict[str, dict]) -> list[str]:
 
 
 def write_report(path: Path, ev: Evaluation, command: str, split_desc: str, figures: dict[str, Path],
-                 mpc_single_s: list[float] | None) -> Path:
+                 mpc_single_s: list[float] | None, model_path: Path | None = None) -> Path:
     m = ev.metrics
-    lines = [f"# Evaluation: {len(ev.events)} events ({split_desc})", "", f"Command: `{command}`", "",
-             "Every controller drove every event closed loop (`runtime.simulation.rollout`, the training kinematics) "
-             "and was scored by `runtime.metrics.score`, like the human drivers' recorded trajectories.", "",
-             "| controller | events | steps | collisions | min TTC < 5 s | headway 1-2 s | headway p1 (s) | "
-             "headway p99 (s) | abs jerk p99 (m/s^3) | mean step reward | speed ratio | spacing RMSE (m) | wall (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [f"# Evaluation: {len(ev.events)} events ({split_desc})", "", f"Command: `{command}`", ""]
+    if "ddpg" in m:
+        import hashlib
+
+        from runtime.policy import default_model_path
+
+        model = Path(model_path) if model_path else default_model_path()
+        digest = hashlib.sha256(model.read_bytes()).hexdigest()
+        lines += [f"DDPG model: `{model.name}` (sha256 `{digest[:16]}...`).", ""]
+    lines += ["Every controller drove every event closed loop (`runtime.simulation.rollout`, the training "
+              "kinematics) and was scored by `runtime.metrics.score`, like the human drivers' recorded trajectories.",
+              "",
+              "| controller | events | steps | collisions | min TTC < 5 s | headway 1-2 s | headway p1 (s) | "
+              "headway p99 (s) | abs jerk p99 (m/s^3) | mean step reward | speed ratio | spacing RMSE (m) | wall (s) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, x in m.items():
         lines.append(f"| {name} | {x['events']} | {x['steps']} | {x['collisions']} | "
                      f"{_pct(x['min_ttc_below_5s_share'])} | {_pct(x['headway_1_2s_share'])} | "
-                     f"{_num(x['headway_p1_s'], 2)} | {_num(x['headway_p99_s'], 2)} | {_num(x['jerk_abs_p99_mps3'], 2)} | "
-                     f"{_num(x['mean_step_reward'])} | {_num(x['mean_speed_ratio'])} | {_num(x['spacing_rmse_m'], 2)} | "
+                     f"{_num(x['headway_p1_s'], 2)} | {_num(x['headway_p99_s'], 2)} | "
+                     f"{_num(x['jerk_abs_p99_mps3'], 2)} | {_num(x['mean_step_reward'])} | "
+                     f"{_num(x['mean_speed_ratio'])} | {_num(x['spacing_rmse_m'], 2)} | "
                      f"{ev.wall_s.get(name, float('nan')):.2f} |")
     d, h = m.get("ddpg"), m.get(HUMAN)
     lines += ["", "## The paper's numbers beside ours", "",
               "| claim (Zhu et al. 2020, Results) | paper | ours |", "|---|---|---|"]
-    lines.append(f"| DDPG events with minimum TTC < 5 s | 8 % | {_pct(d['min_ttc_below_5s_share']) if d else 'n/a'} |")
-    lines.append(f"| human events with minimum TTC < 5 s | 35 % | {_pct(h['min_ttc_below_5s_share']) if h else 'n/a'} |")
+    lines.append(f"| DDPG events with minimum TTC < 5 s | 8 % | "
+                 f"{_pct(d['min_ttc_below_5s_share']) if d else 'n/a'} |")
+    lines.append(f"| human events with minimum TTC < 5 s | 35 % | "
+                 f"{_pct(h['min_ttc_below_5s_share']) if h else 'n/a'} |")
     lines.append("| DDPG headway | always within 1-2 s | "
                  + (f"{_pct(d['headway_1_2s_share'])} of steps in 1-2 s; p1-p99 {_num(d['headway_p1_s'], 2)}-"
                     f"{_num(d['headway_p99_s'], 2)} s" if d else "n/a") + " |")
@@ -396,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
     tmp.replace(args.json)
     if args.report is not None:
         single = mpc_single_event_times_s(ev.events[0]) if ev.mpc_solve_s else None
-        write_report(args.report, ev, command, split_desc, figures, single)
+        write_report(args.report, ev, command, split_desc, figures, single, args.model)
     width = max(len(k) for k in body["controllers"])
     print(f"{'controller':<{width}}  collisions  minTTC<5s  hw1-2s  |jerk|p99  reward  spacingRMSE")
     for name, x in body["controllers"].items():

@@ -208,7 +208,8 @@ def plot_reward_curve(run_dir: Path, path: Path) -> Path:
         y = np.array([r.get(key, np.nan) for r in rows])
         if np.isfinite(y).any():
             ax.plot(x, y, label=label, **style)
-    best = [(xi, r["test_mean_step_reward"]) for xi, r in zip(x, rows) if r.get("best") and "test_mean_step_reward" in r]
+    best = [(xi, r["test_mean_step_reward"]) for xi, r in zip(x, rows)
+            if r.get("best") and "test_mean_step_reward" in r]
     if best:
         ax.plot(*best[-1], marker="*", ms=12, color="C3", ls="none", label="selected model")
     ax.axhline(0.64, color="C3", ls="--", lw=1, label="paper, converged (~0.64)")
