@@ -144,8 +144,8 @@ class Loop:
 
     # -- one run ---------------------------------------------------------------------
     def run(self, source: Source, max_steps: int | None = None, peers: Sequence[Peer] = (),
-            on_step: Callable[[int], None] | None = None) -> int:
-        """Drive ``source`` until it is finished or ``max_steps`` steps; returns the steps run."""
+            on_step: Callable[[int], None] | None = None, stop: Callable[[], bool] | None = None) -> int:
+        """Drive ``source`` until it is finished, ``stop()`` is true or ``max_steps`` steps; returns the steps run."""
         sup = self.supervisor
         sup.reset()
         reset = getattr(self.controller, "reset", None)
@@ -167,7 +167,7 @@ class Loop:
         self.runs += 1
         if log is not None:
             log.text(self.steps, "run/events", f"run {self.runs}: {getattr(source, 'label', source.name)}")
-        while (max_steps is None or n < max_steps) and not source.finished:
+        while (max_steps is None or n < max_steps) and not source.finished and not (stop is not None and stop()):
             wake = clock()
             for peer in peers:
                 peer.step()

@@ -32,14 +32,18 @@ class Ratekeeper:
         rate_hz: float | None,
         clock: Callable[[], float] = time.perf_counter,
         sleep: Callable[[float], None] = time.sleep,
-        spin_s: float = DEFAULT_SPIN_S,
+        spin_s: float | None = None,
     ) -> None:
+        """``spin_s=None``: ``DEFAULT_SPIN_S`` on the real clock, 0 on an injected one (a fake
+        clock that only sleep() advances would spin forever)."""
         if rate_hz is not None and not rate_hz > 0:
             raise ValueError(f"rate_hz must be positive or None, got {rate_hz}")
         self.rate_hz = rate_hz
         self.period_s = 1.0 / rate_hz if rate_hz else 0.0
         self._clock = clock
         self._sleep = sleep
+        if spin_s is None:
+            spin_s = DEFAULT_SPIN_S if clock is time.perf_counter else 0.0
         self._spin_s = spin_s if rate_hz else 0.0
         self.frame = 0
         """Frames completed (calls of ``keep_time``)."""

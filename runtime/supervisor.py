@@ -62,7 +62,8 @@ class SupervisorConfig:
     """Beyond any radar's car-following range (NGSIM spacings stay under 120 m)."""
     max_speed_mps: float = 70.0
     """252 km/h: anything faster is a sensor error."""
-    max_relative_speed_mps: float = 70.0
+    max_relative_speed_mps: float = 50.0
+    """The DBC's REL_SPEED_MPS range; NGSIM stays within +-15 m/s."""
     collision_override: bool = False
     """Enable the stopping-distance override (``cf-runtime --collision-override``)."""
     override_brake_mps2: float = -C.ACCEL_MIN_MPS2

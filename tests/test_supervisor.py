@@ -1,0 +1,126 @@
+"""Safety supervisor: bounds, fallback entry/ramp/recovery, stale input, faults, override."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from interfaces.base import ControllerState, SensorReading
+from runtime.supervisor import Supervisor, SupervisorConfig
+
+GOOD = SensorReading(30.0, 20.0, 0.0)
+
+
+def step(sup: Supervisor, reading: SensorReading, raw: float = 0.5):
+    obs = sup.check_input(reading)
+    return obs, sup.decide(raw if obs is not None else None, obs)
+
+
+def test_valid_input_passes_the_command_through():
+    sup = Supervisor()
+    obs, d = step(sup, GOOD, 1.25)
+    assert obs == (30.0, 20.0, 0.0)
+    assert d.accel_mps2 == 1.25 and d.state == ControllerState.ACTIVE and d.reason is None
+    assert not sup.interventions
+
+
+@pytest.mark.parametrize("reading, reason", [
+    (SensorReading(math.nan, 20.0, 0.0), "nonfinite"),
+    (SensorReading(30.0, math.inf, 0.0), "nonfinite"),
+    (SensorReading(-1.0, 20.0, 0.0), "negative_gap"),
+    (SensorReading(30.0, -0.5, 0.0), "negative_speed"),
+    (SensorReading(400.0, 20.0, 0.0), "out_of_range"),
+    (SensorReading(30.0, 90.0, 0.0), "out_of_range"),
+    (SensorReading(30.0, 20.0, -60.0), "out_of_range"),
+    (SensorReading(30.0, 20.0, 0.0, lead_valid=False), "no_lead"),
+    (SensorReading(30.0, 20.0, 0.0, fault="crc"), "crc"),
+    (SensorReading(30.0, 20.0, 0.0, fresh=False, fault="counter"), "counter"),
+])
+def test_bad_input_enters_fallback_at_once_with_its_reason(reading, reason):
+    sup = Supervisor()
+    step(sup, GOOD)
+    obs, d = step(sup, reading)
+    assert obs is None
+    assert d.state == ControllerState.FALLBACK and d.reason == reason
+    assert sup.interventions == {reason: 1} and sup.fallback_entries == 1
+
+
+def test_fallback_ramp_is_jerk_limited_toward_minus_two_and_holds_harder_braking():
+    cfg = SupervisorConfig()
+    sup = Supervisor(cfg, dt_s=0.1)
+    step(sup, GOOD, 1.0)
+    bad = SensorReading(math.nan, 20.0, 0.0)
+    seen = [step(sup, bad)[1].accel_mps2 for _ in range(8)]
+    assert seen == pytest.approx([0.5, 0.0, -0.5, -1.0, -1.5, -2.0, -2.0, -2.0])
+    # already braking harder than the fallback target: held, not released
+    sup2 = Supervisor(cfg)
+    step(sup2, GOOD, -2.8)
+    assert [step(sup2, bad)[1].accel_mps2 for _ in range(3)] == [-2.8, -2.8, -2.8]
+
+
+def test_stale_only_after_three_periods_without_a_valid_frame_and_recovery_after_three_frames():
+    sup = Supervisor()
+    step(sup, GOOD, 1.0)
+    old = SensorReading(30.0, 20.0, 0.0, fresh=False)
+    # periods 1 and 2 without a frame: the controller still runs on the last valid observation
+    for _ in range(2):
+        obs, d = step(sup, old, 0.7)
+        assert obs == (30.0, 20.0, 0.0) and d.state == ControllerState.ACTIVE and d.accel_mps2 == 0.7
+    obs, d = step(sup, old)
+    assert obs is None and d.state == ControllerState.FALLBACK and d.reason == "stale"
+    # valid frames again: FALLBACK (ramp) for the first two, ACTIVE from the third on
+    fresh = SensorReading(29.0, 20.0, -0.5)
+    states = [step(sup, fresh, 0.3)[1] for _ in range(4)]
+    assert [s.state for s in states] == [ControllerState.FALLBACK] * 2 + [ControllerState.ACTIVE] * 2
+    assert [s.reason for s in states] == [None] * 4
+    assert states[2].accel_mps2 == 0.3
+    assert sup.interventions == {"stale": 1}
+    assert sup.fallback_entries == 1 and sup.fallback_steps == 3
+
+
+def test_no_frame_before_the_first_valid_one_is_stale():
+    sup = Supervisor()
+    _, d = step(sup, SensorReading(math.nan, math.nan, math.nan, fresh=False))
+    assert d.state == ControllerState.FALLBACK and d.reason == "stale"
+
+
+def test_policy_nan_and_out_of_range_commands():
+    sup = Supervisor()
+    assert step(sup, GOOD, 7.0)[1].accel_mps2 == 3.0
+    assert sup.interventions["clamp"] == 1
+    d = step(sup, GOOD, math.nan)[1]
+    assert d.state == ControllerState.FALLBACK and d.reason == "policy_nonfinite"
+    assert math.isfinite(d.accel_mps2)
+
+
+def test_collision_override_is_off_by_default_and_brakes_when_on():
+    closing = SensorReading(8.0, 25.0, -10.0)  # 8 m gap, closing at 10 m/s: cannot stop behind the leader
+    off = Supervisor()
+    assert step(off, closing, 1.0)[1].state == ControllerState.ACTIVE
+    on = Supervisor(SupervisorConfig(collision_override=True))
+    assert on.stopping_distance_violated((8.0, 25.0, -10.0))
+    assert not on.stopping_distance_violated((60.0, 20.0, 0.0))
+    d = step(on, closing, 1.0)[1]
+    assert d.state == ControllerState.OVERRIDE and d.accel_mps2 == -3.0 and d.reason == "collision_override"
+    assert on.override_steps == 1
+    # a safe state afterwards returns to the controller
+    assert step(on, SensorReading(60.0, 20.0, 0.0), 0.2)[1].state == ControllerState.ACTIVE
+
+
+finite_or_not = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-100, 300))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(finite_or_not, finite_or_not, finite_or_not, st.booleans(), st.booleans(),
+                          st.sampled_from([None, "crc", "counter", "dlc"]), finite_or_not), min_size=1, max_size=30),
+       st.booleans())
+def test_command_always_finite_and_bounded(seq, override):
+    sup = Supervisor(SupervisorConfig(collision_override=override))
+    for gap, v, rel, fresh, lead, fault, raw in seq:
+        obs = sup.check_input(SensorReading(gap, v, rel, lead_valid=lead, fresh=fresh, fault=fault))
+        d = sup.decide(raw if obs is not None else None, obs)
+        assert math.isfinite(d.accel_mps2) and -3.0 <= d.accel_mps2 <= 3.0
+        assert (d.state == ControllerState.FALLBACK) == (obs is None or not math.isfinite(raw))
