@@ -10,7 +10,7 @@ Transportation Research Part C 48, fitted to a production ACC: k_gap = 0.23 s^-2
 k_speed = 0.07 s^-1. Their gap is measured to the leader's rear; a
 standstill gap s0 is added here so the law stops short of the leader. The gains, time
 gap and s0 shipped in ``assets/acc_tuned.json`` were tuned on the training split for the
-paper's reward by ``train/calibrate_baselines.py`` (README, "Baselines").
+paper's reward by ``train/calibrate_baselines.py`` (README, "Evaluation").
 
 The controller is stateless: one row of observation in, one acceleration out, for any
 batch size, like the ONNX policy.

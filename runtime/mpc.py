@@ -4,10 +4,13 @@ The formulation follows the authors' public MPC baseline (MeixinZhu/Velocity_con
 ``MPC_acc.ipynb``): point-mass prediction with the leader held at its current speed,
 a quadratic cost on the gap error to a constant-time-gap spacing, on the relative speed
 and on jerk, the acceleration bounded to [-3, 3] m/s^2. Differences, all documented in
-the README ("Baselines"): the prediction uses the paper's trapezoidal spacing update
+the README ("Evaluation"): the prediction uses the paper's trapezoidal spacing update
 (``runtime.kinematics``) instead of the notebook's Euler one; jerk is also bounded
 (``jerk_max_mps3``) and charged against the acceleration actually realised at the last
-step, not only between the planned ones; and the standstill gap is not 0.
+step, not only between the planned ones; the standstill gap is not 0; and the notebook's
+state bounds (gap >= 0, v <= 41 m/s) are left out, so the QP is always feasible (below).
+The gap policy (time gap, standstill gap) shipped in ``assets/mpc_tuned.json`` was chosen
+on the training split for the paper's reward by ``train/calibrate_baselines.py``.
 
 Condensed QP. With u = (a_0 .. a_{H-1}) the only variables, every predicted quantity is
 affine in u, so for each follower
@@ -17,12 +20,13 @@ affine in u, so for each follower
 
 where P depends on the parameters only and q, the bounds depend on the state. Hence one
 OSQP problem per batch: the block-diagonal stack of the N followers' QPs (they do not
-interact, and OSQP's infinity-norm stopping test holds for every block), set up once,
-and at each step only q, l and u are updated in place and the previous plan, shifted by
-one step, warm-starts the solver. A batch of one follower is the runtime's case.
+interact, and OSQP's residuals are infinity norms, so its stopping test bounds every
+block), set up once; at each step only q, l and u are updated in place, and the previous
+plan, shifted by one step, warm-starts the solver. A batch of one follower is the runtime's case.
 
-The problem is always feasible (u = a_prev, clipped, satisfies every constraint), so a
-collision ahead can make the plan brake hard but never makes the QP fail.
+The problem is always feasible (u = a_prev satisfies every constraint), so a collision
+ahead can make the plan brake hard but never makes the QP fail; that matters because one
+infeasible block would fail the whole batch.
 """
 
 from __future__ import annotations

@@ -13,8 +13,8 @@
   error sum.
 * ``acc``: the time gap, standstill gap and the two gains of the linear ACC
   (``runtime.acc``) that maximise the paper's mean step reward (``runtime.metrics.score``)
-  on the training split, with every collision costing 1 (a reward unit per step, about
-  60 times the spread between reasonable parameter sets), so the optimum is collision-free.
+  on the training split, each colliding event costing 1 (more than the whole reward gap
+  between the textbook and the tuned gains), so the optimum is collision-free.
 
 Both run every candidate closed loop through ``runtime.simulation.rollout`` (all training
 events at once) and search with scipy's ``differential_evolution`` (seeded, so the
