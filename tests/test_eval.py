@@ -128,3 +128,22 @@ def test_evaluation_is_deterministic(few_events_file):
     events = load_events([few_events_file])
     first = cf_eval.evaluate(events, ["mpc", "ddpg"], progress=False).as_json()
     assert cf_eval.evaluate(events, ["mpc", "ddpg"], progress=False).as_json() == first
+
+
+def test_a_model_that_does_not_fit_is_refused(few_events_file, tmp_path, capsys):
+    import onnx
+    from onnx import TensorProto, helper
+
+    # a valid ONNX file, but it takes 4 state columns instead of the runtime's 3
+    graph = helper.make_graph([helper.make_node("ReduceSum", ["state"], ["accel_mps2"], keepdims=1, axes=[1])],
+                              "wrong", [helper.make_tensor_value_info("state", TensorProto.FLOAT, ["N", 4])],
+                              [helper.make_tensor_value_info("accel_mps2", TensorProto.FLOAT, ["N", 1])])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 11)])
+    path = tmp_path / "wrong.onnx"
+    onnx.save(model, str(path))
+    out = tmp_path / "x.json"
+    rc = cf_eval.main(["--events", str(few_events_file), "--model", str(path), "--controllers", "ddpg,human",
+                       "--json", str(out), "--no-progress"])
+    assert rc == 2 and not out.exists()
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("cf-eval: error: ddpg:") and "wrong.onnx" in err and "\n" not in err
