@@ -124,6 +124,7 @@ class Loop:
         self.keep_commands = keep_commands
         self.commands: list[float] = []
         self.states: list[int] = []
+        self.fresh: list[bool] = []
         self._sha = hashlib.sha256()
         self.steps = 0
         self.runs = 0
@@ -201,6 +202,7 @@ class Loop:
             if self.keep_commands:
                 self.commands.append(cmd)
                 self.states.append(int(decision.state))
+                self.fresh.append(bool(reading.fresh))
             if not reading.fresh:
                 self.not_fresh += 1
             gap, rel = reading.spacing_m, reading.relative_speed_mps

@@ -1,0 +1,181 @@
+"""End to end over python-can's virtual bus: the runtime against the vehicle simulator,
+with faults injected on the bus, and a 30-minute soak run as fast as possible."""
+
+from __future__ import annotations
+
+import itertools
+import math
+import tracemalloc
+
+import can
+import pytest
+
+from interfaces.base import ControllerState
+from interfaces.can_codec import COMMAND_FRAME_ID
+from interfaces.can_source import CanSource
+from interfaces.faults import Fault, FaultyBus
+from interfaces.scenarios import SCENARIOS, scenario_events
+from interfaces.vehicle_sim import VehicleSim
+from runtime.cli import main
+from runtime.controllers import make_controller
+from runtime.loop import Loop
+from runtime.rerun_log import RerunLog, RerunOptions, read_series
+
+_channels = itertools.count()
+A, F = int(ControllerState.ACTIVE), int(ControllerState.FALLBACK)
+
+
+def channel() -> str:
+    return f"cf_test_{next(_channels)}"
+
+
+def drive(steps: int, sensor_faults=(), command_faults=(), controller: str = "idm", event=None, log=None,
+          on_step=None, seed: int = 0):
+    """One run: VehicleSim (sensor side, faults on its bus) <-> CanSource (runtime side)."""
+    ch = channel()
+    events = [event if event is not None else SCENARIOS["stop_and_go"]()]
+    vbus = FaultyBus(can.Bus(channel=ch, interface="virtual"), list(sensor_faults), seed=seed)
+    rbus = FaultyBus(can.Bus(channel=ch, interface="virtual"), list(command_faults), target_id=COMMAND_FRAME_ID)
+    sim = VehicleSim(ch, "virtual", events, 0, bus=vbus)
+    src = CanSource(ch, "virtual", bus=rbus)
+    loop = Loop(make_controller(controller), log=log, keep_commands=True)
+    try:
+        loop.run(src, max_steps=steps, peers=[sim], stop=lambda: sim.finished, on_step=on_step)
+    finally:
+        src.close()
+        sim.close()
+    return loop, src, sim, vbus, rbus
+
+
+def assert_commands_safe(loop: Loop) -> None:
+    assert all(math.isfinite(c) and -3.0 <= c <= 3.0 for c in loop.commands)
+
+
+def test_clean_run_matches_the_vehicle_and_is_deterministic():
+    a, src, sim, _, _ = drive(300, controller="ddpg")
+    b, *_ = drive(300, controller="ddpg")
+    assert a.steps == 300 and a.not_fresh == 0 and not a.supervisor.interventions
+    assert a.command_sha256 == b.command_sha256
+    assert src.counts.accepted == 300 and src.counts.frames_lost == 0
+    assert sim.command_counts.accepted == 299  # the last command is sent after the vehicle's last step
+    assert_commands_safe(a)
+
+
+def test_injected_faults_are_detected_counted_and_recovered_from():
+    faults = [
+        Fault.corrupt_crc(start=100),
+        Fault.freeze_counter(start=150, frames=3),
+        Fault.nan_payload(start=200, frames=2),
+        Fault.wrong_dlc(start=250),
+        Fault.unknown_id(start=300),
+        Fault.duplicate(start=350),
+        Fault.delay(start=400, by=1),
+        Fault.outage(start=500, frames=10),  # 1 s without sensor frames
+    ]
+    loop, src, sim, vbus, _ = drive(700, sensor_faults=faults)
+    assert loop.steps == 700
+    assert_commands_safe(loop)
+    # the receiver's counters are exactly what was injected
+    rx = src.counts.as_dict()
+    for key, value in vbus.expected_rx_counts().items():
+        assert rx[key] == value, key
+    s = loop.summary()
+    # the supervisor's interventions, by reason: one per faulty period; stale from the 3rd lost period on
+    assert s["interventions"] == {"crc": 1, "counter": 3, "range": 2, "dlc": 1, "stale": 8}
+    assert s["not_fresh_steps"] == 1 + 3 + 2 + 1 + 1 + 10  # duplicates and unknown ids cost nothing
+    # fallback entered at the fault and left after 3 valid frames, as documented
+    assert loop.transitions == [
+        (100, "FALLBACK", "crc"), (103, "ACTIVE", None),
+        (150, "FALLBACK", "counter"), (155, "ACTIVE", None),
+        (200, "FALLBACK", "range"), (204, "ACTIVE", None),
+        (250, "FALLBACK", "dlc"), (253, "ACTIVE", None),
+        (502, "FALLBACK", "stale"), (512, "ACTIVE", None),
+    ]
+    assert s["fallback_entries"] == 5 and s["fallback_steps"] == 3 + 5 + 4 + 3 + 10
+    # the state went out on the bus: the vehicle received FALLBACK commands during the outage's tail
+    assert loop.states[505] == F and loop.states[520] == A
+    assert sim.command_counts.accepted == 699 and s["collisions"] == 0
+
+
+def test_ten_percent_dropped_frames():
+    loop, src, _, vbus, _ = drive(1000, sensor_faults=[Fault.drop(0.10)], seed=3)
+    assert_commands_safe(loop)
+    dropped = vbus.injected.dropped
+    assert 60 <= dropped <= 140  # 10 % of 1000, seeded
+    assert loop.not_fresh == dropped == src.counts.frames_lost
+    # stale only where 3+ frames in a row were lost: expected from the lost-frame pattern
+    expected_stale, run = 0, 0
+    for fresh in loop.fresh:
+        run = 0 if fresh else run + 1
+        expected_stale += run >= 3
+    assert loop.supervisor.interventions.get("stale", 0) == expected_stale
+    assert set(loop.supervisor.interventions) <= {"stale"}
+
+
+def test_runtime_bus_closed_mid_run_never_crashes():
+    loop, src, sim, _, rbus = drive(400, command_faults=[Fault.close_bus(at=300)])
+    assert loop.steps == 400
+    assert_commands_safe(loop)
+    assert rbus.injected.closed == 1
+    s = loop.summary()
+    assert s["interventions"] == {"bus": 99}  # every read after the close: fault 'bus', fallback
+    assert loop.states[-1] == F and src.send_errors == 100
+    # the vehicle lost its commands and brakes on its own after its timeout
+    assert sim.timeout_periods > 0
+
+
+def test_vehicle_bus_closed_mid_run_goes_stale():
+    loop, _, sim, vbus, _ = drive(400, sensor_faults=[Fault.close_bus(at=300)])
+    assert loop.steps == 400 and vbus.injected.closed == 1
+    assert_commands_safe(loop)
+    assert loop.supervisor.interventions == {"stale": 100 - 2}
+    assert sim.tx_errors == 100
+
+
+def test_one_process_cli_over_the_virtual_bus(tmp_path):
+    import json
+
+    out = tmp_path / "s.json"
+    ch = channel()
+    rc = main(["--source", ch, "--can-interface", "virtual", "--with-vehicle-sim", "--controller", "idm",
+               "--seconds", "5", "--fast", "--no-rerun", "--json", str(out), "--no-progress"])
+    assert rc == 0
+    s = json.loads(out.read_text())
+    assert s["steps"] == 50 and s["can"]["rx_accepted"] == 50 and s["vehicle_sim"]["steps"] == 50
+    assert s["interventions"] == {} and s["pacing"] == "fast"
+
+
+def test_soak_30_minutes_simulated_over_can_no_missed_steps_no_memory_growth(tmp_path):
+    steps = 18000  # 30 min at 10 Hz
+    events = scenario_events()
+    rows = sum(e.steps for e in events)
+    ch = channel()
+    sim = VehicleSim(ch, "virtual", events * (steps // rows + 1), None)
+    src = CanSource(ch, "virtual")
+    log = RerunLog(RerunOptions(rrd_path=tmp_path / "soak.rrd"))
+    loop = Loop(make_controller("ddpg"), log=log)
+    mem: dict[str, int] = {}
+
+    def on_step(n: int) -> None:
+        if n == 3000:  # after warm-up (caches, first Rerun batches): measure from here
+            tracemalloc.start()
+            mem["start"] = tracemalloc.get_traced_memory()[0]
+        elif n == steps:
+            mem["end"] = tracemalloc.get_traced_memory()[0]
+            tracemalloc.stop()
+
+    try:
+        loop.run(src, max_steps=steps, peers=[sim], on_step=on_step)
+    finally:
+        src.close()
+        sim.close()
+        log.close()
+    s = loop.summary()
+    assert s["steps"] == steps and sim.steps == steps
+    assert s["not_fresh_steps"] == 0 and src.counts.accepted == steps and src.counts.frames_lost == 0
+    assert sim.command_counts.accepted == steps - 1
+    assert "stale" not in s["interventions"] and not s["source_errors"]
+    growth = mem["end"] - mem["start"]
+    assert growth < 256 * 1024, f"python heap grew by {growth} bytes over {steps - 3000} steps"
+    steps_logged, _ = read_series(tmp_path / "soak.rrd", "accel/command_mps2")
+    assert len(steps_logged) == steps
