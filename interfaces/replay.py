@@ -32,7 +32,6 @@ class ReplaySource(Source):
         self.steps_total = int(len(matrix) - 1)
         """Commands the event takes (one per data row but the last)."""
         self.collided = False
-        self._sent_for_step = -1
         self._closed = False
 
     @property

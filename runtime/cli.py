@@ -159,6 +159,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise CliError("--with-vehicle-sim: only for a CAN source (the replay source simulates the vehicle itself)")
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
         raise CliError(f"--seconds: must be a positive number, got {args.seconds}")
+    if args.no_rerun and (args.rrd or args.spawn or args.connect):
+        raise CliError("--no-rerun: cannot be combined with --rrd, --spawn or --connect")
     realtime = args.realtime if args.realtime is not None else is_can
     controller = make_controller(args)
     need_events = not is_can or args.with_vehicle_sim

@@ -28,6 +28,7 @@ absolute positions grow to kilometres and would leave the cars as dots.
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +38,8 @@ import numpy as np
 from runtime import constants as C
 from runtime.reward import reward_terms, time_headway_s, time_to_collision_s
 
+FLUSH_TIMEOUT_S = 5.0
+"""Longest wait for Rerun to drain its sinks at the end of a run."""
 TTC_PLOT_CAP_S = 20.0
 """TTC is +inf when the gap is not closing; the plot shows it capped here."""
 HEADWAY_PLOT_CAP_S = 10.0
@@ -216,7 +219,12 @@ class RerunLog:
         if self.rec is None:
             return
         self.flush()
-        self.rec.flush()
+        try:
+            # bounded: a --connect URL with no viewer behind it would otherwise block forever
+            self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except Exception as exc:  # rerun raises when the timeout is reached
+            print(f"cf-runtime: warning: Rerun did not finish sending within {FLUSH_TIMEOUT_S:g} s ({exc}); "
+                  "a viewer stream may be incomplete", file=sys.stderr)
         self.rec.disconnect()
         self.rec = None
 
