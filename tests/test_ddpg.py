@@ -187,7 +187,9 @@ def _tiny(ngsim_events, n_train=24, n_test=12):
     return events[:n_train], events[n_train:n_train + n_test]
 
 
-TINY = dict(episodes=2, evals_per_episode=1, n_envs=4, seed=3, select_on="test", select_metric="reward")
+# Tiny but real: 24 training events, 4 in parallel, two episodes (about 11k updates).
+TINY = dict(episodes=2, evals_per_episode=1, n_envs=4, seed=3, select_on="test", select_metric="reward",
+            replay_size=7000, jerk_weight=1.0)
 
 
 @pytest.mark.ngsim
@@ -196,6 +198,7 @@ def test_tiny_training_beats_a_random_policy(ngsim_events, tmp_path):
     res = ddpg.train(preset("fast", **TINY), tr, te, tmp_path, progress=False)
     random_reward = score(rollout(_Random(0), te))["mean_step_reward"]
     best = res.best
+    print(f"tiny run: test reward {best['test_mean_step_reward']:.3f}, random policy {random_reward:.3f}")
     assert best["test_mean_step_reward"] > random_reward + 0.3, (best["test_mean_step_reward"], random_reward)
     # best.pt is a plain state_dict checkpoint that rebuilds the scored actor
     actor = ddpg.load_actor(tmp_path / "best.pt")

@@ -52,13 +52,16 @@ def test_tiny_cli_run_then_resume(ngsim_events, tmp_path, capsys):
     # the shipped NGSIM split covers these events; the run's split.json lists just the 20 used
     assert set(split["train"]) | set(split["test"]) == {e.hash for e in list(ngsim_events)[:20]}
     assert json.loads((out / "run.json").read_text())["event_files"] == [str(events_file.resolve())]
-    assert "best model" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "selected" in err and "humans" in err and "|jerk| p99" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["human_test"]["collisions"] == 0 and summary["best"]["episode"] == 1
     # the run folder refuses a second fresh run, and resumes to more episodes
     assert cli.main(args) == 2
     assert cli.main(["--out", str(out), "--resume", "--episodes", "2", "--no-progress"]) == 0
     with open(out / "metrics.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
-    assert [(r["episode"], r["eval"]) for r in rows] == [(str(e), str(k)) for e in (1, 2) for k in (1, 2, 3, 4)]
+    assert [(r["episode"], r["eval"]) for r in rows] == [(str(e), str(k)) for e in (1, 2) for k in range(1, 9)]
     n_test = sum(e.hash in set(split["test"]) for e in list(ngsim_events)[:20])
     assert all(int(r["test_events"]) == n_test for r in rows)
     ckpt = torch.load(out / "best.pt", weights_only=True)

@@ -122,13 +122,33 @@ def main(argv: list[str] | None = None) -> int:
               f"Continue with: cf-train --out {out} --resume", file=sys.stderr)
         return 130
     if res.best is not None:
-        b = res.best
-        print(f"cf-train: best model {out / ddpg.BEST_FILE} (episode {b['episode']}, eval {b['eval']}): test mean "
-              f"step reward {b['test_mean_step_reward']:.4f}, collisions {b['test_collisions']}, min-TTC<5s share "
-              f"{b['test_min_ttc_below_5s_share']:.3f}, headway 1-2 s share {b['test_headway_1_2s_share']:.3f}, "
-              f"|jerk| p99 {b['test_jerk_abs_p99_mps3']:.2f} m/s^3, quality bar "
-              f"{'met' if b['test_passes_quality_bar'] else 'NOT met'}", file=sys.stderr)
+        _print_summary(out, res.best)
     return 0
+
+
+QUALITY_ROWS = (
+    ("collisions", "collisions", "{:.0f}", "0"),
+    ("min_ttc_below_5s_share", "min-TTC < 5 s share", "{:.3f}", "<= 0.10"),
+    ("headway_1_2s_share", "headway in [1, 2] s share", "{:.3f}", ">= 0.90"),
+    ("jerk_abs_p99_mps3", "|jerk| p99 (m/s^3)", "{:.2f}", "<= 5"),
+    ("mean_step_reward", "mean step reward", "{:.4f}", ">= 0.60"),
+)
+
+
+def _print_summary(out: Path, best: dict) -> None:
+    """The selected model on the test split beside the human drivers of the same events."""
+    from train import ddpg
+
+    summary = json.loads((out / ddpg.SUMMARY_FILE).read_text(encoding="utf-8"))
+    human = summary["human_test"]
+    lines = [f"cf-train: selected {out / ddpg.BEST_FILE}: episode {best['episode']}, evaluation {best['eval']}; "
+             f"test split ({best['test_events']} events), deterministic policy:",
+             f"  {'metric':<28}{'DDPG':>10}{'humans':>10}  bar"]
+    for key, label, fmt, bar in QUALITY_ROWS:
+        lines.append(f"  {label:<28}{fmt.format(best['test_' + key]):>10}{fmt.format(human[key]):>10}  {bar}")
+    lines.append(f"  quality bar {'met' if best['test_passes_quality_bar'] else 'NOT met'}; "
+                 f"training wall time {summary['train_wall_s']:.0f} s")
+    print("\n".join(lines), file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -104,12 +104,19 @@ FAST = dataclasses.replace(
     # swing from episode to episode): a smaller actor step and clipped gradients damp that.
     actor_lr=1e-4,
     grad_clip_norm=1.0,
-    # Evaluating four times an episode (the evaluation is cheap: all events batched) finds
-    # a good policy sooner, and selecting on the quality bar keeps jerk a hard objective.
-    evals_per_episode=4,
+    # 7000 transitions are 7 % of one episode (the last ~30 events): the critic forgets
+    # the rest and the policy chases the latest events. 100k holds a whole episode.
+    replay_size=100_000,
+    # F_jerk at the bar's 5 m/s^3 is 0.007, too small against F_headway ~0.65 to shape
+    # the policy; training with w3 = 10 makes jerk count (evaluation keeps w3 = 1).
+    jerk_weight=10.0,
+    # Evaluating eight times an episode (cheap: all events batched) finds a good policy
+    # sooner; selecting on the quality bar, on the training events, keeps jerk a hard
+    # objective and leaves the test split unseen by the selection.
+    evals_per_episode=8,
     select_on="train",
     select_metric="quality",
-    episodes=6,
+    episodes=3,
 )
 
 PRESETS: dict[str, TrainConfig] = {"paper": PAPER, "fast": FAST}

@@ -337,6 +337,8 @@ def random_policy_accel(rng: np.random.Generator, n: int) -> np.ndarray:
 
 STATE_FILE, BEST_FILE, LAST_FILE, INTERRUPTED_FILE = "state.pt", "best.pt", "last.pt", "interrupted.pt"
 METRICS_FILE, TIMING_FILE, CURVE_FILE = "metrics.csv", "timing.csv", "reward_curve.png"
+SUMMARY_FILE = "summary.json"
+"""The selected model's row of metrics.csv beside the human drivers' scores of both splits."""
 CHECKPOINT_FORMAT = 1
 
 
@@ -578,6 +580,10 @@ def train(cfg: TrainConfig, train_events: Sequence, test_events: Sequence, run_d
         done = len({r["episode"] for r in rows if r["eval"] == cfg.evals_per_episode})
         return TrainResult(rows, best_row, done, True, run_dir)
     bar.close()
+    write_text_atomic(run_dir / SUMMARY_FILE, json.dumps({
+        "best": best_row, "human_test": score(human_test), "human_train": score(Trajectories.human(train_events)),
+        "episodes_done": cfg.episodes, "train_wall_s": wall_before + time.perf_counter() - t_run,
+    }, indent=1) + "\n")
     return TrainResult(rows, best_row, cfg.episodes, False, run_dir)
 
 
