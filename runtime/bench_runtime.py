@@ -94,6 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--replay-steps", type=int, default=20000,
                    help="as-fast-as-possible part: replay steps to time (default 20000)")
     p.add_argument("--controller", default="ddpg", help="controller to run (default ddpg, the shipped ONNX model)")
+    p.add_argument("--rt-priority", type=int, metavar="P",
+                   help="run the real-time part under SCHED_FIFO priority P (needs CAP_SYS_NICE; default: normal)")
     p.add_argument("--json", metavar="FILE", help="write the figures as JSON here (atomically)")
     p.add_argument("--rrd-dir", metavar="DIR",
                    help="keep the two Rerun recordings here (default: a temporary folder, deleted)")
@@ -102,6 +104,14 @@ def main(argv: list[str] | None = None) -> int:
         print("cf-bench runtime: error: --seconds and --replay-steps must be positive", file=sys.stderr)
         return 2
     events, what = _events()
+    if args.rt_priority is not None:
+        from runtime.ratekeeper import set_realtime_priority
+
+        try:
+            set_realtime_priority(args.rt_priority)
+        except (ValueError, OSError) as exc:
+            print(f"cf-bench runtime: error: --rt-priority: {exc}", file=sys.stderr)
+            return 2
     with tempfile.TemporaryDirectory(prefix="cf_bench_runtime_") as tmp:
         out_dir = Path(args.rrd_dir) if args.rrd_dir else Path(tmp)
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -109,6 +119,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"real time: {args.seconds:g} s at 10 Hz on the virtual CAN bus, vehicle sim in-process, "
               f"Rerun on, controller {args.controller}, events {what} ...", file=sys.stderr)
         rt = bench_realtime(args.seconds, args.controller, out_dir / "realtime.rrd", events)
+        if args.rt_priority is not None:  # the CPU-bound replay part must not hog a core under SCHED_FIFO
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         print(f"as fast as possible: {args.replay_steps} replay steps, Rerun on ...", file=sys.stderr)
         rp = bench_replay(args.replay_steps, args.controller, out_dir / "replay.rrd", events)
         load_after = os.getloadavg()
@@ -129,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         "replay_steps": rp["steps"],
         "replay_compute_p99_ms": rp["compute_p99_ms"],
         "controller": args.controller,
+        "rt_priority": args.rt_priority,
         "events": what,
         "loadavg_1m_before_after": [round(load_before[0], 2), round(load_after[0], 2)],
         "cpu_count": os.cpu_count(),

@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "(default for CAN sources)")
     pace.add_argument("--fast", dest="realtime", action="store_false",
                       help="run as fast as possible (default for replay); commands are identical either way")
+    run.add_argument("--rt-priority", type=int, metavar="P",
+                     help="real time only: run under SCHED_FIFO at priority P (1-99) for sub-millisecond wake-ups "
+                          "on a loaded machine; needs CAP_SYS_NICE (default: normal scheduling)")
     run.add_argument("--seconds", type=float, metavar="N",
                      help="stop after N seconds of simulated time (N / dt steps) in total (default: until the "
                           "events end; for CAN without the vehicle sim, until Ctrl-C)")
@@ -162,6 +165,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.no_rerun and (args.rrd or args.spawn or args.connect):
         raise CliError("--no-rerun: cannot be combined with --rrd, --spawn or --connect")
     realtime = args.realtime if args.realtime is not None else is_can
+    if args.rt_priority is not None:
+        from runtime.ratekeeper import set_realtime_priority
+
+        if not realtime:
+            raise CliError("--rt-priority: only with real-time pacing (--realtime, or a CAN source)")
+        try:
+            set_realtime_priority(args.rt_priority)
+        except (ValueError, OSError) as exc:
+            raise CliError(f"--rt-priority: {exc}") from None
     controller = make_controller(args)
     need_events = not is_can or args.with_vehicle_sim
     events, events_what = load_events(args.events) if need_events else ([], "none (external vehicle)")

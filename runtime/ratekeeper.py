@@ -93,3 +93,21 @@ class Ratekeeper:
                 pass
         self.lag_s = max(0.0, self._clock() - deadline) if self.realtime else 0.0
         return lagged
+
+
+def set_realtime_priority(priority: int) -> None:
+    """Run this process under SCHED_FIFO at ``priority`` (1-99), like openpilot's
+    ``config_realtime_process``: a sleeping 10 Hz loop then preempts ordinary processes on
+    wake-up instead of queueing behind them. Needs CAP_SYS_NICE (root, or
+    ``sudo setcap cap_sys_nice+ep`` on the interpreter); raises PermissionError otherwise."""
+    import os
+
+    if not 1 <= priority <= 99:
+        raise ValueError(f"realtime priority must be in 1..99, got {priority}")
+    if not hasattr(os, "sched_setscheduler"):
+        raise OSError("SCHED_FIFO is not available on this platform")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError:
+        raise PermissionError(f"SCHED_FIFO priority {priority} needs CAP_SYS_NICE (run as root or grant it with "
+                              "setcap cap_sys_nice+ep on the python binary)") from None

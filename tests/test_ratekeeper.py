@@ -97,3 +97,11 @@ def test_real_clock_smoke():
 def test_bad_rate_rejected(rate):
     with pytest.raises(ValueError):
         Ratekeeper(rate)
+
+
+@pytest.mark.parametrize("priority", [0, 100])
+def test_realtime_priority_range_checked(priority):
+    from runtime.ratekeeper import set_realtime_priority
+
+    with pytest.raises(ValueError):
+        set_realtime_priority(priority)

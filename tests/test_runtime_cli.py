@@ -74,6 +74,7 @@ def test_collision_override_flag_reaches_the_supervisor(tmp_path, events_csv):
     (["--seconds", "-1"], "--seconds"),
     (["--with-vehicle-sim"], "--with-vehicle-sim"),
     (["--connect", "rerun+http://127.0.0.1:9876/proxy"], "--no-rerun"),
+    (["--rt-priority", "10"], "--rt-priority: only with real-time pacing"),
 ])
 def test_bad_input_exits_2_with_one_line_naming_the_option(tmp_path, events_csv, capsys, argv, needle):
     full = ["--events", str(events_csv), "--no-rerun", *argv] if argv[0] != "--events" else [*argv, "--no-rerun"]
