@@ -192,7 +192,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         try:
             log = RerunLog(RerunOptions(rrd_path=rrd_path, spawn=args.spawn, connect_url=args.connect), dt_s=dt_s)
         except Exception as exc:
-            raise CliError(f"--rrd/--spawn/--connect: cannot start the Rerun recording: {exc}") from None
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise CliError(f"--rrd/--spawn/--connect: cannot start the Rerun recording: {first}") from None
     supervisor = Supervisor(SupervisorConfig(collision_override=args.collision_override), dt_s=dt_s)
     loop = Loop(controller, supervisor, realtime=realtime, dt_s=dt_s, log=log)
     interrupted = False

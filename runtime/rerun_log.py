@@ -28,6 +28,7 @@ absolute positions grow to kilometres and would leave the cars as dots.
 
 from __future__ import annotations
 
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -138,7 +139,10 @@ class RerunLog:
             Path(options.rrd_path).parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr.FileSink(str(options.rrd_path)))
         if options.spawn:
-            self.rec.spawn(connect=False)
+            # the viewer installed beside this interpreter (the venv's bin/), when it is not on PATH
+            beside = Path(sys.executable).with_name("rerun")
+            rr.spawn(connect=False, recording=self.rec,
+                     executable_path=str(beside) if beside.is_file() and not shutil.which("rerun") else None)
             sinks.append(rr.GrpcSink())
         if options.connect_url:
             sinks.append(rr.GrpcSink(options.connect_url))

@@ -72,3 +72,10 @@ def test_registry_opens_replay_by_name_and_anything_else_as_can():
     assert src.finished  # closed by the with block
     with pytest.raises(ValueError):
         open_source("")
+
+
+def test_registry_opens_any_other_name_as_a_can_channel():
+    from interfaces.can_source import CanSource
+
+    with open_source("cf_registry_test", interface="virtual") as src:
+        assert isinstance(src, CanSource) and src.channel == "cf_registry_test"
