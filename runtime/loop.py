@@ -278,6 +278,7 @@ class Loop:
             "period_jitter_p99_ms": _ms(self.jitter.percentile(99)) if self.realtime else None,
             "period_jitter_max_ms": _ms(self.jitter.max) if self.realtime else None,
             "wake_lag_p99_ms": _ms(self.wake_lag.percentile(99)) if self.realtime else None,
+            "wake_lag_max_ms": _ms(self.wake_lag.max) if self.realtime else None,
             "period_mean_ms": _ms(float(np.mean(self.period.values()))) if self.period.count else None,
             "compute_p50_ms": _ms(self.compute.percentile(50)),
             "compute_p99_ms": _ms(self.compute.percentile(99)),

@@ -8,7 +8,6 @@ import math
 import tracemalloc
 
 import can
-import pytest
 
 from interfaces.base import ControllerState
 from interfaces.can_codec import COMMAND_FRAME_ID

@@ -115,3 +115,31 @@ def test_replay_one_ngsim_event(tmp_path, ngsim_files):
     again = run_json(tmp_path, "--source", "replay", "--event", "0", "--no-rerun")
     assert again["command_sha256"] == s["command_sha256"]
     assert np.isfinite(s["compute_p99_ms"])
+
+
+def test_ctrl_c_keeps_the_summary_and_the_recording(tmp_path, events_csv, monkeypatch):
+    from interfaces.replay import ReplaySource
+
+    real_read = ReplaySource.read
+    calls = {"n": 0}
+
+    def read_then_interrupt(self):
+        calls["n"] += 1
+        if calls["n"] == 25:
+            raise KeyboardInterrupt
+        return real_read(self)
+
+    monkeypatch.setattr(ReplaySource, "read", read_then_interrupt)
+    out, rrd = tmp_path / "s.json", tmp_path / "r.rrd"
+    assert main(["--events", str(events_csv), "--json", str(out), "--rrd", str(rrd), "--no-progress"]) == 130
+    s = json.loads(out.read_text())
+    assert s["interrupted"] is True and s["steps"] == 24
+    steps, _ = read_series(rrd, "accel/command_mps2")
+    assert len(steps) == 24
+
+
+def test_realtime_over_the_virtual_bus_one_second(tmp_path):
+    s = run_json(tmp_path, "--source", "cf_cli_rt", "--can-interface", "virtual", "--with-vehicle-sim",
+                 "--seconds", "1", "--no-rerun", "--controller", "idm")
+    assert s["pacing"] == "realtime" and s["steps"] == 10 and s["can"]["rx_accepted"] == 10
+    assert s["period_jitter_p99_ms"] is not None and s["overruns"] >= 0
