@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 BASE_STAMP := $(VENV)/.installed-base
 DEV_STAMP  := $(VENV)/.installed-dev
 
-.PHONY: run test data bench clean
+.PHONY: run test data eval bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -22,17 +22,30 @@ $(DEV_STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e '.[train,test]'
 	touch $@ $(BASE_STAMP)
 
-# The main job: fetch the NGSIM events (skipped when already verified), then calibrate
-# the reward constants on them and score the human drivers.
-run: $(DEV_STAMP)
-	$(BIN)/cf-data download
-	$(BIN)/cf-calibrate --json runs/calibration.json
+# The main job, on the base install (no torch): fetch the NGSIM events (skipped when
+# already verified; offline it says so and goes on), then run the shipped controller
+# closed loop over every event (or, without the data, over the bundled scenarios),
+# print the summary and write a Rerun recording (path printed) and runs/runtime.json.
+run: $(BASE_STAMP)
+	-$(BIN)/cf-data download
+	$(BIN)/cf-runtime --source replay --json runs/runtime.json
 
 test: $(DEV_STAMP)
 	$(BIN)/python -m pytest -q
 
 data: $(BASE_STAMP)
 	$(BIN)/cf-data download
+
+# The paper's comparison on the test split: DDPG, classical controllers, humans.
+eval: $(DEV_STAMP)
+	$(BIN)/cf-eval --json runs/eval/test.json --figures runs/eval --report runs/eval/report.md
+
+# Benchmarks (figures and ratios, never part of the tests); cf-bench train needs .[bench].
+bench: $(DEV_STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[train,test,bench]'
+	$(BIN)/cf-bench inference --json runs/bench_inference.json
+	$(BIN)/cf-bench runtime --json runs/bench_runtime.json
+	$(BIN)/cf-bench train --json runs/bench_train.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis
