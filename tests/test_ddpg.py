@@ -75,18 +75,21 @@ def test_critic_gradient_matches_autograd():
     np.testing.assert_allclose(grad.b2, critic.body[2].bias.grad.numpy(), rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("accel_scale", [1.0, 3.0])
-def test_actor_gradient_matches_autograd(accel_scale):
+@pytest.mark.parametrize(("accel_scale", "smooth"), [(1.0, 0.0), (3.0, 0.0), (3.0, 0.7)])
+def test_actor_gradient_matches_autograd(accel_scale, smooth):
     cfg, actor, critic = _torch_pair(2)
     fa, fc = FlatMLP(3, 30), FlatMLP(4, 30)
     fa.load_torch(actor.body)
     fc.load_torch(critic.body)
-    x, _ = _batch(np.random.default_rng(2))
+    rng = np.random.default_rng(2)
+    x, _ = _batch(rng)
+    x_next = x + rng.normal(0, 0.3, x.shape)
     grad = fa.zeros_like()
-    loss = actor_grad(fa, fc, x, accel_scale, grad)
+    loss = actor_grad(fa, fc, x, accel_scale, grad, x_next=x_next, smooth_coef=smooth)
     xt = torch.from_numpy(x)
     mu = torch.tanh(actor.body(xt)) * 3.0
-    loss_t = -critic.body(torch.cat([xt, mu / accel_scale], 1)).mean()
+    mu_next = torch.tanh(actor.body(torch.from_numpy(x_next))) * 3.0
+    loss_t = -critic.body(torch.cat([xt, mu / accel_scale], 1)).mean() + smooth * ((mu_next - mu) ** 2).mean()
     loss_t.backward()
     assert loss == pytest.approx(loss_t.item(), rel=1e-12)
     np.testing.assert_allclose(grad.w1, actor.body[0].weight.grad.numpy().T, rtol=1e-10, atol=1e-12)
@@ -116,7 +119,7 @@ def test_adam_and_clipping_match_torch():
 
 def test_learner_update_matches_a_torch_ddpg_step():
     """One full update (target, critic, actor, soft targets) equals the same step in torch."""
-    cfg = dataclasses.replace(preset("fast"), grad_clip_norm=0.5, actor_lr=3e-4)
+    cfg = dataclasses.replace(preset("fast"), grad_clip_norm=0.5, actor_lr=3e-4, smooth_weight=2.0)
     actor, critic = init_networks(cfg)
     learner = DDPGLearner(cfg, actor, critic)
     actor, critic = actor.double(), critic.double()
@@ -141,7 +144,8 @@ def test_learner_update_matches_a_torch_ddpg_step():
         loss_c.backward()
         torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg.grad_clip_norm)
         opt_c.step()
-        loss_a = -critic(s, actor(s)).mean()
+        smooth_coef = cfg.smooth_weight / (0.1**2 * 3600.0)
+        loss_a = -critic(s, actor(s)).mean() + smooth_coef * ((actor(s2) - actor(s)) ** 2).mean()
         opt_a.zero_grad()
         loss_a.backward()
         torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg.grad_clip_norm)

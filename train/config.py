@@ -78,6 +78,12 @@ class TrainConfig:
     jerk_weight: float = 1.0
     """Weight w3 of F_jerk in the training reward (evaluation always uses the paper's 1).
     Paper: 1."""
+    smooth_weight: float = 0.0
+    """Weight of a policy-smoothness term added to the actor loss: smooth_weight times the mean
+    F_jerk, ((mu(s') - mu(s)) / dt)^2 / 3600, over the replayed steps s -> s'. The paper's
+    reward charges jerk against the previous acceleration, which is not in the state, so the
+    critic cannot attribute it; this term charges the actor directly (CAPS-style temporal
+    smoothness, Mysore et al. 2021). Paper: none (0)."""
     shuffle_events: bool = True
     """Drive the training events in a fresh seeded random order each episode (the paper says
     "sequentially" and does not give the order)."""
@@ -110,6 +116,10 @@ FAST = dataclasses.replace(
     # F_jerk at the bar's 5 m/s^3 is 0.007, too small against F_headway ~0.65 to shape
     # the policy; training with w3 = 10 makes jerk count (evaluation keeps w3 = 1).
     jerk_weight=10.0,
+    # ... but the reward's jerk is against the previous acceleration, which the state does
+    # not hold, so the critic cannot pin it on an action. Charging the actor directly for
+    # the jerk between replayed steps s -> s' keeps |jerk| p99 below the bar throughout.
+    smooth_weight=30.0,
     # Evaluating eight times an episode (cheap: all events batched) finds a good policy
     # sooner; selecting on the quality bar, on the training events, keeps jerk a hard
     # objective and leaves the test split unseen by the selection.

@@ -183,33 +183,65 @@ def critic_grad(net: FlatMLP, xa: np.ndarray, y: np.ndarray, grad: FlatMLP) -> f
     return float(np.dot(diff[:, 0], diff[:, 0])) / len(y)
 
 
-def actor_grad(actor: FlatMLP, critic: FlatMLP, x: np.ndarray, accel_scale: float, grad: FlatMLP,
-               bound: float = C.ACCEL_MAX_MPS2) -> float:
-    """Gradient of the actor loss -mean Q(x, mu(x)) (the sampled policy gradient) into ``grad``."""
-    pre_a = x @ actor.w1
-    pre_a += actor.b1
-    h_a = np.maximum(pre_a, 0.0)
-    z = h_a @ actor.w2
+def _actor_pre(actor: FlatMLP, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Hidden pre-activation, hidden activation and tanh output of the actor at x."""
+    pre = x @ actor.w1
+    pre += actor.b1
+    h = np.maximum(pre, 0.0)
+    z = h @ actor.w2
     z += actor.b2
-    t = np.tanh(z)
+    return pre, h, np.tanh(z)
+
+
+def _actor_backward(actor: FlatMLP, x: np.ndarray, pre: np.ndarray, h: np.ndarray, dz: np.ndarray,
+                    grad: FlatMLP, accumulate: bool) -> None:
+    """Back-propagate dLoss/dz (B, 1) at the actor's output pre-tanh into ``grad``."""
+    dh = dz * actor.w2[:, 0]
+    dh *= pre > 0.0
+    if accumulate:
+        grad.w2 += h.T @ dz
+        grad.b2[0] += dz.sum()
+        grad.w1 += x.T @ dh
+        grad.b1 += dh.sum(axis=0)
+    else:
+        np.matmul(h.T, dz, out=grad.w2)
+        grad.b2[0] = dz.sum()
+        np.matmul(x.T, dh, out=grad.w1)
+        np.sum(dh, axis=0, out=grad.b1)
+
+
+def actor_grad(actor: FlatMLP, critic: FlatMLP, x: np.ndarray, accel_scale: float, grad: FlatMLP,
+               bound: float = C.ACCEL_MAX_MPS2, x_next: np.ndarray | None = None, smooth_coef: float = 0.0
+               ) -> float:
+    """Gradient of the actor loss into ``grad``: the sampled policy gradient -mean Q(x, mu(x)),
+    plus, when ``smooth_coef`` > 0, ``smooth_coef * mean((mu(x_next) - mu(x))^2)``."""
+    pre_a, h_a, t = _actor_pre(actor, x)
     a_scaled = t * (bound / accel_scale)
     pre_c = x @ critic.w1[:OBS_DIM]
     pre_c += a_scaled * critic.w1[OBS_DIM]
     pre_c += critic.b1
     h_c = np.maximum(pre_c, 0.0)
     q = h_c @ critic.w2
-    # dLoss/dQ = -1/B; back through the critic to its acceleration input
-    dh_c = (pre_c > 0.0) * (critic.w2[:, 0] * (-1.0 / len(x)))
-    da_scaled = dh_c @ critic.w1[OBS_DIM][:, None]  # (B, 1)
-    dz = da_scaled * (bound / accel_scale)
+    n = len(x)
+    loss = -(float(q.sum()) + n * float(critic.b2[0])) / n
+    # dLoss/dQ = -1/B; back through the critic to its acceleration input, then to mu
+    dh_c = (pre_c > 0.0) * (critic.w2[:, 0] * (-1.0 / n))
+    dmu = dh_c @ critic.w1[OBS_DIM][:, None]  # (B, 1): dLoss/d(a_scaled)
+    dmu *= 1.0 / accel_scale
+    if smooth_coef > 0.0 and x_next is not None:
+        pre_n, h_n, t_n = _actor_pre(actor, x_next)
+        diff = (t_n - t) * bound  # mu(s') - mu(s), m/s^2
+        loss += smooth_coef * float(np.dot(diff[:, 0], diff[:, 0])) / n
+        d_diff = diff * (2.0 * smooth_coef / n)
+        dmu -= d_diff
+        dz_n = d_diff * bound
+        dz_n *= 1.0 - t_n * t_n
+    dz = dmu * bound
     dz *= 1.0 - t * t
-    np.matmul(h_a.T, dz, out=grad.w2)
-    grad.b2[0] = dz.sum()
-    dh_a = dz * actor.w2[:, 0]
-    dh_a *= pre_a > 0.0
-    np.matmul(x.T, dh_a, out=grad.w1)
-    np.sum(dh_a, axis=0, out=grad.b1)
-    return -(float(q.sum()) + len(x) * float(critic.b2[0])) / len(x)
+    _actor_backward(actor, x, pre_a, h_a, dz, grad, accumulate=False)
+    if smooth_coef > 0.0 and x_next is not None:
+        _actor_backward(actor, x_next, pre_n, h_n, dz_n, grad, accumulate=True)
+    return loss
 
 
 class DDPGLearner:
@@ -232,6 +264,8 @@ class DDPGLearner:
         self.obs_offset, self.obs_inv_scale = offset, inv_scale
         self._offset4 = np.append(offset, 0.0)
         self._inv_scale4 = np.append(inv_scale, 1.0 / self.accel_scale)
+        # smooth_weight * mean F_jerk of the step s -> s' under the actor: ((mu(s') - mu(s)) / dt)^2 / 3600
+        self.smooth_coef = cfg.smooth_weight / (C.DT_S**2 * C.JERK_BASE_M2PS6)
         self.updates = 0
 
     def scale_obs(self, obs: np.ndarray) -> np.ndarray:
@@ -258,7 +292,8 @@ class DDPGLearner:
         clip_grad_norm(self._g_critic.flat, cfg.grad_clip_norm)
         self.critic_opt.step(self._g_critic.flat)
         # Update actor by the sampled policy gradient (through the updated critic)
-        actor_loss = actor_grad(self.actor, self.critic, xa[:, :OBS_DIM], self.accel_scale, self._g_actor)
+        actor_loss = actor_grad(self.actor, self.critic, xa[:, :OBS_DIM], self.accel_scale, self._g_actor,
+                                x_next=x_next, smooth_coef=self.smooth_coef)
         clip_grad_norm(self._g_actor.flat, cfg.grad_clip_norm)
         self.actor_opt.step(self._g_actor.flat)
         # Update target networks: theta' = tau theta + (1 - tau) theta'
