@@ -360,7 +360,8 @@ class TorchActorController(Controller):
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            return self.actor(torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)))[:, 0].double().numpy()
+            accel = self.actor(torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)))
+        return accel[:, 0].double().numpy()
 
 
 def random_policy_accel(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -413,10 +414,9 @@ def load_checkpoint(path: str | Path) -> dict:
 
 def load_actor(path: str | Path) -> Actor:
     """The torch Actor of a best.pt / last.pt checkpoint."""
-    ckpt = load_checkpoint(path)
-    cfg = TrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["config"].items()})
-    actor = make_actor(cfg)
-    actor.load_state_dict(ckpt["actor"])
+    state = load_checkpoint(path)["actor"]
+    actor = Actor(hidden=int(state["body.0.weight"].shape[0]))
+    actor.load_state_dict(state)  # obs_offset / obs_scale are buffers: they come with the weights
     return actor.eval()
 
 
@@ -533,7 +533,8 @@ def train(cfg: TrainConfig, train_events: Sequence, test_events: Sequence, run_d
                         "eval_wall_s": time.perf_counter() - t0, "env_steps_per_s": env_steps / max(train_wall, 1e-9)})
         write_text_atomic(run_dir / METRICS_FILE, _rows_to_csv(rows, METRIC_ROW_KEYS))
         write_text_atomic(run_dir / TIMING_FILE, _rows_to_csv(timings, TIMING_KEYS))
-        bar.set_postfix(explore=f"{explore['explore_mean_step_reward']:.3f}", train=f"{m_train['mean_step_reward']:.3f}",
+        bar.set_postfix(explore=f"{explore['explore_mean_step_reward']:.3f}",
+                        train=f"{m_train['mean_step_reward']:.3f}",
                         test=f"{m_test['mean_step_reward']:.3f}", jerk99=f"{m_test['jerk_abs_p99_mps3']:.1f}",
                         coll=m_test["collisions"], best=f"{best_score:.3f}")
         if on_eval is not None:

@@ -17,7 +17,8 @@ def plot_reward_curve(rows: list[dict], path: str | Path) -> Path:
     evals = max((int(r["eval"]) for r in rows), default=1)
     x = [r["episode"] - 1 + r["eval"] / evals for r in rows]
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
-    ax.plot(x, [r["explore_mean_step_reward"] for r in rows], color="0.6", lw=1, label="training (with noise)")
+    ax.plot(x, [r["explore_mean_step_reward"] for r in rows], color="0.6", lw=1,
+            label="training, exploring (training reward)")
     ax.plot(x, [r["train_mean_step_reward"] for r in rows], marker=".", label="training events")
     ax.plot(x, [r["test_mean_step_reward"] for r in rows], marker=".", label="testing events")
     best = [(xi, r["test_mean_step_reward"]) for xi, r in zip(x, rows) if r.get("best")]
