@@ -507,7 +507,7 @@ def train(cfg: TrainConfig, train_events: Sequence, test_events: Sequence, run_d
     warm = cfg.warmup_steps
     batch_size, updates_per_step = cfg.batch_size, cfg.updates_per_step
     t_run = time.perf_counter()
-    episode = start_episode
+    episode = saved_episodes = start_episode
     bar = tqdm(total=(cfg.episodes - start_episode) * steps_per_episode, disable=not progress, unit="step",
                dynamic_ncols=True, desc=f"episode {episode + 1}/{cfg.episodes}")
 
@@ -609,12 +609,12 @@ def train(cfg: TrainConfig, train_events: Sequence, test_events: Sequence, run_d
                 "rows": rows, "timings": timings, "best_score": best_score, "best_row": best_row,
                 "wall_s": wall_before + time.perf_counter() - t_run,
             }, run_dir / STATE_FILE)
+            saved_episodes = episode + 1
             plot_reward_curve(rows, run_dir / CURVE_FILE)
     except KeyboardInterrupt:
         bar.close()
         save_atomic(_model_checkpoint(learner, cfg, rows[-1] if rows else {}), run_dir / INTERRUPTED_FILE)
-        done = len({r["episode"] for r in rows if r["eval"] == cfg.evals_per_episode})
-        return TrainResult(rows, best_row, done, True, run_dir)
+        return TrainResult(rows, best_row, saved_episodes, True, run_dir)
     bar.close()
     write_text_atomic(run_dir / SUMMARY_FILE, json.dumps({
         "best": best_row, "human_test": score(human_test), "human_train": score(Trajectories.human(train_events)),
