@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 BASE_STAMP := $(VENV)/.installed-base
 DEV_STAMP  := $(VENV)/.installed-dev
 
-.PHONY: run test data eval bench clean
+.PHONY: run test data train eval bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,10 @@ test: $(DEV_STAMP)
 
 data: $(BASE_STAMP)
 	$(BIN)/cf-data download
+
+# Train the shipped model's recipe (fast preset, seed 1; about 1.5 min on 2 cores).
+train: $(DEV_STAMP)
+	$(BIN)/cf-train --preset fast --out runs/fast-seed1 --seed 1
 
 # The paper's comparison on the test split: DDPG, classical controllers, humans.
 eval: $(DEV_STAMP)
