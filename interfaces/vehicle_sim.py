@@ -41,11 +41,9 @@ Radar: a gap beyond 250 m (the sensor frame's range) is sent as 250 m with LEAD_
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,6 +64,7 @@ from interfaces.can_codec import (
 )
 from interfaces.can_source import MAX_FRAMES_PER_READ, BusUnavailableError, open_bus
 from runtime import constants as C
+from runtime.atomic import write_json_atomic
 from runtime.data.events import Event, EventDataError, EventSet, validate_event
 from runtime.simulation import BatchSimulator
 
@@ -359,19 +358,6 @@ def run_realtime(sim: VehicleSim, seconds: float | None = None, progress: bool =
     return out
 
 
-def _write_json_atomic(path: Path, obj: object) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="cf-vehicle-sim",
@@ -451,7 +437,7 @@ def main(argv: list[str] | None = None) -> int:
           f"lost {c['frames_lost']}), timeout periods {summary['command_timeout_periods']}, "
           f"overruns {summary['overruns']}")
     if args.json is not None:
-        _write_json_atomic(args.json, summary)
+        write_json_atomic(args.json, summary, indent=2)
     return 0
 
 

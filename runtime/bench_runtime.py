@@ -15,7 +15,6 @@ depend on the machine and its load; the JSON records the load average next to th
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -23,6 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+from runtime.atomic import write_json_atomic
 
 TARGETS = {"period_jitter_p99_ms": 1.0, "compute_p99_ms": 1.0, "overruns": 0}
 
@@ -160,11 +161,7 @@ def main(argv: list[str] | None = None) -> int:
           f"({result['replay_steps_per_s'] / 10:.0f}x real time)")
     print(f"load average (1 min) before/after: {result['loadavg_1m_before_after']} on {result['cpu_count']} CPUs")
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp_path = path.with_name(f".{path.name}.tmp")
-        tmp_path.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-        tmp_path.replace(path)
+        write_json_atomic(Path(args.json), result, indent=2)
     return 0
 
 

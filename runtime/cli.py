@@ -12,12 +12,12 @@ Every run writes a Rerun recording (default runs/<timestamp>.rrd; open it with
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
 from typing import Any
 
+from runtime.atomic import write_json_atomic
 
 EXIT_USAGE = 2
 
@@ -82,16 +82,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # -- helpers ------------------------------------------------------------------------------
-def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def load_events(files: list[str] | None) -> tuple[list, str]:
     """(events, what they are); the bundled scenarios when no file is given and NGSIM is absent."""
     from runtime.data.events import EventDataError, load_events as load
@@ -294,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     if summary.get("rrd"):
         print(f"Rerun recording: {summary['rrd']} (open with `rerun {summary['rrd']}`)")
     if args.json:
-        write_json_atomic(Path(args.json), summary)
+        write_json_atomic(Path(args.json), summary, indent=2, sort_keys=True)
         print(f"cf-runtime: summary -> {args.json}", file=sys.stderr)
     return 130 if summary.get("interrupted") else 0
 

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from runtime import constants as C
+from runtime.atomic import write_json_atomic
 
 _FLOAT_MAX = float(np.finfo(np.float64).max)
 
@@ -155,15 +156,7 @@ class RewardConfig:
 
     def to_json(self, path: str | Path) -> Path:
         """Write ``to_dict()`` as JSON, atomically (temporary file, then rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        try:
-            tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n", encoding="utf-8")
-            tmp.replace(path)
-        finally:
-            tmp.unlink(missing_ok=True)
-        return path
+        return write_json_atomic(path, self.to_dict(), indent=2)
 
 
 @dataclass(frozen=True)

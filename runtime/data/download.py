@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import hashlib
 import http.client
-import os
-import tempfile
 import urllib.error
 import urllib.request
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from runtime.atomic import atomic_path
 from runtime.data.ngsim import DATA_DIR_ENV, NGSIM_FILES, RemoteFile, default_data_dir
 
 CHUNK_BYTES = 1 << 16
@@ -82,8 +81,6 @@ def _fetch(url: str, dest: Path, tmp_path: Path, timeout_s: float, progress: boo
                     h.update(chunk)
                     n += len(chunk)
                     bar.update(len(chunk))
-            out.flush()
-            os.fsync(out.fileno())
     except urllib.error.HTTPError as exc:
         raise DownloadError(_offline_message(url, f"HTTP {exc.code} {exc.reason}", dest)) from None
     except urllib.error.URLError as exc:
@@ -110,22 +107,14 @@ def download_file(
         # Kept until a verified copy replaces it: never destroy a file we cannot restore.
         log(f"{remote.name}: present but its sha256 is wrong; downloading it again")
     url = url_for(remote, base_url)
-    dest.mkdir(parents=True, exist_ok=True)
-    # Same folder as the target, so the final rename is atomic (same file system).
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{remote.name}.", suffix=".part", dir=dest)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
+    # Streamed into a temp file beside the target; a wrong hash raises inside, so it is discarded.
+    with atomic_path(target) as tmp:
         digest, n = _fetch(url, dest, tmp, timeout_s, progress)
         if digest != remote.sha256:
             raise DownloadError(
                 f"{url}: sha256 {digest} does not match the expected {remote.sha256}; "
                 f"the download was discarded (nothing written to {target})"
             )
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; the data is public, let others read it
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
     log(f"{remote.name}: downloaded {n} bytes from {url}, sha256 verified -> {target}")
     return DownloadResult(remote.name, target, "downloaded", n)
 

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.atomic import atomic_path
+
 COLUMNS: tuple[str, ...] = ("spacing_m", "follower_speed_mps", "relative_speed_mps", "leader_speed_mps")
 TIDY_COLUMNS: tuple[str, ...] = ("event_id", "step", *COLUMNS)
 SPACING, FOLLOWER_SPEED, RELATIVE_SPEED, LEADER_SPEED = range(4)
@@ -287,25 +289,20 @@ def write_tidy(events: Iterable[Event | np.ndarray], path: str | Path) -> Path:
     ids = np.concatenate([np.full(len(m), i, dtype=np.int64) for i, m in enumerate(mats)]) if mats else np.empty(0)
     steps = np.concatenate([np.arange(len(m), dtype=np.int64) for m in mats]) if mats else np.empty(0)
     values = np.concatenate(mats) if mats else np.empty((0, 4))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        if path.suffix == ".parquet":
-            try:
-                import pyarrow as pa
-                import pyarrow.parquet as pq
-            except ImportError:
-                raise EventDataError(f"{path}: writing Parquet needs pyarrow (pip install pyarrow)") from None
+    if path.suffix == ".parquet":
+        try:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+        except ImportError:
+            raise EventDataError(f"{path}: writing Parquet needs pyarrow (pip install pyarrow)") from None
 
-            table = pa.table({"event_id": ids, "step": steps, **{c: values[:, j] for j, c in enumerate(COLUMNS)}})
+        table = pa.table({"event_id": ids, "step": steps, **{c: values[:, j] for j, c in enumerate(COLUMNS)}})
+        with atomic_path(path) as tmp:
             pq.write_table(table, tmp)
-        else:
-            with open(tmp, "w", encoding="utf-8") as f:
-                f.write(",".join(TIDY_COLUMNS) + "\n")
-                for i, s, row in zip(ids, steps, values):
-                    # repr of a float round-trips exactly, so hashes survive CSV
-                    f.write(f"{i},{s}," + ",".join(repr(float(x)) for x in row) + "\n")
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)  # only left when writing failed
+    else:
+        with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
+            f.write(",".join(TIDY_COLUMNS) + "\n")
+            for i, s, row in zip(ids, steps, values):
+                # repr of a float round-trips exactly, so hashes survive CSV
+                f.write(f"{i},{s}," + ",".join(repr(float(x)) for x in row) + "\n")
     return path

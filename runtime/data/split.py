@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.atomic import write_json_atomic
 from runtime.data.events import EventDataError, EventSet
 
 TRAIN_FRACTION = 0.7
@@ -49,8 +50,6 @@ class Split:
         return events.select(self.train), events.select(self.test)
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         body = {
             "seed": self.seed,
             "train_fraction": self.train_fraction,
@@ -58,13 +57,7 @@ class Split:
             "train": list(self.train),
             "test": list(self.test),
         }
-        tmp = path.with_name(f".{path.name}.tmp")
-        try:
-            tmp.write_text(json.dumps(body, indent=1) + "\n", encoding="utf-8")
-            tmp.replace(path)
-        finally:
-            tmp.unlink(missing_ok=True)  # only left when writing failed
-        return path
+        return write_json_atomic(path, body, indent=1)
 
 
 def make_split(hashes: Sequence[str], seed: int = 0, train_fraction: float = TRAIN_FRACTION) -> Split:
