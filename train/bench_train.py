@@ -26,6 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from runtime.atomic import write_text_atomic
+
 
 def _ours_trainer(train_events, test_events, seed: int) -> float:
     from train import ddpg
@@ -145,10 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     text = json.dumps(out, indent=1)
     print(text)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_name(f".{args.json.name}.tmp")
-        tmp.write_text(text + "\n", encoding="utf-8")
-        tmp.replace(args.json)
+        write_text_atomic(args.json, text + "\n")
     return 0
 
 

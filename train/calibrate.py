@@ -20,7 +20,6 @@ whose mu = log(scale) and sigma = shape.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from collections.abc import Sequence
@@ -30,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from runtime import constants as C
+from runtime.atomic import write_json_atomic
 from runtime.data.events import EventDataError, EventSet, load_event_file
 from runtime.data.ngsim import require_event_files
 from runtime.data.split import load_split
@@ -143,16 +143,6 @@ def _fmt(x: float | None, spec: str) -> str:
     return "n/a" if x is None else spec.format(x)
 
 
-def _write_json_atomic(path: Path, body: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tmp.write_text(json.dumps(body, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def _load(paths: Sequence[Path]) -> EventSet:
     from tqdm import tqdm
 
@@ -211,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table(result))
     try:
         if args.json:
-            _write_json_atomic(args.json, result)
+            write_json_atomic(args.json, result, indent=2, allow_nan=False)
             print(f"wrote {args.json}")
         if args.write_config:
             reward_config_from(result).to_json(args.write_config)

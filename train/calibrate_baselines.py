@@ -30,7 +30,6 @@ result is reproducible) followed by a bounded Nelder-Mead polish.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -41,6 +40,7 @@ import numpy as np
 from scipy import optimize
 
 from runtime.acc import ACC_TUNED_FILE, AccController, AccParams
+from runtime.atomic import write_json_atomic
 from runtime.data.events import Event, EventDataError, EventSet, load_events
 from runtime.data.ngsim import require_event_files
 from runtime.data.split import load_split, split_for
@@ -179,14 +179,6 @@ def tune_mpc(events: Sequence[Event], time_gaps_s: Sequence[float] = MPC_TIME_GA
     return FitResult(params.to_dict(), scores[best], textbook_obj, len(grid) + 1, time.perf_counter() - t0)
 
 
-def _write_json(path: Path, body: dict) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(body, indent=1) + "\n", encoding="utf-8")
-    tmp.replace(path)
-    return path
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m train.calibrate_baselines",
@@ -239,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
                 "objective": "closed-loop spacing RMSE (m) over all training steps",
                 "train_spacing_rmse_m": r.objective, "textbook_train_spacing_rmse_m": r.textbook_objective,
                 "evaluations": r.evaluations, "wall_s": round(r.wall_s, 1), **provenance}
-        path = _write_json(args.out_dir / IDM_CALIBRATED_FILE.name, body)
+        path = write_json_atomic(args.out_dir / IDM_CALIBRATED_FILE.name, body, indent=1)
         print(f"idm-calibrated: spacing RMSE {r.textbook_objective:.3f} m (textbook) -> {r.objective:.3f} m "
               f"on {len(ev)} training events; {r.params}; wrote {path}")
     if args.only in (None, "acc"):
@@ -250,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
                 "objective": f"maximise mean step reward (paper) - {COLLISION_COST} x collisions on the training split",
                 "train_metrics": tuned_m, "textbook_train_metrics": textbook_m,
                 "evaluations": r.evaluations, "wall_s": round(r.wall_s, 1), **provenance}
-        path = _write_json(args.out_dir / ACC_TUNED_FILE.name, body)
+        path = write_json_atomic(args.out_dir / ACC_TUNED_FILE.name, body, indent=1)
         print(f"acc: mean step reward {textbook_m['mean_step_reward']:.4f} ({textbook_m['collisions']} collisions, "
               f"textbook) -> {tuned_m['mean_step_reward']:.4f} ({tuned_m['collisions']} collisions) on {len(ev)} "
               f"training events; {r.params}; wrote {path}")
@@ -263,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"split, grid time_gap_s {list(MPC_TIME_GAPS_S)} x standstill_gap_m {list(MPC_STANDSTILL_GAPS_M)}",
                 "train_metrics": tuned_m, "textbook_train_metrics": textbook_m,
                 "evaluations": r.evaluations, "wall_s": round(r.wall_s, 1), **provenance}
-        path = _write_json(args.out_dir / MPC_TUNED_FILE.name, body)
+        path = write_json_atomic(args.out_dir / MPC_TUNED_FILE.name, body, indent=1)
         print(f"mpc: mean step reward {textbook_m['mean_step_reward']:.4f} (defaults) -> "
               f"{tuned_m['mean_step_reward']:.4f} ({tuned_m['collisions']} collisions) on {len(ev)} training events; "
               f"time gap {r.params['time_gap_s']} s, standstill gap {r.params['standstill_gap_m']} m; wrote {path}")

@@ -18,6 +18,7 @@ import json
 import sys
 from pathlib import Path
 
+from runtime.atomic import write_text_atomic
 from train.config import PRESETS, dumps, from_dict, preset
 
 EXIT_BAD_INPUT = 2
@@ -107,10 +108,10 @@ def main(argv: list[str] | None = None) -> int:
         return _error("the split leaves no training or no test events for these files")
 
     out.mkdir(parents=True, exist_ok=True)
-    ddpg.write_text_atomic(out / "config.json", dumps(cfg))
+    write_text_atomic(out / "config.json", dumps(cfg))
     if not args.resume:
         split.save(out / "split.json")
-        ddpg.write_text_atomic(out / "run.json", json.dumps({
+        write_text_atomic(out / "run.json", json.dumps({
             "preset": args.preset, "event_files": [str(Path(f).resolve()) for f in files],
             "argv": list(sys.argv[1:] if argv is None else argv)}, indent=1) + "\n")
     print(f"cf-train: {len(train_set)} training / {len(test_set)} test events, preset "

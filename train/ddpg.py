@@ -22,7 +22,6 @@ import csv
 import io
 import json
 import math
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -33,6 +32,7 @@ import torch
 from tqdm.auto import tqdm
 
 from runtime import constants as C
+from runtime.atomic import atomic_path, write_text_atomic
 from runtime.metrics import METRIC_KEYS, score
 from runtime.reward import RewardConfig
 from runtime.simulation import Controller, Trajectories, rollout
@@ -379,31 +379,11 @@ CHECKPOINT_FORMAT = 1
 
 
 def save_atomic(obj: object, path: Path) -> Path:
-    """torch.save to a temp file beside ``path``, fsync, then rename over it: a crash at
-    any point leaves either the old file or the new one, never a torn one."""
+    """torch.save through runtime.atomic: a crash at any point leaves either the old file or
+    the new one, never a torn one."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            torch.save(obj, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
-
-
-def write_text_atomic(path: Path, text: str) -> Path:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        torch.save(obj, fh)
     return path
 
 

@@ -18,7 +18,6 @@ line on stderr and exit with status 2.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.atomic import write_json_atomic, write_text_atomic
 from runtime.data.events import EventDataError, EventSet, load_events
 from runtime.data.ngsim import DATA_DIR_ENV, require_event_files
 from runtime.data.split import load_split, split_for
@@ -316,11 +316,7 @@ def write_report(path: Path, ev: Evaluation, command: str, split_desc: str, figu
                   "reward_curve": "Reward curve of the training run"}
         for key, f in figures.items():
             lines += [f"### {titles.get(key, key)}", "", f"![{key}]({os.path.relpath(Path(f).resolve(), base)})", ""]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("\n".join(lines).rstrip() + "\n", encoding="utf-8")
-    tmp.replace(path)
-    return path
+    return write_text_atomic(path, "\n".join(lines).rstrip() + "\n")
 
 
 # --- the command --------------------------------------------------------------------------
@@ -402,10 +398,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     body = ev.as_json()
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.json.with_name(f".{args.json.name}.tmp")
-    tmp.write_text(json.dumps(body, indent=1, allow_nan=False) + "\n", encoding="utf-8")
-    tmp.replace(args.json)
+    write_json_atomic(args.json, body, indent=1, allow_nan=False)
     if args.report is not None:
         single = mpc_single_event_times_s(ev.events[0]) if ev.mpc_solve_s else None
         write_report(args.report, ev, command, split_desc, figures, single, args.model)

@@ -26,6 +26,7 @@ matplotlib.use("Agg")  # files only: evaluation runs headless
 import matplotlib.pyplot as plt  # noqa: E402
 
 from runtime import constants as C  # noqa: E402
+from runtime.atomic import atomic_path  # noqa: E402
 from runtime.metrics import min_ttc_per_event_s  # noqa: E402
 from runtime.reward import time_headway_s  # noqa: E402
 from runtime.simulation import Trajectories  # noqa: E402
@@ -37,11 +38,11 @@ HUMAN = "human"
 
 
 def _save(fig, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, format="png")
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png")
+    finally:
+        plt.close(fig)
     return path
 
 

@@ -9,6 +9,8 @@ import matplotlib
 matplotlib.use("Agg")  # files only: training runs headless
 import matplotlib.pyplot as plt  # noqa: E402
 
+from runtime.atomic import atomic_path  # noqa: E402
+
 
 def plot_reward_curve(rows: list[dict], path: str | Path) -> Path:
     """Train and test mean step reward of the deterministic policy (and of the exploring
@@ -29,8 +31,9 @@ def plot_reward_curve(rows: list[dict], path: str | Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        with atomic_path(path) as tmp:  # the temp name ends in .tmp: name the format
+            fig.savefig(tmp, format=path.suffix[1:] or "png")
+    finally:
+        plt.close(fig)
     return path
