@@ -25,12 +25,16 @@ GAIN = 1.0
 """Output-layer gain of the random test actors (1: torch's default initialisation)."""
 
 
-def make_checkpoint(path: Path, seed: int = 0, scaled: bool = True) -> Actor:
-    """A random actor (torch default initialisation), with non-trivial input scaling."""
+def make_checkpoint(path: Path, seed: int = 0, scaled: bool = True, weight_gain: float = 1.0) -> Actor:
+    """A random actor (torch default initialisation), with non-trivial input scaling; every
+    weight and bias times ``weight_gain`` (large pre-activations, large float32 rounding)."""
     torch.manual_seed(seed)
     actor = Actor(obs_offset=[15.0, 9.0, 0.0] if scaled else None, obs_scale=[10.0, 5.0, 1.0] if scaled else None)
     with torch.no_grad():
         actor.body[2].weight.mul_(GAIN)
+        for layer in (actor.body[0], actor.body[2]):
+            layer.weight.mul_(weight_gain)
+            layer.bias.mul_(weight_gain)
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save({"actor": actor.state_dict(), "critic": {}, "episode": 3}, path)
     return actor.eval()
@@ -91,7 +95,11 @@ def test_export_contract_metadata_and_card(tmp_path, run_dir):
     out_dims = [d.dim_param or d.dim_value for d in outp.type.tensor_type.shape.dim]
     assert in_dims == ["N", 3] and out_dims == ["N", 1]
     ops = [n.op_type for n in model.graph.node]
-    assert ops == ["Sub", "Div", "Gemm", "Relu", "Gemm", "Tanh", "Mul", "Clip"]  # scaling and bound in the graph
+    # scaling and bound in the graph, computed in float64 between a Cast in and a Cast out
+    assert ops == ["Cast", "Sub", "Div", "Gemm", "Relu", "Gemm", "Tanh", "Mul", "Clip", "Cast"]
+    casts = [onnx.helper.get_attribute_value(n.attribute[0]) for n in model.graph.node if n.op_type == "Cast"]
+    assert casts == [onnx.TensorProto.DOUBLE, onnx.TensorProto.FLOAT]
+    assert {t.data_type for t in model.graph.initializer} == {onnx.TensorProto.DOUBLE}
 
     p = OnnxPolicy(out)
     md = p.metadata
@@ -103,7 +111,8 @@ def test_export_contract_metadata_and_card(tmp_path, run_dir):
     assert md["project_version"] == "0.1.0" and md["dt_s"] == "0.1"
     assert json.loads(md["reward"])["ttc_threshold_s"] == 7.0
     assert float(md["train_wall_time_s"]) == 21.5
-    assert float(md["parity_max_abs_diff_mps2"]) <= 1e-5
+    assert float(md["parity_max_abs_diff_mps2"]) <= 1e-5 and "float64" in md["parity_reference"]
+    assert float(md["parity_vs_torch_float32_max_abs_diff_mps2"]) >= 0.0
     tm, hm = json.loads(md["test_metrics"]), json.loads(md["human_test_metrics"])
     assert tm["events"] == len(split.test) == hm["events"]
     assert "closed-loop" in md["test_metrics_source"]
@@ -117,23 +126,57 @@ def test_export_contract_metadata_and_card(tmp_path, run_dir):
     assert "cf-export --checkpoint" in text
 
 
+def _exported(tmp_path: Path, seed: int, weight_gain: float = 1.0) -> tuple[Actor, OnnxPolicy]:
+    ckpt = tmp_path / f"best-{seed}-{weight_gain}.pt"
+    actor = make_checkpoint(ckpt, seed=seed, weight_gain=weight_gain)
+    out = tmp_path / f"p-{seed}-{weight_gain}.onnx"
+    assert export.main(["--checkpoint", str(ckpt), "--out", str(out), "--no-eval", "--random-states", "1000"]) == 0
+    return actor, OnnxPolicy(out)
+
+
+def _torch64(actor: Actor, states: np.ndarray) -> np.ndarray:
+    import copy
+
+    with torch.no_grad():
+        return copy.deepcopy(actor).double()(torch.from_numpy(states).double()).numpy().ravel()
+
+
 def test_parity_on_shared_events_and_random_states(tmp_path, ngsim_events):
-    """max |onnxruntime - torch| <= 1e-5 m/s^2 on every state of the shared events + 100,000 random states."""
-    actor = make_checkpoint(tmp_path / "best.pt", seed=1)
-    assert export.main(["--checkpoint", str(tmp_path / "best.pt"), "--out", str(tmp_path / "p.onnx"), "--no-eval",
-                        "--random-states", "1000"]) == 0
-    policy = OnnxPolicy(tmp_path / "p.onnx")
+    """max |onnxruntime - torch float64| <= 1e-5 m/s^2 on every state of the shared events + 100,000 random states."""
+    actor, policy = _exported(tmp_path, seed=1)
     random = export.random_states(100_000)
     assert (random[:, 0] == 0).any() and (random[:, 1] == 0).any() and random[:, 0].max() > 190
     assert random[:, 2].min() < -35 and random[:, 2].max() > 35
     states = np.concatenate([export.event_states(ngsim_events), random])
     assert len(states) == ngsim_events.total_steps + 100_000
-    diff = export.parity_max_abs_diff(actor, policy, states)
-    assert diff <= 1e-5, diff
+    vs64, vs32 = export.parity_diffs(actor, policy, states)
+    assert vs64 <= 1e-6, vs64  # one rounding to float32: <= 0.5 ulp of 3 m/s^2, 1.2e-7 (+ tanh's few ulp)
+    assert vs32 <= 1e-4, vs32  # the float32 torch actor is a looser reference, not a broken one
     # the two agree on the states where the actor is far from saturation as well (not only at +-3)
-    with torch.no_grad():
-        ref = actor(torch.from_numpy(states)).numpy().ravel()
+    ref = _torch64(actor, states)
     assert (np.abs(ref) < 2.5).mean() > 0.1
+
+
+@pytest.mark.parametrize("seed, weight_gain", [(3, 1.0), (5, 10.0), (7, 10.0)])
+def test_parity_holds_with_large_weights(tmp_path, seed, weight_gain):
+    """The float64 graph's margin: with every weight x10 (pre-activations in the hundreds,
+    where a float32 evaluation is off by ~1e-5 and more), onnxruntime is still the float64
+    actor rounded once to float32, on 100,000 states across and beyond the operating range."""
+    actor, policy = _exported(tmp_path, seed, weight_gain)
+    states = export.random_states(100_000, seed=seed)
+    ref64 = _torch64(actor, states)
+    got = policy.act(states).astype(np.float64)
+    assert np.max(np.abs(got - ref64)) <= 1e-6
+    # exactly the float64 value rounded to float32 on all but a handful of states (tanh's own ulp)
+    assert (got != ref64.astype(np.float32)).mean() < 1e-3
+    vs64, vs32 = export.parity_diffs(actor, policy, states)
+    assert vs64 <= export.PARITY_TOL_MPS2
+    if weight_gain > 1:  # the margin: here the float32 torch actor is itself off by more than the bound
+        with torch.no_grad():
+            torch32 = actor(torch.from_numpy(states)).numpy().astype(np.float64).ravel()
+        assert np.max(np.abs(torch32 - ref64)) > export.PARITY_TOL_MPS2 and vs32 > export.PARITY_TOL_MPS2
+    # not only saturated outputs: the bound is exercised, and so is the interior
+    assert (np.abs(ref64) < 2.9).mean() > 0.002
 
 
 def test_unscaled_actor_and_reproducible_bytes(tmp_path):

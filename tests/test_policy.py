@@ -193,3 +193,38 @@ def test_act_one_equals_batch_over_many_states(tmp_path):
     obs = np.random.default_rng(2).uniform([0, 0, -30], [200, 40, 30], size=(2000, 3)).astype(np.float32)
     one = np.array([p.act_one(*map(float, row)) for row in obs], dtype=np.float32)
     np.testing.assert_array_equal(one, p.act(obs))
+
+
+def test_float32_io_with_float64_inside_is_accepted(tmp_path):
+    """The exporter's graph layout: float32 state -> Cast(double) -> ... -> Cast(float) -> float32
+    accel. The signature checks see only the float32 ends; the output is the float64 value
+    rounded once to float32."""
+    w = np.array([[0.0123], [0.1], [0.4999]])
+    graph = helper.make_graph(
+        [helper.make_node("Cast", [INPUT_NAME], ["x64"], to=onnx.TensorProto.DOUBLE),
+         helper.make_node("MatMul", ["x64", "w"], ["y64"]),
+         helper.make_node("Clip", ["y64", "lo", "hi"], ["c64"]),
+         helper.make_node("Cast", ["c64"], [OUTPUT_NAME], to=onnx.TensorProto.FLOAT)],
+        "g", [helper.make_tensor_value_info(INPUT_NAME, onnx.TensorProto.FLOAT, ["N", 3])],
+        [helper.make_tensor_value_info(OUTPUT_NAME, onnx.TensorProto.FLOAT, ["N", 1])],
+        initializer=[numpy_helper.from_array(w, "w"), numpy_helper.from_array(np.array(-3.0), "lo"),
+                     numpy_helper.from_array(np.array(3.0), "hi")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], ir_version=8)
+    helper.set_model_props(model, good_metadata())
+    onnx.checker.check_model(model, full_check=True)
+    p = OnnxPolicy(save(model, tmp_path / "f64.onnx"))
+    obs = np.random.default_rng(3).uniform([0, 0, -40], [200, 40, 40], size=(1000, 3)).astype(np.float32)
+    expected = np.clip(obs.astype(np.float64) @ w, -3, 3).astype(np.float32).ravel()
+    np.testing.assert_array_equal(p.act(obs), expected)
+    assert p.act_one(*map(float, obs[0])) == float(expected[0])
+
+
+def test_shipped_model_computes_in_float64_between_float32_ends():
+    model = onnx.load(str(default_model_path()))
+    onnx.checker.check_model(model, full_check=True)
+    (inp,), (out,) = model.graph.input, model.graph.output
+    assert inp.type.tensor_type.elem_type == onnx.TensorProto.FLOAT == out.type.tensor_type.elem_type
+    first, last = model.graph.node[0], model.graph.node[-1]
+    assert first.op_type == last.op_type == "Cast" and first.input[0] == INPUT_NAME and last.output[0] == OUTPUT_NAME
+    assert helper.get_attribute_value(first.attribute[0]) == onnx.TensorProto.DOUBLE
+    assert helper.get_attribute_value(last.attribute[0]) == onnx.TensorProto.FLOAT

@@ -41,7 +41,9 @@ def torch_actor_from_onnx(path: Path):
 
     from train.networks import Actor
 
-    init = {t.name: numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer}
+    # float64 initializers (the graph computes in float64) hold float32 weights widened exactly,
+    # so narrowing them back gives the torch actor its original float32 weights
+    init = {t.name: numpy_helper.to_array(t).astype(np.float32) for t in onnx.load(str(path)).graph.initializer}
     need = ("obs_offset", "obs_scale", "hidden_weight", "hidden_bias", "out_weight", "out_bias")
     missing = [k for k in need if k not in init]
     if missing:
@@ -119,7 +121,8 @@ def run_benchmark(model: Path, calls: int = 20000, warmup: int = 2000, batch: in
         with torch.inference_mode():
             return actor(torch.from_numpy(x)).numpy()
 
-    # the same outputs, so both sides computed the same thing
+    # the same outputs, so both sides computed the same thing (to the float32 rounding of the
+    # torch actor: the graph computes in float64, see train.export)
     with torch.inference_mode():
         diff = float(np.abs(policy.act(big) - actor(torch.from_numpy(big)).numpy().ravel()).max())
     out: dict[str, Any] = {}
@@ -178,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"batch of {r['batch_size']}: onnxruntime {r['onnx_batch1000_states_per_s']:.3g} states/s, "
           f"torch {r['torch_batch1000_states_per_s']:.3g} states/s ({r['onnx_over_torch_batch1000']:.2f}x)")
     print(f"target one-state p99 <= {TARGET_P99_US:.0f} us: {'met' if r['meets_target'] else 'NOT met'} "
-          f"({r['onnx_p99_us']:.2f} us); max |onnx - torch| on the batch {r['max_abs_diff_mps2']:.2g} m/s^2")
+          f"({r['onnx_p99_us']:.2f} us); max |onnx - torch float32| on the batch {r['max_abs_diff_mps2']:.2g} m/s^2")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         tmp = args.json.with_name(f".{args.json.name}.tmp")

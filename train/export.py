@@ -10,8 +10,14 @@ actor is eight operators (Sub, Div, Gemm, Relu, Gemm, Tanh, Mul, Clip), building
 hand names every tensor, keeps the graph free of exporter scaffolding (shape ops, casts,
 which differ between the TorchScript and dynamo exporters of torch 2.x), needs no
 onnxscript, and gives the same bytes for the same checkpoint (no timestamps), so the
-shipped model's sha256 is reproducible. Parity with the torch actor is then measured,
-not assumed (``parity_max_abs_diff``), and the export fails above ``PARITY_TOL_MPS2``.
+shipped model's sha256 is reproducible.
+
+The eight operators run in float64 between a Cast after the float32 input and a Cast
+back to the float32 output, so the output is the network's exact value rounded once to
+float32. Parity is measured, not assumed (``parity_diffs``), against the torch actor
+evaluated in float64, and the export fails above ``PARITY_TOL_MPS2``; the difference to
+the float32 torch actor, which is the float32 rounding of the reference itself (1.8e-5
+m/s^2 for the shipped actor on far out-of-range states), is reported beside it.
 
 The model contract (names, shapes, required metadata) is ``runtime.policy``'s; this
 module writes it, ``runtime.policy.OnnxPolicy`` checks it.
@@ -102,7 +108,8 @@ def build_model(actor, metadata: dict[str, str], opset: int = OPSET):
         raise ExportError(f"--opset {opset}: must be >= 17")
 
     def const(name: str, value) -> onnx.TensorProto:
-        return numpy_helper.from_array(np.asarray(value, dtype=np.float32), name)
+        # float64 constants: the weights are float32 values, so widening them is exact
+        return numpy_helper.from_array(np.asarray(value, dtype=np.float64), name)
 
     sd = {k: v.detach().cpu().numpy() for k, v in actor.state_dict().items()}
     bound = float(actor.accel_bound_mps2)
@@ -118,8 +125,14 @@ def build_model(actor, metadata: dict[str, str], opset: int = OPSET):
         const("accel_max_mps2", C.ACCEL_MAX_MPS2),
     ]
     nodes = [
-        # the same operations, in the same order, as Actor.forward, so float32 rounding matches
-        helper.make_node("Sub", [INPUT_NAME, "obs_offset"], ["state_centred"], name="scale_sub"),
+        # The network is evaluated in float64 between a Cast in and a Cast out: the output is
+        # then the network's exact value rounded once to float32 (within 0.5 ulp, 2.4e-7 m/s^2
+        # at 3 m/s^2), whatever the weights and the state. A float32 graph accumulates one
+        # rounding per operation, and on far out-of-range states (gap 200 m, 40 m/s closing)
+        # with large pre-activations that exceeds the 1e-5 m/s^2 parity bound.
+        helper.make_node("Cast", [INPUT_NAME], ["state_f64"], name="to_double", to=TensorProto.DOUBLE),
+        # the same operations, in the same order, as Actor.forward
+        helper.make_node("Sub", ["state_f64", "obs_offset"], ["state_centred"], name="scale_sub"),
         helper.make_node("Div", ["state_centred", "obs_scale"], ["state_scaled"], name="scale_div"),
         helper.make_node("Gemm", ["state_scaled", "hidden_weight", "hidden_bias"], ["hidden_pre"], name="hidden",
                          transB=1),
@@ -128,7 +141,8 @@ def build_model(actor, metadata: dict[str, str], opset: int = OPSET):
         helper.make_node("Tanh", ["out_pre"], ["out_tanh"], name="out_tanh"),
         helper.make_node("Mul", ["out_tanh", "accel_bound_mps2"], ["accel_raw"], name="out_scale"),
         # tanh * 3 is already in [-3, 3]; the Clip states the bound in the graph itself
-        helper.make_node("Clip", ["accel_raw", "accel_min_mps2", "accel_max_mps2"], [OUTPUT_NAME], name="bound"),
+        helper.make_node("Clip", ["accel_raw", "accel_min_mps2", "accel_max_mps2"], ["accel_f64"], name="bound"),
+        helper.make_node("Cast", ["accel_f64"], [OUTPUT_NAME], name="to_float", to=TensorProto.FLOAT),
     ]
     graph = helper.make_graph(
         nodes, "cf_ddpg_actor",
@@ -178,33 +192,34 @@ def event_states(events) -> np.ndarray:
     return np.concatenate([e.matrix[:, :3] for e in events]).astype(np.float32)
 
 
-def parity_max_abs_diff(actor, policy: OnnxPolicy, states: np.ndarray, chunk: int = 65536) -> float:
-    """max |onnxruntime - torch| over ``states``, in m/s^2."""
-    import torch
+def parity_diffs(actor, policy: OnnxPolicy, states: np.ndarray, chunk: int = 65536) -> tuple[float, float]:
+    """(max |onnxruntime - torch float64|, max |onnxruntime - torch float32|) over ``states``, m/s^2.
 
-    worst = 0.0
-    with torch.no_grad():
-        for i in range(0, len(states), chunk):
-            x = states[i:i + chunk]
-            ref = actor(torch.from_numpy(x)).numpy().reshape(-1)
-            worst = max(worst, float(np.max(np.abs(policy.act(x).astype(np.float64) - ref))))
-    return worst
-
-
-def float32_floor_mps2(actor, states: np.ndarray, chunk: int = 65536) -> float:
-    """max |torch float32 - torch float64| over ``states``: the rounding floor any float32
-    runtime sits on, printed beside the parity figure so the two can be compared."""
+    The first is the parity figure: the graph computes in float64, so against the actor
+    evaluated in float64 (``copy.deepcopy(actor).double()``, the same weights) only the
+    final rounding to float32 remains (<= 0.5 ulp, 2.4e-7 m/s^2 near 3 m/s^2). The second
+    is the float32 rounding of the torch reference itself, reported beside it: far outside
+    the operating range the float32 actor is off its own exact value by more than 1e-5."""
     import copy
 
     import torch
 
-    exact = copy.deepcopy(actor).double()
-    worst = 0.0
+    exact = copy.deepcopy(actor).double().eval()
+    worst64 = worst32 = 0.0
     with torch.no_grad():
         for i in range(0, len(states), chunk):
-            x = torch.from_numpy(states[i:i + chunk])
-            worst = max(worst, float((actor(x).double() - exact(x.double())).abs().max()))
-    return worst
+            x = states[i:i + chunk]
+            got = policy.act(x).astype(np.float64)
+            ref64 = exact(torch.from_numpy(x).double()).numpy().reshape(-1)
+            ref32 = actor(torch.from_numpy(x)).numpy().astype(np.float64).reshape(-1)
+            worst64 = max(worst64, float(np.max(np.abs(got - ref64))))
+            worst32 = max(worst32, float(np.max(np.abs(got - ref32))))
+    return worst64, worst32
+
+
+def parity_max_abs_diff(actor, policy: OnnxPolicy, states: np.ndarray, chunk: int = 65536) -> float:
+    """max |onnxruntime - torch float64 actor| over ``states``, in m/s^2 (the parity figure)."""
+    return parity_diffs(actor, policy, states, chunk)[0]
 
 
 # --- provenance from the run folder --------------------------------------------------------------
@@ -262,6 +277,9 @@ def _train_command(preset_name: str, config: dict[str, Any], run_dir: Path) -> s
     return shlex.join(cmd)
 
 
+_PRESENTATION_FLAGS = ("--no-progress",)
+
+
 def run_provenance(run_dir: Path | None, checkpoint: dict | None = None) -> dict[str, Any]:
     """What the run folder (and the checkpoint) say about the training.
 
@@ -300,7 +318,9 @@ def run_provenance(run_dir: Path | None, checkpoint: dict | None = None) -> dict
         if isinstance(run.get("preset"), str):
             out["training_preset"] = run["preset"]
         if isinstance(run.get("argv"), list):
-            out["train_command"] = "cf-train " + shlex.join(str(a) for a in run["argv"])
+            # presentation-only flags do not change the run: left out of the reproduce command
+            argv = [str(a) for a in run["argv"] if str(a) not in _PRESENTATION_FLAGS]
+            out["train_command"] = "cf-train " + shlex.join(argv)
         files = [Path(f) for f in run.get("event_files") or [] if isinstance(f, str)]
         if files and all(f.is_file() for f in files):
             out["data_sha256"] = {f.name: _sha256_file(f) for f in files}
@@ -377,7 +397,8 @@ def model_card(meta: dict[str, str], export_command: str, placeholder: str | Non
     lines += [
         "Actor of DDPG (Zhu et al. 2020), one hidden layer of 30 ReLU units, tanh output times 3 m/s^2, exported "
         "to ONNX by `cf-export` (graph built with onnx.helper; input scaling and the [-3, 3] m/s^2 bound inside "
-        "the graph).", "",
+        "the graph, computed in float64 between a Cast from the float32 input and a Cast to the float32 "
+        "output).", "",
         "| | |", "|---|---|",
         f"| file | `{meta.get('file_name', 'ddpg_default.onnx')}` |",
         f"| input | `{INPUT_NAME}` float32 [N, 3]: {meta['input_columns']} ({meta['input_units']}) |",
@@ -395,9 +416,11 @@ def model_card(meta: dict[str, str], export_command: str, placeholder: str | Non
     ]
     for name, sha in (j.get("data_sha256") or {}).items():
         lines.append(f"| data `{name}` sha256 | `{sha}` |")
-    lines += [f"| parity, max abs(onnxruntime - torch) | {meta.get('parity_max_abs_diff_mps2')} m/s^2 over "
-              f"{meta.get('parity_states')} (torch float32 vs float64 on the same states: "
-              f"{meta.get('parity_float32_floor_mps2')} m/s^2) |", ""]
+    lines += [f"| parity, max abs(onnxruntime - torch float64) | {meta.get('parity_max_abs_diff_mps2')} m/s^2 over "
+              f"{meta.get('parity_states')} |",
+              f"| max abs(onnxruntime - torch float32) | {meta.get('parity_vs_torch_float32_max_abs_diff_mps2')} "
+              "m/s^2 on the same states: the float32 rounding of the torch reference (the graph computes in "
+              "float64 and rounds once to float32) |", ""]
     lines += ["## Reproduce", "", "```sh"]
     if meta.get("train_command"):
         lines.append(meta["train_command"])
@@ -551,20 +574,20 @@ def _export_checked(args, argv, actor, meta, events, prov, build_and_load, candi
     # 1. parity: the graph's weights do not depend on the metadata, so measure it on a first write
     policy = build_and_load(meta)
     rand = random_states(args.random_states)
-    parity_random = parity_max_abs_diff(actor, policy, rand)
-    parity_events = parity_max_abs_diff(actor, policy, event_states(events)) if events is not None else None
+    parity_random, f32_random = parity_diffs(actor, policy, rand)
+    parity_events, f32_events = parity_diffs(actor, policy, event_states(events)) if events is not None else (None, None)
     parity = max(parity_random, parity_events or 0.0)
+    vs_float32 = max(f32_random, f32_events or 0.0)
     n_states = len(rand) + (events.total_steps if events is not None else 0)
-    floor = max(float32_floor_mps2(actor, rand),
-                float32_floor_mps2(actor, event_states(events)) if events is not None else 0.0)
     if not parity <= args.parity_tol:
         raise ExportError(f"{args.checkpoint}: parity {parity:.3g} m/s^2 above --parity-tol {args.parity_tol} "
-                          f"(onnxruntime vs torch; torch float32 vs float64 alone: {floor:.3g}); {args.out} not written")
+                          f"(onnxruntime vs the torch actor in float64); {args.out} not written")
     meta["parity_max_abs_diff_mps2"] = f"{parity:.3g}"
+    meta["parity_reference"] = "torch actor evaluated in float64 (graph computes in float64, output cast to float32)"
     meta["parity_random_max_abs_diff_mps2"] = f"{parity_random:.3g}"
     if parity_events is not None:
         meta["parity_events_max_abs_diff_mps2"] = f"{parity_events:.3g}"
-    meta["parity_float32_floor_mps2"] = f"{floor:.3g}"
+    meta["parity_vs_torch_float32_max_abs_diff_mps2"] = f"{vs_float32:.3g}"
     meta["parity_states"] = (f"{n_states} states ({len(rand)} random, max {parity_random:.3g}"
                              + (f"; {events.total_steps} of the events, max {parity_events:.3g})"
                                 if events is not None else ")"))
@@ -608,7 +631,7 @@ def _export_checked(args, argv, actor, meta, events, prov, build_and_load, candi
         card_meta = dict(policy.metadata, file_name=args.out.name)
         _write_text_atomic(args.model_card, model_card(card_meta, export_command, args.placeholder))
     return {"out": str(args.out), "model_sha256": policy.model_sha256, "parity_max_abs_diff_mps2": parity,
-            "float32_floor_mps2": floor,
+            "vs_torch_float32_mps2": vs_float32,
             "parity_states": n_states, "test_metrics": json.loads(meta.get("test_metrics", "null")),
             "seconds": time.perf_counter() - t0}
 
@@ -623,9 +646,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     tm = summary["test_metrics"] or {}
     print(f"wrote {summary['out']} (sha256 {summary['model_sha256'][:16]}...)")
-    print(f"parity max |onnxruntime - torch| = {summary['parity_max_abs_diff_mps2']:.3g} m/s^2 over "
-          f"{summary['parity_states']} states (tolerance {args.parity_tol}; torch float32 vs float64: "
-          f"{summary['float32_floor_mps2']:.3g})")
+    print(f"parity max |onnxruntime - torch float64| = {summary['parity_max_abs_diff_mps2']:.3g} m/s^2 over "
+          f"{summary['parity_states']} states (tolerance {args.parity_tol})")
+    print(f"max |onnxruntime - torch float32| = {summary['vs_torch_float32_mps2']:.3g} m/s^2 "
+          f"(the float32 rounding of the torch reference)")
     if tm:
         print("test split: " + ", ".join(f"{k}={_fmt(tm.get(k))}" for k in _CARD_KEYS if k in tm))
     print(f"done in {summary['seconds']:.1f} s")
