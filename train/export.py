@@ -490,7 +490,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--random-states", type=int, default=PARITY_RANDOM_STATES,
                    help=f"random states in the parity check (default {PARITY_RANDOM_STATES})")
     p.add_argument("--parity-tol", type=float, default=PARITY_TOL_MPS2,
-                   help=f"largest allowed max |onnxruntime - torch| in m/s^2; above it nothing is written "
+                   help=f"largest allowed max |onnxruntime - torch actor in float64| in m/s^2; above it nothing is written "
                         f"(default {PARITY_TOL_MPS2}, the issue's bound)")
     p.add_argument("--no-eval", action="store_true", help="skip the closed-loop test-split evaluation")
     return p
