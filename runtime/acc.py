@@ -18,13 +18,13 @@ batch size, like the ONNX policy.
 
 from __future__ import annotations
 
-import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
 from runtime import constants as C
+from runtime.params import ParamsMixin
 from runtime.simulation import Controller
 
 ACC_TUNED_FILE = Path(__file__).resolve().parent / "assets" / "acc_tuned.json"
@@ -32,8 +32,10 @@ ACC_TUNED_FILE = Path(__file__).resolve().parent / "assets" / "acc_tuned.json"
 
 
 @dataclass(frozen=True)
-class AccParams:
+class AccParams(ParamsMixin):
     """Parameters of the linear ACC law; defaults are Milanes and Shladover (2014)."""
+
+    KIND = "ACC"
 
     time_gap_s: float = 1.1
     """Desired time gap T (s); 1.1 s, a short production-ACC time-gap setting."""
@@ -50,26 +52,10 @@ class AccParams:
             if not np.isfinite(value) or value < 0:
                 raise ValueError(f"AccParams.{f.name} must be finite and >= 0, got {value!r}")
 
-    def to_dict(self) -> dict[str, float]:
-        return {k: float(v) for k, v in asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, body: dict) -> AccParams:
-        names = {f.name for f in fields(cls)}
-        unknown = set(body) - names
-        if unknown:
-            raise ValueError(f"unknown ACC parameter(s): {', '.join(sorted(unknown))}")
-        return cls(**{k: float(v) for k, v in body.items()})
-
 
 def load_acc_params(path: str | Path = ACC_TUNED_FILE) -> AccParams:
     """The tuned parameters from a JSON file written by ``train/calibrate_baselines.py``."""
-    path = Path(path)
-    try:
-        body = json.loads(path.read_text(encoding="utf-8"))
-        return AccParams.from_dict(body["params"])
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: not an ACC parameter file ({exc})") from None
+    return AccParams.from_json(path)
 
 
 def acc_accel_mps2(obs: np.ndarray, params: AccParams) -> np.ndarray:

@@ -18,15 +18,13 @@ for much harder braking when s -> 0; a real car cannot follow that either).
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass, fields
-from pathlib import Path
-from typing import Any
+from dataclasses import dataclass, fields
 
 import numpy as np
 
 from runtime import constants as C
+from runtime.params import ParamsMixin
 from runtime.simulation import Controller
 
 MIN_GAP_M = 0.01
@@ -35,8 +33,10 @@ the strongest braking instead of a division by zero."""
 
 
 @dataclass(frozen=True)
-class IdmParams:
+class IdmParams(ParamsMixin):
     """IDM parameters. Defaults: Treiber, Hennecke and Helbing (2000), Table I (highway)."""
+
+    KIND = "IDM"
 
     desired_speed_mps: float = 120.0 / 3.6
     """v0: speed on a free road. 120 km/h = 33.3 m/s (Treiber et al. 2000, Table I)."""
@@ -56,35 +56,6 @@ class IdmParams:
             value = getattr(self, f.name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"IDM parameter {f.name} must be a finite positive number, got {value!r}")
-
-    @classmethod
-    def from_dict(cls, params: dict[str, Any]) -> IdmParams:
-        """From a dict of field names (a ``"params"`` sub-dict is used if present)."""
-        if "params" in params and isinstance(params["params"], dict):
-            params = params["params"]
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(params) - known)
-        if unknown:
-            raise ValueError(f"unknown IDM parameter(s) {', '.join(unknown)}; expected some of {', '.join(sorted(known))}")
-        return cls(**{k: float(v) for k, v in params.items()})
-
-    @classmethod
-    def from_json(cls, path: str | Path) -> IdmParams:
-        """From a JSON file holding the parameters (flat, or under ``"params"``)."""
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ValueError(f"{path}: cannot read IDM parameters: {exc}") from exc
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: IDM parameters must be a JSON object")
-        try:
-            return cls.from_dict(data)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{path}: {exc}") from exc
-
-    def to_dict(self) -> dict[str, float]:
-        return asdict(self)
 
 
 def idm_accel_mps2(spacing_m, follower_speed_mps, relative_speed_mps, params: IdmParams = IdmParams()) -> np.ndarray:

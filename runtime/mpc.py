@@ -31,15 +31,15 @@ infeasible block would fail the whole batch.
 
 from __future__ import annotations
 
-import json
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
 from runtime import constants as C
+from runtime.params import ParamsMixin
 from runtime.simulation import Controller
 
 MPC_TUNED_FILE = Path(__file__).resolve().parent / "assets" / "mpc_tuned.json"
@@ -47,8 +47,10 @@ MPC_TUNED_FILE = Path(__file__).resolve().parent / "assets" / "mpc_tuned.json"
 
 
 @dataclass(frozen=True)
-class MpcParams:
+class MpcParams(ParamsMixin):
     """Horizon, cost scales and bounds. Cost terms are (x / scale)^2, as in the notebook."""
+
+    KIND = "MPC"
 
     horizon_steps: int = 10
     """Prediction horizon H in steps of dt (10 = 1 s, the notebook's N)."""
@@ -84,25 +86,10 @@ class MpcParams:
         if not self.accel_min_mps2 < self.accel_max_mps2:
             raise ValueError("MpcParams: accel_min_mps2 must be below accel_max_mps2")
 
-    def to_dict(self) -> dict[str, float]:
-        return {k: (int(v) if k == "horizon_steps" else float(v)) for k, v in asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, body: dict) -> MpcParams:
-        names = {f.name for f in fields(cls)}
-        unknown = set(body) - names
-        if unknown:
-            raise ValueError(f"unknown MPC parameter(s): {', '.join(sorted(unknown))}")
-        return cls(**{k: (int(v) if k == "horizon_steps" else float(v)) for k, v in body.items()})
-
 
 def load_mpc_params(path: str | Path = MPC_TUNED_FILE) -> MpcParams:
     """Parameters from a JSON file ``{"params": {...}}``; missing fields keep their defaults."""
-    path = Path(path)
-    try:
-        return MpcParams.from_dict(json.loads(path.read_text(encoding="utf-8"))["params"])
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: not an MPC parameter file ({exc})") from None
+    return MpcParams.from_json(path)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,48 @@
+"""runtime.params: the one dict/JSON round trip of the ACC, IDM and MPC parameter classes."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from runtime.acc import AccParams
+from runtime.idm import IdmParams
+from runtime.mpc import MpcParams
+
+CLASSES = [(AccParams, "ACC"), (IdmParams, "IDM"), (MpcParams, "MPC")]
+
+
+@pytest.mark.parametrize("cls,kind", CLASSES)
+def test_round_trip_through_dict_and_both_json_layouts(tmp_path, cls, kind):
+    p = cls.from_dict({"time_gap_s" if cls is not IdmParams else "time_headway_s": 1.7})
+    body = p.to_dict()
+    assert all(type(v) is (int if k == "horizon_steps" else float) for k, v in body.items())
+    assert cls.from_dict(body) == p
+    flat, nested = tmp_path / "flat.json", tmp_path / "nested.json"
+    flat.write_text(json.dumps(body))
+    nested.write_text(json.dumps({"controller": kind.lower(), "params": body, "wall_s": 3.0}))
+    assert cls.from_json(flat) == p and cls.from_json(nested) == p
+
+
+@pytest.mark.parametrize("cls,kind", CLASSES)
+def test_unknown_fields_and_bad_files_name_the_problem(tmp_path, cls, kind):
+    with pytest.raises(ValueError, match=f"unknown {kind} parameter\\(s\\): bogus; expected some of"):
+        cls.from_dict({"bogus": 1.0})
+    for name, text in (("notjson.json", "{oops"), ("list.json", "[1, 2]"), ("typo.json", '{"bogus": 1}'),
+                       ("word.json", json.dumps({"params": {f: "fast" for f in list(cls().to_dict())[:1]}}))):
+        (tmp_path / name).write_text(text)
+        with pytest.raises(ValueError, match=f"{name}: not an {kind} parameter file"):
+            cls.from_json(tmp_path / name)
+    with pytest.raises(ValueError, match="missing.json: not an"):
+        cls.from_json(tmp_path / "missing.json")
+
+
+def test_each_class_keeps_its_own_validation():
+    with pytest.raises(ValueError, match=r"AccParams.time_gap_s must be finite and >= 0"):
+        AccParams.from_dict({"time_gap_s": -1})
+    with pytest.raises(ValueError, match="IDM parameter min_gap_m must be a finite positive number"):
+        IdmParams.from_dict({"min_gap_m": 0})
+    with pytest.raises(ValueError, match="MpcParams.horizon_steps must be an integer >= 1"):
+        MpcParams.from_dict({"horizon_steps": 0})
+    assert MpcParams.from_dict({"horizon_steps": 5.0}).horizon_steps == 5
