@@ -179,6 +179,18 @@ def tune_mpc(events: Sequence[Event], time_gaps_s: Sequence[float] = MPC_TIME_GA
     return FitResult(params.to_dict(), scores[best], textbook_obj, len(grid) + 1, time.perf_counter() - t0)
 
 
+def _reward_tuned_file(name: str, controller_cls: type[Controller], params_cls: type, r: FitResult,
+                       events: Sequence[Event], provenance: dict, objective: str) -> tuple[dict, dict, dict]:
+    """The parameter file of a controller tuned for the reward (ACC, MPC), with the training
+    metrics of the tuned and the textbook parameters: (body, tuned metrics, textbook metrics)."""
+    _, tuned_m = acc_objective(controller_cls(params_cls.from_dict(r.params)), events)
+    _, textbook_m = acc_objective(controller_cls(params_cls()), events)
+    body = {"controller": name, "params": r.params, "textbook_params": params_cls().to_dict(),
+            "objective": objective, "train_metrics": tuned_m, "textbook_train_metrics": textbook_m,
+            "evaluations": r.evaluations, "wall_s": round(r.wall_s, 1), **provenance}
+    return body, tuned_m, textbook_m
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m train.calibrate_baselines",
@@ -236,25 +248,19 @@ def main(argv: list[str] | None = None) -> int:
               f"on {len(ev)} training events; {r.params}; wrote {path}")
     if args.only in (None, "acc"):
         r = tune_acc(ev, args.maxiter, args.popsize, args.polish_iter, args.seed, progress=True)
-        _, tuned_m = acc_objective(AccController(AccParams(**r.params)), ev)
-        _, textbook_m = acc_objective(AccController(AccParams()), ev)
-        body = {"controller": "acc", "params": r.params, "textbook_params": AccParams().to_dict(),
-                "objective": f"maximise mean step reward (paper) - {COLLISION_COST} x collisions on the training split",
-                "train_metrics": tuned_m, "textbook_train_metrics": textbook_m,
-                "evaluations": r.evaluations, "wall_s": round(r.wall_s, 1), **provenance}
+        body, tuned_m, textbook_m = _reward_tuned_file(
+            "acc", AccController, AccParams, r, ev, provenance,
+            f"maximise mean step reward (paper) - {COLLISION_COST} x collisions on the training split")
         path = write_json_atomic(args.out_dir / ACC_TUNED_FILE.name, body, indent=1)
         print(f"acc: mean step reward {textbook_m['mean_step_reward']:.4f} ({textbook_m['collisions']} collisions, "
               f"textbook) -> {tuned_m['mean_step_reward']:.4f} ({tuned_m['collisions']} collisions) on {len(ev)} "
               f"training events; {r.params}; wrote {path}")
     if args.only in (None, "mpc"):
         r = tune_mpc(ev, progress=True)
-        _, tuned_m = acc_objective(MpcController(MpcParams.from_dict(r.params)), ev)
-        _, textbook_m = acc_objective(MpcController(MpcParams()), ev)
-        body = {"controller": "mpc", "params": r.params, "textbook_params": MpcParams().to_dict(),
-                "objective": f"maximise mean step reward (paper) - {COLLISION_COST} x collisions on the training "
-                f"split, grid time_gap_s {list(MPC_TIME_GAPS_S)} x standstill_gap_m {list(MPC_STANDSTILL_GAPS_M)}",
-                "train_metrics": tuned_m, "textbook_train_metrics": textbook_m,
-                "evaluations": r.evaluations, "wall_s": round(r.wall_s, 1), **provenance}
+        body, tuned_m, textbook_m = _reward_tuned_file(
+            "mpc", MpcController, MpcParams, r, ev, provenance,
+            f"maximise mean step reward (paper) - {COLLISION_COST} x collisions on the training "
+            f"split, grid time_gap_s {list(MPC_TIME_GAPS_S)} x standstill_gap_m {list(MPC_STANDSTILL_GAPS_M)}")
         path = write_json_atomic(args.out_dir / MPC_TUNED_FILE.name, body, indent=1)
         print(f"mpc: mean step reward {textbook_m['mean_step_reward']:.4f} (defaults) -> "
               f"{tuned_m['mean_step_reward']:.4f} ({tuned_m['collisions']} collisions) on {len(ev)} training events; "
