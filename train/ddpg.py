@@ -445,7 +445,7 @@ def train(cfg: TrainConfig, train_events: Sequence, test_events: Sequence, run_d
     Ctrl-C writes ``interrupted.pt`` (current weights) and returns; ``resume=True``
     continues from ``state.pt`` and gives the same results as an uninterrupted run.
     """
-    from train.plots import plot_reward_curve  # matplotlib only when a run is written
+    from train.figures import plot_reward_curve_rows  # matplotlib only when a run is written
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -590,7 +590,7 @@ def train(cfg: TrainConfig, train_events: Sequence, test_events: Sequence, run_d
                 "wall_s": wall_before + time.perf_counter() - t_run,
             }, run_dir / STATE_FILE)
             saved_episodes = episode + 1
-            plot_reward_curve(rows, run_dir / CURVE_FILE)
+            plot_reward_curve_rows(rows, run_dir / CURVE_FILE)
     except KeyboardInterrupt:
         bar.close()
         save_atomic(_model_checkpoint(learner, cfg, rows[-1] if rows else {}), run_dir / INTERRUPTED_FILE)

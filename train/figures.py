@@ -6,7 +6,7 @@
 * ``example_events.png``: two events, speed, spacing, acceleration and jerk against time for
   the human, DDPG and the best classical controller (Fig. jerkdemo).
 * ``reward_curve.png``: mean step reward per training episode, from a run's metrics.csv
-  (Fig. train).
+  (Fig. train); the trainer draws the same figure into its run folder after every episode.
 
 Every quantity comes from the same trajectories the metrics are computed from
 (``runtime.metrics``): headway S / v, a = dv/dt and jerk = da/dt of the realised speed.
@@ -197,8 +197,13 @@ def read_metrics_csv(run_dir: Path) -> list[dict[str, float]]:
 
 
 def plot_reward_curve(run_dir: Path, path: Path) -> Path:
-    """Mean step reward against training episode (train, test and exploring policy where logged)."""
-    rows = read_metrics_csv(run_dir)
+    """The reward curve of a finished run, from its metrics.csv."""
+    return plot_reward_curve_rows(read_metrics_csv(run_dir), path)
+
+
+def plot_reward_curve_rows(rows: Sequence[Mapping[str, float]], path: Path) -> Path:
+    """Mean step reward against training episode (train, test and exploring policy where logged),
+    from metrics rows: read back from metrics.csv, or the trainer's own while it runs."""
     evals = max((r.get("eval", 1.0) for r in rows), default=1.0) or 1.0
     x = np.array([r["episode"] - 1 + r.get("eval", evals) / evals for r in rows])
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
