@@ -69,10 +69,16 @@ def test_critic_gradient_matches_autograd():
     loss_t = ((torch.from_numpy(y) - q) ** 2).mean()
     loss_t.backward()
     assert loss == pytest.approx(loss_t.item(), rel=1e-12)
-    np.testing.assert_allclose(grad.w1, critic.body[0].weight.grad.numpy().T, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(grad.b1, critic.body[0].bias.grad.numpy(), rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(grad.w2, critic.body[2].weight.grad.numpy().T, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(grad.b2, critic.body[2].bias.grad.numpy(), rtol=1e-10, atol=1e-12)
+    _assert_grad_is_autograds(grad, critic.body)
+
+
+def _assert_grad_is_autograds(grad, body):
+    """The hand-derived gradient of a FlatMLP equals torch's for the same two-layer body."""
+    first, second = body[0], body[2]
+    np.testing.assert_allclose(grad.w1, first.weight.grad.numpy().T, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(grad.b1, first.bias.grad.numpy(), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(grad.w2, second.weight.grad.numpy().T, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(grad.b2, second.bias.grad.numpy(), rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize(("accel_scale", "smooth"), [(1.0, 0.0), (3.0, 0.0), (3.0, 0.7)])
@@ -92,10 +98,7 @@ def test_actor_gradient_matches_autograd(accel_scale, smooth):
     loss_t = -critic.body(torch.cat([xt, mu / accel_scale], 1)).mean() + smooth * ((mu_next - mu) ** 2).mean()
     loss_t.backward()
     assert loss == pytest.approx(loss_t.item(), rel=1e-12)
-    np.testing.assert_allclose(grad.w1, actor.body[0].weight.grad.numpy().T, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(grad.b1, actor.body[0].bias.grad.numpy(), rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(grad.w2, actor.body[2].weight.grad.numpy().T, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(grad.b2, actor.body[2].bias.grad.numpy(), rtol=1e-10, atol=1e-12)
+    _assert_grad_is_autograds(grad, actor.body)
 
 
 def test_adam_and_clipping_match_torch():
