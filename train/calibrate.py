@@ -30,7 +30,7 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.atomic import write_json_atomic
-from runtime.data.events import EventDataError, EventSet, load_event_file
+from runtime.data.events import EventDataError, EventSet, load_events
 from runtime.data.ngsim import require_event_files
 from runtime.data.split import load_split
 from runtime.metrics import score
@@ -146,18 +146,8 @@ def _fmt(x: float | None, spec: str) -> str:
 def _load(paths: Sequence[Path]) -> EventSet:
     from tqdm import tqdm
 
-    seen: set[str] = set()
-    kept, per_file, dups = [], {}, 0
-    for path in tqdm(paths, desc="loading events", unit="file", disable=None, leave=False):
-        events = load_event_file(path)
-        per_file[str(path)] = len(events)
-        for e in events:
-            if e.hash in seen:
-                dups += 1
-            else:
-                seen.add(e.hash)
-                kept.append(e)
-    return EventSet(kept, per_file, dups)
+    # load_events walks the files once, in order: the bar follows it file by file
+    return load_events(tqdm(paths, desc="loading events", unit="file", disable=None, leave=False))
 
 
 def build_parser() -> argparse.ArgumentParser:

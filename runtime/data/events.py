@@ -13,7 +13,7 @@ bad event raises one :class:`EventDataError` naming the file and the event index
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -261,7 +261,7 @@ def load_event_file(path: str | Path) -> list[Event]:
     return [Event(validate_event(m, str(path), i), path.name, i) for i, m in enumerate(raw)]
 
 
-def load_events(paths: Sequence[str | Path]) -> EventSet:
+def load_events(paths: Iterable[str | Path]) -> EventSet:
     """Distinct events of several files: an event found in an earlier file is dropped later."""
     seen: set[str] = set()
     kept: list[Event] = []
