@@ -165,13 +165,19 @@ def critic_forward(net: FlatMLP, x: np.ndarray, a_scaled: np.ndarray) -> np.ndar
     return q
 
 
-def critic_grad(net: FlatMLP, xa: np.ndarray, y: np.ndarray, grad: FlatMLP) -> float:
-    """Gradient of L = mean (y - Q(xa))^2 into ``grad``; xa (B, 4) is [scaled obs, scaled accel]."""
-    pre = xa @ net.w1
+def _forward(net: FlatMLP, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Hidden pre-activation, hidden activation and (linear) output of ``net`` at x, kept for backprop."""
+    pre = x @ net.w1
     pre += net.b1
     h = np.maximum(pre, 0.0)
-    q = h @ net.w2
-    q += net.b2
+    out = h @ net.w2
+    out += net.b2
+    return pre, h, out
+
+
+def critic_grad(net: FlatMLP, xa: np.ndarray, y: np.ndarray, grad: FlatMLP) -> float:
+    """Gradient of L = mean (y - Q(xa))^2 into ``grad``; xa (B, 4) is [scaled obs, scaled accel]."""
+    pre, h, q = _forward(net, xa)
     diff = q - y
     dq = diff * (2.0 / len(y))  # dL/dq (B, 1)
     np.matmul(h.T, dq, out=grad.w2)
@@ -185,11 +191,7 @@ def critic_grad(net: FlatMLP, xa: np.ndarray, y: np.ndarray, grad: FlatMLP) -> f
 
 def _actor_pre(actor: FlatMLP, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Hidden pre-activation, hidden activation and tanh output of the actor at x."""
-    pre = x @ actor.w1
-    pre += actor.b1
-    h = np.maximum(pre, 0.0)
-    z = h @ actor.w2
-    z += actor.b2
+    pre, h, z = _forward(actor, x)
     return pre, h, np.tanh(z)
 
 
