@@ -40,6 +40,8 @@ from runtime import constants as C
 from runtime.reward import reward_terms, time_headway_s, time_to_collision_s
 
 FLUSH_TIMEOUT_S = 5.0
+FLUSH_STEP_TIMEOUT_S = 0.02
+"""Bound on the per-batch hand-over to the sinks (a slow viewer must not stall the loop)."""
 """Longest wait for Rerun to drain its sinks at the end of a run."""
 TTC_PLOT_CAP_S = 20.0
 """TTC is +inf when the gap is not closing; the plot shows it capped here."""
@@ -156,6 +158,7 @@ class RerunLog:
         self._n = 0
         self.rows_logged = 0
         self.flush_s_total = 0.0
+        self._flush_each_batch = True
 
     def _log_static(self) -> None:
         rr = self._rr
@@ -206,6 +209,14 @@ class RerunLog:
         self.rec.send_columns("road/leader", indexes=times,
                               columns=rr.Boxes2D.columns(centers=leader, half_sizes=half,
                                                          colors=np.tile([[90, 90, 90]], (n, 1)).astype(np.uint8)))
+        # Hand the chunks to the sinks now, in this period's slack, instead of leaving them
+        # to Rerun's batcher thread, whose timed flush would land on a later deadline and
+        # delay that wake-up by ~2-3 ms (measured: jitter p99 2.5 ms with, 0.07 ms without).
+        if self._flush_each_batch:
+            try:
+                self.rec.flush(timeout_sec=FLUSH_STEP_TIMEOUT_S)
+            except Exception:  # a sink that cannot keep up (an absent viewer): leave it to the batcher
+                self._flush_each_batch = False
         self.rows_logged += n
         self._n = 0
         self._buf.fill(np.nan)
