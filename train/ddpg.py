@@ -36,6 +36,7 @@ from runtime.atomic import atomic_path, write_text_atomic
 from runtime.metrics import METRIC_KEYS, score
 from runtime.reward import RewardConfig
 from runtime.simulation import Controller, Trajectories, rollout
+from train import checkpoint
 from train.config import QUALITY_BAR, TrainConfig, selection_score, to_dict
 from train.env import VecCarFollowingEnv
 from train.networks import OBS_DIM, Actor, Critic
@@ -390,16 +391,14 @@ def save_atomic(obj: object, path: Path) -> Path:
 
 
 def load_checkpoint(path: str | Path) -> dict:
-    """A checkpoint written by the trainer (plain state_dicts: safe ``weights_only`` load)."""
-    return torch.load(Path(path), map_location="cpu", weights_only=True)
+    """A checkpoint written by the trainer (plain state_dicts: safe ``weights_only`` load);
+    ``train.checkpoint.CheckpointError`` names the file when it is missing or unreadable."""
+    return checkpoint.load_checkpoint(path)
 
 
 def load_actor(path: str | Path) -> Actor:
-    """The torch Actor of a best.pt / last.pt checkpoint."""
-    state = load_checkpoint(path)["actor"]
-    actor = Actor(hidden=int(state["body.0.weight"].shape[0]))
-    actor.load_state_dict(state)  # obs_offset / obs_scale are buffers: they come with the weights
-    return actor.eval()
+    """The torch Actor of a best.pt / last.pt checkpoint (``train.checkpoint.load_actor``)."""
+    return checkpoint.load_actor(path)
 
 
 def evaluate(actor: Actor, events: Sequence, human: Trajectories | None = None) -> dict:

@@ -49,6 +49,7 @@ from runtime import constants as C
 from runtime.policy import (FORMAT_VERSION, INPUT_NAME, OUTPUT_NAME, OUTPUT_UNITS, STATE_COLUMNS, STATE_UNITS,
                             OnnxPolicy)
 from runtime.reward import RewardConfig
+from train.checkpoint import CheckpointError, load_actor, load_checkpoint
 
 OPSET = 17
 IR_VERSION = 8
@@ -60,42 +61,6 @@ PARITY_SEED = 0
 
 class ExportError(Exception):
     """Bad input to the exporter; the message names the file or option."""
-
-
-# --- checkpoint -> torch actor -------------------------------------------------------------
-def load_checkpoint(checkpoint: str | Path) -> dict:
-    """The checkpoint's dict (``weights_only=True``: plain tensors and containers only)."""
-    import torch
-
-    path = Path(checkpoint)
-    if not path.is_file():
-        raise ExportError(f"{path}: checkpoint not found")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        raise ExportError(f"{path}: not a torch checkpoint loadable with weights_only=True: {first}") from None
-    if not isinstance(ckpt, dict):
-        raise ExportError(f"{path}: checkpoint holds a {type(ckpt).__name__}, expected a dict")
-    return ckpt
-
-
-def load_actor(checkpoint: str | Path):
-    """The Actor of a checkpoint ``{"actor": state_dict, ...}`` (or a bare actor state_dict)."""
-    from train.networks import Actor
-
-    path = Path(checkpoint)
-    ckpt = load_checkpoint(path)
-    state = ckpt.get("actor", ckpt)
-    if not isinstance(state, dict) or "body.0.weight" not in state:
-        raise ExportError(f"{path}: no actor state_dict (expected key 'actor' holding train.networks.Actor weights)")
-    actor = Actor(hidden=int(state["body.0.weight"].shape[0]))
-    try:
-        actor.load_state_dict(state)
-    except RuntimeError as exc:
-        first = (str(exc).strip().splitlines() or ["mismatch"])[0]
-        raise ExportError(f"{path}: actor weights do not fit train.networks.Actor: {first}") from None
-    return actor.eval()
 
 
 # --- torch actor -> ONNX graph -------------------------------------------------------------
@@ -501,11 +466,14 @@ def export(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    actor = load_actor(args.checkpoint)
+    try:
+        actor = load_actor(args.checkpoint)
+        ckpt = load_checkpoint(args.checkpoint)
+    except CheckpointError as exc:
+        raise ExportError(str(exc)) from None
     run_dir = args.run_dir or args.checkpoint.parent
     if args.run_dir is not None and not run_dir.is_dir():
         raise ExportError(f"--run-dir {run_dir}: not a folder")
-    ckpt = load_checkpoint(args.checkpoint)
     prov = run_provenance(run_dir, ckpt)
 
     events = None

@@ -1,0 +1,53 @@
+"""Loading the trainer's checkpoints: the one implementation for ``train.ddpg`` and ``cf-export``.
+
+A checkpoint is a dict of plain tensors and containers (``best.pt`` / ``last.pt``:
+``{"actor": state_dict, "critic": ..., "config": ...}``; ``state.pt``: everything to resume),
+so it is loaded with ``weights_only=True``. Bad input raises ``CheckpointError`` with a
+one-line message naming the file, which the command-line tools print as their error.
+torch is imported inside the functions so that importing this module (``cf-export --help``)
+stays cheap.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class CheckpointError(Exception):
+    """A checkpoint file that is missing, unreadable or does not hold what was asked for."""
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """The checkpoint's dict (``weights_only=True``: plain tensors and containers only)."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise CheckpointError(f"{path}: not a torch checkpoint loadable with weights_only=True: {first}") from None
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"{path}: checkpoint holds a {type(ckpt).__name__}, expected a dict")
+    return ckpt
+
+
+def load_actor(path: str | Path):
+    """The ``train.networks.Actor`` (eval mode) of a checkpoint ``{"actor": state_dict, ...}``
+    or of a bare actor state_dict; the hidden width is read from the weights."""
+    from train.networks import Actor
+
+    path = Path(path)
+    ckpt = load_checkpoint(path)
+    state = ckpt.get("actor", ckpt)
+    if not isinstance(state, dict) or "body.0.weight" not in state:
+        raise CheckpointError(f"{path}: no actor state_dict (expected key 'actor' holding train.networks.Actor weights)")
+    actor = Actor(hidden=int(state["body.0.weight"].shape[0]))
+    try:
+        actor.load_state_dict(state)  # obs_offset / obs_scale are buffers: they come with the weights
+    except RuntimeError as exc:
+        first = (str(exc).strip().splitlines() or ["mismatch"])[0]
+        raise CheckpointError(f"{path}: actor weights do not fit train.networks.Actor: {first}") from None
+    return actor.eval()
