@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from runtime.data import load_events
+from runtime.data.download import sha256_file
 from runtime.data.events import write_tidy
 from runtime.data.split import make_split
 from runtime.policy import OnnxPolicy
@@ -107,7 +108,7 @@ def test_export_contract_metadata_and_card(tmp_path, run_dir):
     assert md["train_command"] == "cf-train --preset fast --out runs/tiny --seed 7"  # from run.json's argv
     assert p.metadata_json("trainer_test_metrics") == {"mean_step_reward": 0.5, "collisions": 0}
     assert md["split_sha256"] == split.sha256
-    assert json.loads(md["data_sha256"]) == {"events.csv": export._sha256_file(events_file)}
+    assert json.loads(md["data_sha256"]) == {"events.csv": sha256_file(events_file)}
     assert md["project_version"] == "0.1.0" and md["dt_s"] == "0.1"
     assert json.loads(md["reward"])["ttc_threshold_s"] == 7.0
     assert float(md["train_wall_time_s"]) == 21.5
@@ -280,7 +281,7 @@ def test_real_training_run_exports_with_matching_metrics(tmp_path):
     md = p.metadata
     assert md["training_preset"] == "fast" and md["training_seed"] == "1"
     assert md["train_command"].startswith("cf-train --preset fast --out ")
-    assert json.loads(md["data_sha256"]) == {"events.csv": export._sha256_file(events)}
+    assert json.loads(md["data_sha256"]) == {"events.csv": sha256_file(events)}
     assert md["split_sha256"] == json.loads((run / "split.json").read_text())["split_sha256"]
     ours, trainer = p.metadata_json("test_metrics"), p.metadata_json("trainer_test_metrics")
     for key in ("collisions", "min_ttc_below_5s_share", "mean_step_reward", "headway_1_2s_share"):

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import hashlib
 import json
 import shlex
 import sys
@@ -46,6 +45,8 @@ import numpy as np
 
 from runtime import __version__
 from runtime import constants as C
+from runtime.atomic import atomic_path, write_bytes_atomic, write_text_atomic
+from runtime.data.download import sha256_file
 from runtime.policy import (FORMAT_VERSION, INPUT_NAME, OUTPUT_NAME, OUTPUT_UNITS, STATE_COLUMNS, STATE_UNITS,
                             OnnxPolicy)
 from runtime.reward import RewardConfig
@@ -127,15 +128,7 @@ def build_model(actor, metadata: dict[str, str], opset: int = OPSET):
 
 def write_model(model, out: str | Path) -> Path:
     """Serialise atomically (temporary file, then rename)."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    try:
-        tmp.write_bytes(model.SerializeToString())
-        tmp.replace(out)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return out
+    return write_bytes_atomic(out, model.SerializeToString())
 
 
 # --- parity ----------------------------------------------------------------------------------
@@ -188,14 +181,6 @@ def parity_max_abs_diff(actor, policy: OnnxPolicy, states: np.ndarray, chunk: in
 
 
 # --- provenance from the run folder --------------------------------------------------------------
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _read_json(path: Path) -> Any:
     try:
         return json.loads(path.read_text(encoding="utf-8"))
@@ -288,7 +273,7 @@ def run_provenance(run_dir: Path | None, checkpoint: dict | None = None) -> dict
             out["train_command"] = "cf-train " + shlex.join(argv)
         files = [Path(f) for f in run.get("event_files") or [] if isinstance(f, str)]
         if files and all(f.is_file() for f in files):
-            out["data_sha256"] = {f.name: _sha256_file(f) for f in files}
+            out["data_sha256"] = {f.name: sha256_file(f) for f in files}
     split = _read_json(run_dir / "split.json")
     if isinstance(split, dict) and "split_sha256" in split:
         out["split_sha256"] = split["split_sha256"]
@@ -415,16 +400,6 @@ def model_card(meta: dict[str, str], export_command: str, placeholder: str | Non
     return "\n".join(lines)
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 # --- the command -------------------------------------------------------------------------------
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -504,7 +479,7 @@ def export(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
         "project_version": __version__,
         "onnx_opset": str(args.opset),
         "exporter": "train.export (onnx.helper graph from the actor weights)",
-        "checkpoint_sha256": _sha256_file(args.checkpoint),
+        "checkpoint_sha256": sha256_file(args.checkpoint),
         "checkpoint_name": args.checkpoint.name,
         "reward": json.dumps(RewardConfig().to_dict(), sort_keys=True),
     }
@@ -518,25 +493,35 @@ def export(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
         meta["train_command"] = str(train_command)
     data_sha = prov.get("data_sha256")
     if not isinstance(data_sha, dict) and event_files:
-        data_sha = {p.name: _sha256_file(p) for p in event_files}
+        data_sha = {p.name: sha256_file(p) for p in event_files}
     if isinstance(data_sha, dict):
         meta["data_sha256"] = json.dumps(data_sha, sort_keys=True)
 
-    # Everything is checked on a candidate file beside --out; --out is replaced (atomically)
-    # only by a model that passed, so a failed export never destroys the previous model.
-    candidate = args.out.with_name(f".{args.out.name}.candidate")
+    # Everything is checked on a candidate file beside --out (atomic_path's temporary); --out is
+    # replaced (atomically) only by a model that passed, and a failed check removes the
+    # candidate, so a failed export never destroys the previous model nor leaves a file behind.
+    with atomic_path(args.out) as candidate:
+        def build_and_load(m: dict[str, Any]) -> OnnxPolicy:
+            model = build_model(actor, {k: str(v) for k, v in m.items()}, args.opset)
+            candidate.write_bytes(model.SerializeToString())
+            return OnnxPolicy(candidate)
 
-    def build_and_load(m: dict[str, Any]) -> OnnxPolicy:
-        write_model(build_model(actor, {k: str(v) for k, v in m.items()}, args.opset), candidate)
-        return OnnxPolicy(candidate)
+        policy, parity, vs_float32, n_states = _export_checked(args, actor, meta, events, prov, build_and_load,
+                                                               candidate)
+    policy.path = args.out
+    export_command = "cf-export " + shlex.join(argv)
+    if args.model_card is not None:
+        card_meta = dict(policy.metadata, file_name=args.out.name)
+        write_text_atomic(args.model_card, model_card(card_meta, export_command, args.placeholder))
+    return {"out": str(args.out), "model_sha256": policy.model_sha256, "parity_max_abs_diff_mps2": parity,
+            "vs_torch_float32_mps2": vs_float32,
+            "parity_states": n_states, "test_metrics": json.loads(meta.get("test_metrics", "null")),
+            "seconds": time.perf_counter() - t0}
 
-    try:
-        return _export_checked(args, argv, actor, meta, events, prov, build_and_load, candidate, t0)
-    finally:
-        candidate.unlink(missing_ok=True)
 
-
-def _export_checked(args, argv, actor, meta, events, prov, build_and_load, candidate: Path, t0: float) -> dict:
+def _export_checked(args, actor, meta, events, prov, build_and_load,
+                    candidate: Path) -> tuple[OnnxPolicy, float, float, int]:
+    """Parity, test metrics and the final model on ``candidate``: (policy, parity, vs float32, states)."""
     import onnx
 
     # 1. parity: the graph's weights do not depend on the metadata, so measure it on a first write
@@ -592,16 +577,7 @@ def _export_checked(args, argv, actor, meta, events, prov, build_and_load, candi
     # 3. the final model, with every metadata key, reloaded through the runtime's checks
     policy = build_and_load(meta)
     onnx.checker.check_model(onnx.load(str(candidate)), full_check=True)
-    candidate.replace(args.out)
-    policy.path = args.out
-    export_command = "cf-export " + shlex.join(argv)
-    if args.model_card is not None:
-        card_meta = dict(policy.metadata, file_name=args.out.name)
-        _write_text_atomic(args.model_card, model_card(card_meta, export_command, args.placeholder))
-    return {"out": str(args.out), "model_sha256": policy.model_sha256, "parity_max_abs_diff_mps2": parity,
-            "vs_torch_float32_mps2": vs_float32,
-            "parity_states": n_states, "test_metrics": json.loads(meta.get("test_metrics", "null")),
-            "seconds": time.perf_counter() - t0}
+    return policy, parity, vs_float32, n_states
 
 
 def main(argv: list[str] | None = None) -> int:
