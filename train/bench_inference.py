@@ -21,7 +21,6 @@ and on what else runs on it; run it on a quiet machine.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -29,6 +28,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from runtime.atomic import write_json_atomic
 
 TARGET_P99_US = 50.0
 
@@ -183,13 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"target one-state p99 <= {TARGET_P99_US:.0f} us: {'met' if r['meets_target'] else 'NOT met'} "
           f"({r['onnx_p99_us']:.2f} us); max |onnx - torch float32| on the batch {r['max_abs_diff_mps2']:.2g} m/s^2")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_name(f".{args.json.name}.tmp")
-        try:
-            tmp.write_text(json.dumps(r, indent=2) + "\n", encoding="utf-8")
-            tmp.replace(args.json)
-        finally:
-            tmp.unlink(missing_ok=True)
+        write_json_atomic(args.json, r, indent=2)
     return 0
 
 
