@@ -218,7 +218,8 @@ def plot_reward_curve_rows(rows: Sequence[Mapping[str, float]], path: Path) -> P
             if r.get("best") and "test_mean_step_reward" in r]
     if best:
         ax.plot(*best[-1], marker="*", ms=12, color="C3", ls="none", label="selected model")
-    ax.axhline(0.64, color="C3", ls="--", lw=1, label="paper, converged (~0.64)")
+    ax.axhline(C.PAPER_DDPG_STEP_REWARD, color="C3", ls="--", lw=1,
+               label=f"paper, converged (~{C.PAPER_DDPG_STEP_REWARD:g})")
     ax.set_xlabel("training episode")
     ax.set_ylabel("average step reward")
     ax.grid(alpha=0.3)
