@@ -13,16 +13,6 @@ from runtime.controllers import make_controller
 from runtime.simulation import rollout
 
 
-def constant_leader_event(leader_mps: float, follower_mps: float, spacing_m: float, seconds: float) -> np.ndarray:
-    n = int(seconds / C.DT_S) + 1
-    m = np.empty((n, 4))
-    m[:, 0] = spacing_m
-    m[:, 1] = follower_mps
-    m[:, 3] = leader_mps
-    m[:, 2] = m[:, 3] - m[:, 1]
-    return m
-
-
 def test_law_matches_hand_computation_and_bounds():
     p = AccParams(time_gap_s=1.5, standstill_gap_m=3.0, gap_gain_per_s2=0.2, speed_gain_per_s=0.5)
     ctrl = AccController(p)
@@ -36,9 +26,9 @@ def test_law_matches_hand_computation_and_bounds():
 
 @pytest.mark.parametrize("params", [AccParams(), AccParams(time_gap_s=2.0, standstill_gap_m=4.0,
                                                            gap_gain_per_s2=0.5, speed_gain_per_s=1.0)])
-def test_converges_to_the_desired_time_gap_behind_a_constant_speed_leader(params):
+def test_converges_to_the_desired_time_gap_behind_a_constant_speed_leader(params, event_from_leader):
     leader = 15.0
-    event = constant_leader_event(leader, follower_mps=11.0, spacing_m=45.0, seconds=120.0)
+    event = event_from_leader(np.full(int(120.0 / C.DT_S) + 1, leader), follower_mps=11.0, spacing_m=45.0)
     traj = rollout(AccController(params), [event])
     assert not traj.collided[0]
     n = traj.lengths[0]

@@ -16,15 +16,6 @@ from runtime.simulation import rollout
 SMALL = MpcParams(horizon_steps=6)
 
 
-def event_from_leader(leader_mps: np.ndarray, follower_mps: float, spacing_m: float) -> np.ndarray:
-    m = np.empty((len(leader_mps), 4))
-    m[:, 0] = spacing_m
-    m[:, 1] = follower_mps
-    m[:, 3] = leader_mps
-    m[:, 2] = m[:, 3] - m[:, 1]
-    return m
-
-
 def test_prediction_matrices_reproduce_the_kinematic_update():
     """e = e_free - E u must equal the gap error of stepping the paper's kinematics with u."""
     p = MpcParams(horizon_steps=8, time_gap_s=1.4, standstill_gap_m=3.0)
@@ -80,7 +71,7 @@ def test_osqp_matches_scipy_when_bounds_are_active():
         assert abs(a[i] - accel_prev[i]) == pytest.approx(step, abs=1e-4)
 
 
-def test_closed_loop_respects_accel_and_jerk_bounds_and_tracks_the_gap():
+def test_closed_loop_respects_accel_and_jerk_bounds_and_tracks_the_gap(event_from_leader):
     p = MpcParams(horizon_steps=8, jerk_max_mps3=5.0)
     t = np.arange(0, 60.0, C.DT_S)
     # cruise at 20 m/s, brake hard to 5 m/s, then hold: the controller must brake within its bounds
@@ -100,7 +91,7 @@ def test_closed_loop_respects_accel_and_jerk_bounds_and_tracks_the_gap():
     assert len(ctrl.solve_times_s) == n - 1 and ctrl.not_solved == 0
 
 
-def test_a_batch_is_the_same_as_each_event_alone():
+def test_a_batch_is_the_same_as_each_event_alone(event_from_leader):
     rng = np.random.default_rng(1)
     events = []
     for i in range(3):
