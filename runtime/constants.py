@@ -76,5 +76,8 @@ PAPER_HUMAN_MIN_TTC_BELOW_5S_SHARE: float = 0.35  # "Nearly 35% of NGSIM minimum
 PAPER_DDPG_MIN_TTC_BELOW_5S_SHARE: float = 0.08  # "only about 8% of DDPG minimum TTCs"
 PAPER_DDPG_STEP_REWARD: float = 0.64  # average step reward once training converges (Fig. "train")
 PAPER_EVENTS: int = 1341  # car-following events the paper extracted from NGSIM I-80
+PAPER_DDPG_JERK_RANGE_MPS3: float = 5.0  # DDPG jerk "-5 to 5 m/s^3" (Fig. "jerkres")
+PAPER_HUMAN_JERK_RANGE_MPS3: float = 10.0  # NGSIM jerk "-10 to 10 m/s^3"
+PAPER_HUMAN_HEADWAY_RANGE_S: tuple[float, float] = (0.0, 6.0)  # NGSIM headways "0s to 6s" (Fig. "hdwres")
 
 # Table I and section "Exploration Noise of Action" live in train/config.py (torch side).

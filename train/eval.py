@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime import constants as C
 from runtime.atomic import write_json_atomic, write_text_atomic
 from runtime.data.events import EventDataError, EventSet, load_events
 from runtime.data.ngsim import DATA_DIR_ENV, require_event_files
@@ -45,16 +46,6 @@ EVAL_KEYS: tuple[str, ...] = (
 )
 """The metric keys of the JSON, per controller (scripts read them; runtime.metrics defines them)."""
 
-PAPER = {
-    "ddpg_min_ttc_below_5s_share": 0.08,
-    "human_min_ttc_below_5s_share": 0.35,
-    "ddpg_headway_range_s": (1.0, 2.0),
-    "human_headway_range_s": (0.0, 6.0),
-    "ddpg_jerk_range_mps3": 5.0,
-    "human_jerk_range_mps3": 10.0,
-    "ddpg_mean_step_reward": 0.64,
-}
-"""Zhu et al. 2020, section Results: the figures the paper states in words."""
 
 # metric -> +1 when higher is better, -1 when lower is better (what "beats" means)
 BETTER = {"collisions": -1, "min_ttc_below_5s_share": -1, "headway_1_2s_share": +1, "jerk_abs_p99_mps3": -1,
@@ -176,8 +167,8 @@ def mpc_single_event_times_s(event, max_steps: int = 300) -> list[float]:
 
 # --- the report --------------------------------------------------------------------------
 
-def _pct(x) -> str:
-    return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{100 * x:.1f} %"
+def _pct(x, digits: int = 1) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{100 * x:.{digits}f} %"
 
 
 def _num(x, digits: int = 3) -> str:
@@ -272,21 +263,23 @@ def write_report(path: Path, ev: Evaluation, command: str, split_desc: str, figu
     d, h = m.get("ddpg"), m.get(HUMAN)
     lines += ["", "## The paper's numbers beside ours", "",
               "| claim (Zhu et al. 2020, Results) | paper | ours |", "|---|---|---|"]
-    lines.append(f"| DDPG events with minimum TTC < 5 s | 8 % | "
+    lines.append(f"| DDPG events with minimum TTC < 5 s | {_pct(C.PAPER_DDPG_MIN_TTC_BELOW_5S_SHARE, 0)} | "
                  f"{_pct(d['min_ttc_below_5s_share']) if d else 'n/a'} |")
-    lines.append(f"| human events with minimum TTC < 5 s | 35 % | "
+    lines.append(f"| human events with minimum TTC < 5 s | {_pct(C.PAPER_HUMAN_MIN_TTC_BELOW_5S_SHARE, 0)} | "
                  f"{_pct(h['min_ttc_below_5s_share']) if h else 'n/a'} |")
-    lines.append("| DDPG headway | always within 1-2 s | "
+    lines.append(f"| DDPG headway | always within {C.HEADWAY_BAND_S[0]:g}-{C.HEADWAY_BAND_S[1]:g} s | "
                  + (f"{_pct(d['headway_1_2s_share'])} of steps in 1-2 s; p1-p99 {_num(d['headway_p1_s'], 2)}-"
                     f"{_num(d['headway_p99_s'], 2)} s" if d else "n/a") + " |")
-    lines.append("| human headway | 0-6 s, many < 1 s and > 3 s | "
+    lo, hi = C.PAPER_HUMAN_HEADWAY_RANGE_S
+    lines.append(f"| human headway | {lo:g}-{hi:g} s, many < 1 s and > 3 s | "
                  + (f"{_pct(h['headway_1_2s_share'])} of steps in 1-2 s; p1-p99 {_num(h['headway_p1_s'], 2)}-"
                     f"{_num(h['headway_p99_s'], 2)} s" if h else "n/a") + " |")
-    lines.append(f"| DDPG jerk | within +-5 m/s^3 | "
+    lines.append(f"| DDPG jerk | within +-{C.PAPER_DDPG_JERK_RANGE_MPS3:g} m/s^3 | "
                  f"{'abs jerk p99 ' + _num(d['jerk_abs_p99_mps3'], 2) + ' m/s^3' if d else 'n/a'} |")
-    lines.append(f"| human jerk | within +-10 m/s^3 | "
+    lines.append(f"| human jerk | within +-{C.PAPER_HUMAN_JERK_RANGE_MPS3:g} m/s^3 | "
                  f"{'abs jerk p99 ' + _num(h['jerk_abs_p99_mps3'], 2) + ' m/s^3' if h else 'n/a'} |")
-    lines.append(f"| DDPG mean step reward (converged) | about 0.64 | {_num(d['mean_step_reward']) if d else 'n/a'} |")
+    lines.append(f"| DDPG mean step reward (converged) | about {C.PAPER_DDPG_STEP_REWARD:g} | "
+                 f"{_num(d['mean_step_reward']) if d else 'n/a'} |")
     lines += ["", "The paper's DDPG was trained on 1,341 NGSIM events (its own 70/30 split); ours on the 557 public "
               "ones, so the shares are comparable in kind, not to the digit.", "",
               "## Where the learned controller beats the classical ones, and where not", ""]
