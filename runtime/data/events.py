@@ -112,15 +112,6 @@ class EventSet:
         wanted = set(hashes)
         return EventSet([e for e in self.events if e.hash in wanted], dict(self.per_file), self.duplicates_removed)
 
-    def padded(self) -> tuple[np.ndarray, np.ndarray]:
-        """All events as one array (N, T_max, 4), padded with the last row, and lengths (N,)."""
-        lengths = np.array([e.steps for e in self.events], dtype=np.int64)
-        out = np.empty((len(self.events), int(lengths.max(initial=0)), 4), dtype=np.float64)
-        for i, e in enumerate(self.events):
-            out[i, : e.steps] = e.matrix
-            out[i, e.steps :] = e.matrix[-1]
-        return out, lengths
-
 
 def validate_event(matrix: object, source: str, index: int) -> np.ndarray:
     """Return the event as a float64 (T, 4) array, or raise naming file and event."""
