@@ -240,12 +240,11 @@ def write_report(path: Path, ev: Evaluation, command: str, split_desc: str, figu
     m = ev.metrics
     lines = [f"# Evaluation: {len(ev.events)} events ({split_desc})", "", f"Command: `{command}`", ""]
     if "ddpg" in m:
-        import hashlib
-
+        from runtime.data.download import sha256_file
         from runtime.policy import default_model_path
 
         model = Path(model_path) if model_path else default_model_path()
-        digest = hashlib.sha256(model.read_bytes()).hexdigest()
+        digest = sha256_file(model)
         lines += [f"DDPG model: `{model.name}` (sha256 `{digest[:16]}...`).", ""]
     lines += ["Every controller drove every event closed loop (`runtime.simulation.rollout`, the training "
               "kinematics) and was scored by `runtime.metrics.score`, like the human drivers' recorded trajectories.",
