@@ -1,10 +1,8 @@
 """Sensor/actuator sources for the runtime loop (no torch).
 
-One small protocol (``interfaces.base.Source``), one module per source, picked by name
-with :func:`open_source`: ``replay`` is the closed-loop NGSIM replay; any other name is a
-CAN channel (``vcan0``, ``can0``) opened with python-can.
+Each source is one module that implements ``runtime.contracts.Source`` and registers a
+``runtime.contracts.SourcePlugin`` under the ``cf.sources`` entry-point group:
+``replay`` (closed-loop event replay, ``interfaces.replay``) and ``can`` (python-can,
+``interfaces.can_source``, with the DBC codec, the vehicle simulator and fault injection
+beside it). This package imports ``runtime``; ``runtime`` never imports it.
 """
-
-from interfaces.base import Command, ControllerState, SensorReading, Source
-
-__all__ = ["Command", "ControllerState", "SensorReading", "Source"]

@@ -55,7 +55,7 @@ from pathlib import Path
 
 import cantools
 
-from interfaces.base import ControllerState
+from runtime.contracts import ControllerState
 
 DBC_PATH = Path(__file__).with_name("car_following.dbc")
 

@@ -34,11 +34,13 @@ counters for the run summary.
 from __future__ import annotations
 
 import math
+import re
 import time
+from collections.abc import Iterator
+from typing import Any
 
 import can
 
-from interfaces.base import Command, ControllerState, SensorReading, Source
 from interfaces.can_codec import (
     COMMAND_FRAME_ID,
     COUNTER_MODULO,
@@ -49,6 +51,16 @@ from interfaces.can_codec import (
     RxCounts,
     SensorFrame,
     default_codec,
+)
+from runtime.contracts import (
+    Command,
+    ControllerState,
+    Run,
+    RunContext,
+    SensorReading,
+    Source,
+    SourceOpenError,
+    SourcePlugin,
 )
 
 DEFAULT_PERIOD_S = 0.1
@@ -115,6 +127,10 @@ class CanSource(Source):
         self._closed = False
 
     # -- Source ---------------------------------------------------------------------------
+    @property
+    def label(self) -> str:
+        return f"{self.interface}:{self.channel}"
+
     def read(self) -> SensorReading:
         accepted: SensorFrame | None = None
         fault: str | None = None
@@ -182,3 +198,59 @@ class CanSource(Source):
         out = {f"rx_{k}": v for k, v in self.counts.as_dict().items()}
         out.update(tx_commands=self.commands_sent, tx_errors=self.send_errors, bus_errors=self.bus_errors)
         return out
+
+
+DEFAULT_INTERFACE = "socketcan"
+CHANNEL_NAME = re.compile(r"^(v|vx|sl)?can\d+$|^[a-z][a-z0-9+.-]*://", re.IGNORECASE)
+"""Names taken as CAN channels without --can-interface: can0, vcan0, vxcan1, slcan0, or a URL
+(a network interface such as python-can-remote's ws://host:port/)."""
+
+
+class CanPlugin(SourcePlugin):
+    """``--source CHANNEL``: a CAN bus through python-can (``--source can`` is vcan0)."""
+
+    name = "can"
+    summary = ("a CAN bus through python-can: --source CHANNEL (can0, vcan0, slcan0, a URL; any name with "
+               "--can-interface), the vehicle at the other end (cf-vehicle-sim); real time unless --fast")
+    realtime_by_default = True
+
+    def add_arguments(self, parser: Any) -> None:
+        parser.add_argument("--can-interface", default=None, metavar="NAME",
+                            help=f"python-can interface of the channel: {DEFAULT_INTERFACE} (Linux, the default), "
+                                 "virtual (a bus inside this process, for tests and the one-process demo), or any "
+                                 "other python-can interface; giving it makes any --source name a CAN channel")
+        parser.add_argument("--with-vehicle-sim", action="store_true",
+                            help="run the vehicle simulator (the other end of the bus) inside this process, "
+                                 "stepped once per period by the loop, over --events / --event; use with "
+                                 "--can-interface virtual")
+
+    def accepts_name(self, name: str, args: Any) -> bool:
+        return args.can_interface is not None or bool(CHANNEL_NAME.match(name))
+
+    def uses_events(self, args: Any) -> bool:
+        return bool(args.with_vehicle_sim)
+
+    def runs(self, name: str, args: Any, context: RunContext) -> Iterator[Run]:
+        channel = "vcan0" if name == self.name else name
+        interface = args.can_interface or DEFAULT_INTERFACE
+        peers: dict[str, Any] = {}
+        if args.with_vehicle_sim:
+            from interfaces.vehicle_sim import VehicleSim
+
+            try:
+                peers["vehicle_sim"] = VehicleSim(channel, interface, list(context.events()), None,
+                                                  period_s=context.dt_s)
+            except Exception as exc:  # python-can raises OSError / CanError subclasses per backend
+                raise SourceOpenError(f"--with-vehicle-sim: cannot start the vehicle simulator on {channel}: "
+                                      f"{exc}") from None
+        try:
+            source = CanSource(channel, interface, period_s=context.dt_s)
+        except Exception as exc:
+            for peer in peers.values():
+                peer.close()
+            raise SourceOpenError(f"--source {channel}: {exc}") from None
+        sim = peers.get("vehicle_sim")
+        yield Run(source, peers, stop=(lambda: sim.finished) if sim is not None else None)
+
+
+PLUGIN = CanPlugin()

@@ -1,4 +1,4 @@
-"""Closed-loop replay of one car-following event: the ``replay`` source.
+"""Closed-loop replay of car-following events: the ``replay`` source.
 
 The leader's speed comes from the event; the follower is moved from the commanded
 acceleration by the project's one simulator (``runtime.simulation.BatchSimulator`` with
@@ -8,13 +8,26 @@ trained on) and the true leader speed for logging.
 
 One ``read()`` then one ``send()`` per period: ``send`` steps the simulator. The source
 is ``finished`` after the event's last data row or a collision (``collided``).
+
+``PLUGIN`` registers it as ``cf-runtime --source replay`` (entry point ``cf.sources``): one
+run per event chosen by ``--events`` / ``--event``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from typing import Any
+
 import numpy as np
 
-from interfaces.base import Command, SensorReading, Source
+from runtime.contracts import (
+    Command,
+    Run,
+    RunContext,
+    SensorReading,
+    Source,
+    SourcePlugin,
+)
 from runtime.data.events import Event
 from runtime.simulation import BatchSimulator
 
@@ -26,17 +39,25 @@ class ReplaySource(Source):
 
     def __init__(self, event: Event | np.ndarray, label: str | None = None) -> None:
         matrix = event.matrix if isinstance(event, Event) else np.asarray(event, dtype=np.float64)
-        self.label = label or (f"{event.source}#{event.index}" if isinstance(event, Event) else "event")
+        self._label = label or (f"{event.source}#{event.index}" if isinstance(event, Event) else "event")
         self._sim = BatchSimulator([matrix], n_slots=1)
         self._sim.load([0], [0])
         self.steps_total = int(len(matrix) - 1)
         """Commands the event takes (one per data row but the last)."""
-        self.collided = False
+        self._collided = False
         self._closed = False
+
+    @property
+    def label(self) -> str:
+        return self._label
 
     @property
     def finished(self) -> bool:
         return self._closed or not bool(self._sim.active[0])
+
+    @property
+    def collided(self) -> bool:
+        return self._collided
 
     @property
     def step_index(self) -> int:
@@ -55,7 +76,25 @@ class ReplaySource(Source):
         if self.finished:
             return
         res = self._sim.step(np.array([command.accel_mps2], dtype=np.float64))
-        self.collided = self.collided or bool(res.terminated[0])
+        self._collided = self._collided or bool(res.terminated[0])
 
     def close(self) -> None:
         self._closed = True
+
+
+class ReplayPlugin(SourcePlugin):
+    """``--source replay``: every chosen event in turn, closed loop, in this process."""
+
+    name = "replay"
+    summary = ("drive the events closed loop in-process (--events files, else the NGSIM files, else the bundled "
+               "scenarios); as fast as possible unless --realtime")
+
+    def uses_events(self, args: Any) -> bool:
+        return True
+
+    def runs(self, name: str, args: Any, context: RunContext) -> Iterator[Run]:
+        for event in context.events():
+            yield Run(ReplaySource(event), steps=event.steps - 1)
+
+
+PLUGIN = ReplayPlugin()

@@ -51,7 +51,6 @@ from pathlib import Path
 import can
 import numpy as np
 
-from interfaces.base import ControllerState
 from interfaces.can_codec import (
     COMMAND_FRAME_ID,
     COUNTER_MODULO,
@@ -65,6 +64,7 @@ from interfaces.can_codec import (
 from interfaces.can_source import MAX_FRAMES_PER_READ, BusUnavailableError, open_bus
 from runtime import constants as C
 from runtime.atomic import write_json_atomic
+from runtime.contracts import ControllerState
 from runtime.data.events import Event, EventDataError, EventSet, validate_event
 from runtime.simulation import BatchSimulator
 
@@ -391,7 +391,7 @@ def _default_events() -> object:
 
     if len(default_event_files()) == len(NGSIM_FILES):
         return None
-    from interfaces.scenarios import scenario_events
+    from runtime.scenarios import scenario_events
 
     print(f"cf-vehicle-sim: no NGSIM data in {default_data_dir()}; driving the bundled scenarios", file=sys.stderr)
     return scenario_events()

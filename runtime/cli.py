@@ -1,12 +1,14 @@
-"""`cf-runtime`: the deterministic 10 Hz controller over NGSIM replay or a CAN bus.
+"""`cf-runtime`: the deterministic 10 Hz controller over a pluggable source.
 
     cf-runtime --source replay                          # all NGSIM events, as fast as possible
     cf-runtime --source replay --event 3 --realtime     # one event at 10 Hz
     cf-runtime --source vcan0                           # SocketCAN; the vehicle is cf-vehicle-sim
     cf-runtime --source vcan0 --can-interface virtual --with-vehicle-sim   # one process
 
-Every run writes a Rerun recording (default runs/<timestamp>.rrd; open it with
-`rerun FILE.rrd`) and prints a summary; --json writes the summary as JSON.
+Sources and controllers are plugins found by name (entry points ``cf.sources`` and
+``cf.controllers``); each source adds its own options below. Every run writes a Rerun
+recording (default runs/<timestamp>.rrd; open it with `rerun FILE.rrd`) and prints a
+summary; --json writes the summary as JSON.
 """
 
 from __future__ import annotations
@@ -14,10 +16,14 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 from typing import Any
 
+from runtime import plugins
 from runtime.atomic import write_json_atomic
+from runtime.contracts import Run, RunContext, SourceOpenError, SourcePlugin
 
 EXIT_USAGE = 2
 
@@ -26,34 +32,56 @@ class CliError(Exception):
     """A user error: one line naming the option or file, exit code 2."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+@cache
+def source_plugins() -> dict[str, SourcePlugin]:
+    """Every registered source plugin, by name (loads their modules)."""
+    return {name: plugins.load(plugins.SOURCES_GROUP, name, "source") for name in plugins.names(plugins.SOURCES_GROUP)}
+
+
+class _Recorder:
+    """Hands a plugin an argument group and records the options it adds (its ``add_argument``
+    returns argparse's Action), so options of a source that was not chosen can be refused."""
+
+    def __init__(self, group: argparse._ArgumentGroup) -> None:
+        self._group = group
+        self.actions: list[argparse.Action] = []
+
+    def add_argument(self, *names: str, **kwargs: Any) -> argparse.Action:
+        action = self._group.add_argument(*names, **kwargs)
+        self.actions.append(action)
+        return action
+
+
+def build_parser() -> tuple[argparse.ArgumentParser, dict[str, list[argparse.Action]]]:
+    """The parser, and the options each source plugin added (by source name)."""
     from runtime.controllers import available_controllers
 
+    sources = source_plugins()
     p = argparse.ArgumentParser(
         prog="cf-runtime", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     src = p.add_argument_group("source")
-    src.add_argument("--source", default="replay", metavar="replay|CHANNEL",
-                     help="'replay' drives NGSIM events (or the bundled scenarios) closed loop in-process; any other "
-                          "name is a CAN channel (e.g. vcan0) opened with python-can (default: replay)")
-    src.add_argument("--can-interface", default="socketcan", metavar="NAME",
-                     help="python-can interface for a CAN source: socketcan (Linux, default) or virtual "
-                          "(a bus inside this process, for tests and the one-process demo)")
-    src.add_argument("--with-vehicle-sim", action="store_true",
-                     help="CAN only: run the vehicle simulator (the other end of the bus) inside this process, "
-                          "stepped once per period by the loop; use with --can-interface virtual")
+    listing = "; ".join(f"'{n}': {pl.summary}" for n, pl in sources.items())
+    src.add_argument("--source", default="replay", metavar="NAME",
+                     help=f"a registered source ({listing}), else a CAN channel name (default: replay)")
     src.add_argument("--events", nargs="+", metavar="FILE",
-                     help="event files (.mat, .npy, .csv, .parquet) for replay and the vehicle sim "
-                          "(default: the NGSIM files in data/ngsim or $CF_DATA_DIR; without them, the bundled "
-                          "scenarios)")
+                     help="event files (.mat, .npy, .csv, .parquet) for the sources that drive events (replay, the "
+                          "in-process vehicle sim); default: the NGSIM files in data/ngsim or $CF_DATA_DIR, without "
+                          "them the bundled scenarios")
     src.add_argument("--event", default="all", metavar="INDEX|all",
                      help="which event to drive: an index into the loaded events, or 'all' one after the other "
                           "(default: all)")
+    own: dict[str, list[argparse.Action]] = {}
+    for name, plugin in sources.items():
+        recorder = _Recorder(p.add_argument_group(f"source '{name}'"))
+        plugin.add_arguments(recorder)
+        own[name] = recorder.actions
     ctl = p.add_argument_group("controller")
     ctl.add_argument("--controller", default="ddpg", choices=available_controllers(),
-                     help="ddpg: the exported ONNX policy; idm: the Intelligent Driver Model (default: ddpg)")
+                     help="a registered controller: ddpg is the exported ONNX policy; idm, idm-calibrated, acc and mpc "
+                          "are the classical baselines (default: ddpg)")
     ctl.add_argument("--model", metavar="FILE",
-                     help="ONNX model for ddpg (default: the shipped runtime/assets/ddpg_default.onnx), or a JSON "
-                          "of IDM parameters for idm")
+                     help="the controller's model or parameter file: an ONNX model for ddpg (default: the shipped "
+                          "runtime/assets/ddpg_default.onnx), a JSON of parameters for idm, acc, mpc")
     ctl.add_argument("--collision-override", action="store_true",
                      help="enable the supervisor's stopping-distance collision override (full braking while the "
                           "follower could not stop behind the leader); off by default")
@@ -78,40 +106,23 @@ def build_parser() -> argparse.ArgumentParser:
                      help="also stream to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     out.add_argument("--no-rerun", action="store_true", help="do not log to Rerun at all (no recording file)")
     out.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return p
+    return p, own
 
 
 # -- helpers ------------------------------------------------------------------------------
-def load_events(files: list[str] | None) -> tuple[list, str]:
-    """(events, what they are); the bundled scenarios when no file is given and NGSIM is absent."""
-    from runtime.data.events import EventDataError, load_events as load
-    from runtime.data.ngsim import NGSIM_FILES, default_data_dir, default_event_files
-
-    if files:
-        try:
-            return list(load(files).events), ", ".join(files)
-        except EventDataError as exc:
-            raise CliError(f"--events: {exc}") from None
-    found = default_event_files()
-    if len(found) == len(NGSIM_FILES):
-        return list(load(found).events), f"NGSIM ({default_data_dir()})"
-    from interfaces.scenarios import SCENARIOS, scenario_events
-
-    print(f"cf-runtime: NGSIM event files not found in {default_data_dir()} (run `cf-data download`); "
-          f"running the {len(SCENARIOS)} bundled scenarios instead: {', '.join(SCENARIOS)}", file=sys.stderr)
-    return scenario_events(), "bundled scenarios"
-
-
-def select_events(events: list, which: str) -> list[int]:
-    if which == "all":
-        return list(range(len(events)))
-    try:
-        i = int(which)
-    except ValueError:
-        raise CliError(f"--event: expected an index or 'all', got {which!r}") from None
-    if not 0 <= i < len(events):
-        raise CliError(f"--event: index {i} out of range; {len(events)} events loaded (0..{len(events) - 1})")
-    return [i]
+def resolve_source(name: str, args: argparse.Namespace) -> SourcePlugin:
+    """The plugin of ``--source name``: a registered name, else the plugin that accepts it
+    (a CAN channel), else a CliError listing the registered sources."""
+    sources = source_plugins()
+    if not name:
+        raise CliError("--source: empty name")
+    if name in sources:
+        return sources[name]
+    for plugin in sources.values():
+        if plugin.accepts_name(name, args):
+            return plugin
+    raise CliError(f"--source {name}: not a registered source ({', '.join(sources) or 'none installed'}) and not a "
+                   f"CAN channel name (can0, vcan0, slcan0, a URL, or any name with --can-interface)")
 
 
 def make_controller(args: argparse.Namespace):
@@ -123,6 +134,37 @@ def make_controller(args: argparse.Namespace):
         return make(args.controller, model_path=args.model)
     except (ValueError, OSError) as exc:  # PolicyLoadError is a ValueError
         raise CliError(f"--model: {exc}") from None
+
+
+@dataclass
+class _Events:
+    """--events / --event, loaded on first use (a CAN run without the vehicle sim needs none)."""
+
+    files: list[str] | None
+    which: str
+    chosen: Any = None
+
+    def __call__(self) -> list:
+        if self.chosen is None:
+            from runtime.data.events import EventDataError
+            from runtime.data.selection import choose_events, select_events
+
+            try:
+                choice = choose_events(self.files)
+            except (EventDataError, FileNotFoundError) as exc:
+                raise CliError(f"--events: {exc}") from None
+            try:
+                indices = select_events(choice.events, self.which)
+            except ValueError as exc:
+                raise CliError(f"--event: {exc}") from None
+            if choice.note:
+                print(f"cf-runtime: {choice.note}", file=sys.stderr)
+            self.chosen = ([choice.events[i] for i in indices], choice.description)
+        return self.chosen[0]
+
+    @property
+    def description(self) -> str | None:
+        return self.chosen[1] if self.chosen is not None else None
 
 
 def print_summary(s: dict[str, Any]) -> None:
@@ -141,20 +183,31 @@ def print_summary(s: dict[str, Any]) -> None:
     print(f"command_sha256 {s['command_sha256']}")
 
 
-# -- the run ---------------------------------------------------------------------------------
-def run(args: argparse.Namespace) -> dict[str, Any]:
-    from interfaces.registry import is_can_channel, open_source
-    from runtime.loop import Loop
-    from runtime.supervisor import Supervisor, SupervisorConfig
-
-    is_can = is_can_channel(args.source)
-    if args.with_vehicle_sim and not is_can:
-        raise CliError("--with-vehicle-sim: only for a CAN source (the replay source simulates the vehicle itself)")
+def _check_options(args: argparse.Namespace, plugin: SourcePlugin, own: dict[str, list[argparse.Action]]) -> None:
+    """Errors that need no work: options of another source, bad numbers, conflicting outputs."""
+    for name, actions in own.items():
+        if name == plugin.name:
+            continue
+        for action in actions:
+            if getattr(args, action.dest) != action.default:
+                raise CliError(f"{action.option_strings[0]}: an option of the '{name}' source, not of "
+                               f"'{plugin.name}' (--source {args.source})")
+    if (args.events or args.event != "all") and not plugin.uses_events(args):
+        raise CliError(f"--events/--event: the '{plugin.name}' source drives no events here")
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
         raise CliError(f"--seconds: must be a positive number, got {args.seconds}")
     if args.no_rerun and (args.rrd or args.spawn or args.connect):
         raise CliError("--no-rerun: cannot be combined with --rrd, --spawn or --connect")
-    realtime = args.realtime if args.realtime is not None else is_can
+
+
+# -- the run ---------------------------------------------------------------------------------
+def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict[str, Any]:
+    from runtime.loop import Loop
+    from runtime.supervisor import Supervisor, SupervisorConfig
+
+    plugin = resolve_source(args.source, args)
+    _check_options(args, plugin, own)
+    realtime = args.realtime if args.realtime is not None else plugin.realtime_by_default
     if args.rt_priority is not None:
         from runtime.ratekeeper import set_realtime_priority
 
@@ -165,13 +218,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         except (ValueError, OSError) as exc:
             raise CliError(f"--rt-priority: {exc}") from None
     controller = make_controller(args)
-    need_events = not is_can or args.with_vehicle_sim
-    events, events_what = load_events(args.events) if need_events else ([], "none (external vehicle)")
-    indices = select_events(events, args.event) if need_events else []
-
-    from runtime.loop import controller_dt_s
-
-    dt_s = controller_dt_s(controller)
+    dt_s = controller.dt_s
+    events = _Events(args.events, args.event)
+    context = RunContext(dt_s=dt_s, events=events)
+    if plugin.uses_events(args):
+        events()  # errors in --events / --event before any recording starts
     max_steps = int(round(args.seconds / dt_s)) if args.seconds is not None else None
     log = None
     rrd_path: Path | None = None
@@ -187,30 +238,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     supervisor = Supervisor(SupervisorConfig(collision_override=args.collision_override), dt_s=dt_s)
     loop = Loop(controller, supervisor, realtime=realtime, dt_s=dt_s, log=log)
     interrupted = False
-    progress = None
     extra: dict[str, Any] = {}
     try:
-        if not is_can:
-            total = sum(events[i].steps - 1 for i in indices)
-            if max_steps is not None:
-                total = min(total, max_steps)
-            if not args.no_progress and len(indices) > 1:
-                from tqdm import tqdm
-
-                progress = tqdm(total=total, unit="step", desc="replay", file=sys.stderr, mininterval=0.5)
-            for i in indices:
-                left = None if max_steps is None else max_steps - loop.steps
-                if left is not None and left <= 0:
-                    break
-                with open_source("replay", event=events[i]) as source:
-                    done = loop.run(source, max_steps=left)
-                if progress is not None:
-                    progress.update(done)
-        else:
-            extra = run_can(args, loop, events, indices, max_steps, open_source)
+        extra = _drive(plugin, args, context, loop, max_steps, progress=not args.no_progress)
     except KeyboardInterrupt:
         interrupted = True
-    except CliError:
+    except (CliError, SourceOpenError):
         if log is not None:  # nothing ran: leave no empty recording behind
             log.close()
             log = None
@@ -218,66 +251,70 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 rrd_path.unlink(missing_ok=True)
         raise
     finally:
-        if progress is not None:
-            progress.close()
         if log is not None:
             log.close()
-    describe = getattr(controller, "describe", None)
     return loop.summary(
         source=args.source,
-        can_interface=args.can_interface if is_can else None,
-        events=events_what,
-        event=args.event if need_events else None,
+        events=events.description,
+        event=args.event if plugin.uses_events(args) else None,
         collision_override=args.collision_override,
         rrd=str(rrd_path) if rrd_path else None,
         interrupted=interrupted,
-        model=describe() if callable(describe) else None,
+        model=controller.describe(),
         **extra,
     )
 
 
-def run_can(args: argparse.Namespace, loop, events: list, indices: list[int], max_steps: int | None,
-            open_source) -> dict[str, Any]:
-    """One run over a CAN channel, with the vehicle simulator in-process if asked; returns
-    the receiver's (and the vehicle sim's) counters for the summary."""
-    try:
-        source = open_source(args.source, interface=args.can_interface, period_s=loop.dt_s)
-    except Exception as exc:  # python-can raises OSError / CanError subclasses per backend
-        raise CliError(f"--source {args.source}: {exc}") from None
-    peers = []
+def _drive(plugin: SourcePlugin, args: argparse.Namespace, context: RunContext, loop, max_steps: int | None,
+           progress: bool) -> dict[str, Any]:
+    """Every run of the plugin through the loop; returns the sources' and peers' counters."""
     extra: dict[str, Any] = {}
-    try:
-        if args.with_vehicle_sim:
-            from interfaces.vehicle_sim import VehicleSim
+    bar = None
+    if progress and plugin.uses_events(args) and len(context.events()) > 1:
+        from tqdm import tqdm
 
-            event_index = indices[0] if len(indices) == 1 else None
+        total = sum(e.steps - 1 for e in context.events())
+        bar = tqdm(total=total if max_steps is None else min(total, max_steps), unit="step", desc=plugin.name,
+                   file=sys.stderr, mininterval=0.5)
+    try:
+        for r in plugin.runs(args.source, args, context):
+            left = None if max_steps is None else max_steps - loop.steps
+            if left is not None and left <= 0:
+                _close(r)
+                break
             try:
-                peers.append(VehicleSim(args.source, args.can_interface, events, event_index, period_s=loop.dt_s))
-            except Exception as exc:
-                raise CliError(f"--with-vehicle-sim: cannot start the vehicle simulator on {args.source}: "
-                               f"{exc}") from None
-        with source:
-            stop = (lambda: all(p.finished for p in peers)) if peers else None
-            try:
-                loop.run(source, max_steps=max_steps, peers=peers, stop=stop)
+                with r.source:
+                    done = loop.run(r.source, max_steps=left, peers=list(r.peers.values()), stop=r.stop)
             finally:
-                summary = getattr(source, "summary", None)
-                if callable(summary):
-                    extra["can"] = summary()
-                if peers:
-                    extra["vehicle_sim"] = peers[0].summary()
+                _close(r, extra, plugin.name)
+            if bar is not None:
+                bar.update(done)
+    except SourceOpenError as exc:
+        raise CliError(str(exc)) from None
     finally:
-        for p in peers:
-            p.close()
+        if bar is not None:
+            bar.close()
     return extra
 
 
+def _close(r: Run, extra: dict[str, Any] | None = None, name: str = "") -> None:
+    """Close the run's source and peers; keep their counters (the last run's) for the summary."""
+    if extra is not None:
+        if (s := r.source.summary()) is not None:
+            extra[name] = s
+        for key, peer in r.peers.items():
+            extra[key] = peer.summary()
+    r.source.close()
+    for peer in r.peers.values():
+        peer.close()
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    parser, own = build_parser()
     args = parser.parse_args(argv)
     try:
-        summary = run(args)
-    except CliError as exc:
+        summary = run(args, own)
+    except (CliError, SourceOpenError) as exc:
         print(f"cf-runtime: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     print_summary(summary)

@@ -4,31 +4,8 @@ Zhu, Wang, Pu, Hu, Wang and Ke, "Safe, efficient, and comfortable velocity contr
 on reinforcement learning for autonomous driving", Transportation Research Part C 117,
 102662 (2020). Equation numbers refer to the LaTeX source in ../shared/paper/.
 
-Deviations from the paper: this is the one list in the code (README "Deviations from the
-paper" has the same list with the measurements behind each). Each is implemented where
-the pointer says, and nowhere else.
-
-1. TTC sign (runtime/reward.py, time_to_collision_s): S / (v_follower - v_leader) while
-   closing, +inf otherwise. The paper's eq. (ttc) divides by leader minus follower, which
-   is negative exactly when the gap closes.
-2. TTC floor (TTC_FLOOR_S below; runtime/reward.py, f_ttc): TTC is floored at 0.01 s
-   before the log so the reward stays finite; a collision gets that floor.
-3. Headway at standstill (runtime/reward.py, time_headway_s): +inf at v = 0, so
-   F_headway = 0 and the step is outside the [1, 2] s band.
-4. First-step jerk (runtime/simulation.py, BatchSimulator.load): the previous
-   acceleration at an event's first step is the driver's recorded one; the metrics
-   (runtime/metrics.py) leave step 0 out for everybody.
-5. Collisions (runtime/simulation.py): an event ends (terminated) at S <= 0; the paper
-   does not say what its simulator does. RewardConfig.collision_penalty exists, 0 here.
-6. Distinct events (runtime/data): the 557 public events (not the paper's 1,341),
-   de-duplicated by content hash, split 70/30 by hash with seed 0.
-7. Training presets (train/config.py): `paper` is Table I exactly; `fast` (the shipped
-   model) scales the inputs inside the networks, lowers the actor's learning rate, clips
-   gradients, holds a whole episode in replay, weights jerk 10x in the training reward,
-   adds a policy-smoothness term, evaluates 8x per episode and selects the model on the
-   quality bar over the training split (the paper selects on the test split).
-8. ONNX graph (train/export.py): computes in float64 between a float32 input and a
-   float32 output, so the runtime gets the network's value correctly rounded.
+Deviations from the paper are listed once, in docs/deviations.md (the README's list is
+generated from it); each entry names the code that implements it.
 """
 
 from __future__ import annotations

@@ -32,26 +32,26 @@ import struct
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from interfaces.base import Command, ControllerState, SensorReading, Source
-from runtime import constants as C
+from runtime.contracts import (
+    Command,
+    Controller,
+    ControllerState,
+    Peer,
+    SensorReading,
+    Source,
+    StepLogger,
+    StepRecord,
+)
+from runtime.kinematics import is_collision
 from runtime.ratekeeper import Ratekeeper
 from runtime.supervisor import Supervisor
 
 TIMING_WINDOW = 1 << 17
 """Steps kept for timing percentiles: 131072 steps = 3.6 h at 10 Hz."""
-
-ActOne = Callable[[float, float, float], float]
-
-
-class Peer(Protocol):
-    """Something stepped once per period inside the loop's process (the vehicle simulator)."""
-
-    def step(self) -> object: ...
-
 
 class RingStats:
     """Fixed-memory samples: exact count and max, percentiles over the last ``capacity``."""
@@ -75,25 +75,6 @@ class RingStats:
         return float(np.percentile(v, q)) if len(v) else float("nan")
 
 
-def controller_call(controller: Any) -> ActOne:
-    """The controller's one-state call: ``act_one`` where it has one, else ``act`` on one row."""
-    act_one = getattr(controller, "act_one", None)
-    if callable(act_one):
-        return act_one
-
-    def call(spacing_m: float, follower_speed_mps: float, relative_speed_mps: float) -> float:
-        obs = np.array([[spacing_m, follower_speed_mps, relative_speed_mps]], dtype=np.float32)
-        return float(np.asarray(controller.act(obs)).reshape(-1)[0])
-
-    return call
-
-
-def controller_dt_s(controller: Any) -> float:
-    """dt of the controller: its ``dt_s`` (the ONNX model's metadata), else the paper's DT_S."""
-    dt = getattr(controller, "dt_s", None)
-    return float(dt) if dt else C.DT_S
-
-
 def _ms(x: float) -> float | None:
     return None if math.isnan(x) else round(x * 1e3, 4)
 
@@ -103,20 +84,19 @@ class Loop:
 
     def __init__(
         self,
-        controller: Any,
+        controller: Controller,
         supervisor: Supervisor | None = None,
         *,
         realtime: bool = False,
         dt_s: float | None = None,
-        log: Any | None = None,
+        log: StepLogger | None = None,
         clock: Callable[[], float] = time.perf_counter,
         sleep: Callable[[float], None] = time.sleep,
         keep_commands: bool = False,
     ) -> None:
         self.controller = controller
-        self.dt_s = dt_s or controller_dt_s(controller)
+        self.dt_s = float(dt_s or controller.dt_s)
         self.supervisor = supervisor or Supervisor(dt_s=self.dt_s)
-        self._act = controller_call(controller)
         self.realtime = realtime
         self.ratekeeper = Ratekeeper(1.0 / self.dt_s if realtime else None, clock=clock, sleep=sleep)
         self.log = log
@@ -149,13 +129,11 @@ class Loop:
         """Drive ``source`` until it is finished, ``stop()`` is true or ``max_steps`` steps; returns the steps run."""
         sup = self.supervisor
         sup.reset()
-        reset = getattr(self.controller, "reset", None)
-        if callable(reset):
-            reset(1)
+        self.controller.reset(1)
         rk = self.ratekeeper
         rk.reset()
         clock = self._clock
-        act = self._act
+        act = self.controller.act_one
         dt = self.dt_s
         log = self.log
         pack = struct.Struct("<f").pack
@@ -167,7 +145,7 @@ class Loop:
         t_run0 = clock()
         self.runs += 1
         if log is not None:
-            log.text(self.steps, "run/events", f"run {self.runs}: {getattr(source, 'label', source.name)}")
+            log.text(self.steps, "run/events", f"run {self.runs}: {source.label}")
         while (max_steps is None or n < max_steps) and not source.finished and not (stop is not None and stop()):
             wake = clock()
             for peer in peers:
@@ -179,17 +157,17 @@ class Loop:
             except Exception as exc:  # a dead bus must not stop the supervisor from acting
                 self.source_errors[f"read:{type(exc).__name__}"] += 1
                 reading = SensorReading(math.nan, math.nan, math.nan, fresh=False, fault="source_error")
-            obs = sup.check_input(reading)
+            verdict = sup.check_input(reading)
             tc0 = clock()
             raw: float | None = None
-            if obs is not None:
+            if verdict.observation is not None:
                 try:
-                    raw = float(act(*obs))
+                    raw = float(act(*verdict.observation))
                 except Exception:
                     self.controller_errors += 1
                     raw = math.nan
             tc1 = clock()
-            decision = sup.decide(raw, obs)
+            decision = sup.decide(raw, verdict)
             try:
                 source.send(Command(decision.accel_mps2, decision.state))
             except Exception as exc:
@@ -207,7 +185,7 @@ class Loop:
                 self.not_fresh += 1
             gap, rel = reading.spacing_m, reading.relative_speed_mps
             if reading.fault is None and reading.fresh and math.isfinite(gap) and math.isfinite(rel):
-                if gap <= 0.0:
+                if is_collision(gap):
                     collided = True
                     self.min_ttc_s = 0.0
                 elif rel < 0.0:
@@ -233,9 +211,9 @@ class Loop:
                 if leader is None:
                     leader = reading.follower_speed_mps + reading.relative_speed_mps
                 jerk = (cmd - prev_cmd) / dt if not math.isnan(prev_cmd) else 0.0
-                log.log_step(self.steps, (
-                    reading.follower_speed_mps, leader, reading.relative_speed_mps, reading.spacing_m,
-                    math.nan if raw is None else raw, cmd, jerk, float(decision.state),
+                log.log_step(StepRecord(
+                    self.steps, reading.follower_speed_mps, leader, reading.relative_speed_mps, reading.spacing_m,
+                    math.nan if raw is None else raw, cmd, jerk, int(decision.state),
                     compute_s * 1e3, ctrl_s * 1e3, period_s * 1e3,
                 ))
             prev_cmd, prev_state, prev_wake = cmd, decision.state, wake
@@ -250,7 +228,7 @@ class Loop:
                 self.wake_lag.add(rk.lag_s)
         if self.realtime:
             self.overruns += rk.overruns
-        collided = collided or bool(getattr(source, "collided", False))
+        collided = collided or source.collided
         self.collisions += int(collided)
         self.wall_s += clock() - t_run0
         return n
@@ -294,7 +272,7 @@ class Loop:
             "not_fresh_steps": self.not_fresh,
             "source_errors": dict(sorted(self.source_errors.items())),
             "controller_errors": self.controller_errors,
-            "controller": getattr(self.controller, "name", type(self.controller).__name__),
+            "controller": self.controller.name,
         }
         if self.log is not None:
             out["log_flush_s"] = round(self.log.flush_s_total, 4)

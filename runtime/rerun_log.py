@@ -1,12 +1,12 @@
 """Rerun recording of a runtime run: time series, a road view and a blueprint.
 
-Per step the loop hands one row of numbers to :meth:`RerunLog.log_step`, which only
-writes them into preallocated numpy buffers (a few microseconds, no allocation, no
-Rerun call). Every ``flush_every`` steps, and at the end, the buffers go to Rerun in one
-``send_columns`` call per series, so the 1 ms compute budget of a step is not spent on
-logging and the recorded numbers are exactly the loop's (float64 copies of them; a
-float32 command round-trips bit-exactly). The loop calls :meth:`flush_if_due` after the
-command has been sent, in the period's idle time.
+Per step the loop hands one ``runtime.contracts.StepRecord`` to :meth:`RerunLog.log_step`
+(after the command has been sent, outside the timed work), which only writes its numbers
+into a preallocated numpy buffer (a few microseconds, no Rerun call). Every
+``flush_every`` steps, and at the end, the buffer goes to Rerun in one ``send_columns``
+call per series, in the period's slack, so the 1 ms compute budget of a step is not spent
+on logging and the recorded numbers are exactly the loop's (float64 copies of them; a
+float32 command round-trips bit-exactly).
 
 Timelines: ``step`` (the loop's step count, global over the events of a run) and
 ``sim_time`` (step * dt, as a duration). Entities (all scalars unless said):
@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime import constants as C
+from runtime.contracts import StepRecord
 from runtime.reward import reward_terms, time_headway_s, time_to_collision_s
 
 FLUSH_TIMEOUT_S = 5.0
@@ -51,20 +52,23 @@ CAR_LENGTH_M = 4.5
 CAR_WIDTH_M = 1.8
 LANE_WIDTH_M = 3.7
 
-INPUTS: tuple[str, ...] = (
-    "speed/follower_mps",
-    "speed/leader_mps",
-    "speed/relative_mps",
-    "gap/spacing_m",
-    "accel/raw_mps2",
-    "accel/command_mps2",
-    "comfort/jerk_mps3",
-    "supervisor/state",
-    "timing/compute_ms",
-    "timing/controller_ms",
-    "timing/period_ms",
-)
-"""The series the loop hands over, in the column order of a :meth:`RerunLog.log_step` row."""
+ENTITY_OF_FIELD: dict[str, str] = {
+    "follower_speed_mps": "speed/follower_mps",
+    "leader_speed_mps": "speed/leader_mps",
+    "relative_speed_mps": "speed/relative_mps",
+    "spacing_m": "gap/spacing_m",
+    "accel_raw_mps2": "accel/raw_mps2",
+    "accel_command_mps2": "accel/command_mps2",
+    "jerk_mps3": "comfort/jerk_mps3",
+    "state": "supervisor/state",
+    "compute_ms": "timing/compute_ms",
+    "controller_ms": "timing/controller_ms",
+    "period_ms": "timing/period_ms",
+}
+"""The Rerun entity of every ``StepRecord`` field but ``step`` (a timeline)."""
+RECORD_FIELDS: tuple[str, ...] = StepRecord._fields[1:]
+INPUTS: tuple[str, ...] = tuple(ENTITY_OF_FIELD[f] for f in RECORD_FIELDS)
+"""The series the loop hands over, in the field order of ``StepRecord``."""
 DERIVED: tuple[str, ...] = (
     "safety/ttc_s",
     "safety/headway_s",
@@ -170,17 +174,12 @@ class RerunLog:
             if name != "supervisor/state":
                 self.rec.log(name, rr.SeriesLines(names=name.split("/", 1)[1]), static=True)
 
-    def log_step(self, step: int, row: np.ndarray | list[float]) -> None:
-        """Buffer one step's values, in the order of ``INPUTS``."""
-        self._buf[self._n] = row
-        self._steps[self._n] = step
+    def log_step(self, record: StepRecord) -> None:
+        """Buffer one step's record; a full buffer goes to Rerun."""
+        self._buf[self._n] = record[1:]
+        self._steps[self._n] = record.step
         self._n += 1
         if self._n == len(self._steps):
-            self.flush()
-
-    def flush_if_due(self) -> None:
-        """Flush when the buffer is full (called by the loop outside the timed work)."""
-        if self._n >= len(self._steps):
             self.flush()
 
     def flush(self) -> None:

@@ -5,19 +5,10 @@
     F_jerk    = jerk^2 / 3600                                   eq. (jerkfeature)
     r         = w1 F_TTC + w2 F_headway - w3 F_jerk             eq. (totalfeature)
 
-Deviations from the paper, all in this module (README "Deviations from the paper"):
+Three deviations from the paper live in this module, described in docs/deviations.md
+(the one list): the TTC sign (``time_to_collision_s``), the TTC floor (``f_ttc``) and the
+headway at standstill (``time_headway_s``).
 
-* TTC sign. The paper's eq. (ttc) divides spacing by leader minus follower speed, which
-  is negative exactly when the vehicles close in; read literally, F_TTC would punish
-  opening gaps and ignore closing ones. Here TTC = S / (v_follower - v_leader) while
-  closing (v_follower > v_leader) and +inf otherwise: the time until contact if both
-  speeds stayed constant.
-* TTC floor. F_TTC -> -inf as TTC -> 0; TTC is floored at ``TTC_FLOOR_S`` (0.01 s) so
-  the reward stays finite (F_TTC >= -6.55). A collision (S <= 0) gets that floor value
-  too, plus the optional ``collision_penalty`` (0 in the paper).
-* Headway at standstill. Time headway S / v is undefined at v = 0; it is +inf there
-  (a stopped follower is never "too close in time"), so F_headway = 0: standing still
-  earns no efficiency reward. A non-positive spacing gives a headway <= 0, F_headway = 0.
 * Finite for any finite input. F_jerk is capped at the largest float and the reward is
   clamped to +-float max, so no input (however absurd) yields NaN or -inf; the
   lognormal pdf is computed in log space so sub-normal headways give 0, not 0/0.
@@ -36,6 +27,7 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.atomic import write_json_atomic
+from runtime.kinematics import is_collision
 
 _FLOAT_MAX = float(np.finfo(np.float64).max)
 
@@ -50,7 +42,7 @@ def time_to_collision_s(spacing_m: np.ndarray, relative_speed_mps: np.ndarray) -
     closing_mps = -np.asarray(relative_speed_mps, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # overflow is a huge TTC: +inf, fine
         ttc = np.where(closing_mps > 0.0, spacing_m / np.where(closing_mps > 0.0, closing_mps, 1.0), np.inf)
-    return np.where(spacing_m <= 0.0, 0.0, ttc)
+    return np.where(is_collision(spacing_m), 0.0, ttc)
 
 
 def time_headway_s(spacing_m: np.ndarray, follower_speed_mps: np.ndarray) -> np.ndarray:
@@ -183,7 +175,7 @@ def reward_terms(
     with np.errstate(over="ignore"):
         r = config.w_ttc * ttc + config.w_headway * hw - config.w_jerk * jk
         if config.collision_penalty:
-            r = r - config.collision_penalty * (np.asarray(spacing_m, dtype=np.float64) <= 0.0)
+            r = r - config.collision_penalty * is_collision(spacing_m)
     # Every feature is finite, but weights times an absurd jerk can still overflow: the
     # reward is promised finite for finite input, so clamp (NaN input stays NaN).
     return RewardTerms(np.clip(r, -_FLOAT_MAX, _FLOAT_MAX), ttc, hw, jk)

@@ -15,7 +15,8 @@ index, so finished events can be replaced by new ones (training) or left idle
 * The "previous acceleration" at the first step of an event is the human driver's
   first acceleration (v[1] - v[0]) / dt, so the first command is not charged a jerk for
   leaving an acceleration of 0 that the car never had.
-* An event ends (truncated) at its last data row, or (terminated) on collision, S <= 0.
+* An event ends (truncated) at its last data row, or (terminated) on collision
+  (``runtime.kinematics.is_collision``).
 """
 
 from __future__ import annotations
@@ -26,8 +27,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime import constants as C
-from runtime.data.events import FOLLOWER_SPEED, LEADER_SPEED, RELATIVE_SPEED, SPACING, Event
-from runtime.kinematics import kinematic_step
+from runtime.contracts import Controller
+from runtime.data.events import (
+    FOLLOWER_SPEED,
+    LEADER_SPEED,
+    RELATIVE_SPEED,
+    SPACING,
+    Event,
+)
+from runtime.kinematics import is_collision, kinematic_step
 from runtime.reward import RewardConfig, RewardTerms, reward_terms
 
 
@@ -133,7 +141,7 @@ class BatchSimulator:
         self.relative_speed_mps = np.where(act, nxt.relative_speed_mps, self.relative_speed_mps)
         self.accel_prev_mps2 = np.where(act, nxt.accel_realised_mps2, self.accel_prev_mps2)
         self.t = np.where(act, t_next, self.t)
-        terminated = act & (self.spacing_m <= 0.0)
+        terminated = act & is_collision(self.spacing_m)
         truncated = act & ~terminated & (self.t >= self.lengths[ev] - 1)
         self.active = act & ~(terminated | truncated)
         return StepResult(self.observation(), terms, terminated, truncated, act.copy(),
@@ -162,24 +170,7 @@ class Trajectories:
         data, lengths = _as_matrices(events)
         spacing = data[:, :, SPACING]
         return cls(spacing, data[:, :, FOLLOWER_SPEED], data[:, :, LEADER_SPEED], lengths,
-                   (np.where(np.arange(data.shape[1]) < lengths[:, None], spacing, 1.0) <= 0).any(axis=1))
-
-
-class Controller:
-    """What every controller offers: accelerations for a batch of observations.
-
-    ``act(obs)`` takes (N, 3) float32 rows (spacing_m, follower_speed_mps,
-    relative_speed_mps) and returns (N,) accelerations in m/s^2. ``reset(n)`` is called
-    before a rollout of ``n`` followers, for controllers that keep state.
-    """
-
-    name = "controller"
-
-    def reset(self, n: int) -> None:  # noqa: B027 - optional hook
-        pass
-
-    def act(self, obs: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
-        raise NotImplementedError
+                   is_collision(np.where(np.arange(data.shape[1]) < lengths[:, None], spacing, 1.0)).any(axis=1))
 
 
 def rollout(controller: Controller, events: Sequence[Event | np.ndarray], reward: RewardConfig = RewardConfig()

@@ -42,15 +42,25 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
-from interfaces.base import ControllerState, SensorReading
 from runtime import constants as C
+from runtime.contracts import (
+    ControllerState,
+    Decision,
+    InputVerdict,
+    Observation,
+    SensorReading,
+)
+
+STALE_PERIODS = 3
+"""Consecutive periods without a valid fresh frame after which the input is stale: the one
+home of the stale rule (the CAN receiver's counters use it too)."""
 
 
 @dataclass(frozen=True)
 class SupervisorConfig:
     """Thresholds of the supervisor; the defaults are the documented behaviour."""
 
-    stale_periods: int = 3
+    stale_periods: int = STALE_PERIODS
     """Consecutive periods without a valid fresh frame that make the input stale."""
     recovery_frames: int = 3
     """Consecutive valid fresh frames needed to leave the fallback."""
@@ -74,19 +84,6 @@ class SupervisorConfig:
     """Gap that must remain when both cars have stopped."""
 
 
-@dataclass(frozen=True)
-class Decision:
-    """What the supervisor sends this period, and why."""
-
-    accel_mps2: float
-    state: ControllerState
-    reason: str | None
-    """The rule that fired this period (None: the controller's command passed through)."""
-
-
-Observation = tuple[float, float, float]
-
-
 class Supervisor:
     """Stateful checker for one vehicle; :meth:`reset` between events."""
 
@@ -106,7 +103,6 @@ class Supervisor:
         self._last_valid: Observation | None = None
         self._periods_without_valid = 0
         self._valid_streak = 0
-        self._input_reason: str | None = None
 
     # -- input ---------------------------------------------------------------------
     def _bad_input(self, r: SensorReading) -> str | None:
@@ -128,8 +124,9 @@ class Supervisor:
             return "no_lead"
         return None
 
-    def check_input(self, reading: SensorReading) -> Observation | None:
-        """The observation the controller may use this period, or None (fallback)."""
+    def check_input(self, reading: SensorReading) -> InputVerdict:
+        """The verdict on this period's reading: the observation the controller may use (None:
+        do not run it) and the input rule that fired, if any. Pass it to :meth:`decide`."""
         reason: str | None
         if reading.fault is not None:
             reason = str(reading.fault)
@@ -138,8 +135,7 @@ class Supervisor:
         else:
             reason = None
         if reason is None and reading.fresh:
-            self._last_valid = (float(reading.spacing_m), float(reading.follower_speed_mps),
-                                float(reading.relative_speed_mps))
+            self._last_valid = reading.observation
             self._periods_without_valid = 0
             self._valid_streak += 1
         else:
@@ -148,12 +144,11 @@ class Supervisor:
             if reason is None and (self._last_valid is None
                                    or self._periods_without_valid >= self.config.stale_periods):
                 reason = "stale"
-        self._input_reason = reason
         if reason is not None:
-            return None
+            return InputVerdict(None, reason)
         if self.state == ControllerState.FALLBACK and self._valid_streak < self.config.recovery_frames:
-            return None  # recovering: valid, but not yet trusted
-        return self._last_valid
+            return InputVerdict(None, None)  # recovering: valid, but not yet trusted
+        return InputVerdict(self._last_valid, None)
 
     # -- command ---------------------------------------------------------------------
     def stopping_distance_violated(self, obs: Observation) -> bool:
@@ -179,9 +174,11 @@ class Supervisor:
             return prev  # already braking at least as hard: hold, do not release
         return max(cfg.fallback_accel_mps2, prev - cfg.fallback_jerk_mps3 * self.dt_s)
 
-    def decide(self, raw_accel_mps2: float | None, obs: Observation | None = None) -> Decision:
-        """The command to send, given the controller's raw command (None: not run)."""
-        reason = self._input_reason
+    def decide(self, raw_accel_mps2: float | None, verdict: InputVerdict) -> Decision:
+        """The command to send, given this period's verdict and the controller's raw command
+        (None: not run)."""
+        reason = verdict.reason
+        obs = verdict.observation
         cfg = self.config
         if reason is None and raw_accel_mps2 is not None and not math.isfinite(raw_accel_mps2):
             reason = "policy_nonfinite"

@@ -8,8 +8,14 @@ import numpy as np
 import pytest
 
 from runtime import constants as C
-from runtime.acc import ACC_TUNED_FILE, AccController, AccParams, load_acc_params, make_acc
 from runtime.controllers import make_controller
+from runtime.controllers.acc import (
+    ACC_TUNED_FILE,
+    AccController,
+    AccParams,
+    load_acc_params,
+    make_acc,
+)
 from runtime.simulation import rollout
 
 

@@ -8,11 +8,11 @@ import json
 import numpy as np
 import pytest
 
-from runtime.acc import AccController, AccParams, load_acc_params
 from runtime.controllers import make_controller
+from runtime.controllers.acc import AccController, AccParams, load_acc_params
+from runtime.controllers.idm import IdmController, IdmParams
+from runtime.controllers.mpc import MpcController, MpcParams
 from runtime.data.split import split_for
-from runtime.idm import IdmController, IdmParams
-from runtime.mpc import MpcController, MpcParams
 from runtime.simulation import Trajectories, rollout
 from train import calibrate_baselines as cb
 

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from interfaces import can_codec as cc
-from interfaces.base import ControllerState
+from runtime.contracts import ControllerState
 
 codec = cc.default_codec()
 

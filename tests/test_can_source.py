@@ -13,11 +13,16 @@ import can
 import numpy as np
 import pytest
 
-from interfaces.base import Command, ControllerState
-from interfaces.can_codec import COMMAND_FRAME_ID, SENSOR_FRAME_ID, RxChecker, default_codec
+from interfaces.can_codec import (
+    COMMAND_FRAME_ID,
+    SENSOR_FRAME_ID,
+    RxChecker,
+    default_codec,
+)
 from interfaces.can_source import BusUnavailableError, CanSource, open_bus
 from interfaces.faults import Fault, FaultyBus, seconds_to_frames
 from interfaces.vehicle_sim import VehicleSim
+from runtime.contracts import Command, ControllerState
 
 _channels = itertools.count()
 

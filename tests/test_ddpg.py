@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
+from runtime.contracts import ControllerBase
 from runtime.metrics import score
-from runtime.simulation import Controller, rollout
+from runtime.simulation import rollout
 from train import ddpg
 from train.config import PAPER, preset
 from train.ddpg import (
@@ -181,7 +182,7 @@ def test_atomic_checkpoint_survives_a_crash_mid_write(tmp_path, monkeypatch):
     assert [p.name for p in tmp_path.iterdir()] == ["best.pt"]  # no temp file left behind
 
 
-class _Random(Controller):
+class _Random(ControllerBase):
     def __init__(self, seed: int) -> None:
         self.rng = np.random.default_rng(seed)
 

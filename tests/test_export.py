@@ -11,11 +11,11 @@ import onnx
 import pytest
 import torch
 
+from runtime.controllers.onnx_policy import OnnxPolicy
 from runtime.data import load_events
 from runtime.data.download import sha256_file
 from runtime.data.events import write_tidy
 from runtime.data.split import make_split
-from runtime.policy import OnnxPolicy
 from train import export
 from train.config import dumps, preset
 from train.networks import Actor

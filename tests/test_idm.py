@@ -7,9 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from runtime.controllers import CONTROLLERS, available_controllers, make_controller, register
-from runtime.idm import IdmController, IdmParams, equilibrium_gap_m, idm_accel_mps2
-from runtime.simulation import Controller, rollout
+from runtime.controllers import available_controllers, make_controller
+from runtime.controllers.idm import (
+    IdmController,
+    IdmParams,
+    equilibrium_gap_m,
+    idm_accel_mps2,
+)
+from runtime.simulation import rollout
 
 
 def test_free_road_accelerates_toward_desired_speed_and_stops_there():
@@ -99,21 +104,10 @@ def test_params_from_json_and_validation(tmp_path):
 
 
 def test_registry():
-    assert {"ddpg", "idm"} <= set(available_controllers())
+    # this project's own controllers, found through its cf.controllers entry points
+    assert {"ddpg", "idm", "idm-calibrated", "acc", "mpc"} <= set(available_controllers())
     idm = make_controller("idm", time_headway_s=1.0)
     assert isinstance(idm, IdmController) and idm.params.time_headway_s == 1.0
     with pytest.raises(ValueError, match="unknown controller 'nope'.*idm"):
         make_controller("nope")
 
-    class Zero(Controller):
-        name = "zero"
-
-        def act(self, obs):
-            return np.zeros(len(obs), np.float32)
-
-    register("zero-test", lambda model_path=None, **kwargs: Zero())
-    try:
-        assert "zero-test" in available_controllers()
-        assert make_controller("zero-test").act(np.zeros((2, 3), np.float32)).tolist() == [0.0, 0.0]
-    finally:
-        CONTROLLERS.pop("zero-test")

@@ -9,12 +9,12 @@ import math
 import numpy as np
 import pytest
 
-from interfaces.base import Command, SensorReading, Source
 from interfaces.replay import ReplaySource
-from interfaces.scenarios import scenario_events
+from runtime.contracts import Command, ControllerBase, SensorReading, Source
 from runtime.controllers import make_controller
 from runtime.loop import Loop, RingStats
-from runtime.simulation import Controller, rollout
+from runtime.scenarios import scenario_events
+from runtime.simulation import rollout
 
 
 class FakeClock:
@@ -28,7 +28,7 @@ class FakeClock:
         self.t += s
 
 
-class Proportional(Controller):
+class Proportional(ControllerBase):
     """A trivial gap controller (numpy act only, no act_one): exercises the loop's act() path."""
 
     name = "proportional"
@@ -103,7 +103,7 @@ def test_real_clock_realtime_prefix_equals_fast(events):
 def test_summary_keys_and_overruns_with_a_slow_controller(events):
     clk = FakeClock()
 
-    class Slow(Controller):
+    class Slow(ControllerBase):
         name = "slow"
 
         def act_one(self, gap, v, rel):
@@ -151,7 +151,7 @@ class Flaky(Source):
 
 
 def test_loop_survives_failing_source_and_controller():
-    class Exploding(Controller):
+    class Exploding(ControllerBase):
         def act_one(self, gap, v, rel):
             raise RuntimeError("boom")
 

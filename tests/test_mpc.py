@@ -10,7 +10,13 @@ from scipy import optimize
 
 from runtime import constants as C
 from runtime.controllers import make_controller
-from runtime.mpc import MpcController, MpcParams, condensed_qp, qp_linear_term, unconstrained_plan
+from runtime.controllers.mpc import (
+    MpcController,
+    MpcParams,
+    condensed_qp,
+    qp_linear_term,
+    unconstrained_plan,
+)
 from runtime.simulation import rollout
 
 SMALL = MpcParams(horizon_steps=6)
@@ -118,7 +124,7 @@ def test_params_validate_and_registry(tmp_path):
 
 
 def test_shipped_tuned_params_are_used_by_the_registry():
-    from runtime.mpc import MPC_TUNED_FILE, load_mpc_params
+    from runtime.controllers.mpc import MPC_TUNED_FILE, load_mpc_params
 
     assert MPC_TUNED_FILE.is_file(), "runtime/assets/mpc_tuned.json is written by train/calibrate_baselines.py"
     assert make_controller("mpc").params == load_mpc_params()

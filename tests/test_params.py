@@ -1,4 +1,4 @@
-"""runtime.params: the one dict/JSON round trip of the ACC, IDM and MPC parameter classes."""
+"""runtime.controllers.params: the one dict/JSON round trip of the ACC, IDM and MPC parameter classes."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import json
 
 import pytest
 
-from runtime.acc import AccParams
-from runtime.idm import IdmParams
-from runtime.mpc import MpcParams
+from runtime.controllers.acc import AccParams
+from runtime.controllers.idm import IdmParams
+from runtime.controllers.mpc import MpcParams
 
 CLASSES = [(AccParams, "ACC"), (IdmParams, "IDM"), (MpcParams, "MPC")]
 

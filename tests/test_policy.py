@@ -12,8 +12,14 @@ import onnx
 import pytest
 from onnx import helper, numpy_helper
 
-from runtime.policy import (INPUT_NAME, OUTPUT_NAME, REQUIRED_METADATA, OnnxPolicy, PolicyLoadError,
-                            default_model_path)
+from runtime.controllers.onnx_policy import (
+    INPUT_NAME,
+    OUTPUT_NAME,
+    REQUIRED_METADATA,
+    OnnxPolicy,
+    PolicyLoadError,
+    default_model_path,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 

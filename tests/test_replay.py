@@ -5,13 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from interfaces.base import Command, Source
-from interfaces.registry import SOURCES, is_can_channel, open_source
 from interfaces.replay import ReplaySource
-from interfaces.scenarios import SCENARIOS, hard_braking, scenario_events
 from runtime import constants as C
+from runtime.contracts import Command, Source
 from runtime.data.events import validate_event
 from runtime.kinematics import kinematic_step
+from runtime.scenarios import SCENARIOS, hard_braking, scenario_events
 
 
 def test_scenarios_are_valid_events_with_their_profiles():
@@ -65,17 +64,15 @@ def test_replay_reports_a_collision_and_stops():
     src.send(Command(0.0))  # sending after the end is ignored, not an error
 
 
-def test_registry_opens_replay_by_name_and_anything_else_as_can():
-    assert "replay" in SOURCES and not is_can_channel("replay") and is_can_channel("vcan0")
-    with open_source("replay", event=hard_braking()) as src:
-        assert isinstance(src, ReplaySource) and isinstance(src, Source) and src.name == "replay"
-    assert src.finished  # closed by the with block
-    with pytest.raises(ValueError):
-        open_source("")
+def test_replay_is_a_registered_source_plugin_with_one_run_per_event():
+    from runtime import plugins
+    from runtime.contracts import RunContext
 
-
-def test_registry_opens_any_other_name_as_a_can_channel():
-    from interfaces.can_source import CanSource
-
-    with open_source("cf_registry_test", interface="virtual") as src:
-        assert isinstance(src, CanSource) and src.channel == "cf_registry_test"
+    plugin = plugins.load(plugins.SOURCES_GROUP, "replay")
+    events = scenario_events()[:2]
+    runs = list(plugin.runs("replay", None, RunContext(dt_s=C.DT_S, events=lambda: events)))
+    assert [r.steps for r in runs] == [e.steps - 1 for e in events]
+    for r, e in zip(runs, events):
+        with r.source as src:
+            assert isinstance(src, ReplaySource) and isinstance(src, Source) and src.label == f"{e.source}#{e.index}"
+        assert src.finished  # closed by the with block

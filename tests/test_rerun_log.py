@@ -7,10 +7,18 @@ import pytest
 from rerun.chunk import RrdReader
 
 from interfaces.replay import ReplaySource
-from interfaces.scenarios import scenario_events
+from runtime.contracts import StepRecord
 from runtime.controllers import make_controller
 from runtime.loop import Loop
-from runtime.rerun_log import INPUTS, SERIES, RerunLog, RerunOptions, read_series
+from runtime.rerun_log import (
+    ENTITY_OF_FIELD,
+    INPUTS,
+    SERIES,
+    RerunLog,
+    RerunOptions,
+    read_series,
+)
+from runtime.scenarios import scenario_events
 
 
 @pytest.fixture(scope="module")
@@ -53,6 +61,12 @@ def test_every_series_is_recorded_with_both_timelines(recorded):
     _, ttc = read_series(path, "safety/ttc_s")
     assert len(gap) == len(ttc) == loop.steps and np.all(gap > 0) and np.nanmax(ttc) <= 20.0
     assert len(INPUTS) < len(SERIES)
+
+
+def test_every_step_record_field_has_a_series():
+    # the loop's StepRecord is the contract: a field added there must be recorded, under one entity each
+    assert set(ENTITY_OF_FIELD) == set(StepRecord._fields) - {"step"}
+    assert len(set(ENTITY_OF_FIELD.values())) == len(ENTITY_OF_FIELD) and set(INPUTS) <= set(SERIES)
 
 
 def test_the_recording_carries_a_blueprint(recorded):

@@ -9,16 +9,16 @@ import tracemalloc
 
 import can
 
-from interfaces.base import ControllerState
 from interfaces.can_codec import COMMAND_FRAME_ID
 from interfaces.can_source import CanSource
 from interfaces.faults import Fault, FaultyBus
-from interfaces.scenarios import SCENARIOS, scenario_events
 from interfaces.vehicle_sim import VehicleSim
 from runtime.cli import main
+from runtime.contracts import ControllerState
 from runtime.controllers import make_controller
 from runtime.loop import Loop
 from runtime.rerun_log import RerunLog, RerunOptions, read_series
+from runtime.scenarios import SCENARIOS, scenario_events
 
 _channels = itertools.count()
 A, F = int(ControllerState.ACTIVE), int(ControllerState.FALLBACK)

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from interfaces.scenarios import hard_braking, pulling_away
 from runtime.cli import main
 from runtime.data.events import write_tidy
 from runtime.rerun_log import read_series
+from runtime.scenarios import hard_braking, pulling_away
 
 SUMMARY_KEYS = ("steps", "collisions", "min_ttc_s", "command_sha256", "period_jitter_p99_ms", "compute_p99_ms",
                 "overruns", "interventions")
@@ -72,7 +72,6 @@ def test_collision_override_flag_reaches_the_supervisor(tmp_path, events_csv):
     (["--event", "first"], "--event"),
     (["--model", "/nonexistent/m.onnx"], "--model"),
     (["--seconds", "-1"], "--seconds"),
-    (["--with-vehicle-sim"], "--with-vehicle-sim"),
     (["--connect", "rerun+http://127.0.0.1:9876/proxy"], "--no-rerun"),
     (["--rt-priority", "10"], "--rt-priority: only with real-time pacing"),
 ])
@@ -92,10 +91,27 @@ def test_bad_model_file_is_a_clear_error(tmp_path, events_csv, capsys):
 
 def test_missing_socketcan_channel_is_a_clear_error(capsys, tmp_path):
     rrd = tmp_path / "none.rrd"
-    assert main(["--source", "cf_no_such_can_channel", "--rrd", str(rrd)]) == 2
-    err = capsys.readouterr().err
-    assert "cf_no_such_can_channel" in err and "virtual" in err
+    assert main(["--source", "vcan97", "--rrd", str(rrd)]) == 2  # a CAN name: opened with socketcan, absent here
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "vcan97" in err[0] and "virtual" in err[0]
     assert not rrd.exists()  # nothing ran, nothing left behind
+
+
+def test_an_unknown_source_name_is_refused_naming_the_registered_ones(capsys):
+    assert main(["--source", "replya", "--no-rerun"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "replya" in err[0] and "replay" in err[0] and "can" in err[0]
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--source", "replay", "--with-vehicle-sim"], "--with-vehicle-sim: an option of the 'can' source"),
+    (["--source", "replay", "--can-interface", "virtual"], "--can-interface: an option of the 'can' source"),
+    (["--source", "cf_x", "--can-interface", "virtual", "--event", "0"], "--events/--event"),
+])
+def test_options_of_another_source_are_refused(capsys, argv, needle):
+    assert main([*argv, "--no-rerun"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0]
 
 
 def test_help_explains_every_option(capsys):

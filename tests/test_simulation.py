@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from runtime import constants as C
+from runtime.contracts import ControllerBase
 from runtime.kinematics import kinematic_step
 from runtime.reward import RewardConfig, reward_terms
-from runtime.simulation import BatchSimulator, Controller, Trajectories, rollout
+from runtime.simulation import BatchSimulator, Trajectories, rollout
 
 
 def make_event(steps: int, seed: int, gap_m: float = 25.0) -> np.ndarray:
@@ -26,14 +27,14 @@ def policy(obs: np.ndarray) -> np.ndarray:
     return 0.2 * (obs[:, 0] - 1.4 * obs[:, 1] - 4.0) + 0.8 * obs[:, 2]
 
 
-class Feedback(Controller):
+class Feedback(ControllerBase):
     name = "feedback"
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         return policy(obs)
 
 
-class FullThrottle(Controller):
+class FullThrottle(ControllerBase):
     def act(self, obs: np.ndarray) -> np.ndarray:
         return np.full(len(obs), 3.0)
 
@@ -172,7 +173,7 @@ def test_rollout_matches_the_loop_and_the_collision(events):
     assert (full.accel_command_mps2[0, : full.lengths[0] - 1] == 3.0).all()
 
 
-class HumanReplay(Controller):
+class HumanReplay(ControllerBase):
     """Plays the recorded human acceleration back, by step index."""
 
     def __init__(self, events):

@@ -8,15 +8,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from interfaces.base import ControllerState, SensorReading
+from runtime.contracts import ControllerState, SensorReading
 from runtime.supervisor import Supervisor, SupervisorConfig
 
 GOOD = SensorReading(30.0, 20.0, 0.0)
 
 
 def step(sup: Supervisor, reading: SensorReading, raw: float = 0.5):
-    obs = sup.check_input(reading)
-    return obs, sup.decide(raw if obs is not None else None, obs)
+    """One period as the loop runs it: the controller runs only on an observation the verdict allows."""
+    verdict = sup.check_input(reading)
+    obs = verdict.observation
+    return obs, sup.decide(raw if obs is not None else None, verdict)
 
 
 def test_valid_input_passes_the_command_through():
@@ -120,7 +122,8 @@ finite_or_not = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.flo
 def test_command_always_finite_and_bounded(seq, override):
     sup = Supervisor(SupervisorConfig(collision_override=override))
     for gap, v, rel, fresh, lead, fault, raw in seq:
-        obs = sup.check_input(SensorReading(gap, v, rel, lead_valid=lead, fresh=fresh, fault=fault))
-        d = sup.decide(raw if obs is not None else None, obs)
+        verdict = sup.check_input(SensorReading(gap, v, rel, lead_valid=lead, fresh=fresh, fault=fault))
+        obs = verdict.observation
+        d = sup.decide(raw if obs is not None else None, verdict)
         assert math.isfinite(d.accel_mps2) and -3.0 <= d.accel_mps2 <= 3.0
         assert (d.state == ControllerState.FALLBACK) == (obs is None or not math.isfinite(raw))

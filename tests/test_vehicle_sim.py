@@ -12,11 +12,22 @@ import can
 import numpy as np
 import pytest
 
-from interfaces.base import Command, ControllerState
-from interfaces.can_codec import COMMAND_FRAME_ID, SENSOR_FRAME_ID, RxChecker, default_codec
+from interfaces.can_codec import (
+    COMMAND_FRAME_ID,
+    SENSOR_FRAME_ID,
+    RxChecker,
+    default_codec,
+)
 from interfaces.can_source import CanSource
 from interfaces.faults import Fault, FaultyBus
-from interfaces.vehicle_sim import TIMEOUT_DECEL_MPS2, VehicleSim, main, resolve_event, resolve_events
+from interfaces.vehicle_sim import (
+    TIMEOUT_DECEL_MPS2,
+    VehicleSim,
+    main,
+    resolve_event,
+    resolve_events,
+)
+from runtime.contracts import Command, ControllerState
 from runtime.data.events import write_tidy
 from runtime.simulation import BatchSimulator
 

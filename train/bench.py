@@ -14,7 +14,7 @@ import sys
 SUBCOMMANDS = {
     "train": ("train.bench_train", "DDPG trainer: ours vs Stable-Baselines3, environment steps per second"),
     "inference": ("train.bench_inference", "policy inference: onnxruntime vs torch, one-state latency and batch throughput"),
-    "runtime": ("runtime.bench_runtime", "runtime loop: real-time jitter, compute time, overruns, replay steps/s"),
+    "runtime": ("train.bench_runtime", "runtime loop: real-time jitter, compute time, overruns, replay steps/s"),
 }
 
 

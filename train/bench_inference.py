@@ -89,8 +89,8 @@ def run_benchmark(model: Path, calls: int = 20000, warmup: int = 2000, batch: in
     import onnxruntime as ort
     import torch
 
-    from runtime.idm import IdmController
-    from runtime.policy import OnnxPolicy
+    from runtime.controllers.idm import IdmController
+    from runtime.controllers.onnx_policy import OnnxPolicy
 
     torch.set_num_threads(1)
     policy = OnnxPolicy(model)
@@ -152,7 +152,7 @@ def run_benchmark(model: Path, calls: int = 20000, warmup: int = 2000, batch: in
 
 
 def main(argv: list[str] | None = None) -> int:
-    from runtime.policy import PolicyLoadError, default_model_path
+    from runtime.controllers.onnx_policy import PolicyLoadError, default_model_path
 
     p = argparse.ArgumentParser(prog="cf-bench inference", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -12,7 +12,7 @@
   spacing counts as 0) for the rest of the event, so a collision cannot shorten the
   error sum.
 * ``acc``: the time gap, standstill gap and the two gains of the linear ACC
-  (``runtime.acc``) that maximise the paper's mean step reward (``runtime.metrics.score``)
+  (``runtime.controllers.acc``) that maximise the paper's mean step reward (``runtime.metrics.score``)
   on the training split, each colliding event costing 1 (more than the whole reward gap
   between the textbook and the tuned gains), so the optimum is collision-free.
 
@@ -21,7 +21,7 @@ events at once) and search with scipy's ``differential_evolution`` (seeded, so t
 result is reproducible) followed by a bounded Nelder-Mead polish.
 
 * ``mpc``: the MPC keeps the cost scales, horizon and bounds of the authors' notebook
-  (``runtime.mpc``); only its gap policy, the time gap and standstill gap of the
+  (``runtime.controllers.mpc``); only its gap policy, the time gap and standstill gap of the
   gap-error term (the two parameters the ACC's gap policy has too), is chosen on the
   training split for the paper's reward, over a small grid (one MPC rollout of the
   training split takes seconds, too slow for a population search).
@@ -39,15 +39,16 @@ from pathlib import Path
 import numpy as np
 from scipy import optimize
 
-from runtime.acc import ACC_TUNED_FILE, AccController, AccParams
 from runtime.atomic import write_json_atomic
+from runtime.contracts import Controller
+from runtime.controllers.acc import ACC_TUNED_FILE, AccController, AccParams
+from runtime.controllers.idm import IdmController, IdmParams
+from runtime.controllers.mpc import MPC_TUNED_FILE, MpcController, MpcParams
 from runtime.data.events import Event, EventDataError, EventSet, load_events
 from runtime.data.ngsim import require_event_files
 from runtime.data.split import load_split, split_for
-from runtime.idm import IdmController, IdmParams
 from runtime.metrics import score
-from runtime.mpc import MPC_TUNED_FILE, MpcController, MpcParams
-from runtime.simulation import Controller, Trajectories, rollout
+from runtime.simulation import Trajectories, rollout
 
 ASSETS_DIR = Path(__file__).resolve().parents[1] / "runtime" / "assets"
 IDM_CALIBRATED_FILE = ASSETS_DIR / "idm_calibrated.json"

@@ -33,9 +33,10 @@ from tqdm.auto import tqdm
 
 from runtime import constants as C
 from runtime.atomic import atomic_path, write_text_atomic
+from runtime.contracts import ControllerBase
 from runtime.metrics import METRIC_KEYS, score
 from runtime.reward import RewardConfig
-from runtime.simulation import Controller, Trajectories, rollout
+from runtime.simulation import Trajectories, rollout
 from train import checkpoint
 from train.config import QUALITY_BAR, TrainConfig, selection_score, to_dict
 from train.env import VecCarFollowingEnv
@@ -353,8 +354,8 @@ def init_networks(cfg: TrainConfig) -> tuple[Actor, Critic]:
     return make_actor(cfg), make_critic(cfg)
 
 
-class TorchActorController(Controller):
-    """A torch ``Actor`` as a ``runtime.simulation.Controller``, for ``rollout``/``score``."""
+class TorchActorController(ControllerBase):
+    """A torch ``Actor`` as a ``runtime.contracts.Controller``, for ``rollout``/``score``."""
 
     name = "ddpg"
 

@@ -30,11 +30,12 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.atomic import write_json_atomic, write_text_atomic
+from runtime.contracts import Controller, ControllerBase
 from runtime.data.events import EventDataError, EventSet, load_events
 from runtime.data.ngsim import DATA_DIR_ENV, require_event_files
 from runtime.data.split import load_split, split_for
 from runtime.metrics import score
-from runtime.simulation import Controller, Trajectories, rollout
+from runtime.simulation import Trajectories, rollout
 
 PROG = "cf-eval"
 HUMAN = "human"
@@ -61,7 +62,7 @@ class CliError(Exception):
     """Bad input found by cf-eval itself; printed as one line."""
 
 
-class _Progress(Controller):
+class _Progress(ControllerBase):
     """Counts the steps of a rollout on a progress bar; passes everything else through."""
 
     def __init__(self, inner: Controller, bar) -> None:
@@ -240,8 +241,8 @@ def write_report(path: Path, ev: Evaluation, command: str, split_desc: str, figu
     m = ev.metrics
     lines = [f"# Evaluation: {len(ev.events)} events ({split_desc})", "", f"Command: `{command}`", ""]
     if "ddpg" in m:
+        from runtime.controllers.onnx_policy import default_model_path
         from runtime.data.download import sha256_file
-        from runtime.policy import default_model_path
 
         model = Path(model_path) if model_path else default_model_path()
         digest = sha256_file(model)

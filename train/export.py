@@ -19,8 +19,8 @@ evaluated in float64, and the export fails above ``PARITY_TOL_MPS2``; the differ
 the float32 torch actor, which is the float32 rounding of the reference itself (1.8e-5
 m/s^2 for the shipped actor on far out-of-range states), is reported beside it.
 
-The model contract (names, shapes, required metadata) is ``runtime.policy``'s; this
-module writes it, ``runtime.policy.OnnxPolicy`` checks it.
+The model contract (names, shapes, required metadata) is ``runtime.controllers.onnx_policy``'s; this
+module writes it, ``runtime.controllers.onnx_policy.OnnxPolicy`` checks it.
 
 Metadata (``metadata_props``, all strings; JSON where structured): the contract keys,
 the reward constants and weights, the training preset, seed and config, the split's
@@ -46,9 +46,9 @@ import numpy as np
 from runtime import __version__
 from runtime import constants as C
 from runtime.atomic import atomic_path, write_bytes_atomic, write_text_atomic
+from runtime.controllers.onnx_policy import (FORMAT_VERSION, INPUT_NAME, OUTPUT_NAME, OUTPUT_UNITS, STATE_COLUMNS,
+                                             STATE_UNITS, OnnxPolicy)
 from runtime.data.download import sha256_file
-from runtime.policy import (FORMAT_VERSION, INPUT_NAME, OUTPUT_NAME, OUTPUT_UNITS, STATE_COLUMNS, STATE_UNITS,
-                            OnnxPolicy)
 from runtime.reward import RewardConfig
 from train.checkpoint import CheckpointError, load_actor, load_checkpoint
 

@@ -14,6 +14,8 @@ from dataclasses import Field, fields
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
+from runtime.contracts import ControllerBase
+
 P = TypeVar("P", bound="ParamsMixin")
 
 
@@ -56,3 +58,13 @@ class ParamsMixin:
             return cls.from_dict(body)
         except (OSError, ValueError, TypeError) as exc:  # JSONDecodeError is a ValueError
             raise ValueError(f"{path}: not an {cls.KIND} parameter file ({exc})") from None
+
+
+class ParamsController(ControllerBase):
+    """A controller defined by a parameter dataclass (``self.params``); a run summary
+    records the parameters."""
+
+    params: ParamsMixin
+
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), **self.params.to_dict()}

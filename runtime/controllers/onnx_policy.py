@@ -18,14 +18,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from runtime import constants as C
-from runtime.simulation import Controller
+from runtime.assets_path import asset_path
+from runtime.contracts import ControllerBase
 
 INPUT_NAME = "state"
 OUTPUT_NAME = "accel_mps2"
@@ -64,9 +64,8 @@ class PolicyLoadError(ValueError):
 
 
 def default_model_path() -> Path:
-    """The shipped model, runtime/assets/ddpg_default.onnx, found through the installed package
-    (works from any working directory, editable or not)."""
-    return Path(str(resources.files("runtime").joinpath("assets", DEFAULT_MODEL)))
+    """The shipped model, runtime/assets/ddpg_default.onnx."""
+    return asset_path(DEFAULT_MODEL)
 
 
 def _session_options():
@@ -82,7 +81,7 @@ def _session_options():
     return so
 
 
-class OnnxPolicy(Controller):
+class OnnxPolicy(ControllerBase):
     """An exported actor as a runtime controller: ``act`` for a batch, ``act_one`` per tick."""
 
     name = "ddpg"
@@ -215,3 +214,8 @@ class OnnxPolicy(Controller):
                 "dt_s": self.dt_s, "training_preset": self.metadata.get("training_preset"),
                 "training_seed": self.metadata.get("training_seed"),
                 "project_version": self.metadata.get("project_version")}
+
+
+def make_ddpg(model_path: str | None = None, **kwargs) -> OnnxPolicy:
+    """Registry factory (``cf.controllers``: ddpg): the shipped model unless ``model_path`` names another."""
+    return OnnxPolicy(model_path or default_model_path(), **kwargs)

@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from runtime import constants as C
-from runtime.params import ParamsMixin
-from runtime.simulation import Controller
+from runtime.assets_path import asset_path
+from runtime.controllers.params import ParamsController, ParamsMixin
 
-ACC_TUNED_FILE = Path(__file__).resolve().parent / "assets" / "acc_tuned.json"
+ACC_TUNED_FILE = asset_path("acc_tuned.json")
 """Gains and time gap tuned on the training split (written by train/calibrate_baselines.py)."""
 
 
@@ -68,7 +68,7 @@ def acc_accel_mps2(obs: np.ndarray, params: AccParams) -> np.ndarray:
     return np.clip(np.nan_to_num(accel, nan=0.0), C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2)
 
 
-class AccController(Controller):
+class AccController(ParamsController):
     """Constant-time-gap linear ACC with the Controller interface (batch or one state)."""
 
     name = "acc"
@@ -81,9 +81,6 @@ class AccController(Controller):
         """The ACC with the gains and time gap tuned on the training split."""
         return cls(load_acc_params(path))
 
-    @property
-    def metadata(self) -> dict[str, str]:
-        return {"controller": self.name, **{k: repr(v) for k, v in self.params.to_dict().items()}}
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """(N, 3) or (3,) observation -> (N,) accelerations in m/s^2."""

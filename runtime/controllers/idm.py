@@ -24,8 +24,8 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from runtime import constants as C
-from runtime.params import ParamsMixin
-from runtime.simulation import Controller
+from runtime.assets_path import asset_path
+from runtime.controllers.params import ParamsController, ParamsMixin
 
 MIN_GAP_M = 0.01
 """The gap is floored here before dividing, so a touching (or overlapping) car gives
@@ -77,7 +77,7 @@ def equilibrium_gap_m(speed_mps, params: IdmParams = IdmParams()) -> np.ndarray:
         1.0 - (v / params.desired_speed_mps) ** params.accel_exponent)
 
 
-class IdmController(Controller):
+class IdmController(ParamsController):
     """IDM as a runtime controller: stateless, deterministic, output in [-3, 3] m/s^2."""
 
     name = "idm"
@@ -90,9 +90,6 @@ class IdmController(Controller):
         # constants of act_one, computed once
         self._two_sqrt_ab = 2.0 * math.sqrt(p.max_accel_mps2 * p.comfortable_decel_mps2)
 
-    @property
-    def metadata(self) -> dict[str, str]:
-        return {"controller": self.name, **{k: repr(v) for k, v in self.params.to_dict().items()}}
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """(N, 3) rows (spacing_m, follower_speed_mps, relative_speed_mps) -> (N,) m/s^2."""
@@ -111,3 +108,24 @@ class IdmController(Controller):
         if accel != accel:  # NaN input: hold speed rather than command garbage
             return 0.0
         return min(max(accel, C.ACCEL_MIN_MPS2), C.ACCEL_MAX_MPS2)
+
+
+IDM_CALIBRATED_FILE = asset_path("idm_calibrated.json")
+"""IDM parameters calibrated on the training split (train/calibrate_baselines.py)."""
+
+
+def make_idm(model_path: str | None = None, **kwargs) -> IdmController:
+    """Registry factory (``cf.controllers``: idm): ``model_path`` is a JSON of parameters,
+    ``kwargs`` override single ones (field names of :class:`IdmParams`; ``name`` renames the
+    controller)."""
+    name = kwargs.pop("name", None)
+    params = IdmParams.from_json(model_path) if model_path else IdmParams()
+    if kwargs:
+        params = IdmParams.from_dict(params.to_dict() | kwargs)
+    return IdmController(params, name=name)
+
+
+def make_idm_calibrated(model_path: str | None = None, **kwargs) -> IdmController:
+    """Registry factory (``cf.controllers``: idm-calibrated): IDM with the parameters calibrated
+    on the training split (the shipped JSON unless ``model_path`` names another)."""
+    return make_idm(model_path=model_path or str(IDM_CALIBRATED_FILE), **{"name": "idm-calibrated", **kwargs})

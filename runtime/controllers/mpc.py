@@ -39,10 +39,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from runtime import constants as C
-from runtime.params import ParamsMixin
-from runtime.simulation import Controller
+from runtime.assets_path import asset_path
+from runtime.controllers.params import ParamsController, ParamsMixin
 
-MPC_TUNED_FILE = Path(__file__).resolve().parent / "assets" / "mpc_tuned.json"
+MPC_TUNED_FILE = asset_path("mpc_tuned.json")
 """The time gap and standstill gap tuned on the training split (train/calibrate_baselines.py)."""
 
 
@@ -157,7 +157,7 @@ def unconstrained_plan(params: MpcParams, obs: np.ndarray, accel_prev_mps2: np.n
     return -np.linalg.solve(qp.hessian, q.T).T
 
 
-class MpcController(Controller):
+class MpcController(ParamsController):
     """Linear MPC ACC over a batch of followers, one warm-started OSQP problem per batch.
 
     ``solve_times_s`` collects the wall time of every step's QP update and solve (for the
@@ -203,9 +203,6 @@ class MpcController(Controller):
         self._solver.setup(p_block, np.zeros(n * h), a_block, l, u, verbose=False, eps_abs=self.eps,
                            eps_rel=self.eps, max_iter=self.max_iter, polishing=False, warm_starting=True)
 
-    @property
-    def metadata(self) -> dict[str, str]:
-        return {"controller": self.name, **{k: repr(v) for k, v in self.params.to_dict().items()}}
 
     def act_one(self, spacing_m: float, follower_speed_mps: float, relative_speed_mps: float) -> float:
         """One state -> acceleration in m/s^2 (a batch of one; the plan carries over between calls)."""

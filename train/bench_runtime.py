@@ -35,7 +35,7 @@ def _events() -> tuple[list, str]:
     files = default_event_files()
     if len(files) == len(NGSIM_FILES):
         return list(load_events(files).events), "NGSIM"
-    from interfaces.scenarios import scenario_events
+    from runtime.scenarios import scenario_events
 
     return scenario_events(), "bundled scenarios"
 

@@ -1,0 +1,45 @@
+"""The same shipped model gives the same commands: the command sha256 of one shared event
+and of the bundled scenarios, pinned per model. A refactoring must leave them unchanged; a
+new shipped model adds its own line (with the command that produced it)."""
+
+from __future__ import annotations
+
+import pytest
+
+from interfaces.replay import ReplaySource
+from runtime.controllers.onnx_policy import OnnxPolicy
+from runtime.loop import Loop
+from runtime.scenarios import scenario_events
+
+# model sha256 -> (command sha256 of NGSIM event 0 of the loaded shared files, of the bundled scenarios)
+PINNED: dict[str, tuple[str, str]] = {
+    # cf-runtime --source replay --event 0 --no-rerun; CF_DATA_DIR=/nowhere cf-runtime --source replay --no-rerun
+    "3fc6645de32ea0ad51af764c3563aba995654578de671f2039c95bb39d2b3209": (
+        "b20d2729bac8f3e5cab0499a3bc3c2ecc69434749b62618f0b1659ddaf24b3fb",
+        "576460a44b1d0d2da350472197095deb7808d4541ab8e9afcf791ee13975bac4",
+    ),
+}
+
+
+def command_sha256(events) -> str:
+    loop = Loop(OnnxPolicy())
+    for ev in events:
+        with ReplaySource(ev) as src:
+            loop.run(src)
+    return loop.command_sha256
+
+
+@pytest.fixture(scope="module")
+def pins():
+    sha = OnnxPolicy().model_sha256
+    assert sha in PINNED, f"the shipped model changed ({sha}): pin its command hashes in {__file__}"
+    return PINNED[sha]
+
+
+def test_bundled_scenarios_give_the_pinned_commands(pins):
+    assert command_sha256(scenario_events()) == pins[1]
+
+
+@pytest.mark.ngsim
+def test_one_shared_event_gives_the_pinned_commands(pins, ngsim_events):
+    assert command_sha256([ngsim_events[0]]) == pins[0]
