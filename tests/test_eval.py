@@ -10,7 +10,9 @@ import pytest
 from runtime.data.events import write_tidy
 from runtime.metrics import score
 from runtime.simulation import Trajectories
-from train import eval as cf_eval
+from train import eval_cli
+from train.evaluate import evaluate
+from train.report import comparison_lines
 
 EXPECTED_KEYS = {"events", "steps", "collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "headway_p1_s",
                  "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio", "spacing_rmse_m"}
@@ -32,7 +34,7 @@ def test_end_to_end_writes_json_figures_and_report(few_events_file, tmp_path, ca
     rows += [f"{e},1,{0.3 + 0.05 * e},{0.28 + 0.05 * e},{0.2 + 0.04 * e}" for e in range(1, 7)]
     (run_dir / "metrics.csv").write_text("\n".join(rows) + "\n")
     out, figs, report = tmp_path / "eval.json", tmp_path / "figs", tmp_path / "report" / "report.md"
-    rc = cf_eval.main(["--events", str(few_events_file), "--controllers", ALL, "--json", str(out), "--figures",
+    rc = eval_cli.main(["--events", str(few_events_file), "--controllers", ALL, "--json", str(out), "--figures",
                        str(figs), "--report", str(report), "--run-dir", str(run_dir), "--no-progress"])
     assert rc == 0
     body = json.loads(out.read_text())
@@ -59,7 +61,7 @@ def test_metrics_are_the_metric_module_s_on_the_same_rollout(few_events_file, tm
     from runtime.data import load_events
 
     events = load_events([few_events_file])
-    ev = cf_eval.evaluate(events, ["acc", "human"], progress=False)
+    ev = evaluate(events, ["acc", "human"], progress=False)
     human = Trajectories.human(list(events))
     assert ev.metrics["human"] == score(human, human)
     np.testing.assert_array_equal(ev.trajectories["human"].spacing_m, human.spacing_m)
@@ -68,9 +70,9 @@ def test_metrics_are_the_metric_module_s_on_the_same_rollout(few_events_file, tm
 
 def test_default_events_use_the_test_split(ngsim_files, tmp_path):
     out = tmp_path / "t.json"
-    assert cf_eval.main(["--controllers", "acc,human", "--json", str(out), "--no-progress"]) == 0
+    assert eval_cli.main(["--controllers", "acc,human", "--json", str(out), "--no-progress"]) == 0
     assert json.loads(out.read_text())["events"] == 167
-    assert cf_eval.main(["--controllers", "human", "--split", "all", "--json", str(out), "--no-progress"]) == 0
+    assert eval_cli.main(["--controllers", "human", "--split", "all", "--json", str(out), "--no-progress"]) == 0
     assert json.loads(out.read_text())["events"] == 557
 
 
@@ -94,7 +96,7 @@ def test_bad_input_is_one_line_and_exit_2(case, few_events_file, tmp_path, capsy
         args[3] = "acc,pid"
     elif case == "model_without_ddpg":
         args += ["--model", str(few_events_file)]
-    assert cf_eval.main(args) == 2
+    assert eval_cli.main(args) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("cf-eval: error:") and "\n" not in err
     assert not out.exists()
@@ -110,24 +112,24 @@ def _m(**kw):
 
 
 def test_verdict_says_where_ddpg_wins_and_loses():
-    lines = "\n".join(cf_eval.comparison_lines({"ddpg": _m(), "acc": _m(mean_step_reward=0.7, jerk_abs_p99_mps3=4.0),
+    lines = "\n".join(comparison_lines({"ddpg": _m(), "acc": _m(mean_step_reward=0.7, jerk_abs_p99_mps3=4.0),
                                                  "idm": _m(min_ttc_below_5s_share=0.3)}))
     assert "beats (or ties) every classical controller on: collisions, events with min TTC < 5 s, " \
            "steps with headway in 1-2 s, abs jerk p99 (m/s^3)." in lines
     assert "It does not on: mean step reward." in lines
     assert "No classical controller is at least as good as DDPG on every one" in lines
     assert "| acc | same (0 vs 0) |" in lines and "worse (0.600 vs 0.700)" in lines
-    dominated = "\n".join(cf_eval.comparison_lines({"ddpg": _m(), "mpc": _m(mean_step_reward=0.65)}))
+    dominated = "\n".join(comparison_lines({"ddpg": _m(), "mpc": _m(mean_step_reward=0.65)}))
     assert "mpc is at least as good as DDPG on every one of these metrics" in dominated
-    assert "not evaluated" in cf_eval.comparison_lines({"acc": _m()})[0]
+    assert "not evaluated" in comparison_lines({"acc": _m()})[0]
 
 
 def test_evaluation_is_deterministic(few_events_file):
     from runtime.data import load_events
 
     events = load_events([few_events_file])
-    first = cf_eval.evaluate(events, ["mpc", "ddpg"], progress=False).as_json()
-    assert cf_eval.evaluate(events, ["mpc", "ddpg"], progress=False).as_json() == first
+    first = evaluate(events, ["mpc", "ddpg"], progress=False).as_json()
+    assert evaluate(events, ["mpc", "ddpg"], progress=False).as_json() == first
 
 
 def test_a_model_that_does_not_fit_is_refused(few_events_file, tmp_path, capsys):
@@ -142,7 +144,7 @@ def test_a_model_that_does_not_fit_is_refused(few_events_file, tmp_path, capsys)
     path = tmp_path / "wrong.onnx"
     onnx.save(model, str(path))
     out = tmp_path / "x.json"
-    rc = cf_eval.main(["--events", str(few_events_file), "--model", str(path), "--controllers", "ddpg,human",
+    rc = eval_cli.main(["--events", str(few_events_file), "--model", str(path), "--controllers", "ddpg,human",
                        "--json", str(out), "--no-progress"])
     assert rc == 2 and not out.exists()
     err = capsys.readouterr().err.strip()

@@ -1,0 +1,126 @@
+"""`cf-eval`: score the learned controller, the classical ones and the human drivers alike.
+
+    cf-eval --json runs/eval.json --figures runs/eval --report runs/eval/report.md
+    cf-eval --events my_events.csv --model my.onnx --controllers ddpg,mpc,human --json out.json
+
+Every controller drives every event closed loop through ``runtime.simulation.rollout``
+(the training kinematics, all events at once, deterministic) and is scored by
+``runtime.metrics.score``, the module that also scores the humans (their recorded
+trajectories, ``Trajectories.human``). The JSON holds exactly
+``{"events": N, "controllers": {name: {METRIC: value}}}`` with the keys of
+``EVAL_KEYS``; the report adds the paper's numbers beside ours, says where the learned
+controller beats the classical ones and where it does not, and the MPC's solve times.
+
+Errors (unreadable events, a model that does not load or fit, a bad option) print one
+line on stderr and exit with status 2.
+"""
+
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from runtime.atomic import write_json_atomic
+from runtime.data.events import EventDataError, EventSet, load_events
+from runtime.data.ngsim import DATA_DIR_ENV, require_event_files
+from runtime.data.split import load_split, split_for
+from train.evaluate import DEFAULT_CONTROLLERS, PROG, CliError, evaluate, mpc_single_event_times_s, parse_controllers
+from train.report import num, pct, best_classical, write_report
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="Score the DDPG controller, the classical baselines (IDM, calibrated IDM, linear ACC, MPC ACC) "
+        "and the human drivers on the same events, closed loop with the training kinematics, and reproduce the "
+        "paper's figures (Zhu et al. 2020).",
+    )
+    p.add_argument("--events", nargs="+", type=Path, metavar="FILE",
+                   help=f"event files (.mat, .npy, .csv, .parquet). Default: the NGSIM files in the data folder "
+                   f"(${DATA_DIR_ENV}, else ./data/ngsim)")
+    p.add_argument("--model", type=Path, metavar="FILE.onnx",
+                   help="the ONNX model run as 'ddpg' (default: the shipped runtime/assets/ddpg_default.onnx)")
+    p.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS), metavar="LIST",
+                   help=f"comma-separated names, in table order (default {','.join(DEFAULT_CONTROLLERS)}); "
+                   "'human' is the recorded drivers")
+    p.add_argument("--split", choices=("test", "all"),
+                   help="score the test split only, or all events (default: all with --events, else test)")
+    p.add_argument("--split-file", type=Path, metavar="FILE",
+                   help="train/test split JSON (default: the shipped split, or a seeded one for other events)")
+    p.add_argument("--json", type=Path, required=True, metavar="OUT.json",
+                   help='write {"events": N, "controllers": {name: {metric: value}}} here')
+    p.add_argument("--figures", type=Path, metavar="DIR", help="write the paper's figures (PNG) into DIR")
+    p.add_argument("--report", type=Path, metavar="FILE.md",
+                   help="write a markdown report: table, paper's numbers beside ours, verdict, figures")
+    p.add_argument("--run-dir", type=Path, metavar="runs/NAME",
+                   help="a training run folder; its metrics.csv gives the reward-curve figure (needs --figures)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _load(args) -> tuple[EventSet, str]:
+    files = args.events or require_event_files()
+    for f in files:
+        if not Path(f).is_file():
+            raise CliError(f"--events: {f}: no such file")
+    events = load_events(files)
+    split = args.split or ("all" if args.events else "test")
+    if split == "all":
+        return events, "all events"
+    s = split_for(events, args.split_file)
+    if args.split_file is None and s.sha256 != load_split().sha256:
+        print(f"{PROG}: note: the shipped split does not cover these events; using a new seeded 70/30 split "
+              f"(seed 0) of them", file=sys.stderr)
+    _, test = s.apply(events)
+    if len(test) == 0:
+        raise CliError("--split test: no test events in these files")
+    return test, f"test split {s.sha256[:12]}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    command = "cf-eval " + " ".join(argv if argv is not None else sys.argv[1:])
+    try:
+        controllers = parse_controllers(args.controllers)
+        if args.model is not None:
+            if "ddpg" not in controllers:
+                raise CliError("--model is the 'ddpg' controller's model, but ddpg is not in --controllers")
+            if not args.model.is_file():
+                raise CliError(f"--model: {args.model}: no such file")
+        if args.run_dir is not None and args.figures is None:
+            raise CliError("--run-dir draws the reward curve, which needs --figures DIR")
+        events, split_desc = _load(args)
+        ev = evaluate(events, controllers, args.model, progress=not args.no_progress)
+        figures: dict[str, Path] = {}
+        if args.figures is not None:
+            from train.figures import write_figures
+
+            names = [f"{Path(e.source).name} #{e.index}" for e in ev.events]
+            figures = write_figures(ev.trajectories, args.figures, best_classical(ev.metrics), args.run_dir, names)
+    except (CliError, EventDataError, FileNotFoundError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # e.g. a run folder without a usable metrics.csv
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    body = ev.as_json()
+    write_json_atomic(args.json, body, indent=1, allow_nan=False)
+    if args.report is not None:
+        single = mpc_single_event_times_s(ev.events[0]) if ev.mpc_solve_s else None
+        write_report(args.report, ev, command, split_desc, figures, single, args.model)
+    width = max(len(k) for k in body["controllers"])
+    print(f"{'controller':<{width}}  collisions  minTTC<5s  hw1-2s  |jerk|p99  reward  spacingRMSE")
+    for name, x in body["controllers"].items():
+        print(f"{name:<{width}}  {x['collisions']:>10}  {pct(x['min_ttc_below_5s_share']):>9}  "
+              f"{pct(x['headway_1_2s_share']):>6}  {num(x['jerk_abs_p99_mps3'], 2):>9}  "
+              f"{num(x['mean_step_reward']):>6}  {num(x['spacing_rmse_m'], 2):>11}")
+    print(f"wrote {args.json}" + (f", {args.report}" if args.report else "")
+          + (f", {len(figures)} figures in {args.figures}" if figures else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

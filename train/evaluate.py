@@ -1,0 +1,144 @@
+"""Score controllers and the human drivers alike, closed loop on the same events.
+
+Every controller drives every event closed loop through ``runtime.simulation.rollout``
+(the training kinematics, all events at once, deterministic) and is scored by
+``runtime.metrics.score``, the module that also scores the humans (their recorded
+trajectories, ``Trajectories.human``). ``Evaluation.as_json`` is exactly
+``{"events": N, "controllers": {name: {METRIC: value}}}`` with the keys of ``EVAL_KEYS``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from runtime.contracts import Controller, ControllerBase
+from runtime.data.events import EventSet
+from runtime.metrics import score
+from runtime.simulation import Trajectories, rollout
+
+PROG = "cf-eval"
+HUMAN = "human"
+DEFAULT_CONTROLLERS = ("ddpg", "idm", "idm-calibrated", "acc", "mpc", HUMAN)
+CLASSICAL = ("idm", "idm-calibrated", "acc", "mpc")
+EVAL_KEYS: tuple[str, ...] = (
+    "events", "steps", "collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "headway_p1_s",
+    "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio", "spacing_rmse_m",
+)
+"""The metric keys of the JSON, per controller (scripts read them; runtime.metrics defines them)."""
+
+
+class CliError(Exception):
+    """Bad input found while evaluating (an unknown controller, a model that does not load or
+    fit); ``cf-eval`` prints it as one line."""
+
+
+class _Progress(ControllerBase):
+    """Counts the steps of a rollout on a progress bar; passes everything else through."""
+
+    def __init__(self, inner: Controller, bar) -> None:
+        self.inner, self.bar, self.name = inner, bar, getattr(inner, "name", "controller")
+
+    def reset(self, n: int) -> None:
+        self.inner.reset(n)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        self.bar.update(1)
+        return self.inner.act(obs)
+
+
+@dataclass
+class Evaluation:
+    """What one evaluation produced: metrics, trajectories and run facts per controller."""
+
+    events: EventSet
+    metrics: dict[str, dict] = field(default_factory=dict)
+    trajectories: dict[str, Trajectories] = field(default_factory=dict)
+    wall_s: dict[str, float] = field(default_factory=dict)
+    mpc_solve_s: list[float] = field(default_factory=list)
+
+    def as_json(self) -> dict:
+        return {"events": len(self.events),
+                "controllers": {k: {key: _finite(m[key]) for key in EVAL_KEYS} for k, m in self.metrics.items()}}
+
+
+def _finite(x):
+    """JSON has no NaN: undefined metrics are null."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def parse_controllers(text: str) -> list[str]:
+    from runtime.controllers import available_controllers
+
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise CliError("--controllers: give at least one name")
+    known = set(available_controllers()) | {HUMAN}
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise CliError(f"--controllers: unknown {', '.join(unknown)}; available: {', '.join(sorted(known))}")
+    if len(set(names)) != len(names):
+        raise CliError("--controllers: a name is given twice")
+    return names
+
+
+def make(name: str, model_path: Path | None) -> Controller:
+    """A controller by registry name; a model that does not load becomes a CliError."""
+    from runtime.controllers import make_controller
+
+    try:
+        return make_controller(name, model_path=str(model_path) if (model_path and name == "ddpg") else None)
+    except FileNotFoundError as exc:
+        hint = " (no shipped model yet? pass --model FILE.onnx or leave ddpg out of --controllers)" if name == "ddpg" \
+            else ""
+        raise CliError(f"{name}: {exc}{hint}") from None
+    except (ValueError, OSError) as exc:
+        raise CliError(f"{name}: {exc}") from None
+
+
+def evaluate(events: EventSet, controllers: Sequence[str], model_path: Path | None = None,
+             progress: bool = True) -> Evaluation:
+    """Roll out and score every controller (and the humans) on ``events``."""
+    from tqdm import tqdm
+
+    ev = list(events)
+    human = Trajectories.human(ev)
+    out = Evaluation(events)
+    steps_each = int(max(e.steps for e in ev)) - 1
+    built = {name: make(name, model_path) for name in controllers if name != HUMAN}  # fail before any work
+    with tqdm(total=steps_each * len(built), desc=PROG, unit="step", disable=not progress, leave=False) as bar:
+        for name in controllers:
+            t0 = time.perf_counter()
+            if name == HUMAN:
+                traj = human
+            else:
+                bar.set_description(f"{PROG} {name}")
+                ctrl = built[name]
+                try:
+                    traj = rollout(_Progress(ctrl, bar), ev)
+                except ValueError as exc:  # e.g. an ONNX model whose input does not fit
+                    raise CliError(f"{name}: the controller failed on these events: {exc}") from None
+                out.mpc_solve_s = list(getattr(ctrl, "solve_times_s", [])) or out.mpc_solve_s
+                bar.update(steps_each * (list(built).index(name) + 1) - bar.n)
+            out.trajectories[name] = traj
+            out.metrics[name] = score(traj, human)
+            out.wall_s[name] = time.perf_counter() - t0
+    return out
+
+
+def mpc_single_event_times_s(event, max_steps: int = 300) -> list[float]:
+    """Per-step solve times of the MPC driving one event alone (a batch of 1: the runtime's case)."""
+    from runtime.controllers import make_controller
+
+    ctrl = make_controller("mpc")
+    rollout(ctrl, [event.matrix[: max_steps + 1]])
+    return list(ctrl.solve_times_s)
+
+
