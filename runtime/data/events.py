@@ -8,6 +8,12 @@ Readers: the authors' MATLAB ``.mat`` (a cell array; the variable is found, not 
 ``.npy`` object arrays, and the project's tidy long table (``.csv``, ``.parquet``) with
 the columns ``event_id, step`` + ``COLUMNS``. A file is loaded whole or not at all: any
 bad event raises one :class:`EventDataError` naming the file and the event index.
+
+No reader runs code from a file: ``.npy`` object arrays go through the restricted
+unpickler of ``runtime.data.npy`` (never ``np.load(allow_pickle=True)``); scipy's MATLAB
+reader, numpy's CSV parser and pyarrow's Parquet reader only parse. A published NGSIM
+file in the data folder is checked against its sha256 before it is read
+(``runtime.data.ngsim.published_file_problem``).
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.atomic import atomic_path
+from runtime.data.ngsim import published_file_problem
 
 COLUMNS: tuple[str, ...] = ("spacing_m", "follower_speed_mps", "relative_speed_mps", "leader_speed_mps")
 TIDY_COLUMNS: tuple[str, ...] = ("event_id", "step", *COLUMNS)
@@ -169,12 +176,15 @@ def _looks_like_event(cell: object) -> bool:
 
 
 def _read_npy(path: Path) -> list[object]:
-    # allow_pickle: the published .npy is an object array, which numpy can only read by
-    # unpickling. Unpickling runs code from the file, so treat .npy input as trusted.
+    # The published .npy is an object array, which numpy can only store as a pickle; it is
+    # read by runtime.data.npy, which builds arrays of numbers and refuses anything else
+    # (never np.load(allow_pickle=True), which would run whatever the file's pickle says).
+    from runtime.data.npy import NpyRefused, load_npy
+
     try:
-        arr = np.load(path, allow_pickle=True)
-    except Exception as exc:
-        raise EventDataError(f"{path}: not a readable .npy file ({exc})") from None
+        arr = load_npy(path)
+    except NpyRefused as exc:
+        raise EventDataError(str(exc)) from None
     if arr.dtype == object:
         return list(arr.ravel())
     if arr.ndim == 3:
@@ -246,6 +256,9 @@ def load_event_file(path: str | Path) -> list[Event]:
         raise EventDataError(f"{path}: unknown event file type; use one of {', '.join(SUFFIXES)}")
     if not path.is_file():
         raise EventDataError(f"{path}: no such file")
+    problem = published_file_problem(path)
+    if problem:
+        raise EventDataError(problem)
     raw = reader(path)
     if not raw:
         raise EventDataError(f"{path}: holds no events")

@@ -2,6 +2,13 @@
 
 The files are never committed: ``cf-data download`` fetches them from the URLs below
 and checks the sha256 (see data/README.md); CI links them from ../shared/ngsim.
+
+A file in the data folder that bears one of these names is checked against its sha256
+again whenever it is loaded (``published_file_problem``), not only at download: a file
+replaced or edited there after the download is refused, whatever it holds. The check is
+cached per file by path, size and modification time (and inode), inside the process only:
+a cache kept on disk could be planted beside the file it vouches for, and hashing both
+files takes milliseconds.
 """
 
 from __future__ import annotations
@@ -50,6 +57,44 @@ def default_data_dir() -> Path:
         return cwd
     checkout = Path(__file__).resolve().parents[2] / "data" / "ngsim"
     return checkout if checkout.is_dir() else cwd
+
+
+_VERIFIED: dict[tuple[str, int, int, int], str] = {}
+"""(absolute path, size, mtime_ns, inode) -> the sha256 found for that file."""
+
+
+def published_file(path: str | Path, data_dir: Path | None = None) -> RemoteFile | None:
+    """The NGSIM file ``path`` stands for when it lies in the data folder under a published name."""
+    path = Path(path)
+    remote = next((f for f in NGSIM_FILES if f.name == path.name), None)
+    if remote is None:
+        return None
+    folder = (data_dir or default_data_dir()).resolve()
+    # the folder is resolved, the file is not: a link in the data folder is still checked
+    return remote if path.absolute().parent.resolve() == folder else None
+
+
+def published_file_problem(path: str | Path, data_dir: Path | None = None) -> str | None:
+    """What is wrong with a published file in the data folder (its sha256), or None.
+
+    None as well for any other file: the user's own event files are not checked.
+    """
+    remote = published_file(path, data_dir)
+    if remote is None:
+        return None
+    from runtime.data.download import sha256_file  # download imports this module
+
+    path = Path(path)
+    st = path.stat()
+    key = (str(path.absolute()), st.st_size, st.st_mtime_ns, st.st_ino)
+    digest = _VERIFIED.get(key)
+    if digest is None:
+        digest = _VERIFIED[key] = sha256_file(path)
+    if digest == remote.sha256:
+        return None
+    return (f"{path}: sha256 {digest[:12]}... is not the published {remote.name}'s ({remote.sha256[:12]}...): "
+            f"the file was changed or replaced after download; run `cf-data download` to fetch the verified "
+            f"file again, or keep your own events outside {path.parent} and pass them with --events")
 
 
 def default_event_files(data_dir: Path | None = None) -> list[Path]:
