@@ -78,7 +78,8 @@ def load_split(path: str | Path = DEFAULT_SPLIT_FILE) -> Split:
         body = json.loads(path.read_text(encoding="utf-8"))
         split = Split(tuple(body["train"]), tuple(body["test"]), int(body["seed"]), float(body["train_fraction"]))
         recorded = body["split_sha256"]
-    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+    # RecursionError: JSON nested thousands deep ([[[[...), which json.loads cannot parse
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError) as exc:
         raise EventDataError(f"{path}: not a split file ({type(exc).__name__}: {exc})") from None
     bad = [h for h in split.train + split.test if not (isinstance(h, str) and _HEX64.fullmatch(h))]
     if bad:
