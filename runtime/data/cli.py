@@ -22,6 +22,10 @@ from runtime.data.ngsim import DATA_DIR_ENV, default_data_dir, require_event_fil
 
 PROG = "cf-data"
 TIDY_SUFFIXES = (".csv", ".parquet")
+MAX_TIMEOUT_S = 3600.0
+"""Longest --timeout-s: an hour per connect/read already means "wait"; far longer overflows the socket's clock."""
+URL_SCHEMES = ("http", "https", "file")
+"""Schemes a --base-url mirror may use (file: a local folder holding the files)."""
 
 
 class CliError(Exception):
@@ -63,9 +67,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--base-url",
         metavar="URL",
-        help="fetch every file as URL/<name> from a mirror instead of its public URL (the sha256 is still checked)",
+        help="fetch every file as URL/<name> from a mirror instead of its public URL (http, https or file; "
+        "the sha256 is still checked)",
     )
-    p.add_argument("--timeout-s", type=float, default=30.0, metavar="S", help="network timeout per connect/read in s (default 30)")
+    p.add_argument("--timeout-s", type=float, default=30.0, metavar="S",
+                   help=f"network timeout per connect/read in s, > 0 and at most {MAX_TIMEOUT_S:g} (default 30)")
 
     p = sub.add_parser(
         "info",
@@ -158,10 +164,37 @@ def _check_tidy_out(path: Path) -> None:
             raise CliError(f"--out {path}: writing Parquet needs pyarrow (pip install pyarrow), or use .csv") from None
 
 
+def _check_download_args(args: argparse.Namespace, dest: Path) -> None:
+    """Every download option checked before anything is fetched: one line naming the option."""
+    import math
+    import os
+    import urllib.parse
+
+    if not (math.isfinite(args.timeout_s) and 0 < args.timeout_s <= MAX_TIMEOUT_S):
+        raise CliError(f"--timeout-s {args.timeout_s}: must be a number of seconds > 0 and <= {MAX_TIMEOUT_S:g}")
+    if args.base_url is not None:
+        try:
+            parts = urllib.parse.urlsplit(args.base_url)
+            parts.port  # noqa: B018 - parsing the port raises on a bad one
+        except ValueError as exc:  # e.g. an unclosed IPv6 bracket
+            raise CliError(f"--base-url {args.base_url!r}: not a URL ({exc})") from None
+        if parts.scheme not in URL_SCHEMES or (parts.scheme != "file" and not parts.hostname):
+            raise CliError(f"--base-url {args.base_url!r}: expected {', '.join(s + '://' for s in URL_SCHEMES)} "
+                           f"followed by a host (file:// by a folder), e.g. http://127.0.0.1:8000/")
+    if dest.exists() and not dest.is_dir():
+        raise CliError(f"--dest {dest}: is a file, not a folder")
+    existing = next(p for p in (dest.absolute(), *dest.absolute().parents) if p.exists())
+    if not existing.is_dir():
+        raise CliError(f"--dest {dest}: {existing} is a file, so the folder cannot be made")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise CliError(f"--dest {dest}: {existing} is not writable")
+
+
 def cmd_download(args: argparse.Namespace) -> int:
     from runtime.data.download import download_files
 
     dest = args.dest if args.dest is not None else default_data_dir()
+    _check_download_args(args, dest)
     results = download_files(dest, base_url=args.base_url, timeout_s=args.timeout_s, progress=sys.stderr.isatty())
     fetched = sum(r.status == "downloaded" for r in results)
     print(f"{len(results)} file(s) verified in {dest} ({fetched} downloaded, {len(results) - fetched} already there)")

@@ -87,6 +87,8 @@ def _fetch(url: str, dest: Path, tmp_path: Path, timeout_s: float, progress: boo
         raise DownloadError(_offline_message(url, exc.reason, dest)) from None
     except (TimeoutError, ConnectionError, http.client.HTTPException) as exc:  # stalled or cut mid-read
         raise DownloadError(_offline_message(url, exc, dest)) from None
+    except (ValueError, OverflowError) as exc:  # a URL urllib cannot parse, a timeout the socket refuses
+        raise DownloadError(f"{url}: cannot fetch ({exc})") from None
     return h.hexdigest(), n
 
 
