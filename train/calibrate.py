@@ -106,11 +106,22 @@ def calibrate(events: EventSet) -> dict[str, Any]:
 
 
 def reward_config_from(result: dict[str, Any], base: RewardConfig = RewardConfig()) -> RewardConfig:
-    """``base`` with the three measured constants in place of the paper's."""
+    """``base`` with the three measured constants in place of the paper's.
+
+    Raises :class:`CalibrationError` when they make no valid reward config: a TTC 10th
+    percentile of 0 s (events whose spacing is <= 0 at closing steps: TTC 0) or below the TTC
+    floor, or a headway sigma of 0 (all headways equal).
+    """
     values = base.to_dict()
     values.update(ttc_threshold_s=result["ttc_p10_s"], headway_mu=result["headway_lognorm_mu"],
                   headway_sigma=result["headway_lognorm_sigma"])
-    return RewardConfig.from_dict(values)
+    try:
+        return RewardConfig.from_dict(values, source="the measured constants")
+    except ValueError as exc:
+        hint = (" (TTC is 0 where the spacing is <= 0: do the events hold negative spacing?)"
+                if result["ttc_p10_s"] <= base.ttc_floor_s else "")
+        raise CalibrationError(f"--write-config: these events give no usable reward config: {exc}{hint}; "
+                               f"nothing written") from None
 
 
 def format_table(result: dict[str, Any]) -> str:
@@ -185,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
             events = train if args.subset == "train" else test
         result = calibrate(events)
         result["subset"] = args.subset
+        # made (and so checked) before anything is printed or written
+        config = reward_config_from(result) if args.write_config else None
     except (EventDataError, CalibrationError, FileNotFoundError) as exc:
         print(f"cf-calibrate: error: {exc}", file=sys.stderr)
         return 2
@@ -193,8 +206,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             write_json_atomic(args.json, result, indent=2, allow_nan=False)
             print(f"wrote {args.json}")
-        if args.write_config:
-            reward_config_from(result).to_json(args.write_config)
+        if config is not None:
+            config.to_json(args.write_config)
             print(f"wrote reward config {args.write_config}")
     except OSError as exc:
         print(f"cf-calibrate: error: cannot write {exc.filename}: {exc.strerror}", file=sys.stderr)
