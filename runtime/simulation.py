@@ -17,6 +17,15 @@ index, so finished events can be replaced by new ones (training) or left idle
   leaving an acceleration of 0 that the car never had.
 * An event ends (truncated) at its last data row, or (terminated) on collision
   (``runtime.kinematics.is_collision``).
+
+Memory grows with the data, not with events x longest event (issue 13, item 6). The
+events' rows are stored one after the other (``_EventRows``: a (sum T, 4) array and where
+each event starts), never padded to the longest event, so one 1e5-step event beside the
+557 shared events costs its own 1e5 rows, not 558 x 1e5. ``rollout`` records into and
+returns ``Trajectories`` stored the same way; their padded (N, T_max) arrays exist only
+when a caller asks for them. Only the storage changed: the simulator steps every slot
+exactly as before (one batch, the controller sees the same (n_slots, 3) observations), so
+every number is what it was.
 """
 
 from __future__ import annotations
@@ -57,16 +66,30 @@ class StepResult:
         return self.terms.reward
 
 
-def _as_matrices(events: Sequence[Event | np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    mats = [e.matrix if isinstance(e, Event) else np.asarray(e, dtype=np.float64) for e in events]
-    if not mats:
-        raise ValueError("no events to simulate")
-    lengths = np.array([len(m) for m in mats], dtype=np.int64)
-    data = np.empty((len(mats), int(lengths.max()), 4), dtype=np.float64)
-    for i, m in enumerate(mats):
-        data[i, : len(m)] = m
-        data[i, len(m) :] = m[-1]
-    return data, lengths
+@dataclass(frozen=True)
+class _EventRows:
+    """Every event's rows one after the other: event i is ``rows[starts[i] : starts[i] + lengths[i]]``."""
+
+    rows: np.ndarray
+    """(sum of lengths, 4) float64 in the columns of ``runtime.data.events.COLUMNS``."""
+    starts: np.ndarray
+    lengths: np.ndarray
+
+    @classmethod
+    def of(cls, events: Sequence[Event | np.ndarray]) -> _EventRows:
+        mats = [e.matrix if isinstance(e, Event) else np.asarray(e, dtype=np.float64) for e in events]
+        if not mats:
+            raise ValueError("no events to simulate")
+        if any(len(m) == 0 for m in mats):
+            raise ValueError("an event has no rows")
+        lengths = np.array([len(m) for m in mats], dtype=np.int64)
+        return cls(np.concatenate(mats).astype(np.float64, copy=False), _starts(lengths), lengths)
+
+
+def _starts(lengths: np.ndarray) -> np.ndarray:
+    """Where each of consecutive segments of these lengths starts."""
+    lengths = np.asarray(lengths, dtype=np.int64)
+    return np.cumsum(lengths) - lengths
 
 
 class BatchSimulator:
@@ -79,7 +102,8 @@ class BatchSimulator:
         reward: RewardConfig = RewardConfig(),
         dt_s: float = C.DT_S,
     ) -> None:
-        self.data, self.lengths = _as_matrices(events)
+        self._events = _EventRows.of(events)
+        self.lengths = self._events.lengths
         self.n_events = len(self.lengths)
         self.n_slots = n_slots or self.n_events
         self.reward_config = reward
@@ -97,14 +121,19 @@ class BatchSimulator:
         """Start ``event_ids`` at their first data row in ``slots``."""
         slots = np.asarray(slots, dtype=np.int64)
         ev = np.asarray(event_ids, dtype=np.int64)
-        first = self.data[ev, 0]
+        first = self._row(ev, 0)
         self.event_of_slot[slots] = ev
         self.t[slots] = 0
         self.spacing_m[slots] = first[:, SPACING]
         self.follower_speed_mps[slots] = first[:, FOLLOWER_SPEED]
         self.relative_speed_mps[slots] = first[:, RELATIVE_SPEED]
-        self.accel_prev_mps2[slots] = (self.data[ev, 1, FOLLOWER_SPEED] - first[:, FOLLOWER_SPEED]) / self.dt_s
+        second_mps = self._row(ev, np.minimum(1, self.lengths[ev] - 1), FOLLOWER_SPEED)  # one row: that row
+        self.accel_prev_mps2[slots] = (second_mps - first[:, FOLLOWER_SPEED]) / self.dt_s
         self.active[slots] = True
+
+    def _row(self, event_ids: np.ndarray, t: np.ndarray | int, column: int | slice = slice(None)) -> np.ndarray:
+        """Row ``t`` (< the event's length) of each event: (n, 4), or (n,) for one column."""
+        return self._events.rows[self._events.starts[event_ids] + t, column]
 
     def load_all(self) -> None:
         """One slot per event, in order (needs n_slots == n_events)."""
@@ -119,7 +148,7 @@ class BatchSimulator:
     def leader_speed_mps(self) -> np.ndarray:
         """The leader's speed now, from the data, per slot."""
         ev = np.maximum(self.event_of_slot, 0)
-        return self.data[ev, self.t, LEADER_SPEED]
+        return self._row(ev, self.t, LEADER_SPEED)
 
     def step(self, accel_mps2: np.ndarray) -> StepResult:
         """Apply one acceleration per slot (clipped to the paper's bounds); idle slots ignore it."""
@@ -128,7 +157,7 @@ class BatchSimulator:
         act = self.active
         ev = np.maximum(self.event_of_slot, 0)
         t_next = np.minimum(self.t + 1, self.lengths[ev] - 1)
-        leader_next = self.data[ev, t_next, LEADER_SPEED]
+        leader_next = self._row(ev, t_next, LEADER_SPEED)
         nxt = kinematic_step(self.spacing_m, self.follower_speed_mps, self.relative_speed_mps, leader_next, accel,
                              self.dt_s)
         jerk = (nxt.accel_realised_mps2 - self.accel_prev_mps2) / self.dt_s
@@ -148,40 +177,142 @@ class BatchSimulator:
                           np.where(act, nxt.accel_realised_mps2, 0.0))
 
 
-@dataclass
 class Trajectories:
-    """Closed-loop (or human) trajectories, padded: arrays (N, T_max), valid up to ``lengths``."""
+    """Closed-loop (or human) trajectories of N events, each valid for ``lengths[i]`` steps.
 
-    spacing_m: np.ndarray
-    follower_speed_mps: np.ndarray
-    leader_speed_mps: np.ndarray
-    lengths: np.ndarray
-    collided: np.ndarray
-    accel_command_mps2: np.ndarray | None = None
-    """The controller's commands (N, T_max - 1) where known (not for humans)."""
+    Stored without padding: the steps of all events one after the other (``*_steps``, flat
+    arrays of ``lengths.sum()`` values; event i is ``[starts[i], starts[i] + lengths[i])``,
+    its commands ``[command_starts[i], ... + lengths[i] - 1)``), so the memory is that of
+    the steps. ``runtime.metrics`` scores these flat arrays.
+
+    The padded (N, T_max) arrays of the first version, ``spacing_m``, ``follower_speed_mps``,
+    ``leader_speed_mps`` (padded with each event's last value) and ``accel_command_mps2``
+    ((N, T_max - 1), padded with 0), are built anew on every access, for figures and hand
+    checks; writing into one changes nothing here. The constructor still takes that padded
+    form (values beyond ``lengths`` are ignored); :meth:`from_steps` takes the flat one.
+    """
+
+    def __init__(self, spacing_m: np.ndarray, follower_speed_mps: np.ndarray, leader_speed_mps: np.ndarray,
+                 lengths: np.ndarray, collided: np.ndarray, accel_command_mps2: np.ndarray | None = None) -> None:
+        spacing = np.asarray(spacing_m, dtype=np.float64)
+        lengths = np.minimum(np.asarray(lengths, dtype=np.int64), spacing.shape[1])  # no more steps than columns
+        valid = np.arange(spacing.shape[1])[None, :] < lengths[:, None]
+        commands = None
+        if accel_command_mps2 is not None:
+            cmd = np.asarray(accel_command_mps2, dtype=np.float64)
+            commands = cmd[np.arange(cmd.shape[1])[None, :] < lengths[:, None] - 1]
+        self._set(spacing[valid], np.asarray(follower_speed_mps, dtype=np.float64)[valid],
+                  np.asarray(leader_speed_mps, dtype=np.float64)[valid], lengths, collided, commands)
+
+    def _set(self, spacing: np.ndarray, speed: np.ndarray, leader: np.ndarray, lengths: np.ndarray,
+             collided: np.ndarray, commands: np.ndarray | None) -> None:
+        self.lengths = np.asarray(lengths, dtype=np.int64)
+        self.starts = _starts(self.lengths)
+        steps = int(self.lengths.sum())
+        if not (len(spacing) == len(speed) == len(leader) == steps):
+            raise ValueError(f"trajectories of {steps} steps need {steps} values per quantity")
+        self.spacing_steps, self.follower_speed_steps, self.leader_speed_steps = spacing, speed, leader
+        self.collided = np.asarray(collided, dtype=bool)
+        self.command_steps = commands
+        """(sum of max(lengths - 1, 0),) the controller's commands, where known (not for humans)."""
+
+    @classmethod
+    def from_steps(cls, spacing_steps: np.ndarray, follower_speed_steps: np.ndarray, leader_speed_steps: np.ndarray,
+                   lengths: np.ndarray, collided: np.ndarray, command_steps: np.ndarray | None = None) -> Trajectories:
+        """From the flat form: every event's steps one after the other, event by event."""
+        traj = cls.__new__(cls)
+        traj._set(np.asarray(spacing_steps, dtype=np.float64), np.asarray(follower_speed_steps, dtype=np.float64),
+                  np.asarray(leader_speed_steps, dtype=np.float64), lengths, collided,
+                  None if command_steps is None else np.asarray(command_steps, dtype=np.float64))
+        return traj
+
+    @classmethod
+    def human(cls, events: Sequence[Event | np.ndarray]) -> Trajectories:
+        """The recorded human trajectories of the events."""
+        ev = _EventRows.of(events)
+        spacing = np.ascontiguousarray(ev.rows[:, SPACING])
+        collided = is_collision(segment_min(spacing, ev.lengths))  # its closest approach
+        return cls.from_steps(spacing, np.ascontiguousarray(ev.rows[:, FOLLOWER_SPEED]),
+                              np.ascontiguousarray(ev.rows[:, LEADER_SPEED]), ev.lengths, collided)
+
+    @property
+    def command_starts(self) -> np.ndarray:
+        return _starts(np.maximum(self.lengths - 1, 0))
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the stored arrays (for checks that memory follows the steps)."""
+        arrays = (self.spacing_steps, self.follower_speed_steps, self.leader_speed_steps, self.lengths,
+                  self.starts, self.collided, self.command_steps)
+        return sum(a.nbytes for a in arrays if a is not None)
+
+    def _padded(self, steps: np.ndarray, lengths: np.ndarray, starts: np.ndarray, width: int,
+                fill_last: bool) -> np.ndarray:
+        out = np.zeros((len(lengths), width))
+        cols = np.arange(width)[None, :]
+        valid = cols < lengths[:, None]
+        out[valid] = steps
+        if fill_last and steps.size:
+            last = np.where(lengths > 0, steps[np.maximum(starts + lengths - 1, 0)], 0.0)
+            out = np.where(valid, out, last[:, None])
+        return out
+
+    def _padded_state(self, steps: np.ndarray) -> np.ndarray:
+        return self._padded(steps, self.lengths, self.starts, int(self.lengths.max(initial=0)), fill_last=True)
+
+    @property
+    def spacing_m(self) -> np.ndarray:
+        """(N, T_max) spacing in m, padded with each event's last value (built on access)."""
+        return self._padded_state(self.spacing_steps)
+
+    @property
+    def follower_speed_mps(self) -> np.ndarray:
+        """(N, T_max) follower speed in m/s, padded with each event's last value (built on access)."""
+        return self._padded_state(self.follower_speed_steps)
+
+    @property
+    def leader_speed_mps(self) -> np.ndarray:
+        """(N, T_max) leader speed in m/s, padded with each event's last value (built on access)."""
+        return self._padded_state(self.leader_speed_steps)
 
     @property
     def relative_speed_mps(self) -> np.ndarray:
         return self.leader_speed_mps - self.follower_speed_mps
 
-    @classmethod
-    def human(cls, events: Sequence[Event | np.ndarray]) -> Trajectories:
-        """The recorded human trajectories of the events."""
-        data, lengths = _as_matrices(events)
-        spacing = data[:, :, SPACING]
-        return cls(spacing, data[:, :, FOLLOWER_SPEED], data[:, :, LEADER_SPEED], lengths,
-                   is_collision(np.where(np.arange(data.shape[1]) < lengths[:, None], spacing, 1.0)).any(axis=1))
+    @property
+    def accel_command_mps2(self) -> np.ndarray | None:
+        """(N, T_max - 1) commands in m/s^2, 0 beyond each event (built on access), or None for humans."""
+        if self.command_steps is None:
+            return None
+        width = max(int(self.lengths.max(initial=0)) - 1, 0)
+        return self._padded(self.command_steps, np.maximum(self.lengths - 1, 0), self.command_starts, width,
+                            fill_last=False)
+
+
+def segment_min(values: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Minimum of each of consecutive segments of ``values`` with these lengths (+inf when empty)."""
+    out = np.full(len(lengths), np.inf)
+    full = lengths > 0
+    if full.any():
+        out[full] = np.minimum.reduceat(values, _starts(lengths)[full])
+    return out
 
 
 def rollout(controller: Controller, events: Sequence[Event | np.ndarray], reward: RewardConfig = RewardConfig()
             ) -> Trajectories:
-    """Drive every event closed loop with ``controller``, all events at once."""
+    """Drive every event closed loop with ``controller``, all events at once (one batch).
+
+    Each event's steps are recorded into its own stretch of flat arrays as long as its data,
+    so the recording costs the data's size, whatever the longest event.
+    """
     sim = BatchSimulator(events, reward=reward)
     sim.load_all()
-    n, t_max = sim.n_events, sim.data.shape[1]
-    spacing = np.repeat(sim.spacing_m[:, None], t_max, axis=1)
-    speed = np.repeat(sim.follower_speed_mps[:, None], t_max, axis=1)
-    commands = np.zeros((n, max(t_max - 1, 0)))
+    n, data_lengths = sim.n_events, sim.lengths
+    starts = _starts(data_lengths)
+    command_starts = starts - np.arange(n)  # event i has data_lengths[i] - 1 commands
+    total = int(data_lengths.sum())
+    spacing, speed, commands = np.empty(total), np.empty(total), np.zeros(total - n)
+    spacing[starts], speed[starts] = sim.spacing_m, sim.follower_speed_mps
     lengths = np.ones(n, dtype=np.int64)
     collided = np.zeros(n, dtype=bool)
     controller.reset(n)
@@ -192,14 +323,19 @@ def rollout(controller: Controller, events: Sequence[Event | np.ndarray], reward
         t = sim.t.copy()
         res = sim.step(accel)
         idx = rows[res.stepped]
-        commands[idx, t[idx]] = np.clip(np.nan_to_num(accel[idx], nan=0.0), C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2)  # as step() applied it
-        spacing[idx, t[idx] + 1] = sim.spacing_m[idx]
-        speed[idx, t[idx] + 1] = sim.follower_speed_mps[idx]
+        commands[command_starts[idx] + t[idx]] = np.clip(np.nan_to_num(accel[idx], nan=0.0), C.ACCEL_MIN_MPS2,
+                                                         C.ACCEL_MAX_MPS2)  # as step() applied it
+        spacing[starts[idx] + t[idx] + 1] = sim.spacing_m[idx]
+        speed[starts[idx] + t[idx] + 1] = sim.follower_speed_mps[idx]
         lengths[idx] = t[idx] + 2
         collided |= res.terminated
-    # pad beyond each length with the last valid value, like the human trajectories
-    cols = np.arange(t_max)[None, :]
-    last = lengths[:, None] - 1
-    spacing = np.where(cols <= last, spacing, np.take_along_axis(spacing, last, axis=1))
-    speed = np.where(cols <= last, speed, np.take_along_axis(speed, last, axis=1))
-    return Trajectories(spacing, speed, sim.data[:, :, LEADER_SPEED].copy(), lengths, collided, commands)
+    # an event that ended early (collision) leaves the end of its stretch unused: keep the steps driven
+    keep = _positions(data_lengths) < np.repeat(lengths, data_lengths)
+    keep_cmd = _positions(data_lengths - 1) < np.repeat(lengths - 1, data_lengths - 1)
+    return Trajectories.from_steps(spacing[keep], speed[keep], sim._events.rows[keep, LEADER_SPEED], lengths,
+                                   collided, commands[keep_cmd])
+
+
+def _positions(lengths: np.ndarray) -> np.ndarray:
+    """For consecutive segments of these lengths: each element's index within its segment."""
+    return np.arange(int(lengths.sum())) - np.repeat(_starts(lengths), lengths)
