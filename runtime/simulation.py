@@ -185,45 +185,52 @@ class Trajectories:
     its commands ``[command_starts[i], ... + lengths[i] - 1)``), so the memory is that of
     the steps. ``runtime.metrics`` scores these flat arrays.
 
-    The padded (N, T_max) arrays of the first version, ``spacing_m``, ``follower_speed_mps``,
-    ``leader_speed_mps`` (padded with each event's last value) and ``accel_command_mps2``
-    ((N, T_max - 1), padded with 0), are built anew on every access, for figures and hand
-    checks; writing into one changes nothing here. The constructor still takes that padded
-    form (values beyond ``lengths`` are ignored); :meth:`from_steps` takes the flat one.
+    The padded arrays of the first version, ``spacing_m``, ``follower_speed_mps``,
+    ``leader_speed_mps`` ((N, width), padded with each event's last value) and
+    ``accel_command_mps2`` ((N, width - 1), padded with 0), are built anew on every access,
+    for figures and hand checks; writing into one changes nothing here. ``width`` is the
+    longest event of the data (a rollout cut short by a collision keeps its event's width),
+    or the width of the arrays given. The constructor takes that padded form (values beyond
+    ``lengths`` are ignored); :meth:`from_steps` takes the flat one.
     """
 
     def __init__(self, spacing_m: np.ndarray, follower_speed_mps: np.ndarray, leader_speed_mps: np.ndarray,
                  lengths: np.ndarray, collided: np.ndarray, accel_command_mps2: np.ndarray | None = None) -> None:
         spacing = np.asarray(spacing_m, dtype=np.float64)
-        lengths = np.minimum(np.asarray(lengths, dtype=np.int64), spacing.shape[1])  # no more steps than columns
-        valid = np.arange(spacing.shape[1])[None, :] < lengths[:, None]
+        width = spacing.shape[1]
+        lengths = np.minimum(np.asarray(lengths, dtype=np.int64), width)  # no more steps than columns
+        valid = np.arange(width)[None, :] < lengths[:, None]
         commands = None
         if accel_command_mps2 is not None:
             cmd = np.asarray(accel_command_mps2, dtype=np.float64)
             commands = cmd[np.arange(cmd.shape[1])[None, :] < lengths[:, None] - 1]
-        self._set(spacing[valid], np.asarray(follower_speed_mps, dtype=np.float64)[valid],
-                  np.asarray(leader_speed_mps, dtype=np.float64)[valid], lengths, collided, commands)
+        self._init_steps(spacing[valid], np.asarray(follower_speed_mps, dtype=np.float64)[valid],
+                         np.asarray(leader_speed_mps, dtype=np.float64)[valid], lengths, collided, commands, width)
 
-    def _set(self, spacing: np.ndarray, speed: np.ndarray, leader: np.ndarray, lengths: np.ndarray,
-             collided: np.ndarray, commands: np.ndarray | None) -> None:
+    def _init_steps(self, spacing: np.ndarray, speed: np.ndarray, leader: np.ndarray, lengths: np.ndarray,
+                    collided: np.ndarray, commands: np.ndarray | None, width: int | None) -> None:
         self.lengths = np.asarray(lengths, dtype=np.int64)
         self.starts = _starts(self.lengths)
+        self.width = int(self.lengths.max(initial=0)) if width is None else int(width)
         steps = int(self.lengths.sum())
-        if not (len(spacing) == len(speed) == len(leader) == steps):
-            raise ValueError(f"trajectories of {steps} steps need {steps} values per quantity")
-        self.spacing_steps, self.follower_speed_steps, self.leader_speed_steps = spacing, speed, leader
+        if not (len(spacing) == len(speed) == len(leader) == steps) or self.lengths.max(initial=0) > self.width:
+            raise ValueError(f"trajectories of {steps} steps (width {self.width}) need {steps} values per quantity")
+        self.spacing_steps = np.asarray(spacing, dtype=np.float64)
+        self.follower_speed_steps = np.asarray(speed, dtype=np.float64)
+        self.leader_speed_steps = np.asarray(leader, dtype=np.float64)
         self.collided = np.asarray(collided, dtype=bool)
-        self.command_steps = commands
+        self.command_steps = None if commands is None else np.asarray(commands, dtype=np.float64)
         """(sum of max(lengths - 1, 0),) the controller's commands, where known (not for humans)."""
 
     @classmethod
     def from_steps(cls, spacing_steps: np.ndarray, follower_speed_steps: np.ndarray, leader_speed_steps: np.ndarray,
-                   lengths: np.ndarray, collided: np.ndarray, command_steps: np.ndarray | None = None) -> Trajectories:
-        """From the flat form: every event's steps one after the other, event by event."""
+                   lengths: np.ndarray, collided: np.ndarray, command_steps: np.ndarray | None = None,
+                   width: int | None = None) -> Trajectories:
+        """From the flat form: every event's steps one after the other, event by event;
+        ``width`` (default: the longest event) is that of the padded arrays."""
         traj = cls.__new__(cls)
-        traj._set(np.asarray(spacing_steps, dtype=np.float64), np.asarray(follower_speed_steps, dtype=np.float64),
-                  np.asarray(leader_speed_steps, dtype=np.float64), lengths, collided,
-                  None if command_steps is None else np.asarray(command_steps, dtype=np.float64))
+        traj._init_steps(spacing_steps, follower_speed_steps, leader_speed_steps, lengths, collided, command_steps,
+                         width)
         return traj
 
     @classmethod
@@ -246,34 +253,30 @@ class Trajectories:
                   self.starts, self.collided, self.command_steps)
         return sum(a.nbytes for a in arrays if a is not None)
 
-    def _padded(self, steps: np.ndarray, lengths: np.ndarray, starts: np.ndarray, width: int,
-                fill_last: bool) -> np.ndarray:
+    @staticmethod
+    def _padded(steps: np.ndarray, lengths: np.ndarray, width: int, fill_last: bool) -> np.ndarray:
+        valid = np.arange(width)[None, :] < lengths[:, None]
         out = np.zeros((len(lengths), width))
-        cols = np.arange(width)[None, :]
-        valid = cols < lengths[:, None]
         out[valid] = steps
         if fill_last and steps.size:
-            last = np.where(lengths > 0, steps[np.maximum(starts + lengths - 1, 0)], 0.0)
+            last = np.where(lengths > 0, steps[np.maximum(np.cumsum(lengths) - 1, 0)], 0.0)
             out = np.where(valid, out, last[:, None])
         return out
 
-    def _padded_state(self, steps: np.ndarray) -> np.ndarray:
-        return self._padded(steps, self.lengths, self.starts, int(self.lengths.max(initial=0)), fill_last=True)
-
     @property
     def spacing_m(self) -> np.ndarray:
-        """(N, T_max) spacing in m, padded with each event's last value (built on access)."""
-        return self._padded_state(self.spacing_steps)
+        """(N, width) spacing in m, padded with each event's last value (built on access)."""
+        return self._padded(self.spacing_steps, self.lengths, self.width, fill_last=True)
 
     @property
     def follower_speed_mps(self) -> np.ndarray:
-        """(N, T_max) follower speed in m/s, padded with each event's last value (built on access)."""
-        return self._padded_state(self.follower_speed_steps)
+        """(N, width) follower speed in m/s, padded with each event's last value (built on access)."""
+        return self._padded(self.follower_speed_steps, self.lengths, self.width, fill_last=True)
 
     @property
     def leader_speed_mps(self) -> np.ndarray:
-        """(N, T_max) leader speed in m/s, padded with each event's last value (built on access)."""
-        return self._padded_state(self.leader_speed_steps)
+        """(N, width) leader speed in m/s, padded with each event's last value (built on access)."""
+        return self._padded(self.leader_speed_steps, self.lengths, self.width, fill_last=True)
 
     @property
     def relative_speed_mps(self) -> np.ndarray:
@@ -281,11 +284,10 @@ class Trajectories:
 
     @property
     def accel_command_mps2(self) -> np.ndarray | None:
-        """(N, T_max - 1) commands in m/s^2, 0 beyond each event (built on access), or None for humans."""
+        """(N, width - 1) commands in m/s^2, 0 beyond each event (built on access), or None for humans."""
         if self.command_steps is None:
             return None
-        width = max(int(self.lengths.max(initial=0)) - 1, 0)
-        return self._padded(self.command_steps, np.maximum(self.lengths - 1, 0), self.command_starts, width,
+        return self._padded(self.command_steps, np.maximum(self.lengths - 1, 0), max(self.width - 1, 0),
                             fill_last=False)
 
 
@@ -333,7 +335,7 @@ def rollout(controller: Controller, events: Sequence[Event | np.ndarray], reward
     keep = _positions(data_lengths) < np.repeat(lengths, data_lengths)
     keep_cmd = _positions(data_lengths - 1) < np.repeat(lengths - 1, data_lengths - 1)
     return Trajectories.from_steps(spacing[keep], speed[keep], sim._events.rows[keep, LEADER_SPEED], lengths,
-                                   collided, commands[keep_cmd])
+                                   collided, commands[keep_cmd], width=int(data_lengths.max()))
 
 
 def _positions(lengths: np.ndarray) -> np.ndarray:

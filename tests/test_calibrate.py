@@ -104,3 +104,19 @@ def test_cli_on_the_shared_data(ngsim_files, tmp_path, capsys):
     assert body["events"] == 557 and math.isclose(body["ttc_p10_s"], 7.11, abs_tol=0.01)
     assert main(["--events", *map(str, ngsim_files), "--subset", "train", "--json", str(out)]) == 0
     assert json.loads(out.read_text())["events"] == 390
+
+
+def test_write_config_with_negative_spacing_is_one_line_and_writes_nothing(tmp_path, capsys):
+    # a follower 2 m/s faster than its leader, the spacing below 0 for the second half (TTC 0 there):
+    # the TTC 10th percentile is 0 s, which no reward config accepts
+    t = np.arange(200)
+    follower, leader = np.full(200, 12.0), np.full(200, 10.0)
+    spacing = np.where(t < 100, 5.0, -1.0)
+    path = write_tidy([np.column_stack([spacing, follower, leader - follower, leader])], tmp_path / "neg.csv")
+    out, cfg = tmp_path / "cal.json", tmp_path / "reward.json"
+    assert main(["--events", str(path), "--json", str(out), "--write-config", str(cfg)]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip()
+    assert "\n" not in err and err.startswith("cf-calibrate: error: --write-config") and "spacing" in err
+    assert "nothing written" in err and captured.out == ""  # checked before the table is printed
+    assert not out.exists() and not cfg.exists()

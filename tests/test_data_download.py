@@ -124,3 +124,35 @@ def test_unreachable_server_gives_the_offline_message(tmp_path, capsys):
     assert "are you offline? You can also copy the files into" in err and str(dest) in err
     assert "CF_DATA_DIR" in err
     assert list(dest.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "bad, option",
+    [
+        (["--timeout-s", "-1"], "--timeout-s"),
+        (["--timeout-s", "0"], "--timeout-s"),
+        (["--timeout-s", "nan"], "--timeout-s"),
+        (["--timeout-s", "inf"], "--timeout-s"),
+        (["--timeout-s", "1e300"], "--timeout-s"),
+        (["--base-url", "notaurl"], "--base-url"),
+        (["--base-url", ""], "--base-url"),
+        (["--base-url", "http://[::1"], "--base-url"),
+        (["--base-url", "http://127.0.0.1:99999/"], "--base-url"),
+        (["--base-url", "ftp://127.0.0.1/"], "--base-url"),
+        (["--dest", "FILE"], "--dest"),
+        (["--dest", "FILE/sub"], "--dest"),
+    ],
+)
+def test_bad_download_options_are_one_line_before_any_fetch(tmp_path, mirror, serve, capsys, bad, option):
+    """Every option is checked before anything is fetched: one line naming it, exit 2, nothing written."""
+    a_file = tmp_path / "FILE"
+    a_file.write_text("a file, not a folder")
+    bad = [str(tmp_path / b) if b.startswith("FILE") else b for b in bad]
+    dest = tmp_path / "data"
+    args = {"--dest": str(dest), "--base-url": serve(mirror), "--timeout-s": "5"}
+    args.update(dict(zip(bad[::2], bad[1::2])))
+    assert main(["download", *[x for kv in args.items() for x in kv]]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"cf-data download: error: {option}"), err
+    assert not dest.exists()
+    assert a_file.read_text() == "a file, not a folder"

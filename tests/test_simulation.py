@@ -201,3 +201,76 @@ def test_replaying_the_human_acceleration_reproduces_the_data(ngsim_events):
     np.testing.assert_allclose(traj.follower_speed_mps, human.follower_speed_mps, atol=1e-9)
     # the spacing drifts only by the data's own departure from the trapezoid rule
     assert np.abs(traj.spacing_m - human.spacing_m).max() < 0.3
+
+
+# --- issue 13, item 6: memory follows the steps, not events x longest event ---------------
+
+@pytest.fixture()
+def one_long_beside_short(event_from_leader) -> list[np.ndarray]:
+    """30 events of 50 steps and one of 2000: padded to the longest, 31 x 2000 = 62,000 cells
+    for 3,500 steps (18x)."""
+    return [event_from_leader(np.full(50, 10.0 + 0.1 * i), 10.0, 20.0) for i in range(30)] + \
+        [event_from_leader(np.full(2000, 12.0), 12.0, 25.0)]
+
+
+def _array_bytes(obj: object, depth: int = 2) -> int:
+    """Bytes of every numpy array an object holds in its attributes (and theirs, ``depth`` deep)."""
+    if isinstance(obj, np.ndarray):
+        return obj.nbytes
+    if depth == 0 or not hasattr(obj, "__dict__"):
+        return 0
+    return sum(_array_bytes(v, depth - 1) for v in vars(obj).values())
+
+
+def test_simulator_and_trajectories_hold_the_steps_not_the_padding(one_long_beside_short):
+    events = one_long_beside_short
+    steps = sum(len(m) for m in events)  # 3500
+    sim = BatchSimulator(events)
+    assert _array_bytes(sim) <= 4 * 8 * steps + 20 * 8 * len(events)  # the rows, plus per-slot state
+    traj = rollout(Feedback(), events)
+    human = Trajectories.human(events)
+    for t in (traj, human):
+        assert t.lengths.sum() == steps
+        assert _array_bytes(t) == t.nbytes <= 4 * 8 * steps + 3 * 8 * len(events)  # 3 states (+ commands)
+        assert t.spacing_m.shape == (len(events), 2000)  # the padded view, only on request
+
+
+def test_rollout_and_score_allocate_with_the_steps(one_long_beside_short):
+    """Peak bytes allocated by each phase (tracemalloc sees numpy's buffers; deterministic):
+    at most 30 float arrays of the steps (measured: 7, 17, 14). The padded version peaked at
+    91 (human), 153 (rollout) and 187 (score) such arrays on these events."""
+    import tracemalloc
+
+    from runtime.metrics import score
+
+    events = one_long_beside_short
+    budget = 30 * 8 * sum(len(m) for m in events)
+    warm = events[:2]  # first calls fill caches (imports, ufunc loops) that are not per-step memory
+    score(rollout(Feedback(), warm), Trajectories.human(warm))
+    tracemalloc.start()
+    try:
+        def peak_of(fn):
+            base = tracemalloc.get_traced_memory()[0]
+            tracemalloc.reset_peak()
+            out = fn()
+            return out, tracemalloc.get_traced_memory()[1] - base
+
+        human, human_peak = peak_of(lambda: Trajectories.human(events))
+        traj, rollout_peak = peak_of(lambda: rollout(Feedback(), events))
+        m, score_peak = peak_of(lambda: score(traj, human))
+    finally:
+        tracemalloc.stop()
+    assert m["events"] == 31 and m["collisions"] == 0
+    assert max(human_peak, rollout_peak, score_peak) <= budget, (human_peak, rollout_peak, score_peak, budget)
+
+
+def test_padded_and_flat_forms_agree(events):
+    traj = rollout(Feedback(), events)
+    again = Trajectories(traj.spacing_m, traj.follower_speed_mps, traj.leader_speed_mps, traj.lengths,
+                         traj.collided, traj.accel_command_mps2)
+    for name in ("spacing_steps", "follower_speed_steps", "leader_speed_steps", "command_steps", "lengths"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(traj, name))
+    flat = Trajectories.from_steps(traj.spacing_steps, traj.follower_speed_steps, traj.leader_speed_steps,
+                                   traj.lengths, traj.collided, traj.command_steps, width=traj.width)
+    np.testing.assert_array_equal(flat.spacing_m, traj.spacing_m)
+    np.testing.assert_array_equal(flat.accel_command_mps2, traj.accel_command_mps2)

@@ -64,11 +64,13 @@ def _dtype(spec: object, align: object = False, copy: object = True) -> np.dtype
     if not isinstance(spec, str) or align not in (False, True, 0, 1) or copy not in (False, True, 0, 1):
         raise NpyRefused(f"dtype{(spec, align, copy)!r} is not a plain dtype")
     try:
-        dt = np.dtype(spec)
+        # always a copy, as numpy's own pickles ask: BUILD then sets the copy's byte order, never
+        # the shared built-in dtype's
+        dt = np.dtype(spec, bool(align), True)
     except TypeError:
         raise NpyRefused(f"dtype {spec!r} is not a numpy dtype") from None
     if not (dt.kind in ELEMENT_KINDS or dt == np.dtype(object)) or dt.fields is not None or dt.subdtype:
-        raise NpyRefused(f"dtype {spec!r} is neither a number nor the object dtype")
+        raise NpyRefused(f"dtype {spec!r} is not one of real numbers (nor the object dtype of the outer array)")
     return dt
 
 
