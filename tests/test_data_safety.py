@@ -144,6 +144,10 @@ def _npy_with_pickle(path: Path, obj: object, shape: tuple[int, ...] = (1,), des
     return path
 
 
+_RECONSTRUCT = np.zeros(1).__reduce__()[0]
+"""numpy's own ``_reconstruct`` (numpy.core or numpy._core, by version)."""
+
+
 class _Reduce:
     """Pickles as ``func(*args)``, with BUILD ``state`` when given."""
 
@@ -156,9 +160,7 @@ class _Reduce:
 
 def _object_array_state(elements: list) -> _Reduce:
     """What numpy's pickle of an object array does: _reconstruct, then BUILD with the elements."""
-    from numpy._core.multiarray import _reconstruct
-
-    return _Reduce(_reconstruct, (np.ndarray, (0,), b"b"), (1, (len(elements),), np.dtype(object), False, elements))
+    return _Reduce(_RECONSTRUCT, (np.ndarray, (0,), b"b"), (1, (len(elements),), np.dtype(object), False, elements))
 
 
 def _refused(path: Path, *needles: str) -> None:
@@ -199,11 +201,9 @@ def test_refuses_a_dtype_state_that_adds_fields(tmp_path):
 
 
 def test_refuses_sizes_that_do_not_match_the_data(tmp_path):
-    from numpy._core.multiarray import _reconstruct
-
-    huge = _Reduce(_reconstruct, (np.ndarray, (0,), b"b"), (1, (10**12, 4), np.dtype("f8"), False, b"\0" * 32))
+    huge = _Reduce(_RECONSTRUCT, (np.ndarray, (0,), b"b"), (1, (10**12, 4), np.dtype("f8"), False, b"\0" * 32))
     _refused(_npy_with_pickle(tmp_path / "h.npy", _object_array_state([huge])), "does not fit")
-    big_alloc = _Reduce(_reconstruct, (np.ndarray, (10**12,), b"b"))
+    big_alloc = _Reduce(_RECONSTRUCT, (np.ndarray, (10**12,), b"b"))
     _refused(_npy_with_pickle(tmp_path / "r.npy", big_alloc), "_reconstruct")
 
 
@@ -287,3 +287,15 @@ def test_a_split_file_nested_too_deep_is_one_line(tmp_path):
     path.write_text("[" * 100_000 + "]" * 100_000)
     with pytest.raises(EventDataError, match="not a split file"):
         load_split(path)
+
+
+def test_parquet_is_refused_with_a_pyarrow_that_unpickles(tmp_path, monkeypatch):
+    import pyarrow
+
+    from runtime.data.events import write_tidy
+
+    path = write_tidy([_event()], tmp_path / "e.parquet")
+    assert len(load_event_file(path)) == 1
+    monkeypatch.setattr(pyarrow, "__version__", "14.0.0")  # the last version with CVE-2023-47248
+    with pytest.raises(EventDataError, match=r"e\.parquet: pyarrow 14\.0\.0 can run code.*14\.0\.1"):
+        load_event_file(path)

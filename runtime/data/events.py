@@ -19,6 +19,7 @@ file in the data folder is checked against its sha256 before it is read
 from __future__ import annotations
 
 import hashlib
+import itertools
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +36,8 @@ SPACING, FOLLOWER_SPEED, RELATIVE_SPEED, LEADER_SPEED = range(4)
 RELATIVE_SPEED_TOL_MPS = 1e-3
 """|relative - (leader - follower)| allowed; the NGSIM files agree exactly."""
 SUFFIXES = (".mat", ".npy", ".csv", ".parquet")
+PYARROW_SAFE_VERSION = (14, 0, 1)
+"""pyarrow 0.14 to 14.0.0 unpickle a PyExtensionType column while reading (CVE-2023-47248)."""
 
 
 class EventDataError(ValueError):
@@ -195,9 +198,13 @@ def _read_npy(path: Path) -> list[object]:
 def _read_tidy_columns(path: Path) -> dict[str, np.ndarray]:
     if path.suffix == ".parquet":
         try:
+            import pyarrow
             import pyarrow.parquet as pq
         except ImportError:
             raise EventDataError(f"{path}: reading Parquet needs pyarrow (pip install pyarrow)") from None
+        if _version_tuple(pyarrow.__version__) < PYARROW_SAFE_VERSION:
+            raise EventDataError(f"{path}: pyarrow {pyarrow.__version__} can run code from a Parquet file "
+                                 f"(CVE-2023-47248); pip install 'pyarrow>=14.0.1', or use the .csv table")
         try:
             table = pq.read_table(path)
         except Exception as exc:
@@ -215,6 +222,15 @@ def _read_tidy_columns(path: Path) -> dict[str, np.ndarray]:
     if missing:
         raise EventDataError(f"{path}: missing column(s) {', '.join(missing)}; expected {', '.join(TIDY_COLUMNS)}")
     return cols
+
+
+def _version_tuple(version: str) -> tuple[int, ...]:
+    """(14, 0, 1) for "14.0.1", (14, 0, 0) for "14.0.0.dev7"."""
+    parts = []
+    for piece in version.split(".")[:3]:
+        digits = "".join(itertools.takewhile(str.isdigit, piece))
+        parts.append(int(digits or 0))
+    return tuple(parts)
 
 
 def _read_tidy(path: Path) -> list[object]:
