@@ -140,7 +140,7 @@ class RewardConfig:
         path = Path(path)
         try:
             values = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, RecursionError) as exc:  # RecursionError: JSON nested thousands deep
             raise ValueError(f"{path}: not a readable reward config JSON ({exc})") from None
         if not isinstance(values, dict):
             raise ValueError(f"{path}: a reward config is a JSON object of reward constants")

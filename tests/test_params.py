@@ -46,3 +46,13 @@ def test_each_class_keeps_its_own_validation():
     with pytest.raises(ValueError, match="MpcParams.horizon_steps must be an integer >= 1"):
         MpcParams.from_dict({"horizon_steps": 0})
     assert MpcParams.from_dict({"horizon_steps": 5.0}).horizon_steps == 5
+
+
+def test_deeply_nested_json_is_one_error_naming_the_file(tmp_path):
+    from runtime.reward import RewardConfig
+
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    for reader in (IdmParams.from_json, RewardConfig.from_json):
+        with pytest.raises(ValueError, match="deep.json"):
+            reader(deep)

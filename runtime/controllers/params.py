@@ -56,7 +56,7 @@ class ParamsMixin:
             if not isinstance(body, dict):
                 raise ValueError("a JSON object is expected")
             return cls.from_dict(body)
-        except (OSError, ValueError, TypeError) as exc:  # JSONDecodeError is a ValueError
+        except (OSError, ValueError, TypeError, RecursionError) as exc:  # JSONDecodeError is a ValueError; RecursionError: nested [[[...]]]
             raise ValueError(f"{path}: not an {cls.KIND} parameter file ({exc})") from None
 
 
