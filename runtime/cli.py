@@ -151,8 +151,8 @@ class _Events:
 
             try:
                 choice = choose_events(self.files)
-            except (EventDataError, FileNotFoundError) as exc:
-                raise CliError(f"--events: {exc}") from None
+            except (EventDataError, FileNotFoundError) as exc:  # the message names the file
+                raise CliError(f"--events: {exc}" if self.files else str(exc)) from None
             try:
                 indices = select_events(choice.events, self.which)
             except ValueError as exc:
