@@ -1,4 +1,5 @@
-"""cf-export: a tiny checkpoint made here -> ONNX; check_model, contract, metadata, parity, card."""
+"""cf-export: a tiny checkpoint made here -> float32 ONNX; check_model, contract, metadata, parity in three
+engines, card, re-export from a model file."""
 
 from __future__ import annotations
 
@@ -17,6 +18,8 @@ from runtime.data.download import sha256_file
 from runtime.data.events import write_tidy
 from runtime.data.split import make_split
 from train import export
+from train.export import graph, parity, provenance
+from train.export.weights import ActorWeights
 from train.config import dumps, preset
 from train.networks import Actor
 
@@ -96,11 +99,10 @@ def test_export_contract_metadata_and_card(tmp_path, run_dir):
     out_dims = [d.dim_param or d.dim_value for d in outp.type.tensor_type.shape.dim]
     assert in_dims == ["N", 3] and out_dims == ["N", 1]
     ops = [n.op_type for n in model.graph.node]
-    # scaling and bound in the graph, computed in float64 between a Cast in and a Cast out
-    assert ops == ["Cast", "Sub", "Div", "Gemm", "Relu", "Gemm", "Tanh", "Mul", "Clip", "Cast"]
-    casts = [onnx.helper.get_attribute_value(n.attribute[0]) for n in model.graph.node if n.op_type == "Cast"]
-    assert casts == [onnx.TensorProto.DOUBLE, onnx.TensorProto.FLOAT]
-    assert {t.data_type for t in model.graph.initializer} == {onnx.TensorProto.DOUBLE}
+    # scaling and bound in the graph, float32 throughout: no Cast, no double tensor or value anywhere
+    assert ops == ["Sub", "Div", "Gemm", "Relu", "Gemm", "Tanh", "Mul", "Clip"]
+    assert graph.non_float32_parts(model) == []
+    assert {t.data_type for t in model.graph.initializer} == {onnx.TensorProto.FLOAT}
 
     p = OnnxPolicy(out)
     md = p.metadata
@@ -112,7 +114,9 @@ def test_export_contract_metadata_and_card(tmp_path, run_dir):
     assert md["project_version"] == "0.1.0" and md["dt_s"] == "0.1"
     assert json.loads(md["reward"])["ttc_threshold_s"] == 7.0
     assert float(md["train_wall_time_s"]) == 21.5
-    assert float(md["parity_max_abs_diff_mps2"]) <= 1e-5 and "float64" in md["parity_reference"]
+    assert float(md["parity_max_abs_diff_mps2"]) <= 2e-5 and "float64" in md["parity_reference"]
+    assert set(json.loads(md["parity_engines"])) == {"onnxruntime", "reference", "tract"}
+    assert md["onnx_precision"] == "float32"
     assert float(md["parity_vs_torch_float32_max_abs_diff_mps2"]) >= 0.0
     tm, hm = json.loads(md["test_metrics"]), json.loads(md["human_test_metrics"])
     assert tm["events"] == len(split.test) == hm["events"]
@@ -135,49 +139,78 @@ def _exported(tmp_path: Path, seed: int, weight_gain: float = 1.0) -> tuple[Acto
     return actor, OnnxPolicy(out)
 
 
-def _torch64(actor: Actor, states: np.ndarray) -> np.ndarray:
-    import copy
+def test_parity_three_engines_on_shared_events_and_random_states(ngsim_events):
+    """The shipped float32 model in onnxruntime, onnx's reference evaluator and tract: each within
+    2e-5 m/s^2 of the float64 torch actor (rebuilt from the model's initializers) on every state of
+    the shared events + 100,000 random states."""
+    from runtime.controllers.onnx_policy import default_model_path
 
-    with torch.no_grad():
-        return copy.deepcopy(actor).double()(torch.from_numpy(states).double()).numpy().ravel()
-
-
-def test_parity_on_shared_events_and_random_states(tmp_path, ngsim_events):
-    """max |onnxruntime - torch float64| <= 1e-5 m/s^2 on every state of the shared events + 100,000 random states."""
-    actor, policy = _exported(tmp_path, seed=1)
-    random = export.random_states(100_000)
+    model = onnx.load(str(default_model_path()))
+    assert graph.non_float32_parts(model) == []
+    states = parity.parity_states(ngsim_events)
+    assert len(states) == ngsim_events.total_steps + 100_000
+    random = states[ngsim_events.total_steps:]
     assert (random[:, 0] == 0).any() and (random[:, 1] == 0).any() and random[:, 0].max() > 190
     assert random[:, 2].min() < -35 and random[:, 2].max() > 35
-    states = np.concatenate([export.event_states(ngsim_events), random])
-    assert len(states) == ngsim_events.total_steps + 100_000
-    vs64, vs32 = export.parity_diffs(actor, policy, states)
-    assert vs64 <= 1e-6, vs64  # one rounding to float32: <= 0.5 ulp of 3 m/s^2, 1.2e-7 (+ tanh's few ulp)
-    assert vs32 <= 1e-4, vs32  # the float32 torch actor is a looser reference, not a broken one
-    # the two agree on the states where the actor is far from saturation as well (not only at +-3)
-    ref = _torch64(actor, states)
-    assert (np.abs(ref) < 2.5).mean() > 0.1
+    ref64 = parity.torch_reference(ActorWeights.from_onnx(model).to_actor(), states)
+    diffs = parity.engine_parity(default_model_path(), ref64, states)
+    assert set(diffs) == set(parity.ENGINES), "tract comes with the test extra"
+    for engine, diff in diffs.items():
+        assert diff <= parity.PARITY_TOL_MPS2, (engine, diff)
+        assert diff > 0  # float32 arithmetic: not bit-equal to the float64 reference (a real comparison)
+    # the interior is exercised, not only the saturated +-3
+    assert (np.abs(ref64) < 2.5).mean() > 0.1
 
 
-@pytest.mark.parametrize("seed, weight_gain", [(3, 1.0), (5, 10.0), (7, 10.0)])
-def test_parity_holds_with_large_weights(tmp_path, seed, weight_gain):
-    """The float64 graph's margin: with every weight x10 (pre-activations in the hundreds,
-    where a float32 evaluation is off by ~1e-5 and more), onnxruntime is still the float64
-    actor rounded once to float32, on 100,000 states across and beyond the operating range."""
-    actor, policy = _exported(tmp_path, seed, weight_gain)
-    states = export.random_states(100_000, seed=seed)
-    ref64 = _torch64(actor, states)
-    got = policy.act(states).astype(np.float64)
-    assert np.max(np.abs(got - ref64)) <= 1e-6
-    # exactly the float64 value rounded to float32 on all but a handful of states (tanh's own ulp)
-    assert (got != ref64.astype(np.float32)).mean() < 1e-3
-    vs64, vs32 = export.parity_diffs(actor, policy, states)
-    assert vs64 <= export.PARITY_TOL_MPS2
-    if weight_gain > 1:  # the margin: here the float32 torch actor is itself off by more than the bound
-        with torch.no_grad():
-            torch32 = actor(torch.from_numpy(states)).numpy().astype(np.float64).ravel()
-        assert np.max(np.abs(torch32 - ref64)) > export.PARITY_TOL_MPS2 and vs32 > export.PARITY_TOL_MPS2
-    # not only saturated outputs: the bound is exercised, and so is the interior
-    assert (np.abs(ref64) < 2.9).mean() > 0.002
+def test_float32_rounding_beyond_the_bound_is_refused(tmp_path, capsys):
+    """Every weight x10: pre-activations in the hundreds, where float32 evaluation drifts more than 2e-5
+    from the exact value; the export says so (naming the engines) and writes nothing."""
+    ckpt = tmp_path / "big.pt"
+    actor = make_checkpoint(ckpt, seed=5, weight_gain=10.0)
+    states = parity.random_states(100_000, seed=5)
+    with torch.no_grad():
+        f32 = actor(torch.from_numpy(states)).numpy().ravel()
+    assert parity.max_abs_diff(f32, parity.torch_reference(actor, states)) > parity.PARITY_TOL_MPS2
+    out = tmp_path / "m.onnx"
+    assert export.main(["--checkpoint", str(ckpt), "--out", str(out), "--no-eval"]) == 2
+    err = capsys.readouterr().err
+    assert "parity above --parity-tol" in err and "onnxruntime" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_reexport_from_onnx_keeps_weights_and_provenance(tmp_path):
+    """--from-onnx: the weights are the old model's initializers (exact, also from a float64-inside graph)
+    and its provenance is carried over; the old model's sha256 is recorded."""
+    ckpt = tmp_path / "best.pt"
+    make_checkpoint(ckpt, seed=4)
+    first = tmp_path / "first.onnx"
+    assert export.main(["--checkpoint", str(ckpt), "--out", str(first), "--no-eval", "--random-states", "1000",
+                        "--train-command", "cf-train --preset fast --seed 4"]) == 0
+    widened = onnx.load(str(first))  # the same weights stored as float64, as the old exporter did
+    for t in widened.graph.initializer:
+        t.CopyFrom(onnx.numpy_helper.from_array(onnx.numpy_helper.to_array(t).astype(np.float64), t.name))
+    old = tmp_path / "old.onnx"
+    onnx.save(widened, str(old))
+    again = tmp_path / "again.onnx"
+    assert export.main(["--from-onnx", str(old), "--out", str(again), "--no-eval", "--random-states", "1000"]) == 0
+    assert again.read_bytes() != first.read_bytes()
+    a, b = ActorWeights.from_onnx(onnx.load(str(first))), ActorWeights.from_onnx(onnx.load(str(again)))
+    for name, value in a.arrays().items():
+        assert np.array_equal(value, b.arrays()[name]), name
+    md_first, md = OnnxPolicy(first).metadata, OnnxPolicy(again).metadata
+    for key in ("checkpoint_sha256", "train_command", "best_episode"):
+        assert md[key] == md_first[key], key
+    assert md["reexported_from_sha256"] == sha256_file(old)
+    x = parity.random_states(1000)
+    assert np.array_equal(OnnxPolicy(first).act(x), OnnxPolicy(again).act(x))
+
+
+def test_from_onnx_of_a_file_that_is_no_actor_exits_2(tmp_path, capsys):
+    bad = tmp_path / "x.onnx"
+    bad.write_bytes(b"junk")
+    assert export.main(["--from-onnx", str(bad), "--out", str(tmp_path / "m.onnx"), "--no-eval"]) == 2
+    err = capsys.readouterr().err
+    assert "--from-onnx" in err and "x.onnx" in err and len(err.strip().splitlines()) == 1
 
 
 def test_unscaled_actor_and_reproducible_bytes(tmp_path):
@@ -235,20 +268,20 @@ def test_metrics_json_is_recorded(tmp_path):
 def test_infer_preset_from_saved_config():
     from train.config import to_dict
 
-    assert export.infer_preset(json.loads(dumps(preset("paper", seed=3, episodes=5)))) == ("paper", {})
-    assert export.infer_preset(to_dict(preset("fast"))) == ("fast", {})
-    name, diff = export.infer_preset(json.loads(dumps(preset("fast", actor_lr=0.5))))
+    assert provenance.infer_preset(json.loads(dumps(preset("paper", seed=3, episodes=5)))) == ("paper", {})
+    assert provenance.infer_preset(to_dict(preset("fast"))) == ("fast", {})
+    name, diff = provenance.infer_preset(json.loads(dumps(preset("fast", actor_lr=0.5))))
     assert name == "fast" and diff == {"actor_lr": 0.5}
 
 
 def test_run_folder_without_run_json(tmp_path, run_dir):
     """Older run folders: the preset is inferred from config.json and the command rebuilt."""
     (run_dir / "run.json").unlink()
-    prov = export.run_provenance(run_dir, {"episode": 2, "eval": 1})
+    prov = provenance.run_provenance(run_dir, {"episode": 2, "eval": 1})
     assert prov["training_preset"] == "fast" and prov["training_seed"] == 7
     assert prov["train_command"] == f"cf-train --preset fast --out {run_dir} --seed 7"
     assert prov["train_wall_time_s"] == 21.5 and "data_sha256" not in prov
-    assert export.run_provenance(tmp_path / "nowhere") == {}
+    assert provenance.run_provenance(tmp_path / "nowhere") == {}
 
 
 def test_failed_parity_keeps_the_previous_model(tmp_path, capsys):

@@ -225,12 +225,13 @@ def test_float32_io_with_float64_inside_is_accepted(tmp_path):
     assert p.act_one(*map(float, obs[0])) == float(expected[0])
 
 
-def test_shipped_model_computes_in_float64_between_float32_ends():
+def test_shipped_model_is_float32_throughout():
+    from train.export.graph import non_float32_parts
+
     model = onnx.load(str(default_model_path()))
     onnx.checker.check_model(model, full_check=True)
     (inp,), (out,) = model.graph.input, model.graph.output
     assert inp.type.tensor_type.elem_type == onnx.TensorProto.FLOAT == out.type.tensor_type.elem_type
-    first, last = model.graph.node[0], model.graph.node[-1]
-    assert first.op_type == last.op_type == "Cast" and first.input[0] == INPUT_NAME and last.output[0] == OUTPUT_NAME
-    assert helper.get_attribute_value(first.attribute[0]) == onnx.TensorProto.DOUBLE
-    assert helper.get_attribute_value(last.attribute[0]) == onnx.TensorProto.FLOAT
+    assert model.graph.node[0].input[0] == INPUT_NAME and model.graph.node[-1].output[0] == OUTPUT_NAME
+    assert "Cast" not in {n.op_type for n in model.graph.node}
+    assert non_float32_parts(model) == []

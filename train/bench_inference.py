@@ -37,28 +37,13 @@ TARGET_P99_US = 50.0
 def torch_actor_from_onnx(path: Path):
     """train.networks.Actor with the weights stored in an exported model."""
     import onnx
-    import torch
-    from onnx import numpy_helper
 
-    from train.networks import Actor
+    from train.export.weights import ActorWeights, WeightsError
 
-    # float64 initializers (the graph computes in float64) hold float32 weights widened exactly,
-    # so narrowing them back gives the torch actor its original float32 weights
-    init = {t.name: numpy_helper.to_array(t).astype(np.float32) for t in onnx.load(str(path)).graph.initializer}
-    need = ("obs_offset", "obs_scale", "hidden_weight", "hidden_bias", "out_weight", "out_bias")
-    missing = [k for k in need if k not in init]
-    if missing:
-        raise ValueError(f"{path}: not a cf-export model (initializers {', '.join(missing)} missing)")
-    actor = Actor(hidden=int(init["hidden_weight"].shape[0]))
-    actor.load_state_dict({
-        "obs_offset": torch.from_numpy(init["obs_offset"].reshape(3).copy()),
-        "obs_scale": torch.from_numpy(init["obs_scale"].reshape(3).copy()),
-        "body.0.weight": torch.from_numpy(init["hidden_weight"].copy()),
-        "body.0.bias": torch.from_numpy(init["hidden_bias"].copy()),
-        "body.2.weight": torch.from_numpy(init["out_weight"].copy()),
-        "body.2.bias": torch.from_numpy(init["out_bias"].copy()),
-    })
-    return actor.eval()
+    try:
+        return ActorWeights.from_onnx(onnx.load(str(path)), str(path)).to_actor()
+    except WeightsError as exc:
+        raise ValueError(str(exc)) from None
 
 
 def _latencies_us(fn, states: np.ndarray, warmup: int) -> np.ndarray:
@@ -122,8 +107,8 @@ def run_benchmark(model: Path, calls: int = 20000, warmup: int = 2000, batch: in
         with torch.inference_mode():
             return actor(torch.from_numpy(x)).numpy()
 
-    # the same outputs, so both sides computed the same thing (to the float32 rounding of the
-    # torch actor: the graph computes in float64, see train.export)
+    # the same outputs, so both sides computed the same thing (to float32 rounding: the two
+    # evaluate in float32 in different orders, see train.export.parity)
     with torch.inference_mode():
         diff = float(np.abs(policy.act(big) - actor(torch.from_numpy(big)).numpy().ravel()).max())
     out: dict[str, Any] = {}

@@ -1,0 +1,12 @@
+"""`cf-export`: the trained actor as a float32 ONNX model and as C99 source.
+
+One job per module: ``weights`` (the actor's numbers, from a checkpoint or a model
+file), ``graph`` (the ONNX graph and the model contract's metadata), ``parity`` (each
+engine against the float64 torch actor), ``provenance`` (what the run folder says),
+``scoring`` (test-split metrics), ``card`` (the model card), ``codegen_c`` (the C
+controller), ``cli`` (the command, ``main``).
+"""
+
+from train.export.cli import main
+
+__all__ = ["main"]

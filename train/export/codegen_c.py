@@ -1,0 +1,184 @@
+"""C99 source of the controller, generated from an exported ONNX model file.
+
+    write_sources("runtime/assets/ddpg_default.onnx", "runtime/assets/c")
+    # -> cf_controller.h, cf_controller.c
+
+The weights come from the model's initializers (``ActorWeights.from_onnx``), the period
+and bounds from its metadata, the supervisor's thresholds from
+``runtime.supervisor.SupervisorConfig()`` (so they cannot drift from the Python
+supervisor), the fault names from the sources (``interfaces.can_codec``,
+``interfaces.can_source``, ``runtime.loop``). The templates beside this module
+(``templates/*.in``) hold the C; this module only fills them, deterministically: the
+same model gives the same bytes, and the header states the model's sha256.
+
+Floats are written as the shortest decimal that reads back as the same float32
+(``c_float``), so the C holds exactly the model's numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from importlib import resources
+from pathlib import Path
+from string import Template
+
+import numpy as np
+
+from runtime import constants as C
+from runtime.atomic import write_text_atomic
+from runtime.supervisor import SupervisorConfig
+from train.export.weights import ActorWeights, WeightsError
+
+HEADER = "cf_controller.h"
+SOURCE = "cf_controller.c"
+
+FAULT_NAMES: tuple[str, ...] = ("crc", "dlc", "counter", "range", "bus", "source_error")
+"""``SensorReading.fault`` names the sources write: interfaces.can_codec.FAULT_OF_STATUS's
+values, "bus" (interfaces.can_source) and "source_error" (runtime.loop). Any other name is
+CF_FAULT_OTHER in C; the supervisor treats every fault alike."""
+FAULT_OTHER = "fault"
+"""The C name of a fault outside FAULT_NAMES (the Python binding reports the reading's own name)."""
+
+SUPERVISOR_REASONS: tuple[str, ...] = ("nonfinite", "negative_gap", "negative_speed", "out_of_range", "no_lead",
+                                       "stale", "policy_nonfinite", "clamp", "collision_override")
+"""The reasons ``runtime.supervisor.Supervisor`` gives besides faults, in the order of its rules."""
+
+SUPERVISOR_CONSTANTS: tuple[tuple[str, str, str], ...] = (
+    ("stale_periods", "CF_STALE_PERIODS", "u"),
+    ("recovery_frames", "CF_RECOVERY_FRAMES", "u"),
+    ("fallback_accel_mps2", "CF_FALLBACK_ACCEL_MPS2", "f"),
+    ("fallback_jerk_mps3", "CF_FALLBACK_JERK_MPS3", "f"),
+    ("max_spacing_m", "CF_MAX_SPACING_M", "f"),
+    ("max_speed_mps", "CF_MAX_SPEED_MPS", "f"),
+    ("max_relative_speed_mps", "CF_MAX_RELATIVE_SPEED_MPS", "f"),
+    ("collision_override", "CF_COLLISION_OVERRIDE_DEFAULT", "b"),
+    ("override_brake_mps2", "CF_OVERRIDE_BRAKE_MPS2", "f"),
+    ("override_reaction_s", "CF_OVERRIDE_REACTION_S", "f"),
+    ("override_min_gap_m", "CF_OVERRIDE_MIN_GAP_M", "f"),
+)
+"""SupervisorConfig field -> C macro, and its kind (u: unsigned count, f: float, b: flag).
+Every field must be here (``supervisor_constants`` refuses a config with one more)."""
+
+
+class CodegenError(ValueError):
+    """The model cannot be turned into C; the message names the file and why."""
+
+
+def c_float(x: float) -> str:
+    """``x`` as a C float literal: the shortest decimal that reads back as the same float32."""
+    f = np.float32(x)
+    if not np.isfinite(f):
+        raise CodegenError(f"non-finite constant {x!r}")
+    text = np.format_float_scientific(f, unique=True, trim="-", exp_digits=2)
+    assert np.float32(text) == f, (x, text)
+    return text + "f"
+
+
+def _template(name: str) -> Template:
+    return Template(resources.files("train.export").joinpath("templates", name).read_text(encoding="utf-8"))
+
+
+def _rows(values: np.ndarray, per_line: int = 4, indent: str = "    ") -> str:
+    items = [c_float(v) for v in np.asarray(values, dtype=np.float32).reshape(-1)]
+    return ",\n".join(indent + ", ".join(items[i:i + per_line]) for i in range(0, len(items), per_line))
+
+
+def supervisor_constants(config: SupervisorConfig) -> list[tuple[str, str, str]]:
+    """(C macro, C value, Python field = value) for every field of ``config``."""
+    fields = [f.name for f in dataclasses.fields(config)]
+    known = [f for f, _, _ in SUPERVISOR_CONSTANTS]
+    if sorted(fields) != sorted(known):
+        raise CodegenError(f"SupervisorConfig fields {sorted(set(fields) ^ set(known))} have no C counterpart "
+                           "(add them to train.export.codegen_c.SUPERVISOR_CONSTANTS and the C template)")
+    out = []
+    for field, macro, kind in SUPERVISOR_CONSTANTS:
+        value = getattr(config, field)
+        text = {"u": lambda v: f"{int(v)}u", "f": c_float, "b": lambda v: "1" if v else "0"}[kind](value)
+        out.append((macro, text, f"{field} = {value!r}"))
+    return out
+
+
+def _enum(prefix: str, names: list[str], count: str) -> str:
+    lines = [f"    {prefix}{n.upper()}," for n in names] + [f"    {count}"]
+    return "\n".join(lines)
+
+
+def _names(names: list[str]) -> str:
+    return ",\n".join(f'    "{n}"' for n in names)
+
+
+def generate(model_path: str | Path, config: SupervisorConfig = SupervisorConfig()) -> dict[str, str]:
+    """{file name: text} of the C controller for the model file ``model_path``."""
+    import onnx
+
+    path = Path(model_path)
+    try:
+        blob = path.read_bytes()
+        model = onnx.load_from_string(blob)
+    except OSError as exc:
+        raise CodegenError(f"{path}: cannot read the model: {exc}") from None
+    except Exception as exc:  # onnx's DecodeError and friends
+        raise CodegenError(f"{path}: not an ONNX model: {exc}") from None
+    try:
+        w = ActorWeights.from_onnx(model, str(path))
+    except WeightsError as exc:
+        raise CodegenError(str(exc)) from None
+    meta = {p.key: p.value for p in model.metadata_props}
+    try:
+        dt_s, lo, hi = (float(meta[k]) for k in ("dt_s", "accel_min_mps2", "accel_max_mps2"))
+    except (KeyError, ValueError) as exc:
+        raise CodegenError(f"{path}: model metadata lacks a readable dt_s / accel bounds ({exc})") from None
+    if (lo, hi) != (C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2):
+        raise CodegenError(f"{path}: bounds [{lo}, {hi}] differ from the supervisor's "
+                           f"[{C.ACCEL_MIN_MPS2}, {C.ACCEL_MAX_MPS2}]")
+    consts = supervisor_constants(config)
+    faults = list(FAULT_NAMES) + ["other"]
+    reasons = [f"fault_{n}" for n in faults] + list(SUPERVISOR_REASONS)
+    common = {
+        "model_file": path.name,
+        "model_sha256": hashlib.sha256(blob).hexdigest(),
+    }
+    header = _template(HEADER + ".in").substitute(
+        common,
+        training_preset=meta.get("training_preset", "unknown"),
+        training_seed=meta.get("training_seed", "unknown"),
+        personality=meta.get("personality", "none"),
+        hidden_units=w.hidden_units,
+        accel_bound=f"{w.accel_bound_mps2:g}",
+        dt_s=f"{dt_s:g}", dt_s_c=c_float(dt_s),
+        accel_min=f"{lo:g}", accel_max=f"{hi:g}", accel_min_c=c_float(lo), accel_max_c=c_float(hi),
+        supervisor_comment="\n".join(f" *     {doc}" for _, _, doc in consts),
+        fault_enum=_enum("CF_FAULT_", faults, "CF_FAULT_COUNT"),
+        reason_enum=_enum("CF_REASON_", reasons, "CF_REASON_COUNT"),
+        state_fields="",
+    )
+    supervisor = _template("cf_supervisor.c.in").substitute(reset_fields="")
+    source = _template(SOURCE + ".in").substitute(
+        common,
+        hidden_units=w.hidden_units,
+        obs_offset=", ".join(c_float(v) for v in w.obs_offset),
+        obs_scale=", ".join(c_float(v) for v in w.obs_scale),
+        hidden_weight=",\n".join("    {" + ", ".join(c_float(v) for v in row) + "}" for row in w.hidden_weight),
+        hidden_bias=_rows(w.hidden_bias),
+        out_weight=_rows(w.out_weight),
+        out_bias=c_float(w.out_bias[0]),
+        accel_bound_c=c_float(w.accel_bound_mps2),
+        supervisor_constants="\n".join(f"#define {m} {v} /* {doc} */" for m, v, doc in consts),
+        reason_names=_names(list(FAULT_NAMES) + [FAULT_OTHER] + list(SUPERVISOR_REASONS)),
+        fault_names=_names(list(FAULT_NAMES) + [FAULT_OTHER]),
+        supervisor_code=supervisor.rstrip("\n"),
+    )
+    return {HEADER: header, SOURCE: source}
+
+
+def write_sources(model_path: str | Path, out_dir: str | Path,
+                  config: SupervisorConfig = SupervisorConfig()) -> list[Path]:
+    """Generate and write (atomically) cf_controller.h and cf_controller.c into ``out_dir``."""
+    out = Path(out_dir)
+    files = generate(model_path, config)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CodegenError(f"{out}: cannot create the folder: {exc}") from None
+    return [write_text_atomic(out / name, text) for name, text in files.items()]
