@@ -18,6 +18,12 @@ PINNED: dict[str, tuple[str, str]] = {
         "b20d2729bac8f3e5cab0499a3bc3c2ecc69434749b62618f0b1659ddaf24b3fb",
         "576460a44b1d0d2da350472197095deb7808d4541ab8e9afcf791ee13975bac4",
     ),
+    # the same actor re-exported as a float32 graph (cf-export --from-onnx, see MODEL_CARD.md): commands
+    # within float32 rounding of the above, so new hashes
+    "485061f98bb0f9a34feb19cbeae2c902aa6eb72be3456c08267ae1fb3213469e": (
+        "74af3beb28dbbd231b6069ba202ae52435019abdb18c363c1e98334fc685c8f8",
+        "1db1d772c1ca960d9aa29745b549bbd17a030bd8f8fe6a01398c96cbef0d377c",
+    ),
 }
 
 

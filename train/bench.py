@@ -3,6 +3,7 @@
     cf-bench train      our DDPG trainer against Stable-Baselines3's, env steps/s
     cf-bench inference  onnxruntime against the torch actor, per-call latency
     cf-bench runtime    the 10 Hz loop on the virtual CAN bus, jitter and compute time
+    cf-bench c          the generated C controller's step time beside onnxruntime, and its Cortex-M4 sizes
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ SUBCOMMANDS = {
     "train": ("train.bench_train", "DDPG trainer: ours vs Stable-Baselines3, environment steps per second"),
     "inference": ("train.bench_inference", "policy inference: onnxruntime vs torch, one-state latency and batch throughput"),
     "runtime": ("train.bench_runtime", "runtime loop: real-time jitter, compute time, overruns, replay steps/s"),
+    "c": ("train.bench_c", "generated C controller: step time inside C vs onnxruntime act_one, Cortex-M4 sizes"),
 }
 
 

@@ -45,7 +45,7 @@ LIBRARY_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-Wall", "-Wextra", "-W
 """-ffp-contract=off: no fused multiply-add, so the library computes what every other target does."""
 
 
-class CBuildError(RuntimeError):
+class CBuildError(ValueError):
     """The C controller cannot be built or loaded; the message says why and what to do."""
 
 
@@ -280,10 +280,12 @@ def _floats(reading: SensorReading) -> tuple[float, float, float]:
 
 
 def drive(source: Source, controller: CController | None = None, max_steps: int | None = None,
-          peers: Sequence[Peer] = (), stop: Callable[[], bool] | None = None) -> list[CDecisionRecord]:
+          peers: Sequence[Peer] = (), stop: Callable[[], bool] | None = None,
+          readings: list[SensorReading] | None = None) -> list[CDecisionRecord]:
     """Run ``source`` through the C step, as ``runtime.loop.Loop`` runs the Python supervisor and a
     controller: step the peers, read (a read that raises is the fault ``source_error``), step,
-    send (a failed send is dropped). The decisions, in order."""
+    send (a failed send is dropped). The decisions, in order; the readings are appended to
+    ``readings`` when given."""
     ctl = controller or CController()
     ctl.reset()
     out: list[CDecisionRecord] = []
@@ -294,6 +296,8 @@ def drive(source: Source, controller: CController | None = None, max_steps: int 
             reading = source.read()
         except Exception:
             reading = SensorReading(math.nan, math.nan, math.nan, fresh=False, fault="source_error")
+        if readings is not None:
+            readings.append(reading)
         d = ctl.step(reading)
         try:
             source.send(Command(d.accel_mps2, d.state))
@@ -301,3 +305,22 @@ def drive(source: Source, controller: CController | None = None, max_steps: int 
             pass  # the loop counts it; the next period's decision does not depend on it
         out.append(d)
     return out
+
+
+READINGS_CSV_COLUMNS = ("event", "spacing_m", "follower_speed_mps", "relative_speed_mps", "lead_valid", "fresh",
+                        "fault")
+"""The input of docs/embedded.md's worked main.c: one period per line; a new event starts a new drive."""
+
+
+def write_readings_csv(path: str | Path, runs: Sequence[Sequence[SensorReading]]) -> Path:
+    """The readings of each run (one event each) as the worked main.c reads them. Floats are
+    written as ``repr`` (exact: C's strtod reads back the same double, cast to float as ctypes does)."""
+    from runtime.atomic import write_text_atomic
+
+    lines = [",".join(READINGS_CSV_COLUMNS)]
+    for event, run in enumerate(runs):
+        for r in run:
+            a, b, c = _floats(r)
+            lines.append(f"{event},{a!r},{b!r},{c!r},{int(bool(r.lead_valid))},{int(bool(r.fresh))},"
+                         f"{'' if r.fault is None else r.fault}")
+    return write_text_atomic(path, "\n".join(lines) + "\n")

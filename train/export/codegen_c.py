@@ -104,8 +104,8 @@ def _enum(prefix: str, names: list[str], count: str) -> str:
     return "\n".join(lines)
 
 
-def _names(names: list[str]) -> str:
-    return ",\n".join(f'    "{n}"' for n in names)
+def _cases(prefix: str, names: list[str]) -> str:
+    return "\n".join(f'    case {prefix}{n.upper()}:\n        return "{text}";' for n, text in names)
 
 
 def generate(model_path: str | Path, config: SupervisorConfig = SupervisorConfig()) -> dict[str, str]:
@@ -153,7 +153,9 @@ def generate(model_path: str | Path, config: SupervisorConfig = SupervisorConfig
         reason_enum=_enum("CF_REASON_", reasons, "CF_REASON_COUNT"),
         state_fields="",
     )
-    supervisor = _template("cf_supervisor.c.in").substitute(reset_fields="")
+    supervisor = _template("cf_supervisor.c.in").substitute(
+        reset_fields="",
+        zero_interventions="\n".join(f"    s->interventions[{i}] = 0u;" for i in range(len(reasons) + 1)))
     source = _template(SOURCE + ".in").substitute(
         common,
         hidden_units=w.hidden_units,
@@ -165,8 +167,9 @@ def generate(model_path: str | Path, config: SupervisorConfig = SupervisorConfig
         out_bias=c_float(w.out_bias[0]),
         accel_bound_c=c_float(w.accel_bound_mps2),
         supervisor_constants="\n".join(f"#define {m} {v} /* {doc} */" for m, v, doc in consts),
-        reason_names=_names(list(FAULT_NAMES) + [FAULT_OTHER] + list(SUPERVISOR_REASONS)),
-        fault_names=_names(list(FAULT_NAMES) + [FAULT_OTHER]),
+        reason_cases=_cases("CF_REASON_", list(zip(reasons, list(FAULT_NAMES) + [FAULT_OTHER]
+                                                       + list(SUPERVISOR_REASONS)))),
+        fault_cases=_cases("CF_FAULT_", list(zip(faults, list(FAULT_NAMES) + [FAULT_OTHER]))),
         supervisor_code=supervisor.rstrip("\n"),
     )
     return {HEADER: header, SOURCE: source}

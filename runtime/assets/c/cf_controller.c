@@ -185,46 +185,67 @@ void cf_policy_accel_batch(const float *state_rows, float *accel_mps2, uint32_t 
     }
 }
 
-/* ---- names ------------------------------------------------------------------------- */
-static const char *const CF_REASON_NAMES[CF_REASON_COUNT] = {
-    "",
-    "crc",
-    "dlc",
-    "counter",
-    "range",
-    "bus",
-    "source_error",
-    "fault",
-    "nonfinite",
-    "negative_gap",
-    "negative_speed",
-    "out_of_range",
-    "no_lead",
-    "stale",
-    "policy_nonfinite",
-    "clamp",
-    "collision_override"
-};
-
-static const char *const CF_FAULT_NAMES[CF_FAULT_COUNT] = {
-    "",
-    "crc",
-    "dlc",
-    "counter",
-    "range",
-    "bus",
-    "source_error",
-    "fault"
-};
-
+/* ---- names (switches, not pointer tables: no relocated data) ------------------------ */
 const char *cf_reason_name(int32_t reason)
 {
-    return (reason >= 0 && reason < CF_REASON_COUNT) ? CF_REASON_NAMES[reason] : "";
+    switch (reason) {
+    case CF_REASON_FAULT_CRC:
+        return "crc";
+    case CF_REASON_FAULT_DLC:
+        return "dlc";
+    case CF_REASON_FAULT_COUNTER:
+        return "counter";
+    case CF_REASON_FAULT_RANGE:
+        return "range";
+    case CF_REASON_FAULT_BUS:
+        return "bus";
+    case CF_REASON_FAULT_SOURCE_ERROR:
+        return "source_error";
+    case CF_REASON_FAULT_OTHER:
+        return "fault";
+    case CF_REASON_NONFINITE:
+        return "nonfinite";
+    case CF_REASON_NEGATIVE_GAP:
+        return "negative_gap";
+    case CF_REASON_NEGATIVE_SPEED:
+        return "negative_speed";
+    case CF_REASON_OUT_OF_RANGE:
+        return "out_of_range";
+    case CF_REASON_NO_LEAD:
+        return "no_lead";
+    case CF_REASON_STALE:
+        return "stale";
+    case CF_REASON_POLICY_NONFINITE:
+        return "policy_nonfinite";
+    case CF_REASON_CLAMP:
+        return "clamp";
+    case CF_REASON_COLLISION_OVERRIDE:
+        return "collision_override";
+    default:
+        return "";
+    }
 }
 
 const char *cf_fault_name(int32_t fault)
 {
-    return (fault >= 0 && fault < CF_FAULT_COUNT) ? CF_FAULT_NAMES[fault] : "";
+    switch (fault) {
+    case CF_FAULT_CRC:
+        return "crc";
+    case CF_FAULT_DLC:
+        return "dlc";
+    case CF_FAULT_COUNTER:
+        return "counter";
+    case CF_FAULT_RANGE:
+        return "range";
+    case CF_FAULT_BUS:
+        return "bus";
+    case CF_FAULT_SOURCE_ERROR:
+        return "source_error";
+    case CF_FAULT_OTHER:
+        return "fault";
+    default:
+        return "";
+    }
 }
 
 /* ---- the supervisor: runtime/supervisor.py, rule for rule ---------------------------- */
@@ -267,13 +288,28 @@ cf_status cf_controller_reset(cf_state *s)
 
 cf_status cf_controller_init(cf_state *s)
 {
-    int32_t i;
     if (s == 0) {
         return CF_ERROR_NULL;
     }
-    for (i = 0; i < CF_REASON_COUNT; ++i) {
-        s->interventions[i] = 0u;
-    }
+    /* one store per counter, not a loop: a compiler turns a zeroing loop into a call to
+     * memset, which a bare-metal build may not link */
+    s->interventions[0] = 0u;
+    s->interventions[1] = 0u;
+    s->interventions[2] = 0u;
+    s->interventions[3] = 0u;
+    s->interventions[4] = 0u;
+    s->interventions[5] = 0u;
+    s->interventions[6] = 0u;
+    s->interventions[7] = 0u;
+    s->interventions[8] = 0u;
+    s->interventions[9] = 0u;
+    s->interventions[10] = 0u;
+    s->interventions[11] = 0u;
+    s->interventions[12] = 0u;
+    s->interventions[13] = 0u;
+    s->interventions[14] = 0u;
+    s->interventions[15] = 0u;
+    s->interventions[16] = 0u;
     s->fallback_entries = 0u;
     s->fallback_steps = 0u;
     s->override_steps = 0u;
