@@ -50,6 +50,7 @@ bench: $(DEV_STAMP)
 	$(BIN)/cf-bench inference --json runs/bench_inference.json
 	$(BIN)/cf-bench runtime --json runs/bench_runtime.json
 	$(BIN)/cf-bench train --json runs/bench_train.json
+	$(BIN)/cf-bench c --json runs/bench_c.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis

@@ -1,6 +1,6 @@
 """The learned controller at run time: an exported actor run by onnxruntime (no torch).
 
-The model contract (written by ``train/export.py``, checked here on load):
+The model contract (written by ``train/export/`` (cf-export), checked here on load):
 
 * one input ``state``: float32 [N, 3], columns (spacing_m, follower_speed_mps,
   relative_speed_mps), the runtime's order and SI units; N is dynamic;
