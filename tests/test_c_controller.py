@@ -438,3 +438,17 @@ def test_cortex_m4_object_calls_no_double_helper_and_allocates_nothing(tmp_path)
     assert set(build.graph.qualifiers.values()) == {"static"}
     assert build.flash_bytes <= bench_c.TARGET_FLASH_BYTES and build.ram_bytes <= bench_c.TARGET_RAM_BYTES
     assert 0 < build.state_bytes < 512
+
+
+def test_cf_bench_c_reports_its_figures(tmp_path):
+    from train.bench import main
+
+    out = tmp_path / "c.json"
+    assert main(["c", "--calls", "2000", "--batch", "100", "--onnx-calls", "200", "--rounds", "1",
+                 "--json", str(out)]) == 0
+    import json
+
+    r = json.loads(out.read_text())
+    for key in ("c_step_p50_us", "c_step_p99_us", "c_policy_p99_us", "onnx_p99_us", "onnx_over_c_step_p99"):
+        assert r[key] > 0, key
+    assert ("m4_flash_bytes" in r) != ("m4_skipped" in r)
