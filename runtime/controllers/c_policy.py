@@ -179,8 +179,9 @@ _LIBRARIES: dict[str, CLibrary] = {}
 
 
 def load_library(where: str | Path | None = None) -> CLibrary:
-    """The library of the generated C in ``where`` (the shipped model's by default), loaded once per process."""
-    key = str(source_files(where)[1].resolve())
+    """The library of the generated C in ``where`` (the shipped model's by default), loaded once per
+    process for each content of the two files."""
+    key = hashlib.sha256(b"\0".join(f.read_bytes() for f in source_files(where))).hexdigest()
     if key not in _LIBRARIES:
         _LIBRARIES[key] = CLibrary(where)
     return _LIBRARIES[key]
