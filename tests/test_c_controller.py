@@ -144,7 +144,7 @@ def test_committed_c_is_a_fresh_generation_of_the_shipped_model():
     sha = hashlib.sha256(default_model_path().read_bytes()).hexdigest()
     assert f'#define CF_MODEL_SHA256 "{sha}"' in header and OnnxPolicy().model_sha256 == sha
     assert "preset           fast (seed 1" in header and "#define CF_DT_S 1e-01f" in header
-    assert "#define CF_ACCEL_MIN_MPS2 -3e+00f" in header and "[-3, 3] m/s^2" in header
+    assert "#define CF_ACCEL_MIN_MPS2 (-3e+00f)" in header and "[-3, 3] m/s^2" in header
     assert codegen_c.generate(default_model_path()) == files  # deterministic: same model, same bytes
 
 
@@ -152,7 +152,7 @@ def test_thresholds_come_from_the_supervisor_config():
     cfg = SupervisorConfig(stale_periods=5, max_spacing_m=123.5, fallback_accel_mps2=-1.75)
     source = codegen_c.generate(default_model_path(), cfg)["cf_controller.c"]
     assert "#define CF_STALE_PERIODS 5u" in source and "#define CF_MAX_SPACING_M 1.235e+02f" in source
-    assert "#define CF_FALLBACK_ACCEL_MPS2 -1.75e+00f" in source
+    assert "#define CF_FALLBACK_ACCEL_MPS2 (-1.75e+00f)" in source
     for field in dataclasses.fields(SupervisorConfig):  # every threshold is in the C, by name and value
         assert f"{field.name} = {getattr(SupervisorConfig(), field.name)!r}" in \
             codegen_c.generate(default_model_path())["cf_controller.c"]

@@ -172,7 +172,7 @@ class CLibrary:
         raise CBuildError(f"{self.header}: no #define {name}")
 
     def dt_s(self) -> float:
-        return float(self._header_define("CF_DT_S").rstrip("f"))
+        return float(self._header_define("CF_DT_S").strip("()").rstrip("f"))
 
 
 _LIBRARIES: dict[str, CLibrary] = {}

@@ -75,6 +75,12 @@ def c_float(x: float) -> str:
     return text + "f"
 
 
+def c_macro_float(x: float) -> str:
+    """``c_float`` for a #define: a negative value in parentheses, as macros should be."""
+    text = c_float(x)
+    return f"({text})" if text.startswith("-") else text
+
+
 def _template(name: str) -> Template:
     return Template(resources.files("train.export").joinpath("templates", name).read_text(encoding="utf-8"))
 
@@ -94,7 +100,7 @@ def supervisor_constants(config: SupervisorConfig) -> list[tuple[str, str, str]]
     out = []
     for field, macro, kind in SUPERVISOR_CONSTANTS:
         value = getattr(config, field)
-        text = {"u": lambda v: f"{int(v)}u", "f": c_float, "b": lambda v: "1" if v else "0"}[kind](value)
+        text = {"u": lambda v: f"{int(v)}u", "f": c_macro_float, "b": lambda v: "1" if v else "0"}[kind](value)
         out.append((macro, text, f"{field} = {value!r}"))
     return out
 
@@ -146,8 +152,8 @@ def generate(model_path: str | Path, config: SupervisorConfig = SupervisorConfig
         personality=meta.get("personality", "none"),
         hidden_units=w.hidden_units,
         accel_bound=f"{w.accel_bound_mps2:g}",
-        dt_s=f"{dt_s:g}", dt_s_c=c_float(dt_s),
-        accel_min=f"{lo:g}", accel_max=f"{hi:g}", accel_min_c=c_float(lo), accel_max_c=c_float(hi),
+        dt_s=f"{dt_s:g}", dt_s_c=c_macro_float(dt_s),
+        accel_min=f"{lo:g}", accel_max=f"{hi:g}", accel_min_c=c_macro_float(lo), accel_max_c=c_macro_float(hi),
         supervisor_comment="\n".join(f" *     {doc}" for _, _, doc in consts),
         fault_enum=_enum("CF_FAULT_", faults, "CF_FAULT_COUNT"),
         reason_enum=_enum("CF_REASON_", reasons, "CF_REASON_COUNT"),

@@ -71,7 +71,7 @@ static const float CF_ACCEL_BOUND_MPS2 = 3e+00f;
 /* ---- the supervisor's thresholds: runtime.supervisor.SupervisorConfig ------------- */
 #define CF_STALE_PERIODS 3u /* stale_periods = 3 */
 #define CF_RECOVERY_FRAMES 3u /* recovery_frames = 3 */
-#define CF_FALLBACK_ACCEL_MPS2 -2e+00f /* fallback_accel_mps2 = -2.0 */
+#define CF_FALLBACK_ACCEL_MPS2 (-2e+00f) /* fallback_accel_mps2 = -2.0 */
 #define CF_FALLBACK_JERK_MPS3 5e+00f /* fallback_jerk_mps3 = 5.0 */
 #define CF_MAX_SPACING_M 2.5e+02f /* max_spacing_m = 250.0 */
 #define CF_MAX_SPEED_MPS 7e+01f /* max_speed_mps = 70.0 */

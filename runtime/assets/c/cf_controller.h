@@ -36,7 +36,7 @@ extern "C" {
 
 #define CF_MODEL_SHA256 "485061f98bb0f9a34feb19cbeae2c902aa6eb72be3456c08267ae1fb3213469e"
 #define CF_DT_S 1e-01f
-#define CF_ACCEL_MIN_MPS2 -3e+00f
+#define CF_ACCEL_MIN_MPS2 (-3e+00f)
 #define CF_ACCEL_MAX_MPS2 3e+00f
 
 /* Sent with every command (runtime ControllerState; the DBC's CONTROLLER_STATE). */
