@@ -4,6 +4,7 @@
     cf-bench inference  onnxruntime against the torch actor, per-call latency
     cf-bench runtime    the 10 Hz loop on the virtual CAN bus, jitter and compute time
     cf-bench memory     peak RSS of cf-calibrate and cf-eval with one 1e5-step event added
+    cf-bench c          the generated C controller's step time beside onnxruntime, and its Cortex-M4 sizes
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ SUBCOMMANDS = {
     "inference": ("train.bench_inference", "policy inference: onnxruntime vs torch, one-state latency and batch throughput"),
     "runtime": ("train.bench_runtime", "runtime loop: real-time jitter, compute time, overruns, replay steps/s"),
     "memory": ("train.bench_memory", "peak RSS of cf-calibrate and cf-eval, NGSIM events with and without a long one"),
+    "c": ("train.bench_c", "generated C controller: step time inside C vs onnxruntime act_one, Cortex-M4 sizes"),
 }
 
 
