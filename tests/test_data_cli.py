@@ -30,7 +30,7 @@ def test_info_on_the_shared_data(capsys, ngsim_files):
     assert "events: 557 distinct" in out
     assert "duplicates removed: 47" in out
     assert re.search(r"testSet\.mat: 403 events", out) and re.search(r"val_NGSIM\.npy: 201 events", out)
-    assert "split: 390 train / 167 test (seed 0" in out
+    assert "split: 334 train / 84 validation / 139 test (seed 0" in out
     steps = sum(e.steps for e in load_events(ngsim_files))
     assert f"steps: {steps} " in out
     assert re.search(r"duration: 15\.1 \.\. \d+\.\d s", out)
@@ -68,8 +68,8 @@ def test_split_writes_a_loadable_file(capsys, tmp_path, ngsim_files, ngsim_event
     rc, out, err = run(capsys, "split", "--events", *map(str, ngsim_files), "--seed", "0", "--out", str(out_file))
     assert rc == 0, err
     split = load_split(out_file)
-    assert (len(split.train), len(split.test)) == (390, 167)
-    assert set(split.train) | set(split.test) == set(ngsim_events.hashes)
+    assert (len(split.train), len(split.validation), len(split.test)) == (334, 84, 139)
+    assert set(split.train) | set(split.validation) | set(split.test) == set(ngsim_events.hashes)
     assert json.loads(out_file.read_text())["seed"] == 0
     assert split.sha256 == load_split(DEFAULT_SPLIT_FILE).sha256  # seed 0 remakes the shipped split
     # a different seed gives a different split of the same sizes, reported by info --split
@@ -77,7 +77,7 @@ def test_split_writes_a_loadable_file(capsys, tmp_path, ngsim_files, ngsim_event
     assert run(capsys, "split", "--events", *map(str, ngsim_files), "--seed", "7", "--out", str(other))[0] == 0
     assert set(load_split(other).train) != set(split.train)
     rc, out, _ = run(capsys, "info", "--events", *map(str, ngsim_files), "--split", str(other))
-    assert rc == 0 and "split: 390 train / 167 test (seed 7" in out
+    assert rc == 0 and "split: 334 train / 84 validation / 139 test (seed 7" in out
 
 
 def test_extract_writes_the_tidy_table(capsys, tmp_path):

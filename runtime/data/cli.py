@@ -3,7 +3,7 @@
     cf-data download [--dest DIR]           fetch the NGSIM event files, verify sha256
     cf-data info [--events FILE ...]        events, steps, durations, duplicates, split sizes
     cf-data extract RAW --out FILE          events from a raw NGSIM trajectory table
-    cf-data split [--events ...] --out FILE a seeded 70/30 train/test split file
+    cf-data split [--events ...] --out FILE a seeded 60/15/25 train/validation/test split file
     cf-data convert FILE... --out FILE      events as the tidy CSV/Parquet table
 
 Errors print one line on stderr and exit with status 2.
@@ -19,6 +19,7 @@ from pathlib import Path
 from runtime.constants import DT_S
 from runtime.data.events import SUFFIXES, EventDataError, EventSet, load_events, write_tidy
 from runtime.data.ngsim import DATA_DIR_ENV, default_data_dir, require_event_files
+from runtime.data.split import PARTS, TRAIN_FRACTION, VALIDATION_FRACTION
 
 PROG = "cf-data"
 TIDY_SUFFIXES = (".csv", ".parquet")
@@ -129,13 +130,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "split",
-        help="write a seeded 70/30 train/test split file",
-        description="Make the deterministic, seeded train/test split over the distinct events and save it as "
+        help="write a seeded 60/15/25 train/validation/test split file",
+        description="Make the deterministic, seeded train/validation/test split over the distinct events and save it as "
         "a JSON file of event content hashes (pass it to other commands with --split).",
     )
     _events_arg(p)
     p.add_argument("--seed", type=int, default=0, help="shuffle seed (default 0)")
-    p.add_argument("--train-fraction", type=float, default=0.7, metavar="F", help="share of events for training (default 0.7)")
+    p.add_argument("--train-fraction", type=float, default=TRAIN_FRACTION, metavar="F",
+                   help=f"share of events for training (default {TRAIN_FRACTION})")
+    p.add_argument("--validation-fraction", type=float, default=VALIDATION_FRACTION, metavar="F",
+                   help=f"share of events for model selection (default {VALIDATION_FRACTION}); the rest is test")
     p.add_argument("--out", type=Path, required=True, metavar="FILE", help="split file to write (.json)")
 
     p = sub.add_parser(
@@ -217,8 +221,8 @@ def cmd_info(args: argparse.Namespace) -> int:
         f"({min(lengths)} .. {max(lengths)} steps; mean {sum(lengths) / len(lengths) * DT_S:.1f} s)"
     )
     split = split_for(events, args.split, seed=args.seed)
-    train, test = split.apply(events)
-    print(f"split: {len(train)} train / {len(test)} test (seed {split.seed}, sha256 {split.sha256[:12]})")
+    sizes = " / ".join(f"{len(split.part(events, name))} {name}" for name in PARTS)
+    print(f"split: {sizes} (seed {split.seed}, sha256 {split.sha256[:12]})")
     return 0
 
 
@@ -250,10 +254,14 @@ def cmd_split(args: argparse.Namespace) -> int:
 
     if not 0 < args.train_fraction < 1:
         raise CliError(f"--train-fraction {args.train_fraction}: must be between 0 and 1")
+    if not 0 <= args.validation_fraction < 1 - args.train_fraction:
+        raise CliError(f"--validation-fraction {args.validation_fraction}: must be >= 0 and leave test events "
+                       f"beside --train-fraction {args.train_fraction}")
     events = _load(args.events)
-    split = make_split(events.hashes, seed=args.seed, train_fraction=args.train_fraction)
+    split = make_split(events.hashes, seed=args.seed, train_fraction=args.train_fraction,
+                       validation_fraction=args.validation_fraction)
     split.save(args.out)
-    sizes = f"{len(split.train)} train / {len(split.test)} test"
+    sizes = " / ".join(f"{len(getattr(split, name))} {name}" for name in PARTS)
     print(f"wrote {args.out}: {sizes} (seed {split.seed}, sha256 {split.sha256[:12]})")
     return 0
 
