@@ -6,7 +6,10 @@ controller and the humans who drove the same events are comparable:
 * ``min_ttc_below_5s_share``: share of events whose minimum TTC over all steps < 5 s.
 * ``headway_1_2s_share``: share of steps with time headway S / v in [1, 2] s
   (a standing follower has headway +inf, outside the band).
-* ``headway_p1_s``, ``headway_p99_s``: 1st and 99th percentile of the finite headways.
+* ``headway_p1_s``, ``headway_median_s``, ``headway_p99_s``: 1st, 50th and 99th percentile
+  of the finite headways.
+* with a personality's ``target_gap_s``: ``headway_within_0_5s_of_target_share``, the share
+  of steps whose headway is within +-0.5 s (``TARGET_GAP_BAND_S``) of it.
 * ``jerk_abs_p99_mps3``: 99th percentile of |jerk|, a = dv/dt and jerk = da/dt from the
   speed trace.
 * ``mean_step_reward``: the paper's reward, averaged over steps; step t is scored at the
@@ -39,6 +42,7 @@ METRIC_KEYS: tuple[str, ...] = (
     "min_ttc_below_5s_share",
     "headway_1_2s_share",
     "headway_p1_s",
+    "headway_median_s",
     "headway_p99_s",
     "jerk_abs_p99_mps3",
     "mean_step_reward",
@@ -48,6 +52,13 @@ METRIC_KEYS: tuple[str, ...] = (
     "mean_speed_ratio",
     "spacing_rmse_m",
 )
+
+
+TARGET_GAP_KEYS: tuple[str, ...] = ("target_gap_s", "headway_within_0_5s_of_target_share")
+"""Added by ``score(..., target_gap_s=...)``."""
+TARGET_GAP_BAND_S = 0.5
+"""Half-width of the band around a personality's target gap counted by
+``headway_within_0_5s_of_target_share``."""
 
 
 def _within(lengths: np.ndarray, total: int, end_offset: int) -> np.ndarray:
@@ -60,8 +71,9 @@ def _within(lengths: np.ndarray, total: int, end_offset: int) -> np.ndarray:
 
 
 def score(traj: Trajectories, human: Trajectories | None = None, reward: RewardConfig = RewardConfig(),
-          dt_s: float = C.DT_S) -> dict[str, Any]:
-    """Metrics of a set of trajectories (keys ``METRIC_KEYS``); ``human`` adds spacing RMSE."""
+          dt_s: float = C.DT_S, target_gap_s: float | None = None) -> dict[str, Any]:
+    """Metrics of a set of trajectories (keys ``METRIC_KEYS``); ``human`` adds spacing RMSE;
+    ``target_gap_s`` adds ``TARGET_GAP_KEYS``."""
     s, v, vl, n_t = traj.spacing_steps, traj.follower_speed_steps, traj.leader_speed_steps, traj.lengths
     min_ttc = segment_min(time_to_collision_s(s, vl - v), n_t)
     headway = time_headway_s(s, v)
@@ -85,6 +97,7 @@ def score(traj: Trajectories, human: Trajectories | None = None, reward: RewardC
         "min_ttc_below_5s_share": float((min_ttc < C.MIN_TTC_DANGER_S).mean()),
         "headway_1_2s_share": float(((headway >= C.HEADWAY_BAND_S[0]) & (headway <= C.HEADWAY_BAND_S[1])).mean()),
         "headway_p1_s": float(np.percentile(finite_hw, 1)) if finite_hw.size else float("nan"),
+        "headway_median_s": float(np.percentile(finite_hw, 50)) if finite_hw.size else float("nan"),
         "headway_p99_s": float(np.percentile(finite_hw, 99)) if finite_hw.size else float("nan"),
         "jerk_abs_p99_mps3": float(np.percentile(np.abs(jerk_vals), 99)) if jerk_vals.size else float("nan"),
         "mean_step_reward": mean(terms.reward),
@@ -94,6 +107,9 @@ def score(traj: Trajectories, human: Trajectories | None = None, reward: RewardC
         "mean_speed_ratio": float(v.mean() / max(vl.mean(), 1e-9)),
         "spacing_rmse_m": float("nan"),
     }
+    if target_gap_s is not None:
+        out["target_gap_s"] = float(target_gap_s)
+        out["headway_within_0_5s_of_target_share"] = float((np.abs(headway - target_gap_s) <= TARGET_GAP_BAND_S).mean())
     if human is not None:
         # over the steps both have (a rollout may stop early, or be cut shorter than the data)
         if len(human.lengths) != len(n_t):

@@ -5,9 +5,10 @@
     F_jerk    = jerk^2 / 3600                                   eq. (jerkfeature)
     r         = w1 F_TTC + w2 F_headway - w3 F_jerk             eq. (totalfeature)
 
-Three deviations from the paper live in this module, described in docs/deviations.md
-(the one list): the TTC sign (``time_to_collision_s``), the TTC floor (``f_ttc``) and the
-headway at standstill (``time_headway_s``).
+Four deviations from the paper live in this module, described in docs/deviations.md
+(the one list): the TTC sign (``time_to_collision_s``), the TTC floor (``f_ttc``), the
+headway at standstill (``time_headway_s``) and the driving personalities
+(``personality_reward``: the lognormal's mode moved to a target gap, sigma kept).
 
 * Finite for any finite input. F_jerk is capped at the largest float and the reward is
   clamped to +-float max, so no input (however absurd) yields NaN or -inf; the
@@ -18,7 +19,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -75,7 +76,7 @@ def f_headway(
     log_h = np.log(np.where(valid, h, 1.0))
     # The pdf in log space: the direct form divides 0 by a product that underflows to 0
     # for sub-normal headways (0/0 = NaN); exp of a very negative number is just 0.
-    log_pdf = -((log_h - mu) ** 2) / (2.0 * sigma**2) - log_h - math.log(sigma * math.sqrt(2.0 * math.pi))
+    log_pdf = -((log_h - mu) ** 2) / (2.0 * sigma**2) - log_h - np.log(sigma * math.sqrt(2.0 * math.pi))
     return np.where(valid, np.exp(log_pdf), 0.0)
 
 
@@ -151,6 +152,58 @@ class RewardConfig:
         return write_json_atomic(path, self.to_dict(), indent=2)
 
 
+PERSONALITY_TARGET_GAP_S: dict[str, float] = {"relaxed": 1.75, "standard": 1.45, "aggressive": 1.25}
+"""Target time gaps of the driving personalities, in s: openpilot's ``get_T_FOLLOW``
+(selfdrive/controls/lib/longitudinal_mpc_lib, following distance per personality)."""
+PAPER_PERSONALITY = "paper"
+"""The paper's reward, unchanged (mode about 1.26 s): the default model's."""
+PERSONALITIES: tuple[str, ...] = (PAPER_PERSONALITY, *PERSONALITY_TARGET_GAP_S)
+
+
+def headway_mode_s(mu: float = C.HEADWAY_LOGNORM_MU, sigma: float = C.HEADWAY_LOGNORM_SIGMA) -> float:
+    """Mode of the lognormal headway feature, exp(mu - sigma^2): the headway F_headway rewards most."""
+    return math.exp(mu - sigma**2)
+
+
+def headway_mu_for_mode(mode_s: float, sigma: float = C.HEADWAY_LOGNORM_SIGMA) -> float:
+    """The lognormal mu whose mode is ``mode_s`` for this sigma: log(mode) + sigma^2."""
+    if not mode_s > 0.0:
+        raise ValueError(f"a headway mode must be > 0 s, got {mode_s}")
+    return math.log(mode_s) + sigma**2
+
+
+def target_gap_s(personality: str) -> float:
+    """The time gap a personality aims for: its target, or the paper reward's mode."""
+    if personality == PAPER_PERSONALITY:
+        return headway_mode_s()
+    if personality not in PERSONALITY_TARGET_GAP_S:
+        raise ValueError(f"unknown personality {personality!r}; choose from {', '.join(PERSONALITIES)}")
+    return PERSONALITY_TARGET_GAP_S[personality]
+
+
+def personality_reward(personality: str = PAPER_PERSONALITY, **fields_: float) -> RewardConfig:
+    """The paper's reward with the headway mode at the personality's target gap (sigma
+    unchanged); ``"paper"`` is the paper's reward itself. ``fields_`` override other
+    RewardConfig fields (e.g. ``w_jerk`` for training)."""
+    if personality == PAPER_PERSONALITY:
+        return RewardConfig(**fields_)
+    return RewardConfig(headway_mu=headway_mu_for_mode(target_gap_s(personality)), **fields_)
+
+
+class SlotRewardConfig:
+    """One ``RewardConfig`` per simulator slot: each field an array (n_slots,), which
+    ``reward_terms`` broadcasts like a scalar. Slot i is scored with
+    ``configs[i // repeats]`` (a population of agents, each driving ``repeats`` slots)."""
+
+    def __init__(self, configs: Sequence[RewardConfig], repeats: int = 1) -> None:
+        if not configs or repeats < 1:
+            raise ValueError("SlotRewardConfig needs at least one config and repeats >= 1")
+        self.configs = tuple(configs)
+        for f in fields(RewardConfig):
+            setattr(self, f.name, np.repeat(np.array([getattr(c, f.name) for c in configs], dtype=np.float64),
+                                            repeats))
+
+
 @dataclass(frozen=True)
 class RewardTerms:
     """The reward and its three features, each an array of the input's shape."""
@@ -166,15 +219,16 @@ def reward_terms(
     follower_speed_mps: np.ndarray,
     relative_speed_mps: np.ndarray,
     jerk: np.ndarray,
-    config: RewardConfig = RewardConfig(),
+    config: RewardConfig | SlotRewardConfig = RewardConfig(),
 ) -> RewardTerms:
-    """Paper reward at a state (S, v, dV) reached with the given jerk, eq. (totalfeature)."""
+    """Paper reward at a state (S, v, dV) reached with the given jerk, eq. (totalfeature).
+    A ``SlotRewardConfig`` scores each element with its own constants."""
     ttc = f_ttc(time_to_collision_s(spacing_m, relative_speed_mps), config.ttc_threshold_s, config.ttc_floor_s)
     hw = f_headway(time_headway_s(spacing_m, follower_speed_mps), config.headway_mu, config.headway_sigma)
     jk = f_jerk(jerk, config.jerk_base_m2ps6)
     with np.errstate(over="ignore"):
         r = config.w_ttc * ttc + config.w_headway * hw - config.w_jerk * jk
-        if config.collision_penalty:
+        if np.any(config.collision_penalty):
             r = r - config.collision_penalty * is_collision(spacing_m)
     # Every feature is finite, but weights times an absurd jerk can still overflow: the
     # reward is promised finite for finite input, so clamp (NaN input stays NaN).

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.metrics import METRIC_KEYS, min_ttc_per_event_s, score
+from runtime.metrics import METRIC_KEYS, TARGET_GAP_KEYS, min_ttc_per_event_s, score
 from runtime.reward import reward_terms, time_to_collision_s
 from runtime.simulation import Trajectories
 
@@ -36,6 +36,7 @@ def test_hand_made_trajectory(hand):
     headways = [20 / 12, 18 / 12.1, 16 / 12.3, 14 / 12.3, 1.0, 1.0, 0.9, 8 / 10.2, 7 / 10.2]
     assert m["headway_p1_s"] == pytest.approx(np.percentile(headways, 1))
     assert m["headway_p99_s"] == pytest.approx(np.percentile(headways, 99))
+    assert m["headway_median_s"] == pytest.approx(np.median(headways))
     # |jerk| = 10 20 30 20 20 -> sorted 10 20 20 20 30; p99 = 20 + 0.96 * 10
     assert m["jerk_abs_p99_mps3"] == pytest.approx(29.6)
     assert m["mean_speed_ratio"] == pytest.approx(101.1 / 83.1)
@@ -47,6 +48,17 @@ def test_hand_made_trajectory(hand):
     assert m["mean_f_headway"] == pytest.approx(np.mean([float(t.f_headway) for t in terms]))
     assert m["mean_f_jerk"] == pytest.approx(np.mean([(10**2 + 20**2 + 30**2 + 20**2 + 20**2) / 5 / 3600]))
     assert np.isnan(m["spacing_rmse_m"])  # no human given
+
+
+def test_target_gap_share(hand):
+    """Steps within +-0.5 s of a target gap: of the nine headways above, 1.3 +- 0.5 holds 7."""
+    m = score(hand, target_gap_s=1.3)
+    assert set(m) == set(METRIC_KEYS) | set(TARGET_GAP_KEYS)
+    assert m["target_gap_s"] == 1.3
+    headways = np.array([20 / 12, 18 / 12.1, 16 / 12.3, 14 / 12.3, 1.0, 1.0, 0.9, 8 / 10.2, 7 / 10.2])
+    assert m["headway_within_0_5s_of_target_share"] == pytest.approx(np.mean(np.abs(headways - 1.3) <= 0.5))
+    assert m["headway_within_0_5s_of_target_share"] == pytest.approx(7 / 9)
+    assert "target_gap_s" not in score(hand)
 
 
 def test_min_ttc_per_event(hand):

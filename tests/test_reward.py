@@ -13,11 +13,16 @@ from hypothesis import strategies as st
 from runtime import constants as C
 from runtime.reward import (
     RewardConfig,
+    SlotRewardConfig,
     f_headway,
     f_jerk,
     f_ttc,
+    headway_mode_s,
+    headway_mu_for_mode,
     jerk_mps3,
+    personality_reward,
     reward_terms,
+    target_gap_s,
     time_headway_s,
     time_to_collision_s,
 )
@@ -178,3 +183,44 @@ def test_config_round_trip_and_validation(tmp_path):
     bad.write_text("[1, 2]")
     with pytest.raises(ValueError, match="bad.json"):
         RewardConfig.from_json(bad)
+
+
+@pytest.mark.parametrize(("name", "gap"), [("relaxed", 1.75), ("standard", 1.45), ("aggressive", 1.25)])
+def test_personality_moves_the_headway_mode_to_its_target_gap(name, gap):
+    """The lognormal's peak sits at the target gap, sigma is the paper's, the rest unchanged."""
+    cfg = personality_reward(name)
+    assert target_gap_s(name) == gap
+    assert cfg.headway_sigma == C.HEADWAY_LOGNORM_SIGMA
+    assert headway_mode_s(cfg.headway_mu, cfg.headway_sigma) == pytest.approx(gap, rel=1e-12)
+    h = np.linspace(0.3, 4.0, 37001)  # steps of 0.1 ms
+    assert h[np.argmax(f_headway(h, cfg.headway_mu, cfg.headway_sigma))] == pytest.approx(gap, abs=1e-4)
+    paper = RewardConfig()
+    assert {k: v for k, v in cfg.to_dict().items() if k != "headway_mu"} == \
+        {k: v for k, v in paper.to_dict().items() if k != "headway_mu"}
+    assert personality_reward(name, w_jerk=10.0).w_jerk == 10.0
+
+
+def test_the_paper_personality_is_the_papers_reward():
+    """The default keeps eq. (hdwfeature): mode exp(0.4226 - 0.4365^2) = 1.26 s."""
+    assert personality_reward("paper") == RewardConfig()
+    assert target_gap_s("paper") == pytest.approx(1.2612, abs=1e-4)
+    with pytest.raises(ValueError, match="unknown personality 'sporty'"):
+        personality_reward("sporty")
+    with pytest.raises(ValueError, match="mode must be > 0"):
+        headway_mu_for_mode(0.0)
+
+
+def test_slot_configs_score_each_slot_with_its_own_reward():
+    """A population's slots, each agent's config repeated: element for element the same as
+    scoring with that agent's RewardConfig alone."""
+    configs = [personality_reward("relaxed", w_jerk=10.0), RewardConfig(collision_penalty=5.0),
+               personality_reward("aggressive")]
+    slots = SlotRewardConfig(configs, repeats=2)
+    rng = np.random.default_rng(3)
+    s, v = np.array([-1.0, 12.0, 0.0, 20.0, 8.0, 30.0]), rng.uniform(3, 20, 6)
+    dv, j = rng.normal(0, 2, 6), rng.normal(0, 10, 6)
+    got = reward_terms(s, v, dv, j, slots)
+    for i in range(6):
+        one = reward_terms(s[i], v[i], dv[i], j[i], configs[i // 2])
+        for name in ("reward", "f_ttc", "f_headway", "f_jerk"):
+            assert float(getattr(got, name)[i]) == float(getattr(one, name)), (i, name)

@@ -1,24 +1,24 @@
-"""`cf-bench train`: our DDPG trainer against Stable-Baselines3's DDPG, env steps per second.
+"""`cf-bench train`: the population trainer against Stable-Baselines3's DDPG, env steps per second.
 
-Both use Table I (lr 1e-3, gamma 0.99, batch 32, replay 7000, tau 0.001), OU noise
-theta 0.15 sigma 0.2 m/s^2, one hidden layer of 30 units, and ONE gradient update per
-environment step (SB3: train_freq=1, gradient_steps=1), on the same NGSIM training
-events, with torch on one thread for both (two cores; tiny nets gain nothing from more).
-Runs alternate ours / SB3 ``--repeats`` times in one process; medians are reported.
+Both use Table I (lr 1e-3, gamma 0.99, batch 32, replay 7000, tau 0.001), OU noise theta
+0.15 sigma 0.2 m/s^2, one hidden layer of 30 units and ONE gradient update per environment
+step (SB3: train_freq=1, gradient_steps=1), on the same NGSIM training events and the same
+Gymnasium environment (``CarFollowing-v0``: SB3 drives ``gymnasium.make`` of it, the
+population its vector env), with torch on one thread for both. In one process the runs
+alternate SB3, K = 1, K = 16, K = 64, ``--repeats`` times; medians are reported.
 
-* ours: ``train.ddpg.train`` with the ``paper`` preset (vectorised env with one slot,
-  which gives the Gymnasium env's numbers, tests/test_env.py), timed over whole
-  episodes including its evaluation of the deterministic policy.
-* ours_gym: our learner (``DDPGLearner``, ``ReplayBuffer``, ``OUNoise``) driving the
-  very ``CarFollowingEnv`` instance type that SB3 drives, for a same-env comparison.
-* sb3: ``stable_baselines3.DDPG("MlpPolicy", CarFollowingEnv(...)).learn(N)``.
+* population K: ``train.loop.train`` with the ``paper`` preset and K seeds, one episode over
+  the events; the figure is all agents' env steps over the learning loop's wall time
+  (``timing.csv`` ``env_steps_per_s``: the evaluation and file writes are left out).
+* sb3: ``stable_baselines3.DDPG("MlpPolicy", gymnasium.make("CarFollowing-v0", ...)).learn(N)``.
 
-Stable-Baselines3 is a benchmark-only dependency (extra ``bench``).
+Stable-Baselines3 is a benchmark dependency (extra ``bench``; the test extra has it too).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import statistics
 import sys
@@ -28,63 +28,30 @@ from pathlib import Path
 
 from runtime.atomic import write_text_atomic
 
+POPULATIONS = (1, 16, 64)
 
-def _ours_trainer(train_events, test_events, seed: int) -> float:
-    from train import ddpg
+
+def _population(k: int, events, validation, test, seed: int, device: str) -> float:
     from train.config import preset
+    from train.loop import SplitEvents, train
+    from train.population import Population
 
-    cfg = preset("paper", episodes=1, seed=seed)
+    pop = Population.grid(preset("paper", episodes=1), {"seed": [seed * 1000 + i for i in range(k)]})
     with tempfile.TemporaryDirectory() as d:
-        t0 = time.perf_counter()
-        res = ddpg.train(cfg, train_events, test_events, d, progress=False)
-        wall = time.perf_counter() - t0
-    return res.rows[-1]["env_steps"] / wall
+        train(pop, SplitEvents(list(events), list(validation), list(test)), d, device=device, progress=False)
+        with open(Path(d) / "timing.csv", newline="") as fh:
+            return float(list(csv.DictReader(fh))[-1]["env_steps_per_s"])
 
 
-def _ours_gym(train_events, steps: int, seed: int) -> float:
-    import numpy as np
-
-    from runtime import constants as C
-    from train.config import preset
-    from train.ddpg import DDPGLearner, init_networks
-    from train.env import CarFollowingEnv
-    from train.noise import OUNoise
-    from train.replay import ReplayBuffer
-
-    cfg = preset("paper", seed=seed)
-    env = CarFollowingEnv(train_events)
-    learner = DDPGLearner(cfg, *init_networks(cfg))
-    replay, rng = ReplayBuffer(cfg.replay_size), np.random.default_rng(seed)
-    noise = OUNoise(1, cfg.ou_theta, cfg.ou_sigma_mps2, cfg.ou_dt)
-    row = np.zeros(9)
-    obs_row = np.zeros((1, 3))
-    t0 = time.perf_counter()
-    obs, _ = env.reset(seed=seed)
-    for _ in range(steps):
-        obs_row[0] = obs
-        accel = learner.act(obs_row) + noise.sample(rng)
-        np.clip(accel, C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2, out=accel)
-        nxt, r, term, trunc, _ = env.step(accel.astype(np.float32))
-        row[0:3], row[3], row[4], row[5:8], row[8] = obs, accel[0], r, nxt, term
-        replay.add_one(row)
-        if replay.size >= cfg.batch_size:
-            learner.update(replay.sample(rng, cfg.batch_size))
-        if term or trunc:
-            obs, _ = env.reset()
-            noise.reset()
-        else:
-            obs = nxt
-    return steps / (time.perf_counter() - t0)
-
-
-def _sb3(train_events, steps: int, seed: int) -> float:
+def _sb3(events, steps: int, seed: int) -> float:
+    import gymnasium
     import numpy as np
     from stable_baselines3 import DDPG
     from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
 
-    from train.env import CarFollowingEnv
+    import train.env  # noqa: F401  (registers CarFollowing-v0)
 
-    env = CarFollowingEnv(train_events)
+    env = gymnasium.make("CarFollowing-v0", events=list(events))
     # SB3 adds the noise to the action rescaled to [-1, 1]: sigma 0.2 m/s^2 is 0.2 / 3 there.
     noise = OrnsteinUhlenbeckActionNoise(np.zeros(1), np.full(1, 0.2 / 3.0), theta=0.15, dt=1.0)
     model = DDPG("MlpPolicy", env, learning_rate=1e-3, buffer_size=7000, learning_starts=32, batch_size=32,
@@ -95,17 +62,28 @@ def _sb3(train_events, steps: int, seed: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def _events_for(train_events, steps: int) -> list:
+    """The first training events that hold about ``steps`` environment steps (one episode)."""
+    out, total = [], 0
+    for e in train_events:
+        out.append(e)
+        total += len(e.matrix) - 1
+        if total >= steps:
+            break
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="cf-bench train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--repeats", type=int, default=3, help="alternating runs of each trainer (median reported); default 3")
-    p.add_argument("--events", type=int, default=40,
-                   help="training events per run of our trainer (one episode over them; default 40, ~9.5k steps)")
-    p.add_argument("--sb3-steps", type=int, default=5000, help="environment steps per SB3 run (default 5000)")
+    p.add_argument("--steps", type=int, default=3000,
+                   help="environment steps per agent in each population run, and SB3's steps (default 3000)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="the population's device (default cpu)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the figures to this JSON file")
     args = p.parse_args(argv)
-    if args.repeats < 1 or args.events < 2 or args.sb3_steps < 100:
-        print("cf-bench train: error: --repeats >= 1, --events >= 2, --sb3-steps >= 100 needed", file=sys.stderr)
+    if args.repeats < 1 or args.steps < 200:
+        print("cf-bench train: error: --repeats >= 1 and --steps >= 200 needed", file=sys.stderr)
         return 2
     try:
         import stable_baselines3  # noqa: F401
@@ -119,31 +97,34 @@ def main(argv: list[str] | None = None) -> int:
     from runtime.data.split import split_for
 
     torch.set_num_threads(1)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        print("cf-bench train: error: --device cuda: no CUDA device is available to torch here", file=sys.stderr)
+        return 2
     try:
         events = load_events(require_event_files())
     except FileNotFoundError as exc:
         print(f"cf-bench train: error: {exc}", file=sys.stderr)
         return 2
-    train_set, test_set = split_for(events).apply(events)
-    train_events, test_events = list(train_set)[: args.events], list(test_set)[:20]
-    ours, ours_gym, sb3 = [], [], []
-    for k in range(args.repeats):
-        ours.append(_ours_trainer(train_events, test_events, seed=k + 1))
-        ours_gym.append(_ours_gym(train_events, args.sb3_steps, seed=k + 1))
-        sb3.append(_sb3(train_events, args.sb3_steps, seed=k + 1))
-        print(f"run {k + 1}/{args.repeats}: ours {ours[-1]:.0f} steps/s, ours on the Gymnasium env "
-              f"{ours_gym[-1]:.0f} steps/s, SB3 {sb3[-1]:.0f} steps/s", file=sys.stderr)
+    split = split_for(events)
+    train_events = _events_for(list(split.part(events, "train")), args.steps)
+    validation, test = list(split.part(events, "validation"))[:4], list(split.part(events, "test"))[:4]
+    sb3: list[float] = []
+    pops: dict[int, list[float]] = {k: [] for k in POPULATIONS}
+    for r in range(args.repeats):
+        sb3.append(_sb3(train_events, args.steps, seed=r + 1))
+        for k in POPULATIONS:
+            pops[k].append(_population(k, train_events, validation, test, seed=r + 1, device=args.device))
+        print(f"run {r + 1}/{args.repeats}: SB3 {sb3[-1]:.0f} steps/s; population "
+              + ", ".join(f"K={k} {pops[k][-1]:.0f}" for k in POPULATIONS) + " env steps/s", file=sys.stderr)
     out = {
-        "ours_steps_per_s": statistics.median(ours),
-        "ours_gym_steps_per_s": statistics.median(ours_gym),
         "sb3_steps_per_s": statistics.median(sb3),
-        "repeats": args.repeats,
-        "torch_threads": torch.get_num_threads(),
-        "updates_per_env_step": 1,
-        "batch_size": 32,
+        "population_steps_per_s": {str(k): statistics.median(v) for k, v in pops.items()},
+        "repeats": args.repeats, "steps_per_agent": sum(len(e.matrix) - 1 for e in train_events),
+        "events": len(train_events), "device": args.device, "torch_threads": torch.get_num_threads(),
+        "updates_per_env_step": 1, "batch_size": 32,
     }
-    out["ratio"] = out["ours_steps_per_s"] / out["sb3_steps_per_s"]
-    out["ratio_gym"] = out["ours_gym_steps_per_s"] / out["sb3_steps_per_s"]
+    for k in POPULATIONS:
+        out[f"ratio_k{k}"] = out["population_steps_per_s"][str(k)] / out["sb3_steps_per_s"]
     text = json.dumps(out, indent=1)
     print(text)
     if args.json:

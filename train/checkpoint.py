@@ -1,20 +1,37 @@
-"""Loading the trainer's checkpoints: the one implementation for ``train.ddpg`` and ``cf-export``.
+"""The trainer's checkpoints: the one implementation of their format, for ``train`` and ``cf-export``.
 
-A checkpoint is a dict of plain tensors and containers (``best.pt`` / ``last.pt``:
-``{"actor": state_dict, "critic": ..., "config": ...}``; ``state.pt``: everything to resume),
-so it is loaded with ``weights_only=True``. Bad input raises ``CheckpointError`` with a
-one-line message naming the file, which the command-line tools print as their error.
-torch is imported inside the functions so that importing this module (``cf-export --help``)
-stays cheap.
+A checkpoint is a dict of plain tensors and containers, so it is loaded with
+``weights_only=True``. ``best.pt`` / ``last.pt`` of an agent:
+``{"format", "actor": Actor.state_dict(), "critic": Critic.state_dict(), "actor_body",
+"critic_bodies", "config", "episode", "eval", "metrics"}`` ("actor" / "critic" only where the
+networks have the shipped shape); ``state.pt``: everything to resume a population. Bad input
+raises ``CheckpointError`` with a one-line message naming the file, which the command-line
+tools print as their error. torch is imported inside the functions so that importing this
+module (``cf-export --help``) stays cheap.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from runtime.atomic import atomic_path
+
+CHECKPOINT_FORMAT = 2
+
 
 class CheckpointError(Exception):
     """A checkpoint file that is missing, unreadable or does not hold what was asked for."""
+
+
+def save_atomic(obj: object, path: str | Path) -> Path:
+    """torch.save through runtime.atomic: a crash at any point leaves either the old file or
+    the new one, never a torn one."""
+    import torch
+
+    path = Path(path)
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        torch.save(obj, fh)
+    return path
 
 
 def load_checkpoint(path: str | Path) -> dict:
@@ -43,7 +60,8 @@ def load_actor(path: str | Path):
     ckpt = load_checkpoint(path)
     state = ckpt.get("actor", ckpt)
     if not isinstance(state, dict) or "body.0.weight" not in state:
-        raise CheckpointError(f"{path}: no actor state_dict (expected key 'actor' holding train.networks.Actor weights)")
+        raise CheckpointError(f"{path}: no actor state_dict (expected key 'actor' holding train.networks.Actor "
+                              "weights; an actor of another shape, e.g. action 'delta', is not exportable)")
     actor = Actor(hidden=int(state["body.0.weight"].shape[0]))
     try:
         actor.load_state_dict(state)  # obs_offset / obs_scale are buffers: they come with the weights

@@ -1,56 +1,112 @@
-"""`cf-train`: train the DDPG velocity controller on the NGSIM events.
+"""`cf-train`: train DDPG velocity controllers on the NGSIM events, as a population.
 
-    cf-train --preset fast --out runs/fast-seed1
-    cf-train --preset paper --out runs/paper --episodes 60
-    cf-train --out runs/paper --resume          # after Ctrl-C: continue from the last finished episode
+    cf-train --preset default --out runs/default                       # one agent, seed 1
+    cf-train --preset default --out runs/pop --seed 1 2 3 4 5 --personality paper relaxed standard aggressive
+    cf-train --preset paper --out runs/paper --select-on test          # Table I, the paper's selection
+    cf-train --out runs/pop --resume                                   # after Ctrl-C: from the last finished episode
 
-The run folder gets config.json and split.json (what was trained on), metrics.csv (one
-row per evaluation: train and test mean step reward and features, collisions, and the
-quality-bar metrics of the deterministic policy on both splits), timing.csv (wall times),
-best.pt / last.pt (state_dicts: {"actor", "critic", "config", "episode", "metrics"}),
-state.pt (for --resume) and reward_curve.png.
+Every field of the training config (train/config.py) is an option below, its help the
+field's docstring. A field given several values trains one agent per combination, all in
+one population, in lockstep (seed, personality, learning rates, reward weights, noise ...);
+the fields that fix tensor shapes or the shared schedule take one value.
+
+The model is selected on the validation split; the test split is scored once, at the end.
+The run folder (train/run_folder.py) gets population.json, run.json, split.json,
+metrics.csv (one row per agent per evaluation), timing.csv, state.pt (for --resume),
+summary.json and reward_curve.png (a line per agent), and per agent (RUN itself for one
+agent, else RUN/agents/NAME) config.json, split.json, metrics.csv, best.pt and last.pt,
+which `cf-export --checkpoint AGENT/best.pt` reads.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
+import typing
 from pathlib import Path
+from typing import Any
 
 from runtime.atomic import write_text_atomic
-from train.config import PRESETS, dumps, from_dict, preset
+from train.config import PRESETS, STRUCTURAL, TrainConfig, dumps, field_docs, preset
 
 EXIT_BAD_INPUT = 2
 
 
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _parse_bool(text: str) -> bool:
+    value = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}.get(text.lower())
+    if value is None:
+        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+    return value
+
+
+def _field_type(f: dataclasses.Field) -> tuple[Any, int | str]:
+    """(argparse type, nargs) of a TrainConfig field."""
+    hint = typing.get_type_hints(TrainConfig)[f.name]
+    if typing.get_origin(hint) is tuple:
+        return float, len(typing.get_args(hint))
+    kind = {bool: _parse_bool, int: int, float: float, str: str}[hint]
+    return kind, 1 if f.name in STRUCTURAL else "+"
+
+
+def field_help(name: str) -> str:
+    """A field's help: its docstring, whether it may vary per agent, and the presets' values."""
+    paper = getattr(PRESETS["paper"], name)
+    others = [f"{p} {_show(getattr(c, name))}" for p, c in PRESETS.items() if getattr(c, name) != paper]
+    shared = "one value for all agents" if name in STRUCTURAL else "one or more values (one agent per combination)"
+    values = f"paper {_show(paper)}" + (f"; {', '.join(others)}" if others else "; the same in every preset")
+    return f"{field_docs()[name]} [{shared}; {values}]".replace("%", "%%")
+
+
+def _show(value: Any) -> str:
+    return " ".join(map(str, value)) if isinstance(value, tuple) else str(value)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cf-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=sorted(PRESETS), default="paper",
-                   help="hyperparameter preset: 'paper' is Table I exactly; 'fast' adds the documented deviations "
-                        "(input scaling, lower actor lr, gradient clipping, 4 evaluations per episode, "
-                        "selection on the quality bar). Default: paper")
-    p.add_argument("--out", required=True, type=Path, help="run folder to create (or to continue with --resume)")
-    p.add_argument("--events", nargs="+", type=Path, default=None, metavar="FILE",
-                   help="event files (.mat/.npy/.csv/.parquet); default: the NGSIM files in data/ngsim or $CF_DATA_DIR")
-    p.add_argument("--split", type=Path, default=None, metavar="FILE",
-                   help="train/test split JSON (event hashes); default: the shipped NGSIM split when it covers "
-                        "the events, else a new seeded 70/30 split")
-    p.add_argument("--seed", type=int, default=None, help="seed of initialisation, noise, sampling and event order "
-                                                          "(default: the preset's, 1)")
-    p.add_argument("--episodes", type=int, default=None,
-                   help="episodes to train (one episode = every training event once); default: the preset's "
-                        "(paper 60, fast 6). With --resume: the new total")
-    p.add_argument("--n-envs", type=int, default=None, help="events driven in parallel (default: the preset's, 1)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue the run in --out from its last finished episode (its config.json is used)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run = p.add_argument_group("the run")
+    run.add_argument("--preset", choices=list(PRESETS), default="paper",
+                     help="the config every agent starts from (train/config.py): 'paper' is Table I exactly; the "
+                          "others list their deviations there. Default: paper")
+    run.add_argument("--out", required=True, type=Path, help="run folder to create (or to continue with --resume)")
+    run.add_argument("--events", nargs="+", type=Path, default=None, metavar="FILE",
+                     help="event files (.mat/.npy/.csv/.parquet); default: the NGSIM files in data/ngsim or $CF_DATA_DIR")
+    run.add_argument("--split", type=Path, default=None, metavar="FILE",
+                     help="train/validation/test split JSON (event hashes); default: the shipped NGSIM split when it "
+                          "covers the events, else a new seeded 60/15/25 split")
+    run.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                     help="where the networks and replay memories live (default cpu)")
+    run.add_argument("--resume", action="store_true",
+                     help="continue the run in --out from its last finished episode (its population.json is used; "
+                          "only --episodes may be given, as the new total)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cfg = p.add_argument_group("training config (train/config.py TrainConfig; default: the preset's value)")
+    for f in dataclasses.fields(TrainConfig):
+        kind, nargs = _field_type(f)
+        cfg.add_argument(_flag(f.name), type=kind, nargs=None if nargs == 1 else nargs, default=None,
+                         metavar=f.name.upper(), help=field_help(f.name))
     return p
 
 
 def _error(msg: str) -> int:
     print(f"cf-train: error: {msg}", file=sys.stderr)
     return EXIT_BAD_INPUT
+
+
+def _overrides(args: argparse.Namespace) -> dict[str, list]:
+    """Config fields given on the command line, each as a list of values."""
+    out = {}
+    for f in dataclasses.fields(TrainConfig):
+        value = getattr(args, f.name)
+        if value is not None:
+            out[f.name] = [tuple(value)] if isinstance(value, list) and f.type.startswith("tuple") else \
+                (value if isinstance(value, list) else [value])
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -60,32 +116,37 @@ def main(argv: list[str] | None = None) -> int:
 
     from runtime.data import EventDataError, load_events
     from runtime.data.ngsim import require_event_files
-    from runtime.data.split import Split, load_split, split_for
-    from train import ddpg
+    from runtime.data.split import load_split, split_for
+    from train import loop
+    from train.population import Population
+    from train.run_folder import POPULATION_FILE, RUN_FILE, SPLIT_FILE, STATE_FILE, RunFolder
 
     # Two cores: one thread avoids oversubscription; the nets are far too small to gain from more.
     torch.set_num_threads(1)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        return _error("--device cuda: no CUDA device is available to torch here")
     out: Path = args.out
-    overrides = {k: v for k, v in (("seed", args.seed), ("episodes", args.episodes), ("n_envs", args.n_envs))
-                 if v is not None}
-    for k, v in overrides.items():
-        if v < (0 if k == "seed" else 1):
-            return _error(f"--{k.replace('_', '-')} must be >= {0 if k == 'seed' else 1}, got {v}")
+    overrides = _overrides(args)
     try:
         if args.resume:
-            cfg_path, run_path = out / "config.json", out / "run.json"
-            if not cfg_path.is_file() or not (out / ddpg.STATE_FILE).is_file():
-                return _error(f"{out}: nothing to resume (needs config.json and {ddpg.STATE_FILE})")
+            if not (out / POPULATION_FILE).is_file() or not (out / STATE_FILE).is_file():
+                return _error(f"{out}: nothing to resume (needs {POPULATION_FILE} and {STATE_FILE})")
             if set(overrides) - {"episodes"}:
                 return _error("--resume keeps the run's config; only --episodes may be given")
-            body = json.loads(cfg_path.read_text(encoding="utf-8"))
-            cfg = from_dict({**body, **overrides})
-            split = load_split(out / "split.json")
-            files = args.events or [Path(f) for f in json.loads(run_path.read_text(encoding="utf-8"))["event_files"]]
+            population = RunFolder.read_population(out)
+            if "episodes" in overrides:
+                population = Population(tuple(dataclasses.replace(c, episodes=overrides["episodes"][0])
+                                              for c in population.configs), population.names)
+            split = load_split(out / SPLIT_FILE)
+            run_info = json.loads((out / RUN_FILE).read_text(encoding="utf-8"))
+            files = args.events or [Path(f) for f in run_info["event_files"]]
         else:
-            if (out / ddpg.STATE_FILE).exists():
+            if (out / STATE_FILE).exists():
                 return _error(f"{out}: already holds a run; use --resume to continue it or choose another --out")
-            cfg = preset(args.preset, **overrides)
+            if overrides.get("select_on", [None]) != [None] and "test" in overrides["select_on"] and \
+                    args.preset != "paper":
+                return _error("--select-on test is the paper's protocol: it is offered with --preset paper only")
+            population = Population.grid(preset(args.preset), overrides)
             split = None
             files = args.events or require_event_files()
         for f in files:
@@ -93,62 +154,70 @@ def main(argv: list[str] | None = None) -> int:
                 return _error(f"{f}: no such event file")
         events = load_events(files)
         if split is None:
-            full = load_split(args.split) if args.split else split_for(events)
-            train_set, test_set = full.apply(events)
-            # The run's split.json lists exactly the events trained and tested on.
-            split = Split(tuple(train_set.hashes), tuple(test_set.hashes), full.seed, full.train_fraction)
-        else:
-            train_set, test_set = events.select(split.train), events.select(split.test)
-            if len(train_set) != len(split.train) or len(test_set) != len(split.test):
-                return _error(f"{out / 'split.json'}: the event files lack some of the run's events; "
-                              "pass the run's files with --events")
-    except (EventDataError, FileNotFoundError, ValueError, KeyError) as exc:
-        return _error(str(exc))
-    if not len(train_set) or not len(test_set):
+            split = (load_split(args.split) if args.split else split_for(events)).restricted_to(events)
+        parts = loop.SplitEvents(*(list(split.part(events, name)) for name in ("train", "validation", "test")))
+        if any(len(getattr(split, name)) != len(getattr(parts, name)) for name in loop.SplitEvents._fields):
+            return _error(f"{out / SPLIT_FILE}: the event files lack some of the run's events; pass them with --events")
+    except (EventDataError, FileNotFoundError, ValueError, KeyError, TypeError) as exc:
+        return _error(str(exc).strip("'\""))
+    if not parts.train or not parts.test:
         return _error("the split leaves no training or no test events for these files")
+    if not parts.validation and population.configs[0].select_on == "validation":
+        return _error("the split has no validation events to select on (too few events, or a 70/30 split file)")
 
-    out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out / "config.json", dumps(cfg))
+    run = RunFolder(out, population)
     if not args.resume:
-        split.save(out / "split.json")
-        write_text_atomic(out / "run.json", json.dumps({
-            "preset": args.preset, "event_files": [str(Path(f).resolve()) for f in files],
-            "argv": list(sys.argv[1:] if argv is None else argv)}, indent=1) + "\n")
-    print(f"cf-train: {len(train_set)} training / {len(test_set)} test events, preset "
-          f"{'(resumed)' if args.resume else args.preset}, seed {cfg.seed}, {cfg.episodes} episodes -> {out}",
+        run.write_start(split, {"preset": args.preset, "event_files": [str(Path(f).resolve()) for f in files],
+                                "argv": list(sys.argv[1:] if argv is None else argv)})
+    elif "episodes" in overrides:
+        write_text_atomic(out / POPULATION_FILE, json.dumps(population.to_json(), indent=1) + "\n")
+        for k, d in enumerate(run.agent_dirs()):
+            write_text_atomic(d / "config.json", dumps(population.configs[k]))
+    cfg = population.configs[0]
+    print(f"cf-train: {population.k} agent(s) ({', '.join(population.names[:6])}{' ...' if population.k > 6 else ''}), "
+          f"{len(parts.train)} training / {len(parts.validation)} validation / {len(parts.test)} test events, "
+          f"preset {'(resumed)' if args.resume else args.preset}, {cfg.episodes} episodes, {args.device} -> {out}",
           file=sys.stderr)
-    res = ddpg.train(cfg, list(train_set), list(test_set), out, resume=args.resume, progress=not args.no_progress)
+    res = loop.train(population, parts, out, device=args.device, resume=args.resume, progress=not args.no_progress)
     if res.interrupted:
         print(f"cf-train: interrupted; {res.episodes_done} episode(s) finished and saved. "
               f"Continue with: cf-train --out {out} --resume", file=sys.stderr)
         return 130
-    if res.best is not None:
-        _print_summary(out, res.best)
+    print_summary(out, population, res, len(parts.test))
     return 0
 
 
-QUALITY_ROWS = (
-    ("collisions", "collisions", "{:.0f}", "0"),
-    ("min_ttc_below_5s_share", "min-TTC < 5 s share", "{:.3f}", "<= 0.10"),
-    ("headway_1_2s_share", "headway in [1, 2] s share", "{:.3f}", ">= 0.90"),
-    ("jerk_abs_p99_mps3", "|jerk| p99 (m/s^3)", "{:.2f}", "<= 5"),
-    ("mean_step_reward", "mean step reward", "{:.4f}", ">= 0.60"),
+SUMMARY_COLUMNS = (
+    ("collisions", "coll", "{:.0f}"), ("min_ttc_below_5s_share", "minTTC<5s", "{:.3f}"),
+    ("headway_1_2s_share", "hw[1,2]s", "{:.3f}"), ("jerk_abs_p99_mps3", "|jerk|p99", "{:.2f}"),
+    ("mean_step_reward", "reward", "{:.4f}"), ("headway_median_s", "hw median", "{:.2f}"),
+    ("target_gap_s", "target", "{:.2f}"), ("headway_within_0_5s_of_target_share", "+-0.5s", "{:.3f}"),
 )
 
 
-def _print_summary(out: Path, best: dict) -> None:
-    """The selected model on the test split beside the human drivers of the same events."""
-    from train import ddpg
+def print_summary(out: Path, population, res, n_test: int) -> None:
+    """Each agent's selected model on the test split against its bar (runtime.quality)."""
+    from runtime.quality import DEFAULT_BAR, PERSONALITY_BAR, bar_for
 
-    summary = json.loads((out / ddpg.SUMMARY_FILE).read_text(encoding="utf-8"))
+    summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    width = max(len(n) for n in (*population.names, "humans"))
+    head = f"  {'agent':<{width}}  {'selected':>9}" + "".join(f"{label:>11}" for _, label, _ in SUMMARY_COLUMNS)
+    lines = [f"cf-train: test split ({n_test} events), each agent's model selected on validation "
+             "(deterministic policy; bars in runtime/quality.py):", head + "  bar"]
+    for name, cfg, row, m in zip(population.names, population.configs, res.selected, res.test):
+        bar = bar_for(cfg.personality)
+        where = f"{row['episode']}.{row['eval']}" if row else "-"
+        cells = "".join(f"{fmt.format(m[key]) if key in m else '':>11}" for key, _, fmt in SUMMARY_COLUMNS)
+        lines.append(f"  {name:<{width}}  {where:>9}{cells}  {bar.name} {'met' if bar.passes(m) else 'NOT met'}")
     human = summary["human_test"]
-    lines = [f"cf-train: selected {out / ddpg.BEST_FILE}: episode {best['episode']}, evaluation {best['eval']}; "
-             f"test split ({best['test_events']} events), deterministic policy:",
-             f"  {'metric':<28}{'DDPG':>10}{'humans':>10}  bar"]
-    for key, label, fmt, bar in QUALITY_ROWS:
-        lines.append(f"  {label:<28}{fmt.format(best['test_' + key]):>10}{fmt.format(human[key]):>10}  {bar}")
-    lines.append(f"  quality bar {'met' if best['test_passes_quality_bar'] else 'NOT met'}; "
-                 f"training wall time {summary['train_wall_s']:.0f} s")
+    cells = "".join(f"{fmt.format(human[key]) if key in human else '':>11}" for key, _, fmt in SUMMARY_COLUMNS)
+    lines.append(f"  {'humans':<{width}}  {'':>9}{cells}")
+    for bar in (DEFAULT_BAR, PERSONALITY_BAR):
+        if any(bar_for(c.personality) is bar for c in population.configs):
+            lines.append(f"  {bar.name} bar: " + ", ".join(f"{b.label} {b.text()}" for b in bar.bounds))
+    passed = sum(bar_for(c.personality).passes(m) for c, m in zip(population.configs, res.test))
+    lines.append(f"  {passed}/{population.k} agent(s) meet their bar; learning loop {summary['loop_wall_s']:.0f} s, "
+                 f"evaluations {summary['eval_wall_s']:.0f} s")
     print("\n".join(lines), file=sys.stderr)
 
 

@@ -1,5 +1,9 @@
-"""The car-following environment: a Gymnasium env over one event at a time, and a
-vectorised numpy version that drives many events at once for training and evaluation.
+"""The car-following environment for Gymnasium: one event at a time, and a vector env that
+drives many events at once (the population trainer's env).
+
+    import train.env, gymnasium
+    env = gymnasium.make("CarFollowing-v0")                       # or "train.env:CarFollowing-v0"
+    envs = gymnasium.make_vec("CarFollowing-v0", num_envs=16, vectorization_mode="vector_entry_point")
 
 Both are thin wrappers around ``runtime.simulation.BatchSimulator`` (the paper's
 kinematic update, eq. (update), and reward, eq. (totalfeature)), so they give the same
@@ -8,22 +12,33 @@ numbers as each other and as the runtime's replay.
 Observation: float32 (spacing_m, follower_speed_mps, relative_speed_mps). Action: the
 follower's acceleration in [-3, 3] m/s^2. The leader's speed is replayed from the data.
 An event is terminated on collision (spacing <= 0) and truncated at its last data row.
+Without ``events``, both drive the training split of the NGSIM events (data/ngsim or
+$CF_DATA_DIR), else the bundled scenarios.
+
+Registration: importing this module registers ``CarFollowing-v0`` (entry point
+``train.env:CarFollowingEnv``, vector entry point ``train.env:CarFollowingVectorEnv``).
+Gymnasium 1.x has no plugin discovery (0.29's ``gymnasium.envs`` entry-point group is
+gone), so ``gymnasium.make("CarFollowing-v0")`` needs ``import train.env`` first, or the id
+written as ``"train.env:CarFollowing-v0"``, which imports it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
 
 from runtime import constants as C
 from runtime.data.events import Event
-from runtime.reward import RewardConfig
+from runtime.reward import RewardConfig, RewardTerms, SlotRewardConfig
 from runtime.simulation import BatchSimulator
 
+ENV_ID = "CarFollowing-v0"
 OBS_LOW = np.array([-np.inf, 0.0, -np.inf], dtype=np.float32)
 """Spacing is negative only after a collision; speed never is (a car does not reverse)."""
 OBS_HIGH = np.array([np.inf, np.inf, np.inf], dtype=np.float32)
@@ -37,8 +52,22 @@ def action_space() -> spaces.Box:
     return spaces.Box(np.float32(C.ACCEL_MIN_MPS2), np.float32(C.ACCEL_MAX_MPS2), shape=(1,), dtype=np.float32)
 
 
+def default_training_events() -> list:
+    """The training split of the NGSIM events when the files are there, else the bundled scenarios."""
+    from interfaces.scenarios import scenario_events
+    from runtime.data import load_events
+    from runtime.data.ngsim import default_event_files, NGSIM_FILES
+    from runtime.data.split import split_for
+
+    files = default_event_files()
+    if len(files) < len(NGSIM_FILES):
+        return list(scenario_events())
+    events = load_events(files)
+    return list(split_for(events).part(events, "train"))
+
+
 class CarFollowingEnv(gym.Env):
-    """Drive the follower of one NGSIM event per episode.
+    """Drive the follower of one event per episode.
 
     ``reset(seed=..., options={"event": i})`` starts event ``i`` at its first data row;
     without that option the event is drawn from the env's seeded ``np_random``.
@@ -48,9 +77,11 @@ class CarFollowingEnv(gym.Env):
 
     metadata = {"render_modes": [], "render_fps": C.CONTROL_RATE_HZ}
 
-    def __init__(self, events: Sequence[Event | np.ndarray], reward_config: RewardConfig = RewardConfig()) -> None:
+    def __init__(self, events: Sequence[Event | np.ndarray] | None = None,
+                 reward_config: RewardConfig = RewardConfig()) -> None:
         super().__init__()
-        self.sim = BatchSimulator(events, n_slots=1, reward=reward_config)
+        self.sim = BatchSimulator(default_training_events() if events is None else events, n_slots=1,
+                                  reward=reward_config)
         self.observation_space = observation_space()
         self.action_space = action_space()
         self.event_index = -1
@@ -88,58 +119,130 @@ class CarFollowingEnv(gym.Env):
         return res.observation[0], float(res.reward[0]), bool(res.terminated[0]), bool(res.truncated[0]), info
 
 
-class VecCarFollowingEnv:
-    """Many events at once: ``n_envs`` slots over a queue of events.
+class Transitions(NamedTuple):
+    """One step of every slot, before finished slots load their next event."""
 
-    ``start(order)`` queues event indices; each slot that finishes (collision or end of
-    event) loads the next queued event straight away, so the slots stay busy until the
-    queue is empty. ``step`` returns, per slot, the transition just made; ``obs`` is then
-    the observation to act on next (a fresh event's first row where one was loaded).
-    Idle slots (queue empty) report ``stepped = False`` and ignore their action.
+    next_obs: np.ndarray
+    """(n, 3) float32: the state each action led to (the replay's s')."""
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    terms: RewardTerms
+    accel_realised_mps2: np.ndarray
+    """The acceleration the follower actually had (differs from the command only at v = 0)."""
+
+
+class CarFollowingVectorEnv(VectorEnv):
+    """``num_envs`` slots over the events, in groups: each group has its own reward config
+    and its own event queue (a population's agent is a group of ``num_envs / groups`` slots).
+
+    Autoreset mode: ``AutoresetMode.SAME_STEP`` (``metadata["autoreset_mode"]``). A slot whose
+    event ended (collision: terminated; last data row: truncated) loads its group's next
+    event within the same ``step``: the returned observation is the new event's first row,
+    and ``infos["final_obs"]`` (float32 (num_envs, 3); valid where ``infos["_final_obs"]``)
+    holds the state the event ended in. A group drives its events in a random order, the
+    next order when all are driven (``episodes[g]`` counts the orders begun). ``infos`` also
+    hold the reward terms ``f_ttc``, ``f_headway``, ``f_jerk`` of every slot.
     """
 
-    def __init__(self, events: Sequence[Event | np.ndarray], n_envs: int,
-                 reward_config: RewardConfig = RewardConfig()) -> None:
-        if n_envs < 1:
-            raise ValueError("n_envs must be >= 1")
-        self.sim = BatchSimulator(events, n_slots=n_envs, reward=reward_config)
-        self.n_envs = n_envs
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def __init__(self, events: Sequence[Event | np.ndarray] | None = None, num_envs: int = 1,
+                 reward_config: RewardConfig | Sequence[RewardConfig] = RewardConfig(), shuffle: bool = True,
+                 orders: Callable[[int, int], np.ndarray] | None = None) -> None:
+        """``reward_config``: one config, or one per group (``num_envs`` must be a multiple of
+        their number). ``orders(group, n_events)``: a group's next event order (default: a
+        permutation from the env's ``np_random``, or in file order without ``shuffle``)."""
+        configs = [reward_config] if isinstance(reward_config, RewardConfig) else list(reward_config)
+        if num_envs < 1 or num_envs % len(configs):
+            raise ValueError(f"num_envs {num_envs} must be >= 1 and a multiple of the {len(configs)} reward configs")
+        self.num_envs, self.n_groups = num_envs, len(configs)
+        self.slots_per_group = num_envs // len(configs)
+        rewards = configs[0] if len(configs) == 1 else SlotRewardConfig(configs, self.slots_per_group)
+        self.sim = BatchSimulator(default_training_events() if events is None else events, n_slots=num_envs,
+                                  reward=rewards)
         self.n_events = self.sim.n_events
-        self._queue = np.zeros(0, dtype=np.int64)
-        self._next = 0
-        self.obs = np.zeros((n_envs, 3), dtype=np.float32)
+        self.single_observation_space, self.single_action_space = observation_space(), action_space()
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.group_of_slot = np.repeat(np.arange(self.n_groups), self.slots_per_group)
+        self.shuffle, self._orders = shuffle, orders
+        self._queue = [np.zeros(0, dtype=np.int64)] * self.n_groups
+        self._next = np.zeros(self.n_groups, dtype=np.int64)
+        self.episodes = np.zeros(self.n_groups, dtype=np.int64)
+
+    def _next_event(self, group: int) -> int:
+        if self._next[group] >= len(self._queue[group]):
+            if self._orders is not None:
+                order = self._orders(group, self.n_events)
+            elif self.shuffle:
+                order = self.np_random.permutation(self.n_events)
+            else:
+                order = np.arange(self.n_events)
+            self._queue[group], self._next[group] = np.asarray(order, dtype=np.int64), 0
+            self.episodes[group] += 1
+        event = int(self._queue[group][self._next[group]])
+        self._next[group] += 1
+        return event
+
+    def _load(self, slots: np.ndarray) -> None:
+        if len(slots):
+            self.sim.load(slots, np.array([self._next_event(int(self.group_of_slot[s])) for s in slots]))
 
     @property
-    def done(self) -> bool:
-        """Every queued event has been driven to its end."""
-        return self._next >= len(self._queue) and not self.sim.active.any()
+    def prev_accel_mps2(self) -> np.ndarray:
+        """(num_envs,) the acceleration of each slot's previous step (its event's recorded one
+        at the first step), against which the next step's jerk is charged."""
+        return self.sim.accel_prev_mps2
 
-    @property
-    def event_of_slot(self) -> np.ndarray:
-        return self.sim.event_of_slot
-
-    def start(self, order: Sequence[int] | np.ndarray) -> np.ndarray:
-        """Queue these events (indices) and load the first ``n_envs`` of them."""
-        self._queue = np.asarray(order, dtype=np.int64)
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self._queue = [np.zeros(0, dtype=np.int64)] * self.n_groups
+        self._next[:] = 0
+        self.episodes[:] = 0
         self.sim.active[:] = False
-        self.sim.event_of_slot[:] = -1
-        k = min(self.n_envs, len(self._queue))
-        self.sim.load(np.arange(k), self._queue[:k])
-        self._next = k
-        self.obs = self.sim.observation()
-        return self.obs
+        self._load(np.arange(self.num_envs))
+        return self.sim.observation(), {}
 
-    def step(self, accel_mps2: np.ndarray):
-        """(next_obs, reward, terminated, truncated, stepped, terms) of this step, per slot.
+    def transitions(self, accel_mps2: np.ndarray) -> Transitions:
+        """Step every slot and load the next event where one ended; returns the transitions made
+        (``observation()`` is then the state to act on next)."""
+        res = self.sim.step(np.asarray(accel_mps2, dtype=np.float64).reshape(self.num_envs))
+        self._load(np.flatnonzero(res.terminated | res.truncated))
+        return Transitions(res.observation, res.reward, res.terminated, res.truncated, res.terms,
+                           res.accel_realised_mps2)
 
-        ``next_obs`` is the state the action led to (before any new event was loaded), as
-        a replay transition needs.
-        """
-        res = self.sim.step(accel_mps2)
-        ended = res.terminated | res.truncated
-        if ended.any() and self._next < len(self._queue):
-            slots = np.flatnonzero(ended)[: len(self._queue) - self._next]
-            self.sim.load(slots, self._queue[self._next:self._next + len(slots)])
-            self._next += len(slots)
-        self.obs = self.sim.observation()
-        return res.observation, res.reward, res.terminated, res.truncated, res.stepped, res.terms
+    def observation(self) -> np.ndarray:
+        return self.sim.observation()
+
+    def step(self, actions):
+        t = self.transitions(actions)
+        ended = t.terminated | t.truncated
+        infos: dict[str, Any] = {"f_ttc": t.terms.f_ttc, "f_headway": t.terms.f_headway, "f_jerk": t.terms.f_jerk}
+        if ended.any():
+            infos["final_obs"], infos["_final_obs"] = t.next_obs, ended
+        return self.sim.observation(), t.reward, t.terminated, t.truncated, infos
+
+    _SIM_STATE = ("event_of_slot", "t", "spacing_m", "follower_speed_mps", "relative_speed_mps", "accel_prev_mps2",
+                  "active")
+
+    def state_dict(self) -> dict:
+        """Everything needed to continue exactly here (the simulator's slots and the queues)."""
+        return {"sim": {k: getattr(self.sim, k).copy() for k in self._SIM_STATE},
+                "queue": [q.copy() for q in self._queue], "next": self._next.copy(), "episodes": self.episodes.copy()}
+
+    def load_state_dict(self, state: dict) -> None:
+        for k in self._SIM_STATE:
+            getattr(self.sim, k)[:] = np.asarray(state["sim"][k])
+        self._queue = [np.asarray(q, dtype=np.int64) for q in state["queue"]]
+        self._next[:] = np.asarray(state["next"])
+        self.episodes[:] = np.asarray(state["episodes"])
+
+
+def register_envs() -> None:
+    """Register ``CarFollowing-v0`` with Gymnasium (once)."""
+    if ENV_ID not in gym.registry:
+        gym.register(ENV_ID, entry_point="train.env:CarFollowingEnv", vector_entry_point="train.env:CarFollowingVectorEnv")
+
+
+register_envs()

@@ -6,6 +6,7 @@
 * ``example_events.png``: two events, speed, spacing, acceleration and jerk against time for
   the human, DDPG and the best classical controller (Fig. jerkdemo).
 * ``reward_curve.png``: mean step reward per training episode, from a run's metrics.csv
+  (a line per agent of a population)
   (Fig. train); the trainer draws the same figure into its run folder after every episode.
 
 Every quantity comes from the same trajectories the metrics are computed from
@@ -174,7 +175,7 @@ def plot_example_events(trajs: Mapping[str, Trajectories], events: Sequence[int]
 
 
 def read_metrics_csv(run_dir: Path) -> list[dict[str, float]]:
-    """Rows of a training run's metrics.csv (numbers parsed; empty cells dropped)."""
+    """Rows of a training run's metrics.csv (numbers parsed, the agent name kept; empty cells dropped)."""
     path = Path(run_dir) / "metrics.csv"
     try:
         with open(path, newline="", encoding="utf-8") as fh:
@@ -190,6 +191,8 @@ def read_metrics_csv(run_dir: Path) -> list[dict[str, float]]:
             except (TypeError, ValueError):
                 if v in ("True", "False"):  # the trainer's "best" flag
                     row[k] = float(v == "True")
+                elif k == "agent":  # a population's agent name
+                    row[k] = v
         rows.append(row)
     if not rows or "episode" not in rows[0] or not any(k.endswith("mean_step_reward") for k in rows[0]):
         raise ValueError(f"{path}: needs an 'episode' column and at least one '*mean_step_reward' column")
@@ -202,28 +205,36 @@ def plot_reward_curve(run_dir: Path, path: Path) -> Path:
 
 
 def plot_reward_curve_rows(rows: Sequence[Mapping[str, float]], path: Path) -> Path:
-    """Mean step reward against training episode (train, test and exploring policy where logged),
-    from metrics rows: read back from metrics.csv, or the trainer's own while it runs."""
+    """Mean step reward against training episode, from metrics rows (read back from
+    metrics.csv, or the trainer's own while it runs): a line per agent of a population
+    (validation reward), with the exploring policy's reward for a single agent; runs of the
+    first version (train and test columns) keep their two lines."""
+    agents = list(dict.fromkeys(str(r.get("agent", "")) for r in rows))
     evals = max((r.get("eval", 1.0) for r in rows), default=1.0) or 1.0
-    x = np.array([r["episode"] - 1 + r.get("eval", evals) / evals for r in rows])
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
     series = (("explore_mean_step_reward", "training (with noise)", {"color": "0.6", "lw": 1}),
               ("train_mean_step_reward", "training events", {"marker": "."}),
+              ("val_mean_step_reward", "validation events", {"marker": "."}),
               ("test_mean_step_reward", "testing events", {"marker": "."}))
-    for key, label, style in series:
-        y = np.array([r.get(key, np.nan) for r in rows])
-        if np.isfinite(y).any():
-            ax.plot(x, y, label=label, **style)
-    best = [(xi, r["test_mean_step_reward"]) for xi, r in zip(x, rows)
-            if r.get("best") and "test_mean_step_reward" in r]
-    if best:
-        ax.plot(*best[-1], marker="*", ms=12, color="C3", ls="none", label="selected model")
+    for i, agent in enumerate(agents):
+        own = [r for r in rows if str(r.get("agent", "")) == agent]
+        x = np.array([r["episode"] - 1 + r.get("eval", evals) / evals for r in own])
+        for key, label, style in series if len(agents) == 1 else series[2:3]:
+            y = np.array([r.get(key, np.nan) for r in own], dtype=float)
+            if np.isfinite(y).sum() > 1:
+                style = style if len(agents) == 1 else {"color": f"C{i % 10}", "lw": 1}
+                ax.plot(x, y, label=label if len(agents) == 1 else (agent if len(agents) <= 12 else None), **style)
+        key = "val_mean_step_reward" if any("val_mean_step_reward" in r for r in own) else "test_mean_step_reward"
+        best = [(xi, r[key]) for xi, r in zip(x, own) if r.get("best") and key in r]
+        if best:
+            ax.plot(*best[-1], marker="*", ms=10, color="C3", ls="none",
+                    label="selected model" if i == 0 else None)
     ax.axhline(C.PAPER_DDPG_STEP_REWARD, color="C3", ls="--", lw=1,
                label=f"paper, converged (~{C.PAPER_DDPG_STEP_REWARD:g})")
     ax.set_xlabel("training episode")
     ax.set_ylabel("average step reward")
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="lower right", fontsize=7, ncol=2 if len(agents) > 6 else 1)
     fig.tight_layout()
     return _save(fig, path)
 

@@ -1,0 +1,253 @@
+"""The training loop of Zhu et al. (2020), Algorithm 1, for a population of K agents in lockstep.
+
+Every agent has its own seed, exploration noise, replay memory, reward (personality) and
+hyperparameters; all of them step their own slots of one vectorised env and make one
+gradient update per step, together (``train.ddpg``). K = 1 is the paper's loop. The
+comments of ``train`` use Algorithm 1's words.
+
+Episodes: an agent's episode is as many environment steps as driving each training event
+once (its slots draw events in their own random order and start the next order straight
+away). Evaluations are evenly spaced in steps, so all agents are evaluated at the same
+step; when no event ends early in a collision, an episode's end is exactly the end of an
+order of events, as in the paper.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from runtime import constants as C
+from runtime.metrics import score
+from runtime.quality import bar_for
+from train import replay as R
+from train.ddpg import PopulationDDPG
+from train.env import CarFollowingVectorEnv, Transitions
+from train.noise import OUNoise
+from train.population import Population
+from train.replay import PopulationReplay
+from train.run_folder import BEST_FILE, INTERRUPTED_FILE, LAST_FILE, RunFolder
+from train.selection import ExploreStats, Selector
+from train.streams import AgentStreams
+
+STATE_FORMAT = 2
+
+
+class SplitEvents(NamedTuple):
+    train: list
+    validation: list
+    test: list
+
+
+@dataclass
+class TrainResult:
+    rows: list[dict]
+    selected: list[dict | None]
+    """Per agent, its selected row of metrics.csv (with the test metrics, once scored)."""
+    test: list[dict]
+    """Per agent, the test metrics of its selected model (empty when interrupted)."""
+    episodes_done: int
+    interrupted: bool
+    run_dir: Path
+
+
+class Schedule:
+    """Iterations of the lockstep loop (one step of every slot each), and where they evaluate."""
+
+    def __init__(self, cfg, train_events: Sequence) -> None:
+        steps = sum(len(e.matrix if hasattr(e, "matrix") else e) - 1 for e in train_events)
+        self.per_episode = math.ceil(steps / cfg.n_envs)
+        self.iterations = cfg.episodes * self.per_episode
+        self.evals = cfg.evals_per_episode
+        ends = [round(self.per_episode * (e + (j + 1) / self.evals)) for e in range(cfg.episodes) for j in range(self.evals)]
+        self.labels = {it - 1: {"episode": i // self.evals + 1, "eval": i % self.evals + 1} for i, it in enumerate(ends)}
+
+    def evaluation(self, it: int) -> dict | None:
+        """{"episode", "eval"} when iteration ``it`` (0-based) is followed by an evaluation."""
+        return self.labels.get(it)
+
+
+def train(population: Population, events: SplitEvents, run_dir: str | Path, *, device: str = "cpu",
+          resume: bool = False, progress: bool = True) -> TrainResult:
+    """Train every agent of ``population`` on ``events.train``, select on ``events.validation``,
+    score the selected models on ``events.test`` once; write the run folder (train.run_folder).
+
+    Ctrl-C writes each agent's ``interrupted.pt`` and returns; ``resume=True`` continues from
+    ``state.pt`` (the last finished episode) and gives the same results as an uninterrupted run.
+    """
+    cfg, k, n = population.configs[0], population.k, population.configs[0].n_envs
+    run, schedule = RunFolder(run_dir, population), Schedule(cfg, events.train)
+    streams = AgentStreams([c.seed for c in population.configs], _stream_shapes(population))
+    # Randomly initialise critic Q and actor mu, their target networks Q' and mu', and the replay buffers D
+    learner = PopulationDDPG(population.configs, device)
+    replay = PopulationReplay(k, cfg.replay_size, device)
+    noise = OUNoise(n, [c.ou_theta for c in population.configs], [c.ou_sigma_mps2 for c in population.configs],
+                    cfg.ou_dt)
+    envs = CarFollowingVectorEnv(events.train, k * n, [c.reward_config() for c in population.configs],
+                                 orders=streams.permutation if cfg.shuffle_events else (lambda g, m: np.arange(m)))
+    selector, stats = Selector(population, learner, events.validation, events.test), ExploreStats(k)
+    clock = {"start": 0, "loop_wall_s": 0.0, "eval_wall_s": 0.0, "timings": []}
+    if resume:
+        _restore(run.load_state(), learner, replay, noise, streams, envs, selector, stats, clock)
+    else:
+        envs.reset()
+    bar = tqdm(total=(schedule.iterations - clock["start"]) * k * n, disable=not progress, unit="step",
+               dynamic_ncols=True, desc=f"{k} agent(s)")
+    x, prev = learner.inputs(envs.observation(), envs.prev_accel_mps2)
+    tick, it = time.perf_counter(), clock["start"]
+    try:
+        for it in range(clock["start"], schedule.iterations):
+            # Select action a_t = mu(s_t | theta^mu) + N_t: policy plus exploration noise (random in warm-up)
+            if it < cfg.warmup_steps:
+                accel = streams.next("warmup")
+            else:
+                accel = learner.act(_tensor(x, learner, k, 3), _tensor(prev, learner, k, 1)).view(k, n).cpu().numpy()
+                accel = accel + noise.sample(streams.next("explore"))
+            accel = np.clip(accel, C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2)
+            # Execute action a_t and observe reward r_t and the new state s_t+1
+            t = envs.transitions(accel.reshape(-1))
+            # Store transition (s_t, a_t, r_t, s_t+1) in D
+            replay.add(_transition_rows(x, prev, accel, t, k, learner))
+            noise.reset((t.terminated | t.truncated).reshape(k, n))  # a new event begins a new random process
+            stats.add(t)
+            x, prev = learner.inputs(envs.observation(), envs.prev_accel_mps2)
+            if it >= cfg.warmup_steps and replay.size >= cfg.batch_size:
+                uniforms = streams.next("replay")
+                normals = _tensor(streams.next("target"), learner, k, cfg.batch_size) if learner.use_target_noise \
+                    else None
+                for u in range(cfg.updates_per_step):
+                    # Sample a random minibatch of N transitions from D; set y_i, update critic, actor, targets
+                    learner.update(replay.sample(uniforms[:, u]), None if normals is None else normals[:, u, :, None])
+            if (it + 1) % 200 == 0:
+                bar.update(200 * k * n)
+            label = schedule.evaluation(it)
+            if label is not None:
+                clock["loop_wall_s"] += time.perf_counter() - tick
+                _evaluate(label, it, run, selector, stats, learner, clock, bar, k, n)
+                if label["eval"] == schedule.evals:  # the episode is finished: save everything to continue here
+                    clock["start"] = it + 1
+                    for j in range(k):
+                        run.save_model(j, selector.checkpoint(j, selector.rows[-k + j]), LAST_FILE)
+                    run.save_state(_state(learner, replay, noise, streams, envs, selector, stats, clock))
+                tick = time.perf_counter()
+    except KeyboardInterrupt:
+        bar.close()
+        for j in range(k):
+            run.save_model(j, selector.checkpoint(j, selector.rows[-k + j] if selector.rows else None),
+                           INTERRUPTED_FILE)
+        return TrainResult(selector.rows, selector.best_row, [], clock["start"] // schedule.per_episode, True,
+                           run.dir)
+    bar.close()
+    # Score each agent's selected model on the test split, once
+    test = selector.score_test()
+    run.write_tables(selector.rows, clock["timings"])
+    run.write_summary(_summary(population, selector, test, events, clock, cfg.episodes))
+    return TrainResult(selector.rows, selector.best_row, test, cfg.episodes, False, run.dir)
+
+
+def _evaluate(label: dict, it: int, run: RunFolder, selector: Selector, stats: ExploreStats,
+              learner: PopulationDDPG, clock: dict, bar, k: int, n: int) -> None:
+    """Score every agent on validation, keep the best models, write the tables and the figure."""
+    t0 = time.perf_counter()
+    env_steps = (it + 1) * n
+    improved = selector.evaluate({**label, "env_steps": env_steps, "updates": learner.updates}, stats.take())
+    for j in improved:
+        run.save_model(j, selector.best_checkpoint(j), BEST_FILE)
+    clock["eval_wall_s"] += time.perf_counter() - t0
+    clock["timings"].append({**label, "env_steps": env_steps, "loop_wall_s": clock["loop_wall_s"],
+                             "eval_wall_s": clock["eval_wall_s"], "wall_s": clock["loop_wall_s"] + clock["eval_wall_s"],
+                             "env_steps_per_s": env_steps * k / max(clock["loop_wall_s"], 1e-9)})
+    run.write_tables(selector.rows, clock["timings"])
+    run.plot(selector.rows)
+    latest = selector.rows[-k:]
+    bar.set_postfix(val_reward=f"{np.mean([r['val_mean_step_reward'] for r in latest]):.3f}",
+                    jerk99=f"{max(r['val_jerk_abs_p99_mps3'] for r in latest):.2f}",
+                    coll=sum(r["val_collisions"] for r in latest),
+                    bar=f"{sum(r['passes_bar'] for r in selector.best_row if r)}/{k}")
+
+
+def _stream_shapes(population: Population) -> dict[str, tuple[int, ...]]:
+    cfg = population.configs[0]
+    shapes = {"explore": (cfg.n_envs,), "replay": (cfg.updates_per_step, cfg.batch_size), "warmup": (cfg.n_envs,)}
+    if any(c.target_noise_mps2 > 0 for c in population.configs):
+        shapes["target"] = (cfg.updates_per_step, cfg.batch_size, 1)
+    return shapes
+
+
+def _tensor(x: np.ndarray, learner: PopulationDDPG, k: int, d: int) -> torch.Tensor:
+    """K agents' numbers as a [K, -1, d] tensor on the learner's device, in its dtype."""
+    return torch.from_numpy(np.ascontiguousarray(x)).to(learner.device, learner.dtype).view(k, -1, d)
+
+
+def _transition_rows(x: np.ndarray, prev: np.ndarray, accel: np.ndarray, t: Transitions, k: int,
+                     learner: PopulationDDPG) -> torch.Tensor:
+    """[K, n, replay.COLS]: (x, a, a_prev, r, x', a realised, terminal) of every slot, scaled."""
+    rows = np.empty((len(x), R.COLS), dtype=learner.np_dtype)
+    next_x, next_prev = learner.inputs(t.next_obs, t.accel_realised_mps2)
+    rows[:, R.X], rows[:, R.ACCEL.start] = x, accel.reshape(-1) / learner.accel_scale
+    rows[:, R.PREV_ACCEL.start], rows[:, R.REWARD.start] = prev, t.reward
+    rows[:, R.NEXT_X], rows[:, R.NEXT_PREV_ACCEL.start], rows[:, R.TERMINAL.start] = next_x, next_prev, t.terminated
+    return torch.from_numpy(rows).to(learner.device).view(k, -1, R.COLS)
+
+
+def _summary(population: Population, selector: Selector, test: list[dict], events: SplitEvents, clock: dict,
+             episodes: int) -> dict:
+    agents = {}
+    for name, cfg, row, m in zip(population.names, population.configs, selector.best_row, test):
+        bar = bar_for(cfg.personality)
+        agents[name] = {"personality": cfg.personality, "seed": cfg.seed, "bar": bar.name,
+                        "passes_bar_on_test": bar.passes(m), "test": m, "selected": row}
+    return {"agents": agents, "human_test": score(selector.human_test), "human_validation": score(selector.human_validation),
+            "episodes_done": episodes, "loop_wall_s": clock["loop_wall_s"], "eval_wall_s": clock["eval_wall_s"],
+            "events": {name: len(getattr(events, name)) for name in SplitEvents._fields}}
+
+
+def _numpy_to_torch(tree):
+    """numpy arrays as tensors, so that state.pt loads with ``weights_only=True``."""
+    if isinstance(tree, np.ndarray):
+        return torch.from_numpy(tree.copy())
+    if isinstance(tree, dict):
+        return {k: _numpy_to_torch(v) for k, v in tree.items()}
+    if isinstance(tree, list):
+        return [_numpy_to_torch(v) for v in tree]
+    return tree
+
+
+def _torch_to_numpy(tree):
+    if isinstance(tree, torch.Tensor):
+        return tree.numpy()
+    if isinstance(tree, dict):
+        return {k: _torch_to_numpy(v) for k, v in tree.items()}
+    if isinstance(tree, list):
+        return [_torch_to_numpy(v) for v in tree]
+    return tree
+
+
+def _state(learner, replay, noise, streams, envs, selector, stats, clock) -> dict:
+    streams_state = streams.state_dict()
+    return {"format": STATE_FORMAT, "learner": learner.state_dict(), "replay": replay.state_dict(),
+            "selector": selector.state_dict(), "clock": dict(clock),
+            "numpy": _numpy_to_torch({"noise": noise.state_dict(), "envs": envs.state_dict(), "stats": stats.state_dict(),
+                                      "streams_buf": streams_state["buf"]}),
+            "streams": json.dumps({"gens": streams_state["gens"], "pos": streams_state["pos"]})}
+
+
+def _restore(state: dict, learner, replay, noise, streams, envs, selector, stats, clock) -> None:
+    learner.load_state_dict(state["learner"])
+    replay.load_state_dict(state["replay"])
+    selector.load_state_dict(state["selector"])
+    arrays = _torch_to_numpy(state["numpy"])
+    noise.load_state_dict(arrays["noise"])
+    envs.load_state_dict(arrays["envs"])
+    stats.load_state_dict(arrays["stats"])
+    streams.load_state_dict({**json.loads(state["streams"]), "buf": arrays["streams_buf"]})
+    clock.update(state["clock"])
