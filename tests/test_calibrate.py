@@ -103,7 +103,7 @@ def test_cli_on_the_shared_data(ngsim_files, tmp_path, capsys):
     body = json.loads(out.read_text())
     assert body["events"] == 557 and math.isclose(body["ttc_p10_s"], 7.11, abs_tol=0.01)
     assert main(["--events", *map(str, ngsim_files), "--subset", "train", "--json", str(out)]) == 0
-    assert json.loads(out.read_text())["events"] == 390
+    assert json.loads(out.read_text())["events"] == 334  # the shipped 60/15/25 split
 
 
 def test_write_config_with_negative_spacing_is_one_line_and_writes_nothing(tmp_path, capsys):

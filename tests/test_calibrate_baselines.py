@@ -82,7 +82,7 @@ def test_main_writes_parameter_files_the_registry_reads(ngsim_files, tmp_path):
 
 
 def test_shipped_calibrated_idm_beats_textbook_on_training_events(train_events):
-    events = train_events[::10]  # 39 of the 390, spread over the split
+    events = train_events[::10]  # 34 of the 334, spread over the split
     human = Trajectories.human(events)
     shipped = make_controller("idm-calibrated")
     assert shipped.params != IdmParams()

@@ -71,7 +71,7 @@ def test_metrics_are_the_metric_module_s_on_the_same_rollout(few_events_file, tm
 def test_default_events_use_the_test_split(ngsim_files, tmp_path):
     out = tmp_path / "t.json"
     assert eval_cli.main(["--controllers", "acc,human", "--json", str(out), "--no-progress"]) == 0
-    assert json.loads(out.read_text())["events"] == 167
+    assert json.loads(out.read_text())["events"] == 139  # the shipped 60/15/25 split
     assert eval_cli.main(["--controllers", "human", "--split", "all", "--json", str(out), "--no-progress"]) == 0
     assert json.loads(out.read_text())["events"] == 557
 

@@ -1,26 +1,50 @@
-"""`cf-train` in-process: a tiny run, its run folder, resume, and clear errors."""
+"""`cf-train` in-process: help generated from the config, a tiny population run, its run
+folder, resume, and clear errors."""
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
+import re
 
 import pytest
 import torch
 
 from runtime.data.events import write_tidy
-from train import cli, ddpg
+from train import checkpoint, cli
+from train.config import PRESETS, STRUCTURAL, TrainConfig, field_docs
 
 torch.set_num_threads(1)
 
 
-def test_help_explains_every_option(capsys):
+def _help(capsys) -> str:
     with pytest.raises(SystemExit) as exc:
         cli.main(["--help"])
     assert exc.value.code == 0
-    text = capsys.readouterr().out
-    for opt in ("--preset", "--out", "--events", "--split", "--seed", "--episodes", "--n-envs", "--resume"):
+    return " ".join(capsys.readouterr().out.split())
+
+
+def test_help_is_generated_from_the_config_docstrings(capsys):
+    """Every TrainConfig field is an option whose help is the field's docstring and the presets'
+    values, so the help cannot drift from train/config.py."""
+    text = _help(capsys)
+    fields = dataclasses.fields(TrainConfig)
+    assert set(field_docs()) == {f.name for f in fields}
+    for f in fields:
+        flag = "--" + f.name.replace("_", "-")
+        assert flag in text, flag
+        doc = " ".join(field_docs()[f.name].split())
+        assert doc in text, f.name
+        value = getattr(PRESETS["paper"], f.name)
+        shown = " ".join(map(str, value)) if isinstance(value, tuple) else str(value)
+        assert re.search(re.escape(doc) + r" \[[^]]*paper " + re.escape(shown), text), f.name
+    for name in STRUCTURAL:
+        assert re.search(re.escape(" ".join(field_docs()[name].split())) + r" \[one value for all agents", text)
+    for opt in ("--preset", "--out", "--events", "--split", "--device", "--resume", "--no-progress"):
         assert opt in text
+    # a value that differs between presets is named with its preset
+    assert "fast 0.0001" in text and "td3 True" in text
 
 
 def test_missing_event_file_is_one_clear_line(tmp_path, capsys):
@@ -34,39 +58,59 @@ def test_resume_without_a_run_is_refused(tmp_path, capsys):
     assert rc == 2 and "nothing to resume" in capsys.readouterr().err
 
 
-def test_bad_episodes_is_refused(tmp_path, capsys):
-    rc = cli.main(["--out", str(tmp_path / "r"), "--episodes", "0"])
-    assert rc == 2 and "--episodes" in capsys.readouterr().err
+@pytest.mark.parametrize(("args", "message"), [
+    (["--episodes", "0"], "episodes"),
+    (["--personality", "sporty"], "personality must be one of"),
+    (["--preset", "fast", "--select-on", "test"], "paper's protocol"),
+    (["--actor-lr", "-1"], "learning rates must be > 0"),
+])
+def test_bad_values_are_one_clear_line(tmp_path, capsys, args, message):
+    rc = cli.main(["--out", str(tmp_path / "r"), *args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and message in err[0], err
+
+
+def test_a_structural_field_takes_one_value(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--out", str(tmp_path / "r"), "--n-envs", "1", "2"])
+    assert exc.value.code == 2
 
 
 @pytest.mark.ngsim
-def test_tiny_cli_run_then_resume(ngsim_events, tmp_path, capsys):
-    events_file = write_tidy(list(ngsim_events)[:20], tmp_path / "events.csv")
+def test_tiny_population_run_then_resume(ngsim_events, tmp_path, capsys):
+    events_file = write_tidy(list(ngsim_events)[:14], tmp_path / "events.csv")
     out = tmp_path / "run"
-    args = ["--preset", "fast", "--out", str(out), "--events", str(events_file), "--episodes", "1", "--n-envs", "4",
-            "--seed", "7", "--no-progress"]
+    args = ["--preset", "fast", "--out", str(out), "--events", str(events_file), "--episodes", "1", "--n-envs", "2",
+            "--evals-per-episode", "2", "--replay-size", "2000", "--seed", "7", "8", "--personality", "paper",
+            "standard", "--no-progress"]
     assert cli.main(args) == 0
-    cfg = json.loads((out / "config.json").read_text())
-    assert cfg["seed"] == 7 and cfg["n_envs"] == 4 and cfg["obs_scale"] == [10.0, 5.0, 1.0]
+    population = json.loads((out / "population.json").read_text())
+    names = [a["name"] for a in population["agents"]]
+    assert names == ["paper-seed7", "paper-seed8", "standard-seed7", "standard-seed8"]
+    cfg = json.loads((out / "agents" / "standard-seed8" / "config.json").read_text())
+    assert cfg["seed"] == 8 and cfg["personality"] == "standard" and cfg["obs_scale"] == [10.0, 5.0, 1.0]
     split = json.loads((out / "split.json").read_text())
-    # the shipped NGSIM split covers these events; the run's split.json lists just the 20 used
-    assert set(split["train"]) | set(split["test"]) == {e.hash for e in list(ngsim_events)[:20]}
+    # the shipped NGSIM split covers these events; the run's split.json lists just the 14 used
+    assert set(split["train"]) | set(split["validation"]) | set(split["test"]) == \
+        {e.hash for e in list(ngsim_events)[:14]}
     assert json.loads((out / "run.json").read_text())["event_files"] == [str(events_file.resolve())]
     err = capsys.readouterr().err
-    assert "selected" in err and "humans" in err and "|jerk| p99" in err
+    assert "test split" in err and "humans" in err and "default bar:" in err and "personality bar:" in err
+    assert re.search(r"standard-seed8 .* personality (met|NOT met)", err)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["human_test"]["collisions"] == 0 and summary["best"]["episode"] == 1
+    assert set(summary["agents"]) == set(names) and summary["human_test"]["collisions"] == 0
     # the run folder refuses a second fresh run, and resumes to more episodes
     assert cli.main(args) == 2
+    assert "already holds a run" in capsys.readouterr().err
     assert cli.main(["--out", str(out), "--resume", "--episodes", "2", "--no-progress"]) == 0
     with open(out / "metrics.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
-    assert [(r["episode"], r["eval"]) for r in rows] == [(str(e), str(k)) for e in (1, 2) for k in range(1, 9)]
-    n_test = sum(e.hash in set(split["test"]) for e in list(ngsim_events)[:20])
-    assert all(int(r["test_events"]) == n_test for r in rows)
-    ckpt = torch.load(out / "best.pt", weights_only=True)
-    assert set(ckpt) >= {"actor", "critic", "config", "episode", "metrics"}
+    assert [(r["agent"], r["episode"], r["eval"]) for r in rows[:4]] == [(n, "1", "1") for n in names]
+    assert len(rows) == 4 * 2 * 2 and all(r["val_events"] == rows[0]["val_events"] for r in rows)
+    assert json.loads((out / "agents" / "paper-seed7" / "config.json").read_text())["episodes"] == 2
+    ckpt = torch.load(out / "agents" / "paper-seed7" / "best.pt", weights_only=True)
+    assert set(ckpt) >= {"actor", "critic", "config", "episode", "metrics", "agent"}
     assert set(ckpt["actor"]) == {"obs_offset", "obs_scale", "body.0.weight", "body.0.bias", "body.2.weight",
                                   "body.2.bias"}
-    actor = ddpg.load_actor(out / "best.pt")
+    actor = checkpoint.load_actor(out / "agents" / "paper-seed7" / "best.pt")
     assert torch.equal(actor.obs_offset, torch.tensor([15.0, 9.0, 0.0]))

@@ -166,10 +166,9 @@ def main(argv: list[str] | None = None) -> int:
         return _error("the split has no validation events to select on (too few events, or a 70/30 split file)")
 
     run = RunFolder(out, population)
-    if not args.resume:
-        run.write_start(split, {"preset": args.preset, "event_files": [str(Path(f).resolve()) for f in files],
-                                "argv": list(sys.argv[1:] if argv is None else argv)})
-    elif "episodes" in overrides:
+    run_info = {"preset": args.preset, "event_files": [str(Path(f).resolve()) for f in files],
+                "argv": list(sys.argv[1:] if argv is None else argv)}
+    if args.resume and "episodes" in overrides:
         write_text_atomic(out / POPULATION_FILE, json.dumps(population.to_json(), indent=1) + "\n")
         for k, d in enumerate(run.agent_dirs()):
             write_text_atomic(d / "config.json", dumps(population.configs[k]))
@@ -178,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{len(parts.train)} training / {len(parts.validation)} validation / {len(parts.test)} test events, "
           f"preset {'(resumed)' if args.resume else args.preset}, {cfg.episodes} episodes, {args.device} -> {out}",
           file=sys.stderr)
-    res = loop.train(population, parts, out, device=args.device, resume=args.resume, progress=not args.no_progress)
+    res = loop.train(population, parts, out, device=args.device, resume=args.resume, progress=not args.no_progress,
+                     split=split, run_info=run_info)
     if res.interrupted:
         print(f"cf-train: interrupted; {res.episodes_done} episode(s) finished and saved. "
               f"Continue with: cf-train --out {out} --resume", file=sys.stderr)

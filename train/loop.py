@@ -27,6 +27,8 @@ import torch
 from tqdm.auto import tqdm
 
 from runtime import constants as C
+from runtime.data.events import event_hash
+from runtime.data.split import Split
 from runtime.metrics import score
 from runtime.quality import bar_for
 from train import replay as R
@@ -77,9 +79,12 @@ class Schedule:
 
 
 def train(population: Population, events: SplitEvents, run_dir: str | Path, *, device: str = "cpu",
-          resume: bool = False, progress: bool = True) -> TrainResult:
+          resume: bool = False, progress: bool = True, split: Split | None = None, run_info: dict | None = None
+          ) -> TrainResult:
     """Train every agent of ``population`` on ``events.train``, select on ``events.validation``,
-    score the selected models on ``events.test`` once; write the run folder (train.run_folder).
+    score the selected models on ``events.test`` once; write the run folder (train.run_folder:
+    ``split`` is saved as its split.json, default: the events' own hashes; ``run_info`` goes
+    into run.json).
 
     Ctrl-C writes each agent's ``interrupted.pt`` and returns; ``resume=True`` continues from
     ``state.pt`` (the last finished episode) and gives the same results as an uninterrupted run.
@@ -99,6 +104,7 @@ def train(population: Population, events: SplitEvents, run_dir: str | Path, *, d
     if resume:
         _restore(run.load_state(), learner, replay, noise, streams, envs, selector, stats, clock)
     else:
+        run.write_start(split or _split_of(events), run_info or {})
         envs.reset()
     bar = tqdm(total=(schedule.iterations - clock["start"]) * k * n, disable=not progress, unit="step",
                dynamic_ncols=True, desc=f"{k} agent(s)")
@@ -152,6 +158,13 @@ def train(population: Population, events: SplitEvents, run_dir: str | Path, *, d
     run.write_tables(selector.rows, clock["timings"])
     run.write_summary(_summary(population, selector, test, events, clock, cfg.episodes))
     return TrainResult(selector.rows, selector.best_row, test, cfg.episodes, False, run.dir)
+
+
+def _split_of(events: SplitEvents) -> Split:
+    """The split that lists exactly these events (their content hashes)."""
+    hashes = {name: tuple(event_hash(e.matrix if hasattr(e, "matrix") else e) for e in getattr(events, name))
+              for name in SplitEvents._fields}
+    return Split(hashes["train"], hashes["test"], -1, 0.0, hashes["validation"], 0.0)
 
 
 def _evaluate(label: dict, it: int, run: RunFolder, selector: Selector, stats: ExploreStats,
