@@ -85,7 +85,8 @@ class _PlainDDPG:
         mu = self.actor(s)
         loss_a = -self.critics[0](s, mu).mean()
         if cfg.smooth_weight:
-            loss_a = loss_a + cfg.smooth_weight * (((self.actor(s2) - mu) / 0.1) ** 2 / 3600.0).mean()
+            jerk = torch.relu(((self.actor(s2) - mu) / 0.1).abs() - cfg.smooth_free_jerk_mps3)
+            loss_a = loss_a + cfg.smooth_weight * (jerk ** 2 / 3600.0).mean()
         self.opt_a.zero_grad()
         loss_a.backward()
         if cfg.grad_clip_norm:
@@ -97,11 +98,11 @@ class _PlainDDPG:
                     pt.lerp_(p, cfg.tau)
 
 
-@pytest.mark.parametrize("name", ["paper", "fast", "td3"])
+@pytest.mark.parametrize("name", ["paper", "fast", "td3", "fast-hinge"])
 def test_one_agent_is_plain_torch_ddpg(name):
     """20 updates of the batched learner (K = 1, float64) equal the same updates on Actor /
     Critic modules with torch.optim.Adam and clip_grad_norm_, to rounding."""
-    cfg = preset(name, seed=4)
+    cfg = preset("fast", smooth_free_jerk_mps3=1.0, seed=4) if name == "fast-hinge" else preset(name, seed=4)
     ours, plain = PopulationDDPG([cfg], dtype=torch.float64), _PlainDDPG(cfg)
     rng = np.random.default_rng(1)
     for _ in range(20):
@@ -130,7 +131,7 @@ def test_batched_equals_unbatched_step_for_step(name):
     cfgs = [base,
             dataclasses.replace(base, seed=2, personality="relaxed", gamma=0.98, tau=0.01, smooth_weight=5.0,
                                 grad_clip_norm=0.5),
-            dataclasses.replace(base, seed=3, actor_lr=3e-4, critic_lr=2e-3)]
+            dataclasses.replace(base, seed=3, actor_lr=3e-4, critic_lr=2e-3, smooth_free_jerk_mps3=1.5)]
     pop = PopulationDDPG(cfgs)
     alone = [PopulationDDPG([c]) for c in cfgs]
     assert len(pop.actor.groups) == 2 and len(alone[0].actor.groups) == 1

@@ -1,6 +1,7 @@
 """`cf-bench`: benchmarks that print figures and ratios (never run by the test suite).
 
     cf-bench train      the population trainer (K = 1, 16, 64) against Stable-Baselines3, env steps/s
+    cf-bench quality    the learned controllers against the bars and the goal (classical controllers)
     cf-bench inference  onnxruntime against the torch actor, per-call latency
     cf-bench runtime    the 10 Hz loop on the virtual CAN bus, jitter and compute time
     cf-bench memory     peak RSS of cf-calibrate and cf-eval with one 1e5-step event added
@@ -15,6 +16,7 @@ import sys
 
 SUBCOMMANDS = {
     "train": ("train.bench_train", "population DDPG trainer at K = 1, 16, 64 vs Stable-Baselines3, env steps per second"),
+    "quality": ("train.bench_quality", "learned controllers vs the quality bars and the goal of issue 12 (test split)"),
     "inference": ("train.bench_inference", "policy inference: onnxruntime vs torch, one-state latency and batch throughput"),
     "runtime": ("train.bench_runtime", "runtime loop: real-time jitter, compute time, overruns, replay steps/s"),
     "memory": ("train.bench_memory", "peak RSS of cf-calibrate and cf-eval, NGSIM events with and without a long one"),

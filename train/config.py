@@ -77,6 +77,9 @@ class TrainConfig:
     """Driving personality of the training reward: "paper" (the paper's headway feature,
     mode 1.26 s) or relaxed / standard / aggressive (openpilot's 1.75 / 1.45 / 1.25 s target
     gaps as the lognormal's mode, sigma unchanged). Also picks the agent's quality bar."""
+    ttc_weight: float = 1.0
+    """Weight w1 of F_TTC in the training reward (evaluation always uses the paper's 1).
+    Paper: 1."""
     jerk_weight: float = 1.0
     """Weight w3 of F_jerk in the training reward (evaluation always uses the paper's 1).
     Paper: 1."""
@@ -99,6 +102,10 @@ class TrainConfig:
     """Weight of a policy-smoothness term added to the actor loss: smooth_weight times the mean
     F_jerk, ((mu(s') - mu(s)) / dt)^2 / 3600, over the replayed steps s -> s' (CAPS-style
     temporal smoothness, Mysore et al. 2021). Paper: none (0)."""
+    smooth_free_jerk_mps3: float = 0.0
+    """Jerk the smoothness term leaves free, in m/s^3: it charges only the part of
+    |mu(s') - mu(s)| / dt above this (a hinge), so quick reactions up to it cost nothing.
+    0: every change is charged."""
     critic_prev_accel: bool = False
     """The critic also sees the previous (realised) acceleration. The reward's jerk term is
     charged against it, so with it in the critic's input the jerk becomes a real objective
@@ -142,8 +149,9 @@ class TrainConfig:
             (self.actor_lr > 0 and self.critic_lr > 0, "learning rates must be > 0"),
             (0.0 <= self.gamma <= 1.0 and 0.0 < self.tau <= 1.0, "gamma must be in [0, 1] and tau in (0, 1]"),
             (min(self.warmup_steps, self.grad_clip_norm, self.smooth_weight, self.target_noise_mps2,
-                 self.ou_sigma_mps2) >= 0, "warmup_steps, grad_clip_norm, smooth_weight, target_noise_mps2 and "
-                                           "ou_sigma_mps2 must be >= 0"),
+                 self.ou_sigma_mps2, self.smooth_free_jerk_mps3) >= 0,
+             "warmup_steps, grad_clip_norm, smooth_weight, smooth_free_jerk_mps3, target_noise_mps2 and "
+             "ou_sigma_mps2 must be >= 0"),
             (self.accel_scale_mps2 > 0 and all(s > 0 for s in self.obs_scale) and self.delta_accel_max_mps2 > 0,
              "accel_scale_mps2, obs_scale and delta_accel_max_mps2 must be > 0"),
             (self.seed >= 0, "seed must be >= 0"),
@@ -153,9 +161,10 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig: {message}")
 
     def reward_config(self) -> RewardConfig:
-        """The training reward: the personality's headway mode, this config's jerk weight and
-        collision penalty."""
-        return personality_reward(self.personality, w_jerk=self.jerk_weight, collision_penalty=self.collision_penalty)
+        """The training reward: the personality's headway mode, this config's TTC and jerk
+        weights and collision penalty."""
+        return personality_reward(self.personality, w_ttc=self.ttc_weight, w_jerk=self.jerk_weight,
+                                  collision_penalty=self.collision_penalty)
 
     def eval_reward_config(self) -> RewardConfig:
         """The reward the agent is scored with: its personality, the paper's weights."""

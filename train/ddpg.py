@@ -28,6 +28,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from runtime import constants as C
 from train import replay as R
@@ -92,6 +93,9 @@ class PopulationDDPG:
         self.critic_target = self.critic.flat().detach().clone()
         self.actor_target_w, self.critic_target_w = self.actor.weights(self.actor_target), \
             self.critic.weights(self.critic_target)
+        # The (first) critic as the actor's loss sees it, held fixed: views of its live weights
+        # (rebuilt per update where the agents sit in several groups, whose concatenation is a copy)
+        self._critic_fixed = self._fixed_critic() if len(self.critic.groups) == 1 else None
         self.actor_opt = torch.optim.Adam([{"params": [g], "lr": lr} for g, lr in zip(self.actor.groups, a_lrs)],
                                           fused=True)
         self.critic_opt = torch.optim.Adam([{"params": [g], "lr": lr} for g, lr in zip(self.critic.groups, c_lrs)],
@@ -112,6 +116,8 @@ class PopulationDDPG:
         # smooth_weight times the mean F_jerk of mu(s) -> mu(s'): ((mu(s') - mu(s)) / dt)^2 / 3600
         self.smooth = per_agent([w / (C.DT_S**2 * C.JERK_BASE_M2PS6) for w in field("smooth_weight")])
         self.use_smooth = any(w > 0 for w in field("smooth_weight"))
+        self.smooth_free = per_agent([j * C.DT_S for j in field("smooth_free_jerk_mps3")])  # m/s^2 per step
+        self.use_smooth_free = any(j > 0 for j in field("smooth_free_jerk_mps3"))
         self.target_noise, self.target_clip = per_agent(field("target_noise_mps2")), \
             per_agent(field("target_noise_clip_mps2"))
         self.use_target_noise = any(w > 0 for w in field("target_noise_mps2"))
@@ -144,6 +150,9 @@ class PopulationDDPG:
         xa = torch.cat(parts, -1)
         return self.critic.forward(torch.cat([xa, xa]) if len(weights[0]) > self.k else xa, weights)
 
+    def _fixed_critic(self) -> tuple[torch.Tensor, ...]:
+        return self.critic.weights(self.critic.flat().detach()[: self.k])
+
     @torch.no_grad()
     def act(self, x: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
         """The deterministic policy mu(s) [K, n, 1] in m/s^2 (exploration noise is added by the caller)."""
@@ -172,7 +181,7 @@ class PopulationDDPG:
         xa = batch[..., : self.critic_in]
         q = self.critic.forward(torch.cat([xa, xa]) if self.twin else xa, self.critic.weights())
         self.critic_opt.zero_grad()
-        ((q - y).square().sum() * (1.0 / n)).backward()  # the sum over agents of each agent's mean
+        (F.mse_loss(q, y, reduction="sum") * (1.0 / n)).backward()  # the sum over agents of each agent's mean
         _clip_per_agent(self.critic, self.clip_critic)
         self.critic_opt.step()
         self.updates += 1
@@ -182,10 +191,14 @@ class PopulationDDPG:
         both = self.policy(torch.cat([x, next_x], 1), torch.cat([prev, next_prev], 1)) if self.use_smooth \
             else self.policy(x, prev)
         mu = both[:, :n]
-        critic = self.critic.weights(self.critic.flat().detach()[:k])  # the (first) critic, held fixed
-        actor_loss = -self._q(x, mu, prev, critic).sum()
+        critic = self._critic_fixed if self._critic_fixed is not None else self._fixed_critic()
+        q_mu = self._q(x, mu, prev, critic).sum()
+        actor_loss = -q_mu
         if self.use_smooth:
-            actor_loss = actor_loss + (self.smooth * (both[:, n:] - mu).square()).sum()
+            change = both[:, n:] - mu
+            if self.use_smooth_free:  # only the jerk above the free part is charged
+                change = torch.relu(change.abs() - self.smooth_free)
+            actor_loss = (self.smooth * change.square()).sum() + actor_loss
         self.actor_opt.zero_grad()
         (actor_loss * (1.0 / n)).backward()
         _clip_per_agent(self.actor, self.clip_actor)

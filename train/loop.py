@@ -138,8 +138,9 @@ def train(population: Population, events: SplitEvents, run_dir: str | Path, *, d
             label = schedule.evaluation(it)
             if label is not None:
                 clock["loop_wall_s"] += time.perf_counter() - tick
-                _evaluate(label, it, run, selector, stats, learner, clock, bar, k, n)
-                if label["eval"] == schedule.evals:  # the episode is finished: save everything to continue here
+                episode_end = label["eval"] == schedule.evals
+                _evaluate(label, it, run, selector, stats, learner, clock, bar, k, n, episode_end)
+                if episode_end:  # the episode is finished: save everything to continue here
                     clock["start"] = it + 1
                     for j in range(k):
                         run.save_model(j, selector.checkpoint(j, selector.rows[-k + j]), LAST_FILE)
@@ -168,8 +169,9 @@ def _split_of(events: SplitEvents) -> Split:
 
 
 def _evaluate(label: dict, it: int, run: RunFolder, selector: Selector, stats: ExploreStats,
-              learner: PopulationDDPG, clock: dict, bar, k: int, n: int) -> None:
-    """Score every agent on validation, keep the best models, write the tables and the figure."""
+              learner: PopulationDDPG, clock: dict, bar, k: int, n: int, episode_end: bool) -> None:
+    """Score every agent on validation, keep the best models, write the tables (each agent's
+    at the episode's end) and the figure."""
     t0 = time.perf_counter()
     env_steps = (it + 1) * n
     improved = selector.evaluate({**label, "env_steps": env_steps, "updates": learner.updates}, stats.take())
@@ -179,7 +181,7 @@ def _evaluate(label: dict, it: int, run: RunFolder, selector: Selector, stats: E
     clock["timings"].append({**label, "env_steps": env_steps, "loop_wall_s": clock["loop_wall_s"],
                              "eval_wall_s": clock["eval_wall_s"], "wall_s": clock["loop_wall_s"] + clock["eval_wall_s"],
                              "env_steps_per_s": env_steps * k / max(clock["loop_wall_s"], 1e-9)})
-    run.write_tables(selector.rows, clock["timings"])
+    run.write_tables(selector.rows, clock["timings"], agents=episode_end)
     run.plot(selector.rows)
     latest = selector.rows[-k:]
     bar.set_postfix(val_reward=f"{np.mean([r['val_mean_step_reward'] for r in latest]):.3f}",

@@ -62,8 +62,10 @@ class Population:
 
 
 def agent_name(fields: Mapping[str, Any]) -> str:
-    """A folder-safe name from the fields that vary: ``relaxed-seed3``, ``actor_lr0.0003-seed1``."""
+    """A folder-safe name from the fields that vary: ``relaxed-seed3``, ``smooth100-jerk30-seed1``,
+    ``actor_lr0.0003-seed2``."""
     parts = []
     for f, v in fields.items():
-        parts.append(str(v) if f in ("personality", "action") else f"{f}{v}")
+        value = f"{v:g}" if isinstance(v, float) else str(v)
+        parts.append(value if f in ("personality", "action") else f"{f.removesuffix('_weight')}{value}")
     return re.sub(r"[^A-Za-z0-9_.=-]", "_", "-".join(parts))

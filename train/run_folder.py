@@ -88,11 +88,11 @@ class RunFolder:
             split.save(self.dir / SPLIT_FILE)
             write_text_atomic(self.dir / RUN_FILE, json.dumps(info, indent=1) + "\n")
 
-    def write_tables(self, rows: Sequence[dict], timings: Sequence[dict]) -> None:
-        """metrics.csv and timing.csv of the run, and each agent's own rows."""
+    def write_tables(self, rows: Sequence[dict], timings: Sequence[dict], agents: bool = True) -> None:
+        """metrics.csv and timing.csv of the run, and (``agents``) each agent's own rows."""
         write_text_atomic(self.dir / METRICS_FILE, rows_to_csv(rows, METRIC_ROW_KEYS))
         write_text_atomic(self.dir / TIMING_FILE, rows_to_csv(timings, TIMING_KEYS))
-        if self.population.k > 1:
+        if agents and self.population.k > 1:
             for name, d in zip(self.population.names, self.agent_dirs()):
                 write_text_atomic(d / METRICS_FILE, rows_to_csv([r for r in rows if r["agent"] == name],
                                                                 METRIC_ROW_KEYS))
