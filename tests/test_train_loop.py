@@ -12,7 +12,8 @@ import pytest
 import torch
 
 from runtime.metrics import score
-from runtime.simulation import Controller, rollout
+from runtime.contracts import ControllerBase
+from runtime.simulation import rollout
 from train import checkpoint, loop
 from train.config import preset
 from train.ddpg import PopulationDDPG
@@ -94,7 +95,7 @@ def test_resume_after_ctrl_c_equals_an_uninterrupted_run(ngsim_events, tmp_path,
                 assert torch.equal(a["actor"][t], b["actor"][t]), (agent, name, t)
 
 
-class _Random(Controller):
+class _Random(ControllerBase):
     def __init__(self, seed: int) -> None:
         self.rng = np.random.default_rng(seed)
 
@@ -113,7 +114,7 @@ def test_a_short_run_learns_and_its_checkpoint_is_the_scored_actor(ngsim_events,
     assert res.test[0]["mean_step_reward"] > random_reward + 0.3
     actor = checkpoint.load_actor(tmp_path / "best.pt")  # one agent: the run folder is its folder
 
-    class _Torch(Controller):
+    class _Torch(ControllerBase):
         def act(self, obs):
             with torch.no_grad():
                 return actor(torch.from_numpy(obs))[:, 0].double().numpy()

@@ -29,11 +29,11 @@ def _candidates(args) -> dict[str, tuple[object, str]]:
     import numpy as np
     import torch
 
+    from runtime.contracts import ControllerBase
     from runtime.controllers import make_controller
-    from runtime.simulation import Controller
     from train.checkpoint import load_actor, load_checkpoint
 
-    class _Actor(Controller):
+    class _Actor(ControllerBase):
         def __init__(self, actor) -> None:
             self.actor = actor
 
@@ -47,19 +47,17 @@ def _candidates(args) -> dict[str, tuple[object, str]]:
         name = str(load_checkpoint(path).get("agent") or Path(path).parent.name)
         out[name] = (_Actor(load_actor(path)), str(cfg.get("personality", "paper")))
     if not out:
-        from runtime.policy import default_model_path
-
-        for personality, file in shipped_models(default_model_path().parent).items():
+        for personality, file in shipped_models().items():
             out[file.stem] = (make_controller("ddpg", model_path=str(file)), personality)
     return out
 
 
-def shipped_models(assets: Path) -> dict[str, Path]:
+def shipped_models() -> dict[str, Path]:
     """personality -> the shipped ONNX model of it (the default model is the paper's reward)."""
-    from runtime.reward import PERSONALITY_TARGET_GAP_S
+    from runtime.controllers.onnx_policy import personality_model_path
+    from runtime.reward import PERSONALITIES
 
-    files = {"paper": assets / "ddpg_default.onnx"}
-    files.update({p: assets / f"ddpg_{p}.onnx" for p in PERSONALITY_TARGET_GAP_S})
+    files = {p: personality_model_path(p) for p in PERSONALITIES}
     return {p: f for p, f in files.items() if f.is_file()}
 
 
@@ -79,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     from runtime.reward import personality_reward, target_gap_s
     from runtime.simulation import Trajectories, rollout
     from train.checkpoint import CheckpointError
-    from train.eval import evaluate
+    from train.evaluate import evaluate
 
     torch.set_num_threads(1)
     try:

@@ -53,16 +53,16 @@ def action_space() -> spaces.Box:
 
 
 def default_training_events() -> list:
-    """The training split of the NGSIM events when the files are there, else the bundled scenarios."""
-    from interfaces.scenarios import scenario_events
-    from runtime.data import load_events
-    from runtime.data.ngsim import default_event_files, NGSIM_FILES
+    """The training split of the NGSIM events when the files are there, else the bundled
+    scenarios (``runtime.data.selection.choose_events`` decides)."""
+    from runtime.data.events import EventSet
+    from runtime.data.selection import choose_events
     from runtime.data.split import split_for
 
-    files = default_event_files()
-    if len(files) < len(NGSIM_FILES):
-        return list(scenario_events())
-    events = load_events(files)
+    choice = choose_events()
+    if choice.note is not None:  # the bundled scenarios
+        return list(choice.events)
+    events = EventSet(choice.events)
     return list(split_for(events).part(events, "train"))
 
 

@@ -16,11 +16,12 @@ import torch
 
 from runtime.metrics import score
 from runtime.reward import target_gap_s
-from runtime.simulation import BatchSimulator, Controller, Trajectories, rollout
+from runtime.contracts import ControllerBase
+from runtime.simulation import BatchSimulator, Trajectories, rollout
 from train.ddpg import PopulationDDPG
 
 
-class PopulationPolicy(Controller):
+class PopulationPolicy(ControllerBase):
     """The deterministic policies mu(s) of ``agents`` (the learner's actors, or
     the rows of ``actor_flat``) as one controller over their events (the a-th of ``agents`` drives rows
     a * n_events ... (a + 1) * n_events - 1)."""
@@ -55,10 +56,15 @@ class PopulationPolicy(Controller):
         return accel
 
 
-def _rows(traj: Trajectories, rows: slice) -> Trajectories:
-    return Trajectories(traj.spacing_m[rows], traj.follower_speed_mps[rows], traj.leader_speed_mps[rows],
-                        traj.lengths[rows], traj.collided[rows],
-                        None if traj.accel_command_mps2 is None else traj.accel_command_mps2[rows])
+def _events(traj: Trajectories, a: int, b: int) -> Trajectories:
+    """The trajectories of events a .. b - 1 (their steps are consecutive in the flat arrays)."""
+    steps = slice(traj.starts[a], traj.starts[a] + int(traj.lengths[a:b].sum()))
+    cmd_start = traj.command_starts[a]
+    commands = None if traj.command_steps is None else \
+        traj.command_steps[cmd_start:cmd_start + int(np.maximum(traj.lengths[a:b] - 1, 0).sum())]
+    return Trajectories.from_steps(traj.spacing_steps[steps], traj.follower_speed_steps[steps],
+                                   traj.leader_speed_steps[steps], traj.lengths[a:b], traj.collided[a:b], commands,
+                                   traj.width)
 
 
 def evaluate_agents(learner: PopulationDDPG, agents: Sequence[int], events: Sequence,
@@ -74,6 +80,6 @@ def evaluate_agents(learner: PopulationDDPG, agents: Sequence[int], events: Sequ
     n, out = len(events), []
     for i, k in enumerate(agents):
         cfg = learner.configs[k]
-        out.append(score(_rows(traj, slice(i * n, (i + 1) * n)), human, reward=cfg.eval_reward_config(),
+        out.append(score(_events(traj, i * n, (i + 1) * n), human, reward=cfg.eval_reward_config(),
                          target_gap_s=target_gap_s(cfg.personality)))
     return out

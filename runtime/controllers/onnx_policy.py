@@ -68,6 +68,16 @@ def default_model_path() -> Path:
     return asset_path(DEFAULT_MODEL)
 
 
+def personality_model_path(personality: str) -> Path:
+    """The shipped model of a driving personality (``runtime.reward.PERSONALITIES``):
+    ``ddpg_<personality>.onnx``; "paper" (the paper's reward) is the default model."""
+    from runtime.reward import PAPER_PERSONALITY, PERSONALITIES
+
+    if personality not in PERSONALITIES:
+        raise ValueError(f"unknown personality {personality!r}; choose from {', '.join(PERSONALITIES)}")
+    return default_model_path() if personality == PAPER_PERSONALITY else asset_path(f"ddpg_{personality}.onnx")
+
+
 def _session_options():
     import onnxruntime as ort
 
