@@ -114,3 +114,16 @@ def test_tiny_population_run_then_resume(ngsim_events, tmp_path, capsys):
                                   "body.2.bias"}
     actor = checkpoint.load_actor(out / "agents" / "paper-seed7" / "best.pt")
     assert torch.equal(actor.obs_offset, torch.tensor([15.0, 9.0, 0.0]))
+
+
+def test_several_presets_make_one_population_when_their_shapes_agree(tmp_path, capsys):
+    from train.config import preset
+    from train.population import Population
+
+    pop = Population.grid({"fast": preset("fast"), "long-horizon": preset("long-horizon")}, {"seed": [1, 2]})
+    assert pop.names == ("fast-seed1", "fast-seed2", "long-horizon-seed1", "long-horizon-seed2")
+    assert pop.presets == ("fast", "fast", "long-horizon", "long-horizon") and pop.configs[2].gamma == 0.995
+    assert Population.from_json(pop.to_json()) == pop
+    rc = cli.main(["--preset", "fast", "td3", "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "twin_critics must be the same for every agent" in err[0]

@@ -70,9 +70,10 @@ def _show(value: Any) -> str:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cf-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     run = p.add_argument_group("the run")
-    run.add_argument("--preset", choices=list(PRESETS), default="paper",
+    run.add_argument("--preset", choices=list(PRESETS), nargs="+", default=["paper"],
                      help="the config every agent starts from (train/config.py): 'paper' is Table I exactly; the "
-                          "others list their deviations there. Default: paper")
+                          "others list their deviations there. Several presets: the agents of each, in one "
+                          "population (they must agree on the fields that take one value). Default: paper")
     run.add_argument("--out", required=True, type=Path, help="run folder to create (or to continue with --resume)")
     run.add_argument("--events", nargs="+", type=Path, default=None, metavar="FILE",
                      help="event files (.mat/.npy/.csv/.parquet); default: the NGSIM files in data/ngsim or $CF_DATA_DIR")
@@ -136,17 +137,16 @@ def main(argv: list[str] | None = None) -> int:
             population = RunFolder.read_population(out)
             if "episodes" in overrides:
                 population = Population(tuple(dataclasses.replace(c, episodes=overrides["episodes"][0])
-                                              for c in population.configs), population.names)
+                                              for c in population.configs), population.names, population.presets)
             split = load_split(out / SPLIT_FILE)
             run_info = json.loads((out / RUN_FILE).read_text(encoding="utf-8"))
             files = args.events or [Path(f) for f in run_info["event_files"]]
         else:
             if (out / STATE_FILE).exists():
                 return _error(f"{out}: already holds a run; use --resume to continue it or choose another --out")
-            if overrides.get("select_on", [None]) != [None] and "test" in overrides["select_on"] and \
-                    args.preset != "paper":
+            if "test" in overrides.get("select_on", []) and args.preset != ["paper"]:
                 return _error("--select-on test is the paper's protocol: it is offered with --preset paper only")
-            population = Population.grid(preset(args.preset), overrides)
+            population = Population.grid({name: preset(name) for name in dict.fromkeys(args.preset)}, overrides)
             split = None
             files = args.events or require_event_files()
         for f in files:
@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         return _error("the split has no validation events to select on (too few events, or a 70/30 split file)")
 
     run = RunFolder(out, population)
-    run_info = {"preset": args.preset, "event_files": [str(Path(f).resolve()) for f in files],
+    run_info = {"preset": " ".join(args.preset), "event_files": [str(Path(f).resolve()) for f in files],
                 "argv": list(sys.argv[1:] if argv is None else argv)}
     if args.resume and "episodes" in overrides:
         write_text_atomic(out / POPULATION_FILE, json.dumps(population.to_json(), indent=1) + "\n")
@@ -175,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = population.configs[0]
     print(f"cf-train: {population.k} agent(s) ({', '.join(population.names[:6])}{' ...' if population.k > 6 else ''}), "
           f"{len(parts.train)} training / {len(parts.validation)} validation / {len(parts.test)} test events, "
-          f"preset {'(resumed)' if args.resume else args.preset}, {cfg.episodes} episodes, {args.device} -> {out}",
+          f"preset {'(resumed)' if args.resume else ' '.join(args.preset)}, {cfg.episodes} episodes, {args.device} -> {out}",
           file=sys.stderr)
     res = loop.train(population, parts, out, device=args.device, resume=args.resume, progress=not args.no_progress,
                      split=split, run_info=run_info)

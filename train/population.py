@@ -23,6 +23,8 @@ _SLOWEST = ("actor_lr", "critic_lr")
 class Population:
     configs: tuple[TrainConfig, ...]
     names: tuple[str, ...]
+    presets: tuple[str, ...] = ()
+    """The preset each agent started from, where known (``grid`` records it)."""
 
     def __post_init__(self) -> None:
         if not self.configs or len(self.configs) != len(self.names):
@@ -40,25 +42,36 @@ class Population:
         return len(self.configs)
 
     @classmethod
-    def grid(cls, base: TrainConfig, values: Mapping[str, Sequence[Any]] | None = None) -> Population:
-        """One agent per combination of ``values`` (field -> values), the rest from ``base``."""
+    def grid(cls, base: TrainConfig | Mapping[str, TrainConfig], values: Mapping[str, Sequence[Any]] | None = None
+             ) -> Population:
+        """One agent per combination of ``values`` (field -> values), the rest from ``base``; with
+        several named bases (presets), that for each of them (names start with the preset's)."""
+        bases = dict(base) if isinstance(base, Mapping) else {"": base}
         values = {k: list(v) for k, v in (values or {}).items()}
         order = sorted(values, key=lambda f: (f not in _SLOWEST, list(values).index(f)))
         varying = [f for f in order if len(values[f]) > 1]
-        configs, names = [], []
-        for combo in itertools.product(*(values[f] for f in order)):
-            fields = dict(zip(order, combo))
-            configs.append(dataclasses.replace(base, **fields))
-            names.append(agent_name({f: fields[f] for f in varying}) if varying else f"seed{fields.get('seed', base.seed)}")
-        return cls(tuple(configs), tuple(names))
+        configs, names, presets = [], [], []
+        for preset_name, cfg in bases.items():
+            for combo in itertools.product(*(values[f] for f in order)):
+                fields = dict(zip(order, combo))
+                configs.append(dataclasses.replace(cfg, **fields))
+                name = agent_name({f: fields[f] for f in varying}) if varying else f"seed{configs[-1].seed}"
+                names.append(f"{preset_name}-{name}" if len(bases) > 1 else name)
+                presets.append(preset_name)
+        return cls(tuple(configs), tuple(names), tuple(presets) if any(presets) else ())
+
+    def preset_of(self, k: int) -> str | None:
+        return self.presets[k] if self.presets else None
 
     def to_json(self) -> dict:
-        return {"agents": [{"name": n, "config": to_dict(c)} for n, c in zip(self.names, self.configs)]}
+        return {"agents": [{"name": n, "config": to_dict(c), **({"preset": self.preset_of(k)} if self.presets else {})}
+                           for k, (n, c) in enumerate(zip(self.names, self.configs))]}
 
     @classmethod
     def from_json(cls, body: dict) -> Population:
         agents = body["agents"]
-        return cls(tuple(from_dict(a["config"]) for a in agents), tuple(a["name"] for a in agents))
+        presets = tuple(str(a["preset"]) for a in agents) if all("preset" in a for a in agents) else ()
+        return cls(tuple(from_dict(a["config"]) for a in agents), tuple(a["name"] for a in agents), presets)
 
 
 def agent_name(fields: Mapping[str, Any]) -> str:

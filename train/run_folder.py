@@ -83,7 +83,8 @@ class RunFolder:
             d.mkdir(parents=True, exist_ok=True)
             write_text_atomic(d / CONFIG_FILE, dumps(pop.configs[k]))
             split.save(d / SPLIT_FILE)
-            write_text_atomic(d / RUN_FILE, json.dumps({**info, "agent": pop.names[k]}, indent=1) + "\n")
+            own = {"preset": pop.preset_of(k)} if pop.preset_of(k) else {}
+            write_text_atomic(d / RUN_FILE, json.dumps({**info, **own, "agent": pop.names[k]}, indent=1) + "\n")
         if pop.k > 1:
             split.save(self.dir / SPLIT_FILE)
             write_text_atomic(self.dir / RUN_FILE, json.dumps(info, indent=1) + "\n")
