@@ -45,18 +45,25 @@ class Bound:
     limit: float
     label: str
     scale: float = 1.0
+    margin: bool = True
+    """Whether the room inside the bound counts for "margin" selection (not for a count that
+    must be 0)."""
 
     def __post_init__(self) -> None:
         if self.op not in ("<=", ">="):
             raise ValueError(f"Bound.op must be '<=' or '>=', got {self.op!r}")
 
-    def miss(self, m: Mapping[str, Any]) -> float:
-        """How far the bound is missed, in units of ``scale`` (0 where met; inf if undefined)."""
+    def slack(self, m: Mapping[str, Any]) -> float:
+        """How far inside the bound the value lies, in units of ``scale`` (negative: missed by
+        that much; -inf if undefined)."""
         value = metric_value(m, self.metric)
         if not math.isfinite(value):
-            return math.inf
-        over = value - self.limit if self.op == "<=" else self.limit - value
-        return max(0.0, over) / self.scale
+            return -math.inf
+        return (self.limit - value if self.op == "<=" else value - self.limit) / self.scale
+
+    def miss(self, m: Mapping[str, Any]) -> float:
+        """How far the bound is missed, in units of ``scale`` (0 where met; inf if undefined)."""
+        return max(0.0, -self.slack(m))
 
     def text(self) -> str:
         """The bound as the tables print it: ``<= 0.10``, ``>= 0.90``, ``0``."""
@@ -84,27 +91,27 @@ class QualityBar:
         raise KeyError(f"the {self.name} bar has no bound on {metric!r}")
 
 
-_COLLISIONS = Bound("collisions", "<=", 0, "collisions")
+_COLLISIONS = Bound("collisions", "<=", 0, "collisions", margin=False)
 _MIN_TTC = Bound("min_ttc_below_5s_share", "<=", 0.10, "events with minimum TTC < 5 s", 0.1)
 
 DEFAULT_BAR = QualityBar("default", (
     _COLLISIONS,
     _MIN_TTC,
     Bound("headway_1_2s_share", ">=", 0.90, "steps with time headway in [1, 2] s", 0.1),
-    Bound("jerk_abs_p99_mps3", "<=", 3.0, "|jerk| p99 (m/s^3)", 5.0),
+    Bound("jerk_abs_p99_mps3", "<=", 3.0, "|jerk| p99 (m/s^3)", 1.0),
     Bound("mean_step_reward", ">=", 0.62, "mean step reward (paper's reward)", 0.1),
 ))
 PERSONALITY_BAR = QualityBar("personality", (
     _COLLISIONS,
     _MIN_TTC,
-    Bound("headway_median_offset_s", "<=", 0.10, "|median headway - target gap| (s)", 1.0),
+    Bound("headway_median_offset_s", "<=", 0.10, "|median headway - target gap| (s)", 0.1),
     Bound("headway_within_0_5s_of_target_share", ">=", 0.85, "steps within +-0.5 s of the target gap", 0.1),
 ))
 GOAL_BAR = QualityBar("goal", (
     _COLLISIONS,
     Bound("min_ttc_below_5s_share", "<=", 0.05, "events with minimum TTC < 5 s", 0.1),
     Bound("headway_1_2s_share", ">=", 0.97, "steps with time headway in [1, 2] s", 0.1),
-    Bound("jerk_abs_p99_mps3", "<=", 2.0, "|jerk| p99 (m/s^3)", 5.0),
+    Bound("jerk_abs_p99_mps3", "<=", 2.0, "|jerk| p99 (m/s^3)", 1.0),
     Bound("mean_step_reward", ">=", 0.64, "mean step reward (paper's reward)", 0.1),
 ))
 
@@ -123,13 +130,16 @@ def dominates(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
     return all(sign * (float(a[k]) - float(b[k])) >= 0.0 for k, sign in DOMINANCE.items())
 
 
-SELECT_METRICS = ("reward", "quality")
+SELECT_METRICS = ("reward", "quality", "margin")
 
 
 def selection_score(m: Mapping[str, Any], metric: str = "quality", bar: QualityBar = DEFAULT_BAR) -> float:
     """Higher is better. "reward": the mean step reward (the paper's choice). "quality":
-    every model that meets ``bar`` ranks above every model that does not, then by reward;
-    failing models rank by how far they miss, so no bound can be traded for reward."""
+    every model that meets ``bar`` ranks above every model that does not, then by reward.
+    "margin": the same, but passing models rank by their smallest slack (how far inside its
+    bound the closest metric lies, in the bound's scale), so the model chosen on validation
+    meets the bar with the most room on events it has not seen. Failing models rank by how
+    far they miss, so no bound can be traded for reward."""
     reward = float(m["mean_step_reward"])
     if metric not in SELECT_METRICS:
         raise ValueError(f"unknown select_metric {metric!r}; choose from {', '.join(SELECT_METRICS)}")
@@ -140,4 +150,6 @@ def selection_score(m: Mapping[str, Any], metric: str = "quality", bar: QualityB
     miss = sum(bar.violations(m).values())
     if not math.isfinite(miss):
         return -math.inf
-    return reward if miss == 0 else reward - 1.0 - miss
+    if miss:
+        return reward - 1.0 - miss
+    return min(b.slack(m) for b in bar.bounds if b.margin) if metric == "margin" else reward

@@ -60,6 +60,16 @@ def test_selection_ranks_every_passing_model_above_every_failing_one():
         selection_score(good, "best")
 
 
+def test_margin_selection_prefers_the_most_room_inside_the_bar():
+    """Two passing models: the one whose closest bound is farthest away wins, whatever its reward."""
+    close_call = _m(mean_step_reward=0.65, min_ttc_below_5s_share=0.099)  # 0.01 of TTC room
+    roomy = _m(mean_step_reward=0.635, min_ttc_below_5s_share=0.06, jerk_abs_p99_mps3=2.6)
+    assert selection_score(close_call, "quality") > selection_score(roomy, "quality")
+    assert selection_score(roomy, "margin") > selection_score(close_call, "margin") > 0
+    assert selection_score(roomy, "margin") == pytest.approx(0.15)  # the reward: 0.015 over 0.62, scale 0.1
+    assert selection_score(_m(jerk_abs_p99_mps3=3.1), "margin") < 0
+
+
 def test_dominates_means_at_least_as_good_on_every_metric():
     classical = _m(jerk_abs_p99_mps3=2.7, min_ttc_below_5s_share=0.2)
     assert dominates(_m(), classical) and not dominates(classical, _m())

@@ -70,8 +70,9 @@ class TrainConfig:
     maximum average step reward on testing data was selected"), offered by `cf-train` only
     with the paper preset."""
     select_metric: str = "reward"
-    """How the best model is chosen: "reward" (the paper: highest mean step reward) or
-    "quality" (first the bounds of the agent's quality bar, runtime.quality, then reward)."""
+    """How the best model is chosen: "reward" (the paper: highest mean step reward),
+    "quality" (first the bounds of the agent's quality bar, runtime.quality, then reward) or
+    "margin" (first the bounds, then the most room inside the closest one)."""
     # --- The reward (runtime/reward.py) -------------------------------------------------
     personality: str = "paper"
     """Driving personality of the training reward: "paper" (the paper's headway feature,
@@ -140,7 +141,8 @@ class TrainConfig:
         checks = (
             (self.personality in PERSONALITIES, f"personality must be one of {', '.join(PERSONALITIES)}"),
             (self.select_on in ("validation", "test"), "select_on must be 'validation' or 'test'"),
-            (self.select_metric in ("reward", "quality"), "select_metric must be 'reward' or 'quality'"),
+            (self.select_metric in ("reward", "quality", "margin"),
+             "select_metric must be 'reward', 'quality' or 'margin'"),
             (self.action in ("accel", "delta"), "action must be 'accel' or 'delta'"),
             (min(self.batch_size, self.replay_size, self.hidden_units, self.episodes, self.updates_per_step,
                  self.n_envs, self.evals_per_episode, self.policy_delay) >= 1,

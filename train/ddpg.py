@@ -180,7 +180,7 @@ class PopulationDDPG:
         # Update the critic by minimising L = 1/N sum_i (y_i - Q(s_i, a_i | theta^Q))^2
         xa = batch[..., : self.critic_in]
         q = self.critic.forward(torch.cat([xa, xa]) if self.twin else xa, self.critic.weights())
-        self.critic_opt.zero_grad()
+        _zero_grad(self.critic)
         (F.mse_loss(q, y, reduction="sum") * (1.0 / n)).backward()  # the sum over agents of each agent's mean
         _clip_per_agent(self.critic, self.clip_critic)
         self.critic_opt.step()
@@ -199,7 +199,7 @@ class PopulationDDPG:
             if self.use_smooth_free:  # only the jerk above the free part is charged
                 change = torch.relu(change.abs() - self.smooth_free)
             actor_loss = (self.smooth * change.square()).sum() + actor_loss
-        self.actor_opt.zero_grad()
+        _zero_grad(self.actor)
         (actor_loss * (1.0 / n)).backward()
         _clip_per_agent(self.actor, self.clip_actor)
         self.actor_opt.step()
@@ -253,6 +253,13 @@ class PopulationDDPG:
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.updates = int(state["updates"])
+
+
+def _zero_grad(net: BatchedMLP) -> None:
+    """``optimizer.zero_grad()`` (set_to_none) for the leaves of ``net``, without its
+    profiler bookkeeping, which costs as much as the rest of a tiny network's step."""
+    for leaf in net.groups:
+        leaf.grad = None
 
 
 def _clip_per_agent(net: BatchedMLP, max_norm: torch.Tensor | float) -> None:
