@@ -229,8 +229,24 @@ TD3 = dataclasses.replace(FAST, twin_critics=True, target_noise_mps2=0.6, target
 """TD3: twin critics, target-policy smoothing (0.2 x 3 m/s^2, clipped at 0.5 x 3) and a
 delayed actor (Fujimoto et al. 2018's defaults on the [-3, 3] m/s^2 scale)."""
 
-DEFAULT = dataclasses.replace(FAST, smooth_weight=100.0)
-"""The shipped recipe: ``fast`` with a stronger smoothness term (measured in docs/training.md)."""
+DEFAULT = dataclasses.replace(
+    FAST,
+    # The bar asks |jerk| p99 <= 3 m/s^3 (fast: 3.4-3.8): a 10x stronger smoothness term and
+    # jerk weight 30 in the training reward reach it ...
+    smooth_weight=300.0,
+    jerk_weight=30.0,
+    # ... but a smoother policy reacts later to a braking leader, and more events dip below
+    # a minimum TTC of 5 s. Leaving the first 1 m/s^3 of jerk free of the smoothness term
+    # keeps the quick small reactions, and weighting F_TTC 5x in training (evaluation keeps
+    # the paper's 1) makes the policy keep its distance when closing in.
+    smooth_free_jerk_mps3=1.0,
+    ttc_weight=5.0,
+    # Validation scores are kinder than the unseen test split's (docs/training.md): choose
+    # the model with the most room inside the bar, and train a 4th episode for it.
+    select_metric="margin",
+    episodes=4,
+)
+"""The shipped recipe: ``fast`` with the changes above, each measured in docs/training.md."""
 
 PRESETS: dict[str, TrainConfig] = {
     "paper": PAPER, "fast": FAST, "default": DEFAULT, "jerk-critic": JERK_CRITIC, "delta-accel": DELTA_ACCEL,

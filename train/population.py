@@ -76,9 +76,10 @@ class Population:
 
 def agent_name(fields: Mapping[str, Any]) -> str:
     """A folder-safe name from the fields that vary: ``relaxed-seed3``, ``smooth100-jerk30-seed1``,
-    ``actor_lr0.0003-seed2``."""
+    ``actor_lr0.0003-seed2``, ``smooth_free_jerk_mps3=2-seed1``."""
     parts = []
     for f, v in fields.items():
         value = f"{v:g}" if isinstance(v, float) else str(v)
-        parts.append(value if f in ("personality", "action") else f"{f.removesuffix('_weight')}{value}")
+        short = f.removesuffix("_weight")
+        parts.append(value if f in ("personality", "action") else f"{short}{'=' if short[-1].isdigit() else ''}{value}")
     return re.sub(r"[^A-Za-z0-9_.=-]", "_", "-".join(parts))
