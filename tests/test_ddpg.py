@@ -13,7 +13,7 @@ import torch
 
 from train import replay as R
 from train.config import preset
-from train.ddpg import PopulationDDPG, init_bodies, lr_groups
+from train.ddpg import PopulationDDPG, adam_step, init_bodies, lr_groups
 from train.networks import Actor, Critic
 
 torch.set_num_threads(1)
@@ -198,6 +198,26 @@ def test_resume_state_round_trips():
     b.update(batch, normals)
     assert torch.equal(a.actor.flat(), b.actor.flat()) and torch.equal(a.critic_target, b.critic_target)
     assert a.updates == b.updates == 10
+
+
+def test_adam_step_is_the_optimizers_step_bit_for_bit():
+    """The lean step (torch.optim's functional Adam on the optimizer's state) is Adam.step()."""
+    torch.manual_seed(0)
+    a = [torch.randn(3, 192, requires_grad=True), torch.randn(2, 192, requires_grad=True)]
+    b = [p.detach().clone().requires_grad_(True) for p in a]
+    opts = [torch.optim.Adam([{"params": [p], "lr": lr} for p, lr in zip(ps, (1e-3, 3e-4))], fused=True)
+            for ps in (a, b)]
+    for _ in range(5):
+        grads = [torch.randn_like(p) for p in a]
+        for ps in (a, b):
+            for p, g in zip(ps, grads):
+                p.grad = g.clone()
+        opts[0].step()
+        adam_step(opts[1])
+    for p, q in zip(a, b):
+        assert torch.equal(p, q)
+    for sa, sb in zip(opts[0].state.values(), opts[1].state.values()):
+        assert all(torch.equal(sa[k], sb[k]) for k in ("exp_avg", "exp_avg_sq", "step"))
 
 
 def test_lr_groups_are_runs_of_equal_values():

@@ -66,11 +66,17 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoints", nargs="+", type=Path, default=None, metavar="best.pt",
                    help="trainer checkpoints to measure (default: the shipped ONNX models)")
+    p.add_argument("--max-events", type=int, default=None, metavar="N",
+                   help="score only the first N test events (a quick look; the figures are for the whole split)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the figures to this JSON file")
     args = p.parse_args(argv)
+    if args.max_events is not None and args.max_events < 1:
+        print("cf-bench quality: error: --max-events must be >= 1", file=sys.stderr)
+        return 2
     import torch
 
     from runtime.data import load_events
+    from runtime.data.events import EventSet
     from runtime.data.ngsim import require_event_files
     from runtime.data.split import split_for
     from runtime.metrics import score
@@ -87,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cf-bench quality: error: {exc}", file=sys.stderr)
         return 2
     test = split_for(events).part(events, "test")
+    if args.max_events:
+        test = EventSet(list(test)[: args.max_events])
     human = Trajectories.human(list(test))
     classical = evaluate(test, [*CLASSICAL, "human"], progress=False).metrics
     out: dict = {"events": len(test), "classical": classical, "candidates": {}}

@@ -29,6 +29,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch.optim.adam import adam as functional_adam
 
 from runtime import constants as C
 from train import replay as R
@@ -96,35 +97,51 @@ class PopulationDDPG:
         # The (first) critic as the actor's loss sees it, held fixed: views of its live weights
         # (rebuilt per update where the agents sit in several groups, whose concatenation is a copy)
         self._critic_fixed = self._fixed_critic() if len(self.critic.groups) == 1 else None
+        # ... and the actor as the environment sees it (no gradient): views of its live weights
+        self._actor_live = self.actor.weights(self.actor.flat().detach()) if len(self.actor.groups) == 1 else None
         self.actor_opt = torch.optim.Adam([{"params": [g], "lr": lr} for g, lr in zip(self.actor.groups, a_lrs)],
                                           fused=True)
         self.critic_opt = torch.optim.Adam([{"params": [g], "lr": lr} for g, lr in zip(self.critic.groups, c_lrs)],
                                            fused=True)
 
-        def per_agent(values: Sequence[float], rows: int = 1, dims: int = 3) -> torch.Tensor | float:
-            """A float when every agent has the same value, else a tensor [K, 1(, 1)] that broadcasts."""
+        def per_agent(values: Sequence[float], rows: int = 1, dims: int = 3) -> torch.Tensor:
+            """A 0-dim tensor when every agent has the same value, else a tensor [K, 1(, 1)] that
+            broadcasts. (Constants are tensors of the learner's dtype: a Python float in a torch
+            operation costs a conversion of its own, as much as the operation on these tiny nets.)"""
             if len(set(values)) == 1:
-                return float(values[0])
+                return torch.tensor(float(values[0]), dtype=dtype, device=self.device)
             return torch.tensor(list(values) * rows, dtype=dtype, device=self.device).view(-1, *[1] * (dims - 1))
 
+        def const(value: float) -> torch.Tensor:
+            return torch.tensor(value, dtype=dtype, device=self.device)
+
         field = lambda name: [getattr(c, name) for c in self.configs]  # noqa: E731
-        self.gamma, self.delta_max = per_agent(field("gamma")), per_agent(field("delta_accel_max_mps2"))
+        # Inside the update every acceleration is in the networks' units, a / accel_scale
+        self.accel_scale = float(cfg.accel_scale_mps2)
+        scaled = lambda values: [v / self.accel_scale for v in values]  # noqa: E731
+        self.gamma, self.delta_max = per_agent(field("gamma")), per_agent(scaled(field("delta_accel_max_mps2")))
         rows = 2 if self.twin else 1
         self.tau_actor, self.tau_critic = per_agent(field("tau"), 1, 2), per_agent(field("tau"), rows, 2)
         self.clip_actor = per_agent(field("grad_clip_norm"), 1, 2)
         self.clip_critic = per_agent(field("grad_clip_norm"), rows, 2)
+        self.use_clip = any(c > 0 for c in field("grad_clip_norm"))
         # smooth_weight times the mean F_jerk of mu(s) -> mu(s'): ((mu(s') - mu(s)) / dt)^2 / 3600
-        self.smooth = per_agent([w / (C.DT_S**2 * C.JERK_BASE_M2PS6) for w in field("smooth_weight")])
+        self.smooth = per_agent([w * self.accel_scale**2 / (C.DT_S**2 * C.JERK_BASE_M2PS6)
+                                 for w in field("smooth_weight")])
         self.use_smooth = any(w > 0 for w in field("smooth_weight"))
-        self.smooth_free = per_agent([j * C.DT_S for j in field("smooth_free_jerk_mps3")])  # m/s^2 per step
+        self.smooth_free = per_agent(scaled([j * C.DT_S for j in field("smooth_free_jerk_mps3")]))  # per step
         self.use_smooth_free = any(j > 0 for j in field("smooth_free_jerk_mps3"))
-        self.target_noise, self.target_clip = per_agent(field("target_noise_mps2")), \
-            per_agent(field("target_noise_clip_mps2"))
+        self.target_noise, self.target_clip = per_agent(scaled(field("target_noise_mps2"))), \
+            per_agent(scaled(field("target_noise_clip_mps2")))
+        self.target_clip_neg = -self.target_clip
         self.use_target_noise = any(w > 0 for w in field("target_noise_mps2"))
         self.obs_offset = np.asarray(cfg.obs_offset, dtype=np.float64)
         self.obs_scale = np.asarray(cfg.obs_scale, dtype=np.float64)
-        self.accel_scale = float(cfg.accel_scale_mps2)
         self.np_dtype = np.float32 if dtype == torch.float32 else np.float64
+        self._one, self._inv_batch = const(1.0), const(1.0 / cfg.batch_size)
+        self._accel_scale = const(self.accel_scale)
+        self._accel_max, self._accel_min = const(C.ACCEL_MAX_MPS2 / self.accel_scale), \
+            const(C.ACCEL_MIN_MPS2 / self.accel_scale)
         self.updates = 0
 
     # --- the networks as functions of the scaled state ---------------------------------------
@@ -134,29 +151,35 @@ class PopulationDDPG:
         x = ((np.asarray(obs, dtype=np.float64) - self.obs_offset) / self.obs_scale).astype(self.np_dtype)
         return x, (np.asarray(accel_mps2, dtype=np.float64) / self.accel_scale).astype(self.np_dtype)
 
-    def policy(self, x: torch.Tensor, prev: torch.Tensor, weights: Sequence[torch.Tensor] | None = None
-               ) -> torch.Tensor:
-        """mu(s) in m/s^2 [K, B, 1] for scaled states x [K, B, 3] and previous accelerations
+    def _mu(self, x: torch.Tensor, prev: torch.Tensor, weights: Sequence[torch.Tensor] | None = None
+            ) -> torch.Tensor:
+        """mu(s) / accel_scale [K, B, 1] for scaled states x [K, B, 3] and previous accelerations
         prev [K, B, 1] (scaled; used by a "delta" actor only)."""
         weights = self.actor.weights() if weights is None else weights
         if not self.delta:
-            return torch.tanh(self.actor.forward(x, weights)) * C.ACCEL_MAX_MPS2
+            return torch.tanh(self.actor.forward(x, weights)) * self._accel_max
         u = torch.tanh(self.actor.forward(torch.cat([x, prev], -1), weights))
-        return torch.clamp(prev * self.accel_scale + self.delta_max * u, C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2)
+        return torch.clamp(prev + self.delta_max * u, self._accel_min, self._accel_max)
 
-    def _q(self, x: torch.Tensor, accel_mps2: torch.Tensor, prev: torch.Tensor, weights) -> torch.Tensor:
-        """Q(s, a) of the critic(s) in ``weights`` (twin critics: both, stacked)."""
-        parts = [x, accel_mps2 * (1.0 / self.accel_scale)] + ([prev] if self.critic_in > OBS_DIM + 1 else [])
-        xa = torch.cat(parts, -1)
+    def policy(self, x: torch.Tensor, prev: torch.Tensor, weights: Sequence[torch.Tensor] | None = None
+               ) -> torch.Tensor:
+        """mu(s) in m/s^2 [K, B, 1] (see ``_mu``)."""
+        return self._mu(x, prev, weights) * self._accel_scale
+
+    def _q(self, x: torch.Tensor, accel: torch.Tensor, prev: torch.Tensor, weights) -> torch.Tensor:
+        """Q(s, a) (a scaled) of the critic(s) in ``weights``; twin critics: both, stacked
+        (``weights`` of 2K rows get the inputs twice)."""
+        xa = torch.cat([x, accel, prev] if self.critic_in > OBS_DIM + 1 else [x, accel], -1)
         return self.critic.forward(torch.cat([xa, xa]) if len(weights[0]) > self.k else xa, weights)
 
     def _fixed_critic(self) -> tuple[torch.Tensor, ...]:
         return self.critic.weights(self.critic.flat().detach()[: self.k])
 
     @torch.no_grad()
-    def act(self, x: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
-        """The deterministic policy mu(s) [K, n, 1] in m/s^2 (exploration noise is added by the caller)."""
-        return self.policy(x, prev)
+    def act(self, x: torch.Tensor, prev: torch.Tensor | None) -> torch.Tensor:
+        """The deterministic policy mu(s) [K, n, 1] in m/s^2 (exploration noise is added by the
+        caller); ``prev`` (scaled previous accelerations) is needed by a "delta" actor only."""
+        return self.policy(x, prev, self._actor_live)
 
     # --- one gradient update of every agent (Algorithm 1) -----------------------------------
     def update(self, batch: torch.Tensor, target_normals: torch.Tensor | None = None) -> None:
@@ -167,29 +190,30 @@ class PopulationDDPG:
         k, n = self.k, batch.shape[1]
         with torch.no_grad():
             # Set y_i = r_i + gamma Q'(s_i+1, mu'(s_i+1 | theta^mu') | theta^Q'); a collision does not bootstrap
-            next_accel = self.policy(next_x, next_prev, self.actor_target_w)
+            next_accel = self._mu(next_x, next_prev, self.actor_target_w)
             if self.use_target_noise:
-                noise = torch.clamp(target_normals * self.target_noise, -self.target_clip, self.target_clip)
-                next_accel = torch.clamp(next_accel + noise, C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2)
+                noise = torch.clamp(target_normals * self.target_noise, self.target_clip_neg, self.target_clip)
+                next_accel = torch.clamp(next_accel + noise, self._accel_min, self._accel_max)
             q_next = self._q(next_x, next_accel, next_prev, self.critic_target_w)
             if self.twin:
                 q_next = torch.minimum(q_next[:k], q_next[k:])
-            y = batch[..., R.REWARD] + self.gamma * (1.0 - batch[..., R.TERMINAL]) * q_next
+            y = batch[..., R.REWARD] + self.gamma * (self._one - batch[..., R.TERMINAL]) * q_next
             if self.twin:
                 y = torch.cat([y, y])
         # Update the critic by minimising L = 1/N sum_i (y_i - Q(s_i, a_i | theta^Q))^2
         xa = batch[..., : self.critic_in]
         q = self.critic.forward(torch.cat([xa, xa]) if self.twin else xa, self.critic.weights())
         _zero_grad(self.critic)
-        (F.mse_loss(q, y, reduction="sum") * (1.0 / n)).backward()  # the sum over agents of each agent's mean
-        _clip_per_agent(self.critic, self.clip_critic)
-        self.critic_opt.step()
+        (F.mse_loss(q, y, reduction="sum") * self._inv_batch).backward()  # the sum of each agent's mean
+        if self.use_clip:
+            _clip_per_agent(self.critic, self.clip_critic)
+        adam_step(self.critic_opt)
         self.updates += 1
         if self.updates % self.cfg.policy_delay:
             return
         # Update the actor policy using the sampled policy gradient: maximise Q(s_i, mu(s_i))
-        both = self.policy(torch.cat([x, next_x], 1), torch.cat([prev, next_prev], 1)) if self.use_smooth \
-            else self.policy(x, prev)
+        both = self._mu(torch.cat([x, next_x], 1), torch.cat([prev, next_prev], 1)) if self.use_smooth \
+            else self._mu(x, prev)
         mu = both[:, :n]
         critic = self._critic_fixed if self._critic_fixed is not None else self._fixed_critic()
         q_mu = self._q(x, mu, prev, critic).sum()
@@ -200,9 +224,10 @@ class PopulationDDPG:
                 change = torch.relu(change.abs() - self.smooth_free)
             actor_loss = (self.smooth * change.square()).sum() + actor_loss
         _zero_grad(self.actor)
-        (actor_loss * (1.0 / n)).backward()
-        _clip_per_agent(self.actor, self.clip_actor)
-        self.actor_opt.step()
+        (actor_loss * self._inv_batch).backward()
+        if self.use_clip:
+            _clip_per_agent(self.actor, self.clip_actor)
+        adam_step(self.actor_opt)
         # Update the target networks: theta' <- tau theta + (1 - tau) theta'
         with torch.no_grad():
             self.actor_target.lerp_(self.actor.flat(), self.tau_actor)
@@ -255,6 +280,26 @@ class PopulationDDPG:
         self.updates = int(state["updates"])
 
 
+def adam_step(opt: torch.optim.Adam) -> None:
+    """``opt.step()``, through ``torch.optim.adam.adam``, torch.optim's functional Adam, on the
+    optimizer's own state: the same fused kernel and state, without the per-call profiler and
+    hook bookkeeping of ``Optimizer.step``, which on networks this small costs ten times the
+    kernel (tests/test_ddpg.py checks the two bit for bit). The first step, which creates the
+    state, is ``opt.step()`` itself."""
+    group0 = opt.param_groups[0]
+    if not opt.state.get(group0["params"][0]):
+        opt.step()
+        return
+    for group in opt.param_groups:
+        params = [p for p in group["params"] if p.grad is not None]
+        states = [opt.state[p] for p in params]
+        beta1, beta2 = group["betas"]
+        functional_adam(params, [p.grad for p in params], [st["exp_avg"] for st in states],
+                        [st["exp_avg_sq"] for st in states], [], [st["step"] for st in states],
+                        fused=group["fused"], amsgrad=False, beta1=beta1, beta2=beta2, lr=group["lr"],
+                        weight_decay=group["weight_decay"], eps=group["eps"], maximize=False)
+
+
 def _zero_grad(net: BatchedMLP) -> None:
     """``optimizer.zero_grad()`` (set_to_none) for the leaves of ``net``, without its
     profiler bookkeeping, which costs as much as the rest of a tiny network's step."""
@@ -262,14 +307,10 @@ def _zero_grad(net: BatchedMLP) -> None:
         leaf.grad = None
 
 
-def _clip_per_agent(net: BatchedMLP, max_norm: torch.Tensor | float) -> None:
+def _clip_per_agent(net: BatchedMLP, max_norm: torch.Tensor) -> None:
     """torch.nn.utils.clip_grad_norm_ for each agent's network on its own (0: no clipping)."""
-    if isinstance(max_norm, float) and max_norm <= 0.0:
-        return
     for leaf, (a, b) in zip(net.groups, net.bounds):
         g = leaf.grad
-        limit = max_norm if isinstance(max_norm, float) else max_norm[a:b]
+        limit = max_norm if max_norm.dim() == 0 else max_norm[a:b]
         coef = (limit / (torch.linalg.vector_norm(g, dim=1, keepdim=True) + 1e-6)).clamp_(max=1.0)
-        if not isinstance(limit, float):
-            coef = torch.where(limit > 0, coef, 1.0)
-        g.mul_(coef)
+        g.mul_(torch.where(limit > 0, coef, 1.0))

@@ -116,7 +116,8 @@ def train(population: Population, events: SplitEvents, run_dir: str | Path, *, d
             if it < cfg.warmup_steps:
                 accel = streams.next("warmup")
             else:
-                accel = learner.act(_tensor(x, learner, k, 3), _tensor(prev, learner, k, 1)).view(k, n).cpu().numpy()
+                prev_t = _tensor(prev, learner, k, 1) if learner.delta else None
+                accel = learner.act(_tensor(x, learner, k, 3), prev_t).view(k, n).cpu().numpy()
                 accel = accel + noise.sample(streams.next("explore"))
             accel = np.clip(accel, C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2)
             # Execute action a_t and observe reward r_t and the new state s_t+1
@@ -206,11 +207,10 @@ def _tensor(x: np.ndarray, learner: PopulationDDPG, k: int, d: int) -> torch.Ten
 def _transition_rows(x: np.ndarray, prev: np.ndarray, accel: np.ndarray, t: Transitions, k: int,
                      learner: PopulationDDPG) -> torch.Tensor:
     """[K, n, replay.COLS]: (x, a, a_prev, r, x', a realised, terminal) of every slot, scaled."""
-    rows = np.empty((len(x), R.COLS), dtype=learner.np_dtype)
     next_x, next_prev = learner.inputs(t.next_obs, t.accel_realised_mps2)
-    rows[:, R.X], rows[:, R.ACCEL.start] = x, accel.reshape(-1) / learner.accel_scale
-    rows[:, R.PREV_ACCEL.start], rows[:, R.REWARD.start] = prev, t.reward
-    rows[:, R.NEXT_X], rows[:, R.NEXT_PREV_ACCEL.start], rows[:, R.TERMINAL.start] = next_x, next_prev, t.terminated
+    column = lambda v: np.asarray(v, dtype=learner.np_dtype).reshape(-1, 1)  # noqa: E731
+    rows = np.concatenate([x, column(accel.reshape(-1) / learner.accel_scale), column(prev), column(t.reward),
+                           next_x, column(next_prev), column(t.terminated)], axis=1)
     return torch.from_numpy(rows).to(learner.device).view(k, -1, R.COLS)
 
 

@@ -39,9 +39,12 @@ class PopulationReplay:
     def add(self, rows: torch.Tensor) -> None:
         """Store n transitions per agent: rows [K, n, COLS]."""
         n = rows.shape[1]
-        idx = (self.pos + np.arange(n)) % self.capacity
-        flat_idx = torch.from_numpy((self._agent_offset + idx).reshape(-1)).to(self.data.device)
-        self.data.index_copy_(0, flat_idx, rows.reshape(-1, COLS))
+        if self.pos + n <= self.capacity:  # one slice of every agent's buffer
+            self.data.view(self.k, self.capacity, COLS)[:, self.pos:self.pos + n] = rows
+        else:
+            idx = (self.pos + np.arange(n)) % self.capacity
+            flat_idx = torch.from_numpy((self._agent_offset + idx).reshape(-1)).to(self.data.device)
+            self.data.index_copy_(0, flat_idx, rows.reshape(-1, COLS))
         self.pos = (self.pos + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
