@@ -24,6 +24,7 @@ from typing import Any
 from runtime import plugins
 from runtime.atomic import write_json_atomic
 from runtime.contracts import Run, RunContext, SourceOpenError, SourcePlugin
+from runtime.reward import PERSONALITY_TARGET_GAP_S
 
 EXIT_USAGE = 2
 
@@ -82,6 +83,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, list[argparse.Act
     ctl.add_argument("--model", metavar="FILE",
                      help="the controller's model or parameter file: an ONNX model for ddpg (default: the shipped "
                           "runtime/assets/ddpg_default.onnx), a JSON of parameters for idm, acc, mpc")
+    ctl.add_argument("--personality", choices=PERSONALITY_TARGET_GAP_S,
+                     help="drive the shipped model of a driving personality (target time gaps: "
+                          + ", ".join(f"{k} {v:g} s" for k, v in PERSONALITY_TARGET_GAP_S.items())
+                          + "; runtime/assets/ddpg_<personality>.onnx) instead of the default model (the paper's "
+                            "reward); with --controller ddpg")
     ctl.add_argument("--collision-override", action="store_true",
                      help="enable the supervisor's stopping-distance collision override (full braking while the "
                           "follower could not stop behind the leader); off by default")
@@ -130,8 +136,16 @@ def make_controller(args: argparse.Namespace):
 
     if args.model and not Path(args.model).is_file():
         raise CliError(f"--model: {args.model}: no such file")
+    model = args.model
+    if args.personality:
+        if args.controller != "ddpg" or args.model:
+            raise CliError("--personality chooses the ddpg controller's model: use it with --controller ddpg and "
+                           "without --model")
+        from runtime.controllers.onnx_policy import personality_model_path
+
+        model = str(personality_model_path(args.personality))
     try:
-        return make(args.controller, model_path=args.model)
+        return make(args.controller, model_path=model)
     except (ValueError, OSError) as exc:  # PolicyLoadError is a ValueError
         raise CliError(f"--model: {exc}") from None
 

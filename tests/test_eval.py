@@ -15,6 +15,7 @@ from train.evaluate import evaluate
 from train.report import comparison_lines
 
 EXPECTED_KEYS = {"events", "steps", "collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "headway_p1_s",
+                 "headway_median_s",
                  "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio", "spacing_rmse_m"}
 ALL = "ddpg,idm,idm-calibrated,acc,mpc,human"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

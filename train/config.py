@@ -237,10 +237,10 @@ DEFAULT = dataclasses.replace(
     jerk_weight=30.0,
     # ... but a smoother policy reacts later to a braking leader, and more events dip below
     # a minimum TTC of 5 s. Leaving the first 1 m/s^3 of jerk free of the smoothness term
-    # keeps the quick small reactions, and weighting F_TTC 5x in training (evaluation keeps
+    # keeps the quick small reactions, and weighting F_TTC 10x in training (evaluation keeps
     # the paper's 1) makes the policy keep its distance when closing in.
     smooth_free_jerk_mps3=1.0,
-    ttc_weight=5.0,
+    ttc_weight=10.0,
     # Validation scores are kinder than the unseen test split's (docs/training.md): choose
     # the model with the most room inside the bar, and train a 4th episode for it.
     select_metric="margin",

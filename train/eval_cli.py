@@ -23,9 +23,11 @@ import sys
 from pathlib import Path
 
 from runtime.atomic import write_json_atomic
+from runtime.controllers.onnx_policy import personality_model_path
 from runtime.data.events import EventDataError, EventSet, load_events
 from runtime.data.ngsim import DATA_DIR_ENV, require_event_files
 from runtime.data.split import load_split, split_for
+from runtime.reward import PERSONALITY_TARGET_GAP_S
 from train.evaluate import DEFAULT_CONTROLLERS, PROG, CliError, evaluate, mpc_single_event_times_s, parse_controllers
 from train.report import num, pct, best_classical, write_report
 
@@ -41,7 +43,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"event files (.mat, .npy, .csv, .parquet). Default: the NGSIM files in the data folder "
                    f"(${DATA_DIR_ENV}, else ./data/ngsim)")
     p.add_argument("--model", type=Path, metavar="FILE.onnx",
-                   help="the ONNX model run as 'ddpg' (default: the shipped runtime/assets/ddpg_default.onnx)")
+                   help="the ONNX model run as 'ddpg' (default: the shipped runtime/assets/ddpg_default.onnx, or "
+                        "with --personality that personality's shipped model)")
+    p.add_argument("--personality", choices=PERSONALITY_TARGET_GAP_S,
+                   help="a driving personality (target gaps: "
+                        + ", ".join(f"{k} {v:g} s" for k, v in PERSONALITY_TARGET_GAP_S.items())
+                        + "): 'ddpg' runs its shipped model, and every controller is scored with its reward (the "
+                        "headway mode at the target gap) and gains target_gap_s and "
+                        "headway_within_0_5s_of_target_share in the JSON")
     p.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS), metavar="LIST",
                    help=f"comma-separated names, in table order (default {','.join(DEFAULT_CONTROLLERS)}); "
                    "'human' is the recorded drivers")
@@ -71,7 +80,7 @@ def _load(args) -> tuple[EventSet, str]:
         return events, "all events"
     s = split_for(events, args.split_file)
     if args.split_file is None and s.sha256 != load_split().sha256:
-        print(f"{PROG}: note: the shipped split does not cover these events; using a new seeded 70/30 split "
+        print(f"{PROG}: note: the shipped split does not cover these events; using a new seeded 60/15/25 split "
               f"(seed 0) of them", file=sys.stderr)
     _, test = s.apply(events)
     if len(test) == 0:
@@ -93,7 +102,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.run_dir is not None and args.figures is None:
             raise CliError("--run-dir draws the reward curve, which needs --figures DIR")
         events, split_desc = _load(args)
-        ev = evaluate(events, controllers, args.model, progress=not args.no_progress)
+        model = args.model
+        if args.personality and model is None and "ddpg" in controllers:
+            model = personality_model_path(args.personality)
+        ev = evaluate(events, controllers, model, progress=not args.no_progress, personality=args.personality)
         figures: dict[str, Path] = {}
         if args.figures is not None:
             from train.figures import write_figures
@@ -110,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     write_json_atomic(args.json, body, indent=1, allow_nan=False)
     if args.report is not None:
         single = mpc_single_event_times_s(ev.events[0]) if ev.mpc_solve_s else None
-        write_report(args.report, ev, command, split_desc, figures, single, args.model)
+        write_report(args.report, ev, command, split_desc, figures, single, model)
     width = max(len(k) for k in body["controllers"])
     print(f"{'controller':<{width}}  collisions  minTTC<5s  hw1-2s  |jerk|p99  reward  spacingRMSE")
     for name, x in body["controllers"].items():

@@ -19,7 +19,8 @@ import numpy as np
 
 from runtime.contracts import Controller, ControllerBase
 from runtime.data.events import EventSet
-from runtime.metrics import score
+from runtime.metrics import TARGET_GAP_KEYS, score
+from runtime.reward import RewardConfig, personality_reward, target_gap_s
 from runtime.simulation import Trajectories, rollout
 
 PROG = "cf-eval"
@@ -28,9 +29,11 @@ DEFAULT_CONTROLLERS = ("ddpg", "idm", "idm-calibrated", "acc", "mpc", HUMAN)
 CLASSICAL = ("idm", "idm-calibrated", "acc", "mpc")
 EVAL_KEYS: tuple[str, ...] = (
     "events", "steps", "collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "headway_p1_s",
-    "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio", "spacing_rmse_m",
+    "headway_median_s", "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio",
+    "spacing_rmse_m",
 )
-"""The metric keys of the JSON, per controller (scripts read them; runtime.metrics defines them)."""
+"""The metric keys of the JSON, per controller (scripts read them; runtime.metrics defines them);
+with a personality, ``runtime.metrics.TARGET_GAP_KEYS`` follow."""
 
 
 class CliError(Exception):
@@ -62,9 +65,14 @@ class Evaluation:
     wall_s: dict[str, float] = field(default_factory=dict)
     mpc_solve_s: list[float] = field(default_factory=list)
 
+    personality: str | None = None
+    """The driving personality every controller was scored for (None: the paper's reward)."""
+
     def as_json(self) -> dict:
-        return {"events": len(self.events),
-                "controllers": {k: {key: _finite(m[key]) for key in EVAL_KEYS} for k, m in self.metrics.items()}}
+        keys = EVAL_KEYS + (TARGET_GAP_KEYS if self.personality else ())
+        body = {"events": len(self.events),
+                "controllers": {k: {key: _finite(m[key]) for key in keys} for k, m in self.metrics.items()}}
+        return {**body, "personality": self.personality} if self.personality else body
 
 
 def _finite(x):
@@ -104,13 +112,16 @@ def make(name: str, model_path: Path | None) -> Controller:
 
 
 def evaluate(events: EventSet, controllers: Sequence[str], model_path: Path | None = None,
-             progress: bool = True) -> Evaluation:
-    """Roll out and score every controller (and the humans) on ``events``."""
+             progress: bool = True, personality: str | None = None) -> Evaluation:
+    """Roll out and score every controller (and the humans) on ``events``; with a driving
+    ``personality``, with its reward (the headway mode at its target gap) and target gap."""
     from tqdm import tqdm
 
     ev = list(events)
     human = Trajectories.human(ev)
-    out = Evaluation(events)
+    out = Evaluation(events, personality=personality)
+    reward = personality_reward(personality) if personality else RewardConfig()
+    gap = target_gap_s(personality) if personality else None
     steps_each = int(max(e.steps for e in ev)) - 1
     built = {name: make(name, model_path) for name in controllers if name != HUMAN}  # fail before any work
     with tqdm(total=steps_each * len(built), desc=PROG, unit="step", disable=not progress, leave=False) as bar:
@@ -128,7 +139,7 @@ def evaluate(events: EventSet, controllers: Sequence[str], model_path: Path | No
                 out.mpc_solve_s = list(getattr(ctrl, "solve_times_s", [])) or out.mpc_solve_s
                 bar.update(steps_each * (list(built).index(name) + 1) - bar.n)
             out.trajectories[name] = traj
-            out.metrics[name] = score(traj, human)
+            out.metrics[name] = score(traj, human, reward=reward, target_gap_s=gap)
             out.wall_s[name] = time.perf_counter() - t0
     return out
 

@@ -9,11 +9,19 @@ from runtime.controllers.onnx_policy import INPUT_NAME, OUTPUT_NAME
 from train.export.graph import IR_VERSION
 
 
-CARD_KEYS = ("collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "headway_p1_s", "headway_p99_s",
-              "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio", "spacing_rmse_m")
-# the quality bar of the training issue, shown beside the figures
-_BAR = {"collisions": "0", "min_ttc_below_5s_share": "<= 0.10", "headway_1_2s_share": ">= 0.90",
-        "jerk_abs_p99_mps3": "<= 5", "mean_step_reward": ">= 0.60"}
+CARD_KEYS = ("collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "headway_p1_s", "headway_median_s",
+             "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio", "spacing_rmse_m",
+             "target_gap_s", "headway_within_0_5s_of_target_share")
+
+
+def _bar_cells(personality: str) -> dict[str, str]:
+    """The model's quality bar (runtime/quality.py: its one home), by the metric it bounds."""
+    from runtime.quality import bar_for
+
+    cells = {b.metric: b.text() for b in bar_for(personality).bounds}
+    if "headway_median_offset_s" in cells:  # |median - target| <= 0.1 s, shown on the median's row
+        cells["headway_median_s"] = f"target {cells.pop('headway_median_offset_s').replace('<= ', '+-')} s"
+    return cells
 _PAPER = {"min_ttc_below_5s_share": "0.08", "collisions": "0"}
 
 
@@ -75,11 +83,14 @@ def model_card(meta: dict[str, str], export_command: str, placeholder: str | Non
     tm, hm = j.get("test_metrics"), j.get("human_test_metrics")
     if tm:
         n = tm.get("events", "")
-        lines += [f"## Test split ({n} events), closed loop, `runtime.metrics.score`", "",
+        personality = str((j.get("training_config") or {}).get("personality", "paper"))
+        bar = _bar_cells(personality)
+        lines += [f"## Test split ({n} events), closed loop, `runtime.metrics.score`"
+                  + ("" if personality == "paper" else f", scored for the {personality} personality"), "",
                   "| metric | this model | human drivers | quality bar | paper |", "|---|---|---|---|---|"]
-        for k in CARD_KEYS:
+        for k in (k for k in CARD_KEYS if k in tm):
             human = "n/a" if k == "spacing_rmse_m" else fmt((hm or {}).get(k))  # RMSE against the humans themselves
-            lines.append(f"| {k} | {fmt(tm.get(k))} | {human} | {_BAR.get(k, '')} | "
+            lines.append(f"| {k} | {fmt(tm.get(k))} | {human} | {bar.get(k, '')} | "
                          f"{_PAPER.get(k, '')} |")
         lines += ["", f"Source of these figures: {meta.get('test_metrics_source', 'unknown')}."]
         trainer = j.get("trainer_test_metrics")

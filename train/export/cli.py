@@ -240,7 +240,8 @@ def _test_metrics(args: argparse.Namespace, policy: OnnxPolicy, events, prov: di
         from train.export.scoring import score_test_split
 
         split_file = args.split or (Path(prov["split_file"]) if "split_file" in prov else None)
-        result = score_test_split(policy, events, split_file)
+        personality = str((prov.get("training_config") or {}).get("personality", "paper"))
+        result = score_test_split(policy, events, split_file, personality)
         meta["test_metrics"] = json.dumps(result["model"], sort_keys=True)
         meta["human_test_metrics"] = json.dumps(result["human"], sort_keys=True)
         meta["split_sha256"] = result["split_sha256"]
