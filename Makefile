@@ -36,9 +36,10 @@ test: $(DEV_STAMP)
 data: $(BASE_STAMP)
 	$(BIN)/cf-data download
 
-# Train the shipped model's recipe (fast preset, seed 1; about 1.5 min on 2 cores).
+# Train the shipped models' recipe: the default preset, 5 seeds x (the paper's reward + 3 personalities),
+# one population in lockstep (see docs/training.md for its wall time on 2 cores).
 train: $(DEV_STAMP)
-	$(BIN)/cf-train --preset fast --out runs/fast-seed1 --seed 1
+	$(BIN)/cf-train --preset default --out runs/pop --seed 1 2 3 4 5 --personality paper relaxed standard aggressive
 
 # The paper's comparison on the test split: DDPG, classical controllers, humans.
 eval: $(DEV_STAMP)

@@ -138,8 +138,9 @@ def selection_score(m: Mapping[str, Any], metric: str = "quality", bar: QualityB
     every model that meets ``bar`` ranks above every model that does not, then by reward.
     "margin": the same, but passing models rank by their smallest slack (how far inside its
     bound the closest metric lies, in the bound's scale), so the model chosen on validation
-    meets the bar with the most room on events it has not seen. Failing models rank by how
-    far they miss, so no bound can be traded for reward."""
+    meets the bar with the most room on events it has not seen; where that ties (a share at
+    its floor), the mean slack of all bounds decides. Failing models rank by how far they
+    miss, so no bound can be traded for reward."""
     reward = float(m["mean_step_reward"])
     if metric not in SELECT_METRICS:
         raise ValueError(f"unknown select_metric {metric!r}; choose from {', '.join(SELECT_METRICS)}")
@@ -152,4 +153,11 @@ def selection_score(m: Mapping[str, Any], metric: str = "quality", bar: QualityB
         return -math.inf
     if miss:
         return reward - 1.0 - miss
-    return min(b.slack(m) for b in bar.bounds if b.margin) if metric == "margin" else reward
+    if metric == "quality":
+        return reward
+    slacks = [b.slack(m) for b in bar.bounds if b.margin]
+    return min(slacks) + MARGIN_TIE_BREAK * sum(slacks) / len(slacks)
+
+
+MARGIN_TIE_BREAK = 1e-3
+"""Weight of the mean slack in the "margin" score: it orders models whose smallest slack ties."""

@@ -66,8 +66,13 @@ def test_margin_selection_prefers_the_most_room_inside_the_bar():
     roomy = _m(mean_step_reward=0.635, min_ttc_below_5s_share=0.06, jerk_abs_p99_mps3=2.6)
     assert selection_score(close_call, "quality") > selection_score(roomy, "quality")
     assert selection_score(roomy, "margin") > selection_score(close_call, "margin") > 0
-    assert selection_score(roomy, "margin") == pytest.approx(0.15)  # the reward: 0.015 over 0.62, scale 0.1
+    assert selection_score(roomy, "margin") == pytest.approx(0.15, abs=2e-3)  # reward: 0.015 over 0.62, scale 0.1
     assert selection_score(_m(jerk_abs_p99_mps3=3.1), "margin") < 0
+    # the same smallest slack (the TTC share at its floor): the rest of the room decides
+    at_floor = dict(min_ttc_below_5s_share=0.048, target_gap_s=1.45, headway_within_0_5s_of_target_share=0.95)
+    tight, centred = _m(headway_median_s=1.49, **at_floor), _m(headway_median_s=1.46, **at_floor)
+    assert selection_score(centred, "margin", PERSONALITY_BAR) > selection_score(tight, "margin", PERSONALITY_BAR)
+    assert selection_score(centred, "margin", PERSONALITY_BAR) == pytest.approx(0.52, abs=2e-3)
 
 
 def test_dominates_means_at_least_as_good_on_every_metric():

@@ -180,7 +180,7 @@ def _evaluate(label: dict, it: int, run: RunFolder, selector: Selector, stats: E
         run.save_model(j, selector.best_checkpoint(j), BEST_FILE)
     clock["eval_wall_s"] += time.perf_counter() - t0
     clock["timings"].append({**label, "env_steps": env_steps, "loop_wall_s": clock["loop_wall_s"],
-                             "eval_wall_s": clock["eval_wall_s"], "wall_s": clock["loop_wall_s"] + clock["eval_wall_s"],
+                             "eval_wall_s": clock["eval_wall_s"], "train_wall_s": clock["loop_wall_s"] + clock["eval_wall_s"],
                              "env_steps_per_s": env_steps * k / max(clock["loop_wall_s"], 1e-9)})
     run.write_tables(selector.rows, clock["timings"], agents=episode_end)
     run.plot(selector.rows)

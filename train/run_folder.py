@@ -44,7 +44,7 @@ METRIC_ROW_KEYS: tuple[str, ...] = (
     *(f"val_{k}" for k in SCORED), *(f"test_{k}" for k in SCORED),
     "passes_bar", "selection_score", "best",
 )
-TIMING_KEYS: tuple[str, ...] = ("episode", "eval", "env_steps", "loop_wall_s", "eval_wall_s", "wall_s",
+TIMING_KEYS: tuple[str, ...] = ("episode", "eval", "env_steps", "loop_wall_s", "eval_wall_s", "train_wall_s",
                                 "env_steps_per_s")
 """``env_steps`` per agent; ``env_steps_per_s``: all agents' steps over ``loop_wall_s`` (the
 learning loop, evaluations and file writes excluded)."""
