@@ -188,7 +188,8 @@ def test_checkpoint_state_rebuilds_the_actor():
 
 def test_resume_state_round_trips():
     cfg = preset("td3", seed=6)
-    a, b = PopulationDDPG([cfg, dataclasses.replace(cfg, seed=7)]), PopulationDDPG([cfg, dataclasses.replace(cfg, seed=7)])
+    cfgs = [cfg, dataclasses.replace(cfg, seed=7)]
+    a, b = PopulationDDPG(cfgs), PopulationDDPG(cfgs)
     rng = np.random.default_rng(6)
     for _ in range(9):
         a.update(_rows(a, _raw_batch(rng, 2)), torch.randn(2, 32, 1))

@@ -152,7 +152,8 @@ def test_registered_with_gymnasium(ngsim_events):
     obs, _ = envs.reset(seed=0)
     assert envs.observation_space.contains(obs) and envs.action_space.shape == (3, 1)
     spec = gymnasium.spec(ENV_ID)
-    assert spec.entry_point == "train.env:CarFollowingEnv" and spec.vector_entry_point == "train.env:CarFollowingVectorEnv"
+    assert spec.entry_point == "train.env:CarFollowingEnv"
+    assert spec.vector_entry_point == "train.env:CarFollowingVectorEnv"
 
 
 def test_a_fresh_interpreter_makes_it_by_module_id(ngsim_files):

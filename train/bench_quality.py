@@ -120,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _print(out: dict) -> None:
     keys = list(DOMINANCE) + ["headway_median_s", "headway_within_0_5s_of_target_share"]
-    lines = [f"test split ({out['events']} events)", "  " + f"{'controller':<28}" + "".join(f"{k[:14]:>16}" for k in keys)]
+    head = "  " + f"{'controller':<28}" + "".join(f"{k[:14]:>16}" for k in keys)
+    lines = [f"test split ({out['events']} events)", head]
     for name, m in list(out["classical"].items()) + [(n, e["metrics"]) for n, e in out["candidates"].items()]:
         lines.append("  " + f"{name:<28}" + "".join(f"{m.get(k, float('nan')):>16.4g}" for k in keys))
     for name, e in out["candidates"].items():

@@ -76,7 +76,8 @@ def _events_for(train_events, steps: int) -> list:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="cf-bench train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--repeats", type=int, default=3, help="alternating runs of each trainer (median reported); default 3")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="alternating runs of each trainer (median reported); default 3")
     p.add_argument("--steps", type=int, default=3000,
                    help="environment steps per agent in each population run, and SB3's steps (default 3000)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="the population's device (default cpu)")

@@ -68,7 +68,8 @@ def _show(value: Any) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cf-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="cf-train", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     run = p.add_argument_group("the run")
     run.add_argument("--preset", choices=list(PRESETS), nargs="+", default=["paper"],
                      help="the config every agent starts from (train/config.py): 'paper' is Table I exactly; the "
@@ -76,7 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "population (they must agree on the fields that take one value). Default: paper")
     run.add_argument("--out", required=True, type=Path, help="run folder to create (or to continue with --resume)")
     run.add_argument("--events", nargs="+", type=Path, default=None, metavar="FILE",
-                     help="event files (.mat/.npy/.csv/.parquet); default: the NGSIM files in data/ngsim or $CF_DATA_DIR")
+                     help="event files (.mat/.npy/.csv/.parquet); default: the NGSIM files in data/ngsim or "
+                          "$CF_DATA_DIR")
     run.add_argument("--split", type=Path, default=None, metavar="FILE",
                      help="train/validation/test split JSON (event hashes); default: the shipped NGSIM split when it "
                           "covers the events, else a new seeded 60/15/25 split")
@@ -175,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = population.configs[0]
     print(f"cf-train: {population.k} agent(s) ({', '.join(population.names[:6])}{' ...' if population.k > 6 else ''}), "
           f"{len(parts.train)} training / {len(parts.validation)} validation / {len(parts.test)} test events, "
-          f"preset {'(resumed)' if args.resume else ' '.join(args.preset)}, {cfg.episodes} episodes, {args.device} -> {out}",
+          f"preset {'(resumed)' if args.resume else ' '.join(args.preset)}, {cfg.episodes} episodes, {args.device} "
+          f"-> {out}",
           file=sys.stderr)
     res = loop.train(population, parts, out, device=args.device, resume=args.resume, progress=not args.no_progress,
                      split=split, run_info=run_info)

@@ -242,7 +242,8 @@ class CarFollowingVectorEnv(VectorEnv):
 def register_envs() -> None:
     """Register ``CarFollowing-v0`` with Gymnasium (once)."""
     if ENV_ID not in gym.registry:
-        gym.register(ENV_ID, entry_point="train.env:CarFollowingEnv", vector_entry_point="train.env:CarFollowingVectorEnv")
+        gym.register(ENV_ID, entry_point="train.env:CarFollowingEnv",
+                     vector_entry_point="train.env:CarFollowingVectorEnv")
 
 
 register_envs()

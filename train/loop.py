@@ -70,8 +70,10 @@ class Schedule:
         self.per_episode = math.ceil(steps / cfg.n_envs)
         self.iterations = cfg.episodes * self.per_episode
         self.evals = cfg.evals_per_episode
-        ends = [round(self.per_episode * (e + (j + 1) / self.evals)) for e in range(cfg.episodes) for j in range(self.evals)]
-        self.labels = {it - 1: {"episode": i // self.evals + 1, "eval": i % self.evals + 1} for i, it in enumerate(ends)}
+        ends = [round(self.per_episode * (e + (j + 1) / self.evals))
+                for e in range(cfg.episodes) for j in range(self.evals)]
+        self.labels = {it - 1: {"episode": i // self.evals + 1, "eval": i % self.evals + 1}
+                       for i, it in enumerate(ends)}
 
     def evaluation(self, it: int) -> dict | None:
         """{"episode", "eval"} when iteration ``it`` (0-based) is followed by an evaluation."""
@@ -180,7 +182,8 @@ def _evaluate(label: dict, it: int, run: RunFolder, selector: Selector, stats: E
         run.save_model(j, selector.best_checkpoint(j), BEST_FILE)
     clock["eval_wall_s"] += time.perf_counter() - t0
     clock["timings"].append({**label, "env_steps": env_steps, "loop_wall_s": clock["loop_wall_s"],
-                             "eval_wall_s": clock["eval_wall_s"], "train_wall_s": clock["loop_wall_s"] + clock["eval_wall_s"],
+                             "eval_wall_s": clock["eval_wall_s"],
+                             "train_wall_s": clock["loop_wall_s"] + clock["eval_wall_s"],
                              "env_steps_per_s": env_steps * k / max(clock["loop_wall_s"], 1e-9)})
     run.write_tables(selector.rows, clock["timings"], agents=episode_end)
     run.plot(selector.rows)
@@ -221,7 +224,8 @@ def _summary(population: Population, selector: Selector, test: list[dict], event
         bar = bar_for(cfg.personality)
         agents[name] = {"personality": cfg.personality, "seed": cfg.seed, "bar": bar.name,
                         "passes_bar_on_test": bar.passes(m), "test": m, "selected": row}
-    return {"agents": agents, "human_test": score(selector.human_test), "human_validation": score(selector.human_validation),
+    return {"agents": agents, "human_test": score(selector.human_test),
+            "human_validation": score(selector.human_validation),
             "episodes_done": episodes, "loop_wall_s": clock["loop_wall_s"], "eval_wall_s": clock["eval_wall_s"],
             "events": {name: len(getattr(events, name)) for name in SplitEvents._fields}}
 
@@ -251,7 +255,8 @@ def _state(learner, replay, noise, streams, envs, selector, stats, clock) -> dic
     streams_state = streams.state_dict()
     return {"format": STATE_FORMAT, "learner": learner.state_dict(), "replay": replay.state_dict(),
             "selector": selector.state_dict(), "clock": dict(clock),
-            "numpy": _numpy_to_torch({"noise": noise.state_dict(), "envs": envs.state_dict(), "stats": stats.state_dict(),
+            "numpy": _numpy_to_torch({"noise": noise.state_dict(), "envs": envs.state_dict(),
+                                      "stats": stats.state_dict(),
                                       "streams_buf": streams_state["buf"]}),
             "streams": json.dumps({"gens": streams_state["gens"], "pos": streams_state["pos"]})}
 

@@ -94,7 +94,8 @@ class Selector:
             row = {"agent": name, **label, **explore[k], **{f"val_{m}": v for m, v in val[k].items()}}
             if test[k] is not None:
                 row.update({f"test_{m}": v for m, v in test[k].items()})
-            row.update(passes_bar=int(bar.passes(chosen_on)), selection_score=score, best=int(score > self.best_score[k]))
+            row.update(passes_bar=int(bar.passes(chosen_on)), selection_score=score,
+                       best=int(score > self.best_score[k]))
             if score > self.best_score[k]:
                 self.best_score[k], self.best_index[k] = score, len(self.rows)
                 with torch.no_grad():
