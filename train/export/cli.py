@@ -28,7 +28,7 @@ from typing import Any
 from runtime.atomic import atomic_path, write_text_atomic
 from runtime.data.download import sha256_file
 from runtime.controllers.onnx_policy import OnnxPolicy, PolicyLoadError
-from runtime.reward import RewardConfig
+from runtime.reward import RewardConfig, personality_reward
 from train.checkpoint import CheckpointError, load_actor, load_checkpoint
 from train.export.graph import OPSET, GraphError, build_model, contract_metadata
 from train.export.parity import (ENGINES, PARITY_RANDOM_STATES, PARITY_TOL_MPS2, engine_parity, max_abs_diff,
@@ -38,7 +38,7 @@ from train.export.provenance import read_json, run_provenance
 PROVENANCE_KEYS = ("training_preset", "training_seed", "train_wall_time_s", "split_sha256", "best_episode",
                    "training_config", "train_command", "data_sha256", "checkpoint_sha256", "checkpoint_name",
                    "trainer_test_metrics", "reward", "test_metrics", "human_test_metrics", "test_metrics_source",
-                   "placeholder")
+                   "placeholder", "personality")
 """What a re-export (``--from-onnx``) carries over from the old model's metadata; the test
 metrics are replaced when they are computed again."""
 
@@ -125,6 +125,7 @@ def _source(args: argparse.Namespace):
                 meta[key] = str(prov[key])
         if "training_config" in prov:
             meta["training_config"] = json.dumps(prov["training_config"], sort_keys=True)
+            meta["personality"] = str(prov["training_config"].get("personality", "paper"))
         return ActorWeights.from_actor(actor), meta, prov
     old = _read_model(args.from_onnx, "--from-onnx")
     try:
@@ -158,7 +159,9 @@ def export(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
     t0 = time.perf_counter()
     weights, meta, prov = _source(args)
     events, event_files = _load_events(args.events)
-    meta = {**contract_metadata(args.opset), "reward": json.dumps(RewardConfig().to_dict(), sort_keys=True), **meta}
+    # the reward the model is scored with: the paper's, or its personality's (the headway mode at its target gap)
+    reward = personality_reward(meta["personality"]) if "personality" in meta else RewardConfig()
+    meta = {**contract_metadata(args.opset), "reward": json.dumps(reward.to_dict(), sort_keys=True), **meta}
     train_command = args.train_command or prov.get("train_command")
     if train_command:
         meta["train_command"] = str(train_command)
