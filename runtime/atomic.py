@@ -10,13 +10,22 @@ The temporary name is ``.<name>.<random>.tmp`` in the target's folder: same file
 rename is atomic; unique (``tempfile``), so concurrent writers never clash; hidden and ending in
 ``.tmp``, so a leftover is easy to spot. It does not keep the target's suffix: writers that pick a
 format from the suffix (matplotlib's savefig) must be given the format explicitly.
+
+Nothing is written through a symbolic link: the rename replaces a link at ``path`` itself, never
+the file it points to. A target that exists and is not a regular file (a folder, ``/dev/null``, a
+FIFO) is refused before anything is written, so a write can never replace a device node.
+Commands check their outputs up front with ``runtime.outputs.check_outputs`` (which also refuses
+links); these rules hold for every write regardless. :class:`AtomicFile` is the same mechanism
+for a writer that outlives a ``with`` block (the Rerun recording).
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -42,6 +51,54 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
+def _refuse_non_regular(path: Path) -> None:
+    """OSError when ``path`` exists as anything a rename must not replace (a link is fine: the
+    rename replaces the link, not its target)."""
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return
+    if stat.S_ISDIR(mode):
+        raise IsADirectoryError(errno.EISDIR, "is a folder, not a file", str(path))
+    if not (stat.S_ISREG(mode) or stat.S_ISLNK(mode)):
+        raise OSError(errno.EINVAL, "exists and is not a regular file (a device, FIFO or socket)", str(path))
+
+
+class AtomicFile:
+    """A temporary file beside ``path`` that :meth:`commit` moves onto ``path``.
+
+    Parent folders are created. :meth:`discard` (or a failed commit) removes the temporary
+    file and leaves ``path`` as it was.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        _refuse_non_regular(self.path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
+        os.close(fd)
+        self.tmp = Path(name)
+        """Where the writer writes (created empty, mode 0600 until the commit)."""
+
+    def commit(self) -> Path:
+        """fsync the temporary file and rename it onto ``path``; return ``path``."""
+        try:
+            _refuse_non_regular(self.path)  # appeared while the writer worked
+            os.chmod(self.tmp, _FILE_MODE)
+            _fsync(self.tmp)  # data on disk before the rename makes it visible
+            os.replace(self.tmp, self.path)
+        except BaseException:
+            self.discard()
+            raise
+        with contextlib.suppress(OSError):  # make the rename itself durable (POSIX; best effort)
+            _fsync(self.path.parent)
+        return self.path
+
+    def discard(self) -> None:
+        """Remove the temporary file (safe to call twice, and after a commit)."""
+        self.tmp.unlink(missing_ok=True)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success it replaces ``path``.
@@ -49,21 +106,27 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     Parent folders are created. On any exception (KeyboardInterrupt included) the temporary
     file is removed, ``path`` is left as it was and the exception propagates.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    tmp = Path(name)
+    target = AtomicFile(path)
     try:
-        yield tmp
-        os.chmod(tmp, _FILE_MODE)
-        _fsync(tmp)  # data on disk before the rename makes it visible
-        os.replace(tmp, path)
+        yield target.tmp
+    except OSError as exc:
+        target.discard()
+        _raise_about(exc, target)
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        target.discard()
         raise
-    with contextlib.suppress(OSError):  # make the rename itself durable (POSIX; best effort)
-        _fsync(path.parent)
+    try:
+        target.commit()
+    except OSError as exc:
+        _raise_about(exc, target)
+
+
+def _raise_about(exc: OSError, target: AtomicFile) -> None:
+    """Re-raise the error of a write to the temporary file as one about the file the caller
+    named (``No space left on device: runs/x.json``, not ``.x.json.k2j3.tmp``)."""
+    if exc.filename in (str(target.tmp), target.tmp) and exc.errno is not None:
+        raise OSError(exc.errno, exc.strerror, str(target.path)) from exc
+    raise exc
 
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> Path:

@@ -24,6 +24,9 @@ from typing import Any
 from runtime import plugins
 from runtime.atomic import write_json_atomic
 from runtime.contracts import Run, RunContext, SourceOpenError, SourcePlugin
+from runtime.loop import CONTROLLER_BUDGET_S
+from runtime.outputs import OutputPathError, check_outputs, describe_error
+from runtime.signals import exit_status, signal_name, stop_on_signals
 
 EXIT_USAGE = 2
 
@@ -82,6 +85,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, list[argparse.Act
     ctl.add_argument("--model", metavar="FILE",
                      help="the controller's model or parameter file: an ONNX model for ddpg (default: the shipped "
                           "runtime/assets/ddpg_default.onnx), a JSON of parameters for idm, acc, mpc")
+    ctl.add_argument("--controller-budget-ms", type=float, metavar="MS",
+                     help="deadline of one controller call: a call that takes longer makes that period fall back "
+                          "(counted as 'controller_deadline' in interventions); 'inf': none (default: "
+                          f"{CONTROLLER_BUDGET_S * 1e3:g} ms in real-time pacing, none as fast as possible, where a "
+                          "period is not wall time)")
     ctl.add_argument("--collision-override", action="store_true",
                      help="enable the supervisor's stopping-distance collision override (full braking while the "
                           "follower could not stop behind the leader); off by default")
@@ -196,17 +204,45 @@ def _check_options(args: argparse.Namespace, plugin: SourcePlugin, own: dict[str
         raise CliError(f"--events/--event: the '{plugin.name}' source drives no events here")
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
         raise CliError(f"--seconds: must be a positive number, got {args.seconds}")
+    if args.controller_budget_ms is not None and not args.controller_budget_ms > 0:
+        raise CliError(f"--controller-budget-ms: must be a positive number of milliseconds (or inf), "
+                       f"got {args.controller_budget_ms}")
     if args.no_rerun and (args.rrd or args.spawn or args.connect):
         raise CliError("--no-rerun: cannot be combined with --rrd, --spawn or --connect")
 
 
+def _rrd_path(args: argparse.Namespace) -> Path | None:
+    if args.no_rerun:
+        return None
+    from runtime.rerun_log import default_rrd_path
+
+    return Path(args.rrd) if args.rrd else default_rrd_path()
+
+
+def _check_output_paths(args: argparse.Namespace, plugin: SourcePlugin, rrd_path: Path | None) -> None:
+    """--json and --rrd writable, and neither the model nor an event file (given or default)."""
+    from runtime.controllers.onnx_policy import default_model_path
+    from runtime.data.ngsim import default_event_files
+
+    model = args.model or (default_model_path() if args.controller == "ddpg" else None)
+    events = (args.events or default_event_files()) if plugin.uses_events(args) else None
+    try:
+        check_outputs({"--json": args.json, "--rrd": rrd_path}, inputs={"--model": model, "--events": events})
+    except OutputPathError as exc:
+        raise CliError(str(exc)) from None
+
+
 # -- the run ---------------------------------------------------------------------------------
 def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict[str, Any]:
+    """One cf-runtime run; its summary. A recording that could not be saved whole is no result:
+    the summary's ``rrd`` is then None and ``rrd_error`` says why."""
     from runtime.loop import Loop
     from runtime.supervisor import Supervisor, SupervisorConfig
 
     plugin = resolve_source(args.source, args)
     _check_options(args, plugin, own)
+    rrd_path = _rrd_path(args)
+    _check_output_paths(args, plugin, rrd_path)
     realtime = args.realtime if args.realtime is not None else plugin.realtime_by_default
     if args.rt_priority is not None:
         from runtime.ratekeeper import set_realtime_priority
@@ -225,44 +261,51 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
         events()  # errors in --events / --event before any recording starts
     max_steps = int(round(args.seconds / dt_s)) if args.seconds is not None else None
     log = None
-    rrd_path: Path | None = None
-    if not args.no_rerun:
-        from runtime.rerun_log import RerunLog, RerunOptions, default_rrd_path
+    if rrd_path is not None:
+        from runtime.rerun_log import RerunLog, RerunOptions
 
-        rrd_path = Path(args.rrd) if args.rrd else default_rrd_path()
         try:
             log = RerunLog(RerunOptions(rrd_path=rrd_path, spawn=args.spawn, connect_url=args.connect), dt_s=dt_s)
         except Exception as exc:
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise CliError(f"--rrd/--spawn/--connect: cannot start the Rerun recording: {first}") from None
     supervisor = Supervisor(SupervisorConfig(collision_override=args.collision_override), dt_s=dt_s)
-    loop = Loop(controller, supervisor, realtime=realtime, dt_s=dt_s, log=log)
-    interrupted = False
+    budget_s = args.controller_budget_ms / 1e3 if args.controller_budget_ms is not None else None
+    loop = Loop(controller, supervisor, realtime=realtime, dt_s=dt_s, log=log, controller_budget_s=budget_s)
+    interrupted: str | None = None
     extra: dict[str, Any] = {}
     try:
         extra = _drive(plugin, args, context, loop, max_steps, progress=not args.no_progress)
-    except KeyboardInterrupt:
-        interrupted = True
-    except (CliError, SourceOpenError):
-        if log is not None:  # nothing ran: leave no empty recording behind
-            log.close()
-            log = None
-            if rrd_path is not None:
-                rrd_path.unlink(missing_ok=True)
+    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP (runtime.signals): finish like the end of a run
+        interrupted = signal_name(exc)
+    except BaseException:
+        if log is not None:  # the run did not happen: leave no recording (an older file stays as it was)
+            log.discard()
         raise
-    finally:
-        if log is not None:
-            log.close()
-    return loop.summary(
+    saved: Path | None = None
+    rrd_error: str | None = None
+    if log is not None:
+        from runtime.rerun_log import RecordingError
+
+        try:
+            saved = log.close()
+        except RecordingError as exc:
+            rrd_error = describe_error(exc)
+    summary = loop.summary(
         source=args.source,
         events=events.description,
         event=args.event if plugin.uses_events(args) else None,
         collision_override=args.collision_override,
-        rrd=str(rrd_path) if rrd_path else None,
-        interrupted=interrupted,
+        rrd=str(saved) if saved else None,
+        interrupted=interrupted is not None,
         model=controller.describe(),
         **extra,
     )
+    if interrupted is not None:
+        summary["interrupted_by"] = interrupted
+    if rrd_error is not None:
+        summary["rrd_error"] = rrd_error
+    return summary
 
 
 def _drive(plugin: SourcePlugin, args: argparse.Namespace, context: RunContext, loop, max_steps: int | None,
@@ -312,18 +355,37 @@ def _close(r: Run, extra: dict[str, Any] | None = None, name: str = "") -> None:
 def main(argv: list[str] | None = None) -> int:
     parser, own = build_parser()
     args = parser.parse_args(argv)
+    with stop_on_signals():  # SIGTERM and SIGHUP end the run like Ctrl-C
+        try:
+            return _main(args, own)
+        except KeyboardInterrupt as exc:  # before the run started, or while writing its results
+            print(f"cf-runtime: interrupted ({signal_name(exc)}); no results written", file=sys.stderr)
+            return exit_status(exc)
+
+
+def _main(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> int:
     try:
         summary = run(args, own)
     except (CliError, SourceOpenError) as exc:
         print(f"cf-runtime: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     print_summary(summary)
+    errors = []
     if summary.get("rrd"):
         print(f"Rerun recording: {summary['rrd']} (open with `rerun {summary['rrd']}`)")
+    elif summary.get("rrd_error"):
+        errors.append(f"--rrd: {summary['rrd_error']}")
     if args.json:
-        write_json_atomic(Path(args.json), summary, indent=2, sort_keys=True)
+        try:  # also after a failed recording: the run's figures hold, its "rrd" is null
+            write_json_atomic(Path(args.json), summary, indent=2, sort_keys=True)
+        except OSError as exc:
+            errors.append(f"--json: {describe_error(exc)}")
+    if errors:  # one line, whatever failed (a full disk fails both)
+        print(f"cf-runtime: error: {'; '.join(errors)}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.json:
         print(f"cf-runtime: summary -> {args.json}", file=sys.stderr)
-    return 130 if summary.get("interrupted") else 0
+    return exit_status(summary["interrupted_by"]) if summary.get("interrupted") else 0
 
 
 if __name__ == "__main__":

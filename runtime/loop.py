@@ -5,18 +5,25 @@ Each step of a run:
 1. step the in-process peers (``peers``, e.g. the vehicle simulator on a virtual bus),
 2. ``source.read()`` one observation,
 3. ``supervisor.check_input`` it; run the controller on it when it is usable
-   (the controller call is timed on its own),
-4. ``supervisor.decide`` the command; ``source.send`` it,
+   (the controller call is timed on its own, against its budget),
+4. ``supervisor.decide`` the command (a call over budget falls back, reason
+   ``controller_deadline``); ``source.send`` it,
 5. book-keeping (command hash, TTC, collisions) and the Rerun row, then
 6. ``ratekeeper.keep_time()`` waits for the next deadline (real time) or returns at once
    (as fast as possible).
 
 Steps 2-4 are the *compute* time of a step. Inside the loop time is the step count
 times dt (dt from the controller's metadata, ``DT_S`` otherwise); the wall clock only
-paces the loop and measures it. Nothing the loop computes depends on the wall clock, so
-the same event with the same controller gives bit-identical commands in every run and
-in both pacings; ``command_sha256`` in the summary is the sha256 of the sent commands
-as little-endian float32 bytes, in order.
+paces the loop and measures it. Nothing the loop computes depends on the wall clock but
+the controller's deadline, so the same event with the same controller gives bit-identical
+commands in every run and in both pacings as long as no call overruns its budget (a
+missed deadline is a fault, counted in ``interventions``); ``command_sha256`` in the
+summary is the sha256 of the sent commands as little-endian float32 bytes, in order.
+
+The deadline (``controller_budget_s``) is the longest the controller call may take before
+its command is too late to act on. By default it applies in real-time pacing only
+(``CONTROLLER_BUDGET_S``); as fast as possible a period is not wall time, and a replay on a
+loaded machine must not depend on its load, so there it applies only when given.
 
 Memory stays flat however long a run is: timing samples go to fixed-size ring buffers
 (percentiles over the last ``TIMING_WINDOW`` steps; the maxima and counts are over the
@@ -52,6 +59,11 @@ from runtime.supervisor import Supervisor
 
 TIMING_WINDOW = 1 << 17
 """Steps kept for timing percentiles: 131072 steps = 3.6 h at 10 Hz."""
+
+CONTROLLER_BUDGET_S = 0.020
+"""Default deadline of one controller call in real-time pacing: a fifth of the 100 ms period,
+leaving the rest for reading, sending and logging (the shipped model needs ~5 us, the MPC
+baseline a few ms)."""
 
 class RingStats:
     """Fixed-memory samples: exact count and max, percentiles over the last ``capacity``."""
@@ -93,11 +105,17 @@ class Loop:
         clock: Callable[[], float] = time.perf_counter,
         sleep: Callable[[float], None] = time.sleep,
         keep_commands: bool = False,
+        controller_budget_s: float | None = None,
     ) -> None:
         self.controller = controller
         self.dt_s = float(dt_s or controller.dt_s)
         self.supervisor = supervisor or Supervisor(dt_s=self.dt_s)
         self.realtime = realtime
+        if controller_budget_s is None:
+            controller_budget_s = CONTROLLER_BUDGET_S if realtime else math.inf
+        if not controller_budget_s > 0:
+            raise ValueError(f"controller budget must be a positive number of seconds, got {controller_budget_s}")
+        self.controller_budget_s = float(controller_budget_s)
         self.ratekeeper = Ratekeeper(1.0 / self.dt_s if realtime else None, clock=clock, sleep=sleep)
         self.log = log
         self._clock = clock
@@ -134,6 +152,7 @@ class Loop:
         rk.reset()
         clock = self._clock
         act = self.controller.act_one
+        budget_s = self.controller_budget_s
         dt = self.dt_s
         log = self.log
         pack = struct.Struct("<f").pack
@@ -167,7 +186,7 @@ class Loop:
                     self.controller_errors += 1
                     raw = math.nan
             tc1 = clock()
-            decision = sup.decide(raw, verdict)
+            decision = sup.decide(raw, verdict, deadline_missed=tc1 - tc0 > budget_s)
             try:
                 source.send(Command(decision.accel_mps2, decision.state))
             except Exception as exc:
@@ -264,6 +283,7 @@ class Loop:
             "controller_p50_ms": _ms(self.controller_time.percentile(50)),
             "controller_p99_ms": _ms(self.controller_time.percentile(99)),
             "controller_max_ms": _ms(self.controller_time.max),
+            "controller_budget_ms": None if math.isinf(self.controller_budget_s) else _ms(self.controller_budget_s),
             "overruns": self.overruns,
             "interventions": dict(sorted(sup.interventions.items())),
             "fallback_entries": sup.fallback_entries,

@@ -24,26 +24,41 @@ Timelines: ``step`` (the loop's step count, global over the events of a run) and
 
 The road view is drawn in the follower's frame (its rear bumper at x = -length): the
 absolute positions grow to kilometres and would leave the cars as dots.
+
+The file is written whole or not at all (:class:`RecordingFile`): Rerun's file sink writes
+into a pipe, a thread copies the pipe into a temporary file beside the target
+(``runtime.atomic.AtomicFile``), and :meth:`RerunLog.close` moves it into place only when
+every byte was written and the file ends with Rerun's footer. A write error (a full disk)
+is kept, the pipe is still drained so Rerun's writer never fails or blocks (a failing file
+sink can leave ``disconnect`` waiting forever), and ``close`` raises :class:`RecordingError`
+with the temporary file removed.
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 import sys
+import tempfile
+import threading
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from runtime import constants as C
+from runtime.atomic import AtomicFile
 from runtime.contracts import StepRecord
 from runtime.reward import reward_terms, time_headway_s, time_to_collision_s
 
 FLUSH_TIMEOUT_S = 5.0
+"""Longest wait for Rerun to drain its sinks at the end of a run."""
 FLUSH_STEP_TIMEOUT_S = 0.02
 """Bound on the per-batch hand-over to the sinks (a slow viewer must not stall the loop)."""
-"""Longest wait for Rerun to drain its sinks at the end of a run."""
+COPY_CHUNK_BYTES = 1 << 20
+"""Largest read from the recording pipe at a time."""
 TTC_PLOT_CAP_S = 20.0
 """TTC is +inf when the gap is not closing; the plot shows it capped here."""
 HEADWAY_PLOT_CAP_S = 10.0
@@ -85,6 +100,114 @@ COLUMN = {name: i for i, name in enumerate(INPUTS)}
 def default_rrd_path(runs_dir: str | Path = "runs") -> Path:
     """runs/<UTC timestamp>.rrd"""
     return Path(runs_dir) / (time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + ".rrd")
+
+
+class RecordingError(OSError):
+    """The recording could not be saved whole (a full disk, an I/O error); nothing was left at
+    the target path."""
+
+
+class RecordingFile:
+    """The .rrd of one recording: a pipe for Rerun's file sink (:attr:`sink_path`), copied by a
+    thread into a temporary file beside ``path``, which :meth:`commit` moves into place.
+
+    The pipe's read end and a spare write end are opened here, before Rerun opens it: reads
+    then block until the last writer is gone instead of seeing an early end of file, and
+    Rerun's open never waits for a reader.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._target = AtomicFile(self.path)
+        self._fifo_dir = Path(tempfile.mkdtemp(prefix="cf-rrd-"))
+        self.sink_path = self._fifo_dir / "recording.rrd"
+        os.mkfifo(self.sink_path, 0o600)
+        self._read_fd = os.open(self.sink_path, os.O_RDONLY | os.O_NONBLOCK)
+        os.set_blocking(self._read_fd, True)
+        self._spare_fd: int | None = os.open(self.sink_path, os.O_WRONLY)
+        self._out_fd = os.open(self._target.tmp, os.O_WRONLY | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0))
+        self.bytes_written = 0
+        self.error: OSError | None = None
+        self._thread = threading.Thread(target=self._copy, name="cf-rrd-writer", daemon=True)
+        self._thread.start()
+
+    def _copy(self) -> None:
+        while True:
+            try:
+                chunk = os.read(self._read_fd, COPY_CHUNK_BYTES)
+            except OSError as exc:  # not seen in practice; end rather than spin
+                self.error = self.error or exc
+                return
+            if not chunk:
+                return
+            if self.error is not None:
+                continue  # keep draining, so Rerun's writer neither fails nor blocks
+            view = memoryview(chunk)
+            try:
+                while view:
+                    n = os.write(self._out_fd, view)
+                    view = view[n:]
+                    self.bytes_written += n
+            except OSError as exc:
+                self.error = exc
+
+    def _finish_copy(self, timeout_s: float) -> None:
+        """After Rerun has closed its end: close ours, wait for the copy to reach the end."""
+        if self._spare_fd is not None:
+            os.close(self._spare_fd)
+            self._spare_fd = None
+        self._thread.join(timeout_s)
+        if self._thread.is_alive() and self.error is None:
+            self.error = OSError(f"the recording pipe did not reach its end within {timeout_s:g} s")
+
+    def _close_fds(self) -> None:
+        for name in ("_spare_fd", "_out_fd", "_read_fd"):
+            fd = getattr(self, name)
+            if fd is not None and not (name == "_read_fd" and self._thread.is_alive()):
+                os.close(fd)
+                setattr(self, name, None)
+        shutil.rmtree(self._fifo_dir, ignore_errors=True)
+
+    def commit(self, timeout_s: float = FLUSH_TIMEOUT_S) -> Path:
+        """Move the complete file into place; RecordingError (temporary file removed) if any
+        write failed or the file is not a whole recording."""
+        try:
+            self._finish_copy(timeout_s)
+            if self.error is None:
+                try:
+                    os.fsync(self._out_fd)
+                except OSError as exc:  # delayed write errors surface here (NFS, a full thin pool)
+                    self.error = exc
+            if self.error is None and not _has_footer(self._target.tmp):
+                self.error = OSError("Rerun did not finish the file (no footer)")
+        finally:
+            self._close_fds()
+        if self.error is not None:
+            self._target.discard()
+            reason = self.error.strerror or str(self.error)
+            raise RecordingError(self.error.errno or 0, f"recording not saved: {reason}", str(self.path))
+        return self._target.commit()
+
+    def discard(self) -> None:
+        """Drop the recording (after Rerun has closed its end)."""
+        try:
+            self._finish_copy(FLUSH_TIMEOUT_S)
+        finally:
+            self._close_fds()
+            self._target.discard()
+
+
+def _has_footer(path: Path) -> bool:
+    """True when Rerun's reader finds the footer that its file sink writes last."""
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            RrdReader(str(path))
+        except Exception:
+            return False
+    return not any("footer" in str(w.message).lower() for w in caught)
 
 
 def blueprint():
@@ -139,11 +262,27 @@ class RerunLog:
         self._rr = rr
         self.options = options
         self.dt_s = dt_s
+        n = max(1, int(options.flush_every))
+        self._buf = np.full((n, len(INPUTS)), np.nan)
+        self._steps = np.zeros(n, dtype=np.int64)
+        self._n = 0
+        self.rows_logged = 0
+        self.flush_s_total = 0.0
+        self._flush_each_batch = True
         self.rec = rr.RecordingStream(options.application_id, recording_id=options.recording_id)
+        self.file: RecordingFile | None = None
+        try:
+            self._start(options)
+        except BaseException:
+            self.discard()  # no pipe, thread or temporary file left behind
+            raise
+
+    def _start(self, options: RerunOptions) -> None:
+        rr = self._rr
         sinks = []
         if options.rrd_path is not None:
-            Path(options.rrd_path).parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(options.rrd_path)))
+            self.file = RecordingFile(options.rrd_path)
+            sinks.append(rr.FileSink(str(self.file.sink_path)))
         if options.spawn:
             # the viewer installed beside this interpreter (the venv's bin/), when it is not on PATH
             beside = Path(sys.executable).with_name("rerun")
@@ -156,13 +295,6 @@ class RerunLog:
             self.rec.set_sinks(*sinks)
         self.rec.send_blueprint(blueprint())
         self._log_static()
-        n = max(1, int(options.flush_every))
-        self._buf = np.full((n, len(INPUTS)), np.nan)
-        self._steps = np.zeros(n, dtype=np.int64)
-        self._n = 0
-        self.rows_logged = 0
-        self.flush_s_total = 0.0
-        self._flush_each_batch = True
 
     def _log_static(self) -> None:
         rr = self._rr
@@ -228,10 +360,28 @@ class RerunLog:
         self.rec.set_time("sim_time", duration=step * self.dt_s)
         self.rec.log(entity, rr.TextLog(message, level=level))
 
-    def close(self) -> None:
-        """Flush everything and finish the file (safe to call twice)."""
+    def close(self) -> Path | None:
+        """Flush everything, finish the file and move it into place (safe to call twice).
+
+        Returns the recording's path (None: no file); raises :class:`RecordingError` when the
+        file could not be written whole (nothing is left at the path then).
+        """
+        if self.rec is None:
+            return self.options.rrd_path if self.file is not None else None
+        self._disconnect()
+        file, self.file = self.file, None
+        return file.commit() if file is not None else None
+
+    def discard(self) -> None:
+        """End the recording and leave no file behind (a run that never started)."""
         if self.rec is None:
             return
+        self._disconnect()
+        if self.file is not None:
+            self.file.discard()
+            self.file = None
+
+    def _disconnect(self) -> None:
         self.flush()
         try:
             # bounded: a --connect URL with no viewer behind it would otherwise block forever

@@ -17,8 +17,11 @@ raw command to :meth:`Supervisor.decide`. The rules, in order:
   ``stale_periods`` (3) consecutive periods the controller keeps running on the last
   valid observation (a single lost frame at 10 Hz is not a reason to brake); at the 3rd
   period without a valid frame -> FALLBACK, reason ``stale``.
-* **Bad command**: a non-finite controller output -> FALLBACK, reason ``policy_nonfinite``;
-  a finite one outside [-3, 3] is clipped, reason ``clamp`` (no fallback).
+* **Bad command**: a controller call that overran its time budget (the loop measures it and
+  says so, ``decide(..., deadline_missed=True)``) -> FALLBACK, reason ``controller_deadline``
+  (a late command is not acted on, whatever its value); a non-finite controller output ->
+  FALLBACK, reason ``policy_nonfinite``; a finite one outside [-3, 3] is clipped, reason
+  ``clamp`` (no fallback).
 * **Collision override** (optional, off by default): the stopping-distance rule of
   :meth:`Supervisor.stopping_distance_violated`; while violated the command is
   ACCEL_MIN_MPS2 (full braking), state OVERRIDE, reason ``collision_override``.
@@ -174,13 +177,15 @@ class Supervisor:
             return prev  # already braking at least as hard: hold, do not release
         return max(cfg.fallback_accel_mps2, prev - cfg.fallback_jerk_mps3 * self.dt_s)
 
-    def decide(self, raw_accel_mps2: float | None, verdict: InputVerdict) -> Decision:
+    def decide(self, raw_accel_mps2: float | None, verdict: InputVerdict, deadline_missed: bool = False) -> Decision:
         """The command to send, given this period's verdict and the controller's raw command
-        (None: not run)."""
+        (None: not run); ``deadline_missed``: the controller call overran its budget."""
         reason = verdict.reason
         obs = verdict.observation
         cfg = self.config
-        if reason is None and raw_accel_mps2 is not None and not math.isfinite(raw_accel_mps2):
+        if reason is None and raw_accel_mps2 is not None and deadline_missed:
+            reason = "controller_deadline"
+        elif reason is None and raw_accel_mps2 is not None and not math.isfinite(raw_accel_mps2):
             reason = "policy_nonfinite"
         if reason is not None or raw_accel_mps2 is None:
             if self.state != ControllerState.FALLBACK:

@@ -46,3 +46,44 @@ def event_from_leader():
     """``event_from_leader(leader_mps, follower_mps, spacing_m)`` -> an event matrix (a fixture, so
     test modules share it without importing each other)."""
     return _event_from_leader
+
+
+def _spinning_model(path, iterations: int):
+    """An ONNX model that meets the runtime's contract (output 0 m/s^2, the shipped model's
+    metadata) after an ONNX ``Loop`` of ``iterations`` 16x16 matrix products: ~2 us each, so
+    1e4 is a ~20 ms call and 2**62 a call that never ends."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from runtime.controllers.onnx_policy import INPUT_NAME, OUTPUT_NAME, OnnxPolicy, default_model_path
+
+    f32 = TensorProto.FLOAT
+    body = helper.make_graph(
+        [helper.make_node("MatMul", ["acc_in", "w_loop"], ["acc_out"]), helper.make_node("Identity", ["c_in"], ["c_out"])],
+        "spin", [helper.make_tensor_value_info("i", TensorProto.INT64, []),
+                 helper.make_tensor_value_info("c_in", TensorProto.BOOL, []),
+                 helper.make_tensor_value_info("acc_in", f32, [16, 16])],
+        [helper.make_tensor_value_info("c_out", TensorProto.BOOL, []), helper.make_tensor_value_info("acc_out", f32, [16, 16])],
+        initializer=[numpy_helper.from_array(np.eye(16, dtype=np.float32) * 0.5, "w_loop")])
+    inits = [numpy_helper.from_array(np.array(iterations, np.int64), "trips"), numpy_helper.from_array(np.array(True), "go"),
+             numpy_helper.from_array(np.ones((16, 16), np.float32), "acc0"),
+             numpy_helper.from_array(np.zeros((3, 1), np.float32), "w"), numpy_helper.from_array(np.float32(0.0), "zero")]
+    nodes = [helper.make_node("Loop", ["trips", "go", "acc0"], ["acc"], body=body),
+             helper.make_node("ReduceSum", ["acc"], ["total"], keepdims=0),
+             helper.make_node("Mul", ["total", "zero"], ["nothing"]),
+             helper.make_node("MatMul", [INPUT_NAME, "w"], ["y"]),
+             helper.make_node("Add", ["y", "nothing"], [OUTPUT_NAME])]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info(INPUT_NAME, f32, ["N", 3])],
+                              [helper.make_tensor_value_info(OUTPUT_NAME, f32, ["N", 1])], initializer=inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], ir_version=8)
+    helper.set_model_props(model, OnnxPolicy(default_model_path()).metadata)
+    onnx.checker.check_model(model, full_check=True)
+    path.write_bytes(model.SerializeToString())
+    return path
+
+
+@pytest.fixture
+def spinning_model(tmp_path):
+    """``spinning_model(iterations)`` -> the path of a contract-abiding model that spends
+    ``iterations`` Loop steps per call (a slow or a never-ending controller)."""
+    return lambda iterations: _spinning_model(tmp_path / f"spin{iterations}.onnx", iterations)

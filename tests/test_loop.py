@@ -110,7 +110,8 @@ def test_summary_keys_and_overruns_with_a_slow_controller(events):
             clk.t += 0.15  # 150 ms of (fake) compute: every step overruns the 100 ms period
             return 0.0
 
-    loop = Loop(Slow(), realtime=True, clock=clk, sleep=clk.sleep)
+    # no deadline here: this is about the timing figures (tests/test_controller_deadline.py has the deadline)
+    loop = Loop(Slow(), realtime=True, clock=clk, sleep=clk.sleep, controller_budget_s=math.inf)
     with ReplaySource(events[0]) as src:
         loop.run(src, max_steps=20)
     s = loop.summary()

@@ -147,6 +147,10 @@ def test_no_metadata_at_all(tmp_path):
     ({"dt_s": "fast"}, "bad numeric"),
     ({"accel_max_mps2": "5.0"}, "out of range"),
     ({"dt_s": "0"}, "out of range"),
+    ({"dt_s": "inf"}, "dt_s=inf"),
+    ({"dt_s": "nan"}, "dt_s=nan"),
+    ({"dt_s": "1e-6"}, r"dt_s=1e-06 \(must lie within \[0.001, 1.0\] s\)"),
+    ({"dt_s": "3600"}, "dt_s=3600"),
 ])
 def test_bad_metadata_values(tmp_path, change, match):
     path = save(linear_model(metadata=good_metadata() | change), tmp_path / "mdv.onnx")

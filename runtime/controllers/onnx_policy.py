@@ -9,6 +9,11 @@ The model contract (written by ``train/export/`` (cf-export), checked here on lo
   period, the bounds, the project version); the rest (reward, training run, data
   hashes, test metrics) is provenance, exposed as ``OnnxPolicy.metadata``.
 
+Loading runs the model once on probe states, in a worker thread under a deadline
+(``PROBE_TIMEOUT_S``): a model that would compute forever (an ONNX ``Loop`` with no end) is
+stopped through onnxruntime's ``RunOptions.terminate`` and refused, and Ctrl-C (or SIGTERM)
+while it runs stops it the same way.
+
 The session runs on the CPU provider with one intra-op and one inter-op thread,
 sequentially and with deterministic compute, so a command sequence is bit-reproducible
 and one control step never competes with itself for the 10 Hz loop's core.
@@ -18,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +55,15 @@ REQUIRED_METADATA: tuple[str, ...] = (
 )
 
 DEFAULT_MODEL = "ddpg_default.onnx"
+
+DT_MIN_S = 0.001
+DT_MAX_S = 1.0
+"""Control periods a model may declare (``dt_s``): 1 kHz to 1 Hz. Outside, the loop's pacing and
+the supervisor's ramps (per-period steps) stop meaning what they say."""
+PROBE_TIMEOUT_S = 5.0
+"""Longest the load-time probe may run; the shipped model needs well under a millisecond."""
+PROBE_STOP_GRACE_S = 2.0
+"""How long a stopped probe is given to return after ``RunOptions.terminate`` is set."""
 
 # States that probe the loaded model once: zero speed, gap 0 and 200 m, large closing
 # and opening speeds. A model whose output leaves its declared bounds is refused.
@@ -86,10 +101,12 @@ class OnnxPolicy(ControllerBase):
 
     name = "ddpg"
 
-    def __init__(self, path: str | Path | None = None, name: str | None = None) -> None:
+    def __init__(self, path: str | Path | None = None, name: str | None = None,
+                 probe_timeout_s: float | None = None) -> None:
         import onnxruntime as ort
 
         self.path = Path(path) if path is not None else default_model_path()
+        self.probe_timeout_s = PROBE_TIMEOUT_S if probe_timeout_s is None else probe_timeout_s
         if name:
             self.name = name
         try:
@@ -168,15 +185,53 @@ class OnnxPolicy(ControllerBase):
             dt, lo, hi = (float(md[k]) for k in ("dt_s", "accel_min_mps2", "accel_max_mps2"))
         except ValueError as exc:
             raise PolicyLoadError(f"{self.path}: bad numeric model metadata: {exc}") from None
-        if not (dt > 0 and C.ACCEL_MIN_MPS2 <= lo < hi <= C.ACCEL_MAX_MPS2):
-            raise PolicyLoadError(f"{self.path}: model metadata out of range: dt_s={dt}, accel bounds [{lo}, {hi}] "
+        if not DT_MIN_S <= dt <= DT_MAX_S:
+            raise PolicyLoadError(f"{self.path}: model metadata out of range: dt_s={dt} (must lie within "
+                                  f"[{DT_MIN_S}, {DT_MAX_S}] s)")
+        if not C.ACCEL_MIN_MPS2 <= lo < hi <= C.ACCEL_MAX_MPS2:
+            raise PolicyLoadError(f"{self.path}: model metadata out of range: accel bounds [{lo}, {hi}] "
                                   f"(must lie within [{C.ACCEL_MIN_MPS2}, {C.ACCEL_MAX_MPS2}])")
 
-    def _probe(self) -> None:
+    def _run_bounded(self, feeds: dict[str, np.ndarray], timeout_s: float) -> np.ndarray:
+        """``session.run`` in a worker thread, stopped through ``RunOptions.terminate`` when it
+        overruns ``timeout_s`` or the waiting thread is interrupted (onnxruntime releases the
+        GIL while it computes, so the main thread keeps receiving Ctrl-C and SIGTERM)."""
+        import onnxruntime as ort
+
+        options = ort.RunOptions()
+        options.log_severity_level = 4  # a terminated run logs an error; ours is the one line raised below
+        result: dict[str, Any] = {}
+        done = threading.Event()  # not Thread.join: an interrupted join can leave is_alive() wrong
+
+        def work() -> None:
+            try:
+                result["out"] = self._session.run(self._outputs, feeds, options)[0]
+            except Exception as exc:  # onnxruntime's pybind exception types
+                result["error"] = exc
+            finally:
+                done.set()
+
+        worker = threading.Thread(target=work, name="cf-onnx-probe", daemon=True)
+        worker.start()
         try:
-            out = self._session.run(self._outputs, {INPUT_NAME: _PROBE_STATES})[0]
-        except Exception as exc:
-            raise PolicyLoadError(f"{self.path}: model fails on a probe batch: {exc}") from None
+            done.wait(timeout_s)
+        finally:  # overran, or Ctrl-C/SIGTERM while waiting: stop the computation either way
+            if not done.is_set():
+                options.terminate = True
+                done.wait(PROBE_STOP_GRACE_S)
+            # and let it leave onnxruntime: a process that exits while a thread is still inside
+            # it aborts ("terminate called without an active exception")
+            worker.join(PROBE_STOP_GRACE_S)
+        if "out" in result:
+            return result["out"]
+        if "error" in result and not options.terminate:
+            first = (str(result["error"]).strip().splitlines() or [type(result["error"]).__name__])[0]
+            raise PolicyLoadError(f"{self.path}: model fails on a probe batch: {first}")
+        raise PolicyLoadError(f"{self.path}: model did not finish a probe batch of {len(_PROBE_STATES)} states within "
+                              f"{timeout_s:g} s (stopped); a controller must answer within a control period")
+
+    def _probe(self) -> None:
+        out = self._run_bounded({INPUT_NAME: _PROBE_STATES}, self.probe_timeout_s)
         if out.shape != (len(_PROBE_STATES), 1) or not np.isfinite(out).all() or \
                 out.min() < self.accel_min_mps2 - 1e-6 or out.max() > self.accel_max_mps2 + 1e-6:
             raise PolicyLoadError(f"{self.path}: model output {out.ravel().tolist()} (shape {out.shape}) is not "
