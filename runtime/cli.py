@@ -25,10 +25,11 @@ from runtime import plugins
 from runtime.atomic import write_json_atomic
 from runtime.contracts import Run, RunContext, SourceOpenError, SourcePlugin
 from runtime.loop import CONTROLLER_BUDGET_S
+from runtime.command import fail, run_command
 from runtime.outputs import OutputPathError, check_outputs, describe_error
-from runtime.signals import exit_status, signal_name, stop_on_signals
+from runtime.signals import exit_status, signal_name
 
-EXIT_USAGE = 2
+PROG = "cf-runtime"
 
 
 class CliError(Exception):
@@ -355,20 +356,12 @@ def _close(r: Run, extra: dict[str, Any] | None = None, name: str = "") -> None:
 def main(argv: list[str] | None = None) -> int:
     parser, own = build_parser()
     args = parser.parse_args(argv)
-    with stop_on_signals():  # SIGTERM and SIGHUP end the run like Ctrl-C
-        try:
-            return _main(args, own)
-        except KeyboardInterrupt as exc:  # before the run started, or while writing its results
-            print(f"cf-runtime: interrupted ({signal_name(exc)}); no results written", file=sys.stderr)
-            return exit_status(exc)
+    # SIGTERM and SIGHUP end the run like Ctrl-C (inside run(): summary and recording finished)
+    return run_command(PROG, lambda: _main(args, own), errors=(CliError, SourceOpenError))
 
 
 def _main(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> int:
-    try:
-        summary = run(args, own)
-    except (CliError, SourceOpenError) as exc:
-        print(f"cf-runtime: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    summary = run(args, own)
     print_summary(summary)
     errors = []
     if summary.get("rrd"):
@@ -381,8 +374,7 @@ def _main(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> in
         except OSError as exc:
             errors.append(f"--json: {describe_error(exc)}")
     if errors:  # one line, whatever failed (a full disk fails both)
-        print(f"cf-runtime: error: {'; '.join(errors)}", file=sys.stderr)
-        return EXIT_USAGE
+        return fail(PROG, "; ".join(errors))
     if args.json:
         print(f"cf-runtime: summary -> {args.json}", file=sys.stderr)
     return exit_status(summary["interrupted_by"]) if summary.get("interrupted") else 0

@@ -13,6 +13,8 @@ import argparse
 import importlib
 import sys
 
+from runtime.command import run_command
+
 SUBCOMMANDS = {
     "train": ("train.bench_train", "DDPG trainer: ours vs Stable-Baselines3, environment steps per second"),
     "inference": ("train.bench_inference", "policy inference: onnxruntime vs torch, one-state latency and batch throughput"),
@@ -30,7 +32,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.parse_args(argv[:1])
         return 2
     module = importlib.import_module(SUBCOMMANDS[argv[0]][0])
-    return int(module.main(argv[1:]) or 0)
+    # each benchmark checks its --json first (runtime.outputs); here: SIGTERM/SIGHUP like Ctrl-C, and an
+    # unwritable output or a full disk as one line with status 2
+    return run_command(f"cf-bench {argv[0]}", lambda: module.main(argv[1:]))
 
 
 if __name__ == "__main__":

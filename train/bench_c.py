@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from runtime.atomic import write_json_atomic
+from runtime.outputs import check_outputs
 
 STRICT_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-ffp-contract=off")
 M4_CC = "arm-none-eabi-gcc"
@@ -295,6 +296,7 @@ def main(argv: list[str] | None = None) -> int:
         print("cf-bench c: error: need --calls >= --batch >= 10, --rounds >= 1, --onnx-calls >= --batch / 10",
               file=sys.stderr)
         return 2
+    check_outputs({"--json": args.json})
     from runtime.controllers.c_policy import CBuildError
 
     try:

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from runtime.atomic import write_json_atomic
+from runtime.outputs import check_outputs
 
 TARGET_P99_US = 50.0
 
@@ -152,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         print("cf-bench inference: error: --calls must be >= 100, --warmup >= 0, --seconds > 0", file=sys.stderr)
         return 2
     model = args.model or default_model_path()
+    check_outputs({"--json": args.json}, inputs={"--model": model})
     try:
         r = run_benchmark(model, args.calls, min(args.warmup, args.calls), seconds=args.seconds)
     except (PolicyLoadError, ValueError) as exc:

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from runtime.atomic import write_json_atomic
+from runtime.outputs import check_outputs
 from runtime.constants import DT_S
 
 GOAL_BYTES = 1 << 30
@@ -72,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps < 2:
         print("cf-bench memory: --steps must be >= 2", file=sys.stderr)
         return 2
+    check_outputs({"--json": args.json})
     from runtime.data.ngsim import require_event_files
 
     try:

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from runtime.atomic import write_json_atomic
+from runtime.outputs import check_outputs
 
 TARGETS = {"period_jitter_p99_ms": 1.0, "compute_p99_ms": 1.0, "overruns": 0}
 
@@ -104,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.seconds > 0 or args.replay_steps < 1:
         print("cf-bench runtime: error: --seconds and --replay-steps must be positive", file=sys.stderr)
         return 2
+    check_outputs({"--json": args.json}, folders={"--rrd-dir": args.rrd_dir})
     events, what = _events()
     if args.rt_priority is not None:
         from runtime.ratekeeper import set_realtime_priority

@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 from runtime.atomic import write_text_atomic
+from runtime.outputs import check_outputs
 
 
 def _ours_trainer(train_events, test_events, seed: int) -> float:
@@ -107,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.repeats < 1 or args.events < 2 or args.sb3_steps < 100:
         print("cf-bench train: error: --repeats >= 1, --events >= 2, --sb3-steps >= 100 needed", file=sys.stderr)
         return 2
+    check_outputs({"--json": args.json})
     try:
         import stable_baselines3  # noqa: F401
     except ImportError:

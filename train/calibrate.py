@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -30,10 +29,12 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.atomic import write_json_atomic
+from runtime.command import run_command
 from runtime.data.events import EventDataError, EventSet, load_events
 from runtime.data.ngsim import require_event_files
 from runtime.data.split import load_split
 from runtime.metrics import score
+from runtime.outputs import check_outputs
 from runtime.reward import RewardConfig, time_headway_s, time_to_collision_s
 from runtime.simulation import Trajectories
 
@@ -187,31 +188,30 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        paths = list(args.events) if args.events else require_event_files()
-        events = _load(paths)
-        if args.subset != "all":
-            split = load_split(args.split) if args.split else load_split()
-            train, test = split.apply(events)
-            events = train if args.subset == "train" else test
-        result = calibrate(events)
-        result["subset"] = args.subset
-        # made (and so checked) before anything is printed or written
-        config = reward_config_from(result) if args.write_config else None
-    except (EventDataError, CalibrationError, FileNotFoundError) as exc:
-        print(f"cf-calibrate: error: {exc}", file=sys.stderr)
-        return 2
+    # SIGTERM/SIGHUP like Ctrl-C; an output that cannot be written, or a full disk: one line, status 2
+    return run_command("cf-calibrate", lambda: _main(args), errors=(EventDataError, CalibrationError))
+
+
+def _main(args: argparse.Namespace) -> int:
+    paths = list(args.events) if args.events else require_event_files()
+    check_outputs({"--json": args.json, "--write-config": args.write_config},
+                  inputs={"--events": paths, "--split": args.split})
+    events = _load(paths)
+    if args.subset != "all":
+        split = load_split(args.split) if args.split else load_split()
+        train, test = split.apply(events)
+        events = train if args.subset == "train" else test
+    result = calibrate(events)
+    result["subset"] = args.subset
+    # made (and so checked) before anything is printed or written
+    config = reward_config_from(result) if args.write_config else None
     print(format_table(result))
-    try:
-        if args.json:
-            write_json_atomic(args.json, result, indent=2, allow_nan=False)
-            print(f"wrote {args.json}")
-        if config is not None:
-            config.to_json(args.write_config)
-            print(f"wrote reward config {args.write_config}")
-    except OSError as exc:
-        print(f"cf-calibrate: error: cannot write {exc.filename}: {exc.strerror}", file=sys.stderr)
-        return 2
+    if args.json:
+        write_json_atomic(args.json, result, indent=2, allow_nan=False)
+        print(f"wrote {args.json}")
+    if config is not None:
+        config.to_json(args.write_config)
+        print(f"wrote reward config {args.write_config}")
     return 0
 
 

@@ -11,8 +11,9 @@ trajectories, ``Trajectories.human``). The JSON holds exactly
 ``EVAL_KEYS``; the report adds the paper's numbers beside ours, says where the learned
 controller beats the classical ones and where it does not, and the MPC's solve times.
 
-Errors (unreadable events, a model that does not load or fit, a bad option) print one
-line on stderr and exit with status 2.
+Errors (unreadable events, a model that does not load or fit, a bad option, an output
+that cannot be written: checked before the rollouts) print one line on stderr and exit
+with status 2; SIGTERM and SIGHUP stop it like Ctrl-C (``runtime.command``).
 """
 
 
@@ -23,8 +24,10 @@ import sys
 from pathlib import Path
 
 from runtime.atomic import write_json_atomic
+from runtime.command import run_command
 from runtime.data.events import EventDataError, EventSet, load_events
-from runtime.data.ngsim import DATA_DIR_ENV, require_event_files
+from runtime.data.ngsim import DATA_DIR_ENV, default_event_files, require_event_files
+from runtime.outputs import check_outputs
 from runtime.data.split import load_split, split_for
 from train.evaluate import DEFAULT_CONTROLLERS, PROG, CliError, evaluate, mpc_single_event_times_s, parse_controllers
 from train.report import num, pct, best_classical, write_report
@@ -79,33 +82,47 @@ def _load(args) -> tuple[EventSet, str]:
     return test, f"test split {s.sha256[:12]}"
 
 
+def _check_outputs(args, controllers: list[str]) -> None:
+    """--json, --report and the figures in --figures: writable, and none of them an input."""
+    from runtime.controllers.onnx_policy import default_model_path
+    from train.figures import FIGURE_FILES
+
+    files = {"--json": args.json, "--report": args.report}
+    if args.figures is not None:
+        files.update({f"--figures ({name})": args.figures / name for name in FIGURE_FILES.values()})
+    model = args.model or (default_model_path() if "ddpg" in controllers else None)
+    metrics = args.run_dir / "metrics.csv" if args.run_dir is not None else None
+    check_outputs(files, folders={"--figures": args.figures},
+                  inputs={"--events": args.events or default_event_files(), "--model": model,
+                          "--split-file": args.split_file, "--run-dir": metrics})
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     command = "cf-eval " + " ".join(argv if argv is not None else sys.argv[1:])
-    try:
-        controllers = parse_controllers(args.controllers)
-        if args.model is not None:
-            if "ddpg" not in controllers:
-                raise CliError("--model is the 'ddpg' controller's model, but ddpg is not in --controllers")
-            if not args.model.is_file():
-                raise CliError(f"--model: {args.model}: no such file")
-        if args.run_dir is not None and args.figures is None:
-            raise CliError("--run-dir draws the reward curve, which needs --figures DIR")
-        events, split_desc = _load(args)
-        ev = evaluate(events, controllers, args.model, progress=not args.no_progress)
-        figures: dict[str, Path] = {}
-        if args.figures is not None:
-            from train.figures import write_figures
+    # ValueError: e.g. a run folder without a usable metrics.csv
+    return run_command(PROG, lambda: _main(args, command), errors=(CliError, EventDataError, ValueError))
 
-            names = [f"{Path(e.source).name} #{e.index}" for e in ev.events]
-            figures = write_figures(ev.trajectories, args.figures, best_classical(ev.metrics), args.run_dir, names)
-    except (CliError, EventDataError, FileNotFoundError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:  # e.g. a run folder without a usable metrics.csv
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+
+def _main(args, command: str) -> int:
+    controllers = parse_controllers(args.controllers)
+    if args.model is not None:
+        if "ddpg" not in controllers:
+            raise CliError("--model is the 'ddpg' controller's model, but ddpg is not in --controllers")
+        if not args.model.is_file():
+            raise CliError(f"--model: {args.model}: no such file")
+    if args.run_dir is not None and args.figures is None:
+        raise CliError("--run-dir draws the reward curve, which needs --figures DIR")
+    _check_outputs(args, controllers)
+    events, split_desc = _load(args)
+    ev = evaluate(events, controllers, args.model, progress=not args.no_progress)
+    figures: dict[str, Path] = {}
+    if args.figures is not None:
+        from train.figures import write_figures
+
+        names = [f"{Path(e.source).name} #{e.index}" for e in ev.events]
+        figures = write_figures(ev.trajectories, args.figures, best_classical(ev.metrics), args.run_dir, names)
     body = ev.as_json()
     write_json_atomic(args.json, body, indent=1, allow_nan=False)
     if args.report is not None:

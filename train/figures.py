@@ -228,24 +228,34 @@ def plot_reward_curve_rows(rows: Sequence[Mapping[str, float]], path: Path) -> P
     return _save(fig, path)
 
 
+FIGURE_FILES: dict[str, str] = {
+    "min_ttc_cdf": "min_ttc_cdf.png",
+    "headway_hist": "headway_hist.png",
+    "jerk_hist": "jerk_hist.png",
+    "example_events": "example_events.png",
+    "reward_curve": "reward_curve.png",
+}
+"""The file name of every figure that :func:`write_figures` may write (cf-eval checks them first)."""
+
+
 def write_figures(trajs: Mapping[str, Trajectories], out_dir: Path, best_classical: str | None,
                   run_dir: Path | None = None, event_names: Sequence[str] | None = None) -> dict[str, Path]:
     """All figures into ``out_dir``; returns figure name -> file. ``event_names`` label the
     example events (e.g. "testSet.mat #12"), by position in the trajectories."""
-    out_dir = Path(out_dir)
+    out = {name: Path(out_dir) / file for name, file in FIGURE_FILES.items()}
     files = {
-        "min_ttc_cdf": plot_min_ttc_cdf(trajs, out_dir / "min_ttc_cdf.png"),
-        "headway_hist": plot_headway_hist(trajs, out_dir / "headway_hist.png"),
-        "jerk_hist": plot_jerk_hist(trajs, out_dir / "jerk_hist.png"),
+        "min_ttc_cdf": plot_min_ttc_cdf(trajs, out["min_ttc_cdf"]),
+        "headway_hist": plot_headway_hist(trajs, out["headway_hist"]),
+        "jerk_hist": plot_jerk_hist(trajs, out["jerk_hist"]),
     }
     if HUMAN in trajs:
         shown = [HUMAN] + [k for k in ("ddpg", best_classical) if k and k in trajs and k != HUMAN]
         picked = example_event_indices(trajs[HUMAN])
         names = ["lowest human minimum TTC", "median human |jerk|"][: len(picked)]
         files["example_events"] = plot_example_events({k: trajs[k] for k in shown}, picked,
-                                                      out_dir / "example_events.png",
+                                                      out["example_events"],
                                                       [f"{event_names[e] if event_names else f'event {e}'}: {n}"
                                                        for e, n in zip(picked, names)])
     if run_dir is not None:
-        files["reward_curve"] = plot_reward_curve(run_dir, out_dir / "reward_curve.png")
+        files["reward_curve"] = plot_reward_curve(run_dir, out["reward_curve"])
     return files

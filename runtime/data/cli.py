@@ -6,7 +6,8 @@
     cf-data split [--events ...] --out FILE a seeded 70/30 train/test split file
     cf-data convert FILE... --out FILE      events as the tidy CSV/Parquet table
 
-Errors print one line on stderr and exit with status 2.
+Errors print one line on stderr and exit with status 2; outputs are checked before the work
+(``runtime.outputs``), and SIGTERM and SIGHUP stop it like Ctrl-C (``runtime.command``).
 """
 
 from __future__ import annotations
@@ -16,9 +17,11 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from runtime.command import run_command
 from runtime.constants import DT_S
 from runtime.data.events import SUFFIXES, EventDataError, EventSet, load_events, write_tidy
-from runtime.data.ngsim import DATA_DIR_ENV, default_data_dir, require_event_files
+from runtime.data.ngsim import DATA_DIR_ENV, default_data_dir, default_event_files, require_event_files
+from runtime.outputs import check_outputs
 
 PROG = "cf-data"
 TIDY_SUFFIXES = (".csv", ".parquet")
@@ -154,7 +157,8 @@ def _load(paths: Sequence[Path] | None) -> EventSet:
     return load_events(list(paths) if paths else require_event_files())
 
 
-def _check_tidy_out(path: Path) -> None:
+def _check_tidy_out(path: Path, inputs) -> None:
+    check_outputs({"--out": path}, inputs=inputs)
     if path.suffix.lower() not in TIDY_SUFFIXES:
         raise CliError(f"--out {path}: the tidy table is written as .csv or .parquet")
     if path.suffix.lower() == ".parquet":
@@ -167,7 +171,6 @@ def _check_tidy_out(path: Path) -> None:
 def _check_download_args(args: argparse.Namespace, dest: Path) -> None:
     """Every download option checked before anything is fetched: one line naming the option."""
     import math
-    import os
     import urllib.parse
 
     if not (math.isfinite(args.timeout_s) and 0 < args.timeout_s <= MAX_TIMEOUT_S):
@@ -181,13 +184,7 @@ def _check_download_args(args: argparse.Namespace, dest: Path) -> None:
         if parts.scheme not in URL_SCHEMES or (parts.scheme != "file" and not parts.hostname):
             raise CliError(f"--base-url {args.base_url!r}: expected {', '.join(s + '://' for s in URL_SCHEMES)} "
                            f"followed by a host (file:// by a folder), e.g. http://127.0.0.1:8000/")
-    if dest.exists() and not dest.is_dir():
-        raise CliError(f"--dest {dest}: is a file, not a folder")
-    existing = next(p for p in (dest.absolute(), *dest.absolute().parents) if p.exists())
-    if not existing.is_dir():
-        raise CliError(f"--dest {dest}: {existing} is a file, so the folder cannot be made")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise CliError(f"--dest {dest}: {existing} is not writable")
+    check_outputs(folders={"--dest": dest})
 
 
 def cmd_download(args: argparse.Namespace) -> int:
@@ -225,7 +222,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 def cmd_extract(args: argparse.Namespace) -> int:
     from runtime.data.extract import extract_file
 
-    _check_tidy_out(args.out)
+    _check_tidy_out(args.out, {"RAW": args.raw})
     if args.min_duration_s < 0:
         raise CliError(f"--min-duration-s {args.min_duration_s}: must be >= 0")
     result = extract_file(
@@ -250,6 +247,7 @@ def cmd_split(args: argparse.Namespace) -> int:
 
     if not 0 < args.train_fraction < 1:
         raise CliError(f"--train-fraction {args.train_fraction}: must be between 0 and 1")
+    check_outputs({"--out": args.out}, inputs={"--events": args.events or default_event_files()})
     events = _load(args.events)
     split = make_split(events.hashes, seed=args.seed, train_fraction=args.train_fraction)
     split.save(args.out)
@@ -259,10 +257,7 @@ def cmd_split(args: argparse.Namespace) -> int:
 
 
 def cmd_convert(args: argparse.Namespace) -> int:
-    _check_tidy_out(args.out)
-    resolved = {p.resolve() for p in args.files}
-    if args.out.resolve() in resolved:
-        raise CliError(f"--out {args.out}: is also an input file")
+    _check_tidy_out(args.out, {"FILE": args.files})
     events = load_events(args.files)
     write_tidy(list(events), args.out)
     print(
@@ -289,11 +284,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(exc.code or 0)
     from runtime.data.download import DownloadError
 
-    try:
-        return COMMANDS[args.command](args)
-    except (CliError, EventDataError, DownloadError, OSError) as exc:  # OSError: missing data, unwritable --out
-        print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    # OSError (missing data, a full disk) and OutputPathError: one line too
+    return run_command(f"{PROG} {args.command}", lambda: COMMANDS[args.command](args),
+                       errors=(CliError, EventDataError, DownloadError))
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shlex
 import sys
 import time
@@ -26,6 +27,8 @@ from pathlib import Path
 from typing import Any
 
 from runtime.atomic import atomic_path, write_text_atomic
+from runtime.command import run_command
+from runtime.outputs import check_outputs
 from runtime.data.download import sha256_file
 from runtime.controllers.onnx_policy import OnnxPolicy, PolicyLoadError
 from runtime.reward import RewardConfig
@@ -33,7 +36,7 @@ from train.checkpoint import CheckpointError, load_actor, load_checkpoint
 from train.export.graph import OPSET, GraphError, build_model, contract_metadata
 from train.export.parity import (ENGINES, PARITY_RANDOM_STATES, PARITY_TOL_MPS2, engine_parity, max_abs_diff,
                                  parity_states, torch_reference)
-from train.export.provenance import read_json, run_provenance
+from train.export.provenance import RUN_FILES, read_json, run_provenance
 
 PROVENANCE_KEYS = ("training_preset", "training_seed", "train_wall_time_s", "split_sha256", "best_episode",
                    "training_config", "train_command", "data_sha256", "checkpoint_sha256", "checkpoint_name",
@@ -267,20 +270,48 @@ def write_c(model_path: Path, out_dir: Path) -> list[Path]:
         raise ExportError(str(exc)) from None
 
 
+def check_before_work(args: argparse.Namespace) -> None:
+    """Every option and path that needs no work, before the checkpoint is read: bad numbers, a
+    missing input, an output that cannot be written or that is an input (``--out X
+    --checkpoint X`` would replace the checkpoint by the model)."""
+    import onnx
+
+    newest = onnx.defs.onnx_opset_version()
+    if not OPSET <= args.opset <= newest:
+        raise ExportError(f"--opset {args.opset}: must be within {OPSET}..{newest} (the installed onnx's newest)")
+    if args.random_states < 0:
+        raise ExportError(f"--random-states {args.random_states}: must be >= 0")
+    if not (math.isfinite(args.parity_tol) and args.parity_tol > 0):
+        raise ExportError(f"--parity-tol {args.parity_tol}: must be a positive number of m/s^2")
+    for option, path in (("--split", args.split), ("--metrics-json", args.metrics_json)):
+        if path is not None and not path.is_file():
+            raise ExportError(f"{option} {path}: no such file")
+    if args.run_dir is not None and not args.run_dir.is_dir():
+        raise ExportError(f"--run-dir {args.run_dir}: not a folder")
+    run_dir = args.run_dir or (args.checkpoint.parent if args.checkpoint is not None else None)
+    onnx_out = args.target == "onnx"
+    check_outputs({"--out": args.out if onnx_out else None, "--model-card": args.model_card},
+                  folders={"--c-out": args.c_out, "--out": None if onnx_out else args.out},
+                  inputs={"--checkpoint": args.checkpoint, "--from-onnx": args.from_onnx, "--events": args.events,
+                          "--split": args.split, "--metrics-json": args.metrics_json,
+                          "--run-dir": [run_dir / name for name in RUN_FILES] if run_dir is not None else None})
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _parser().parse_args(argv)
-    try:
-        if args.target == "c":
-            if args.from_onnx is None:
-                raise ExportError("--target c: give the model to generate from with --from-onnx MODEL.onnx")
-            for path in write_c(args.from_onnx, args.out):
-                print(f"wrote {path}")
-            return 0
-        summary = export(args, argv)
-    except ExportError as exc:
-        print(f"cf-export: error: {exc}", file=sys.stderr)
-        return 2
+    return run_command("cf-export", lambda: _main(args, argv), errors=(ExportError,))
+
+
+def _main(args: argparse.Namespace, argv: list[str]) -> int:
+    check_before_work(args)
+    if args.target == "c":
+        if args.from_onnx is None:
+            raise ExportError("--target c: give the model to generate from with --from-onnx MODEL.onnx")
+        for path in write_c(args.from_onnx, args.out):
+            print(f"wrote {path}")
+        return 0
+    summary = export(args, argv)
     from train.export.card import CARD_KEYS, fmt
 
     par, tm = summary["parity"], summary["test_metrics"] or {}

@@ -63,6 +63,9 @@ def _train_command(preset_name: str, config: dict[str, Any], run_dir: Path) -> s
 
 _PRESENTATION_FLAGS = ("--no-progress",)
 
+RUN_FILES = ("config.json", "run.json", "split.json", "metrics.csv", "timing.csv")
+"""The files of a run folder that :func:`run_provenance` reads (inputs an export must not overwrite)."""
+
 
 def run_provenance(run_dir: Path | None, checkpoint: dict | None = None) -> dict[str, Any]:
     """What the run folder (and the checkpoint) say about the training.
