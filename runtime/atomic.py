@@ -123,8 +123,9 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 def _raise_about(exc: OSError, target: AtomicFile) -> None:
     """Re-raise the error of a write to the temporary file as one about the file the caller
-    named (``No space left on device: runs/x.json``, not ``.x.json.k2j3.tmp``)."""
-    if exc.filename in (str(target.tmp), target.tmp) and exc.errno is not None:
+    named (``No space left on device: runs/x.json``, not ``.x.json.k2j3.tmp``; a writer's error
+    that names no file, such as savefig's, is about the temporary file too)."""
+    if exc.filename in (None, str(target.tmp), target.tmp) and exc.errno is not None:
         raise OSError(exc.errno, exc.strerror, str(target.path)) from exc
     raise exc
 

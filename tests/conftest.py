@@ -87,3 +87,46 @@ def spinning_model(tmp_path):
     """``spinning_model(iterations)`` -> the path of a contract-abiding model that spends
     ``iterations`` Loop steps per call (a slow or a never-ending controller)."""
     return lambda iterations: _spinning_model(tmp_path / f"spin{iterations}.onnx", iterations)
+
+
+def _wait_for_stop_handlers(pid: int, timeout_s: float = 60.0) -> None:
+    """Until process ``pid`` catches SIGTERM and SIGHUP (``runtime.signals.stop_on_signals`` is
+    on): bits 15 and 1 of SigCgt in /proc/PID/status."""
+    import signal
+    import time
+    from pathlib import Path
+
+    want = (1 << (signal.SIGTERM - 1)) | (1 << (signal.SIGHUP - 1))
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("SigCgt:") and int(line.split()[1], 16) & want == want:
+                return
+        time.sleep(0.05)
+    raise AssertionError(f"process {pid} never installed its SIGTERM/SIGHUP handlers")
+
+
+@pytest.fixture
+def wait_for_stop_handlers():
+    """``wait_for_stop_handlers(pid)``: returns once the command's stop-signal handlers are in place."""
+    return _wait_for_stop_handlers
+
+
+class FakeClock:
+    """A wall clock that moves only when slept on (or when a test moves it): the loop's timing
+    with no real time passing."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.t += s
+
+
+@pytest.fixture
+def fake_clock():
+    """``fake_clock()`` -> a new :class:`FakeClock` (pass it as ``clock=`` and its ``sleep`` as ``sleep=``)."""
+    return FakeClock

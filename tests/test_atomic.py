@@ -76,3 +76,33 @@ def test_mode_is_what_open_would_give_not_mkstemps_0600(tmp_path):
     os.umask(mask)
     path = write_text_atomic(tmp_path / "out.txt", "x")
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
+
+
+def test_a_fifo_or_device_target_is_refused_and_left_as_it_is(tmp_path):
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    with pytest.raises(OSError, match="not a regular file"):
+        write_text_atomic(fifo, "x")
+    assert stat.S_ISFIFO(os.lstat(fifo).st_mode) and [p.name for p in tmp_path.iterdir()] == ["pipe"]
+    with pytest.raises(IsADirectoryError):
+        write_text_atomic(tmp_path, "x")
+
+
+def test_a_link_at_the_target_is_replaced_never_written_through(tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep")
+    link = tmp_path / "out.txt"
+    link.symlink_to(victim)
+    write_text_atomic(link, "new")
+    assert victim.read_text() == "keep" and not link.is_symlink() and link.read_text() == "new"
+
+
+def test_a_failed_write_names_the_target_not_the_temporary_file(tmp_path):
+    import errno
+
+    path = tmp_path / "out.png"
+    with pytest.raises(OSError) as info:
+        with atomic_path(path):
+            raise OSError(errno.ENOSPC, "No space left on device")  # as savefig raises it: no file name
+    assert info.value.errno == errno.ENOSPC and info.value.filename == str(path)
+    assert list(tmp_path.iterdir()) == []

@@ -32,23 +32,12 @@ FOREVER = 2**62
 """Loop iterations of a model that never answers (~300 years at 2 us each)."""
 
 
-class FakeClock:
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
-
-    def sleep(self, s: float) -> None:
-        self.t += s
-
-
 class SometimesLate(ControllerBase):
     """IDM whose every 4th call takes 30 ms of (fake) wall time: over the 20 ms default budget."""
 
     name = "sometimes-late"
 
-    def __init__(self, clock: FakeClock) -> None:
+    def __init__(self, clock) -> None:
         self.clock = clock
         self.idm = make_controller("idm")
         self.calls = 0
@@ -60,8 +49,8 @@ class SometimesLate(ControllerBase):
         return self.idm.act_one(gap, v, rel)
 
 
-def test_a_late_call_falls_back_that_period_in_real_time():
-    clk = FakeClock()
+def test_a_late_call_falls_back_that_period_in_real_time(fake_clock):
+    clk = fake_clock()
     loop = Loop(SometimesLate(clk), realtime=True, clock=clk, sleep=clk.sleep, keep_commands=True)
     with ReplaySource(hard_braking()) as src:
         loop.run(src, max_steps=60)
@@ -74,14 +63,14 @@ def test_a_late_call_falls_back_that_period_in_real_time():
     assert any(state == ControllerState.FALLBACK for state in loop.states)
 
 
-def test_as_fast_as_possible_there_is_no_wall_clock_deadline_unless_given():
-    clk = FakeClock()
+def test_as_fast_as_possible_there_is_no_wall_clock_deadline_unless_given(fake_clock):
+    clk = fake_clock()
     fast = Loop(SometimesLate(clk), clock=clk, sleep=clk.sleep)
     with ReplaySource(hard_braking()) as src:
         fast.run(src, max_steps=60)
     assert "controller_deadline" not in fast.summary()["interventions"]
     assert fast.summary()["controller_budget_ms"] is None
-    clk2 = FakeClock()
+    clk2 = fake_clock()
     given = Loop(SometimesLate(clk2), clock=clk2, sleep=clk2.sleep, controller_budget_s=0.02)
     with ReplaySource(hard_braking()) as src:
         given.run(src, max_steps=60)
@@ -115,21 +104,8 @@ def test_a_probe_that_never_ends_is_stopped_by_its_timeout(spinning_model):
     assert OnnxPolicy(spinning_model(10)).act_one(20.0, 10.0, 0.0) == 0.0  # a short Loop is fine
 
 
-def wait_for_stop_handlers(pid: int, timeout_s: float = 30.0) -> None:
-    """Until the process catches SIGTERM and SIGHUP (runtime.signals.stop_on_signals is on):
-    bits 15 and 1 of SigCgt in /proc/PID/status."""
-    want = (1 << (signal.SIGTERM - 1)) | (1 << (signal.SIGHUP - 1))
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("SigCgt:") and int(line.split()[1], 16) & want == want:
-                return
-        time.sleep(0.05)
-    raise AssertionError("the command never installed its SIGTERM/SIGHUP handlers")
-
-
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_ctrl_c_and_sigterm_stop_a_probe_that_never_ends(spinning_model, sig):
+def test_ctrl_c_and_sigterm_stop_a_probe_that_never_ends(spinning_model, wait_for_stop_handlers, sig):
     forever = spinning_model(FOREVER)
     proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--source", "replay", "--no-rerun",
                              "--model", str(forever)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,

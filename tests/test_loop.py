@@ -17,17 +17,6 @@ from runtime.scenarios import scenario_events
 from runtime.simulation import rollout
 
 
-class FakeClock:
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
-
-    def sleep(self, s: float) -> None:
-        self.t += s
-
-
 class Proportional(ControllerBase):
     """A trivial gap controller (numpy act only, no act_one): exercises the loop's act() path."""
 
@@ -73,11 +62,11 @@ def test_loop_with_act_only_controller_matches_rollout(events):
     np.testing.assert_array_equal(np.array(loop.commands, dtype=np.float32), expected.astype(np.float32))
 
 
-def test_deterministic_across_runs_and_pacings(events):
+def test_deterministic_across_runs_and_pacings(events, fake_clock):
     ctrl = make_controller("ddpg")
     fast1 = run_events(ctrl, events)
     fast2 = run_events(make_controller("ddpg"), events)
-    clk = FakeClock()
+    clk = fake_clock()
     paced = run_events(make_controller("ddpg"), events, realtime=True, clock=clk, sleep=clk.sleep)
     assert fast1.command_sha256 == fast2.command_sha256 == paced.command_sha256
     # the hash is sha256 of the float32 commands, in order
@@ -100,8 +89,8 @@ def test_real_clock_realtime_prefix_equals_fast(events):
     assert s["period_jitter_p99_ms"] is not None and s["period_mean_ms"] > 50  # actually paced near 100 ms
 
 
-def test_summary_keys_and_overruns_with_a_slow_controller(events):
-    clk = FakeClock()
+def test_summary_keys_and_overruns_with_a_slow_controller(events, fake_clock):
+    clk = fake_clock()
 
     class Slow(ControllerBase):
         name = "slow"
