@@ -57,8 +57,9 @@ FLUSH_TIMEOUT_S = 5.0
 """Longest wait for Rerun to drain its sinks at the end of a run."""
 FLUSH_STEP_TIMEOUT_S = 0.02
 """Bound on the per-batch hand-over to the sinks (a slow viewer must not stall the loop)."""
-COPY_CHUNK_BYTES = 1 << 20
-"""Largest read from the recording pipe at a time."""
+COPY_CHUNK_BYTES = 1 << 16
+"""Largest read from the recording pipe at a time (a Linux pipe holds 64 KiB), into one buffer
+allocated once: a run's memory stays flat."""
 TTC_PLOT_CAP_S = 20.0
 """TTC is +inf when the gap is not closing; the plot shows it capped here."""
 HEADWAY_PLOT_CAP_S = 10.0
@@ -132,17 +133,19 @@ class RecordingFile:
         self._thread.start()
 
     def _copy(self) -> None:
+        buffer = bytearray(COPY_CHUNK_BYTES)
+        whole = memoryview(buffer)
         while True:
             try:
-                chunk = os.read(self._read_fd, COPY_CHUNK_BYTES)
+                n = os.readv(self._read_fd, [buffer])
             except OSError as exc:  # not seen in practice; end rather than spin
                 self.error = self.error or exc
                 return
-            if not chunk:
+            if not n:
                 return
             if self.error is not None:
                 continue  # keep draining, so Rerun's writer neither fails nor blocks
-            view = memoryview(chunk)
+            view = whole[:n]
             try:
                 while view:
                     n = os.write(self._out_fd, view)
