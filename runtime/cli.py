@@ -14,6 +14,7 @@ summary; --json writes the summary as JSON.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 from dataclasses import dataclass
@@ -23,9 +24,9 @@ from typing import Any
 
 from runtime import plugins
 from runtime.atomic import write_json_atomic
+from runtime.command import fail, run_command
 from runtime.contracts import Run, RunContext, SourceOpenError, SourcePlugin
 from runtime.loop import CONTROLLER_BUDGET_S
-from runtime.command import fail, run_command
 from runtime.outputs import OutputPathError, check_outputs, describe_error
 from runtime.signals import exit_status, signal_name
 
@@ -279,9 +280,14 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
         extra = _drive(plugin, args, context, loop, max_steps, progress=not args.no_progress)
     except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP (runtime.signals): finish like the end of a run
         interrupted = signal_name(exc)
-    except BaseException:
+    except (CliError, SourceOpenError):
         if log is not None:  # the run did not happen: leave no recording (an older file stays as it was)
             log.discard()
+        raise
+    except BaseException:
+        if log is not None:  # keep what was recorded up to the failure, finished
+            with contextlib.suppress(Exception):
+                log.close()
         raise
     saved: Path | None = None
     rrd_error: str | None = None
