@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 BASE_STAMP := $(VENV)/.installed-base
 DEV_STAMP  := $(VENV)/.installed-dev
 
-.PHONY: run test data train eval bench clean
+.PHONY: run test data train eval bench sweep-tiny clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -17,9 +17,10 @@ $(BASE_STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e .
 	touch $@
 
-# Everything the suite needs: training (torch CPU), tests.
+# Everything the suite needs: training (torch CPU), tests, and Ray Tune for cf-sweep's tests
+# (the base install stays free of Ray and torch).
 $(DEV_STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e '.[train,test]'
+	$(BIN)/python -m pip install --quiet -e '.[train,test,sweep]'
 	touch $@ $(BASE_STAMP)
 
 # The main job, on the base install (no torch): fetch the NGSIM events (skipped when
@@ -43,6 +44,10 @@ train: $(DEV_STAMP)
 # The paper's comparison on the test split: DDPG, classical controllers, humans.
 eval: $(DEV_STAMP)
 	$(BIN)/cf-eval --json runs/eval/test.json --figures runs/eval --report runs/eval/report.md
+
+# The tiny sweep of the tests (4 trials, seconds each) on a local Ray.
+sweep-tiny: $(DEV_STAMP)
+	$(BIN)/cf-sweep --config examples/sweep-tiny.yaml --out runs/sweep-tiny
 
 # Benchmarks (figures and ratios, never part of the tests); cf-bench train needs .[bench].
 bench: $(DEV_STAMP)

@@ -1,0 +1,291 @@
+"""The one place where ``cf-sweep`` meets the trainer: one trial = one training run.
+
+Everything else of the sweep (``train.sweep_config``, ``train.sweep_tune``,
+``train.sweep_results``, ``train.sweep_cli``) knows only what this module offers: the
+sweepable keys and their kinds, the data a trial gets, ``run_trial`` (build the config from a
+trial's parameters, train, report validation metrics after each evaluation, return the final
+row), ``partial_row`` and ``history`` (what a trial folder holds so far) and
+``export_inputs`` (the checkpoint and run folder ``cf-export`` reads).
+
+Built on today's trainer, ``train.ddpg.train(cfg, train_events, test_events, run_dir,
+on_eval=...)``, which knows two splits. The sweep needs three, so this adapter:
+
+* carves a validation split out of the training split (``VALIDATION_SHARE_OF_TRAIN`` of it,
+  seeded, by content hash: ``runtime.data.split.make_split``), trains on the rest, and hands
+  the trainer the validation events in its ``test_events`` slot. The trainer's ``test_*``
+  metrics, and its selection with ``select_on="test"``, are therefore validation;
+* scores the trial's selected model on the real test split once, at the end
+  (``train.ddpg.evaluate``: the same rollout and metric code as the trainer's evaluations);
+* knows one personality, ``paper`` (the paper's reward): the relaxed / standard /
+  aggressive rewards come with the population trainer (issue 12).
+
+A trial's folder (``DIR/trials/<trial_id>``): ``config.json``, ``run.json``, ``split.json``
+(what cf-export reads), ``attempts.jsonl`` (one line per start, resume and end: the audit of
+"each trial runs to the end once"), ``trainer/`` (the trainer's run folder) and, once the
+trial has finished, ``final.json`` (its results row). A trial restarted by Tune after the
+driver was killed continues from ``trainer/state.pt`` (the last finished episode), and one
+whose ``final.json`` exists returns it without training again.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import typing
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from runtime.atomic import write_json_atomic, write_text_atomic
+
+DEFAULT_PRESET = "paper"
+DEFAULT_PERSONALITY = "paper"
+PERSONALITY_NOTE = "relaxed, standard and aggressive arrive with the population trainer, issue 12"
+NOT_SWEEPABLE = {"select_on": "a sweep always selects on the validation split"}
+FIELD_CHOICES = {"select_metric": ("reward", "quality")}
+VALIDATION_SHARE_OF_TRAIN = 0.15 / 0.70
+"""The validation split is 15 % of all events (issue 12's 60/15/25), taken from the 70 % train split."""
+VALIDATION_SEED = 0
+MIN_EVENTS = 5
+"""Fewest events a sweep can split into train, validation and test."""
+METRICS = ("mean_step_reward", "min_ttc_below_5s_share", "headway_1_2s_share", "jerk_abs_p99_mps3")
+"""The quality metrics of the results table, per split (``val_*``, ``test_*``)."""
+FINAL_FILE, ATTEMPTS_FILE, TRAINER_DIR = "final.json", "attempts.jsonl", "trainer"
+STATUS_FINISHED = "finished"
+
+
+# --- what may be swept ------------------------------------------------------------------------
+def presets() -> tuple[str, ...]:
+    from train.config import PRESETS
+
+    return tuple(sorted(PRESETS))
+
+
+def personalities() -> tuple[str, ...]:
+    return (DEFAULT_PERSONALITY,)
+
+
+def field_kinds() -> dict[str, str]:
+    """Sweepable training-config fields and their kinds: bool, int, float, str or vectorN."""
+    from train.config import TrainConfig
+
+    kinds = {}
+    for name, hint in typing.get_type_hints(TrainConfig).items():
+        if name in NOT_SWEEPABLE:
+            continue
+        if hint in (bool, int, float, str):
+            kinds[name] = hint.__name__
+        elif typing.get_origin(hint) is tuple:
+            kinds[name] = f"vector{len(typing.get_args(hint))}"
+    return kinds
+
+
+def build_config(params: dict[str, Any]):
+    """The trainer's config of a trial: its preset with the trial's fields replaced."""
+    from train.config import preset
+
+    fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in params.items()
+              if k not in ("preset", "personality")}
+    # The trainer's "test" slot holds the validation events: this is selection on validation.
+    return preset(params.get("preset", DEFAULT_PRESET), **fields, select_on="test")
+
+
+def total_evaluations(params: dict[str, Any]) -> int:
+    """Evaluations a trial reports when it runs to the end (ASHA's horizon)."""
+    cfg = build_config(params)
+    return cfg.episodes * cfg.evals_per_episode
+
+
+# --- the data every trial gets ------------------------------------------------------------------
+@dataclass(frozen=True)
+class TrialData:
+    """The sweep's events, split once by the driver and shipped to every trial by Ray."""
+
+    train: tuple
+    validation: tuple
+    test: tuple
+    split: Any
+    """A ``runtime.data.split.Split`` of exactly these events (train = train + validation), for
+    the run folder's split.json: what cf-export scores the test split with."""
+    event_file: str
+    """The events, written once (tidy Parquet) for cf-export and for reproduction."""
+
+    def describe(self) -> str:
+        return f"{len(self.train)} train / {len(self.validation)} validation / {len(self.test)} test events"
+
+
+def prepare_data(files: Sequence[Path] | None, max_events: int | None, events_out: Path) -> TrialData:
+    """Load the events (the NGSIM files by default), keep the first ``max_events``, split them
+    (the shipped split where it covers them) and write them to ``events_out``.
+    ``EventDataError`` / ``FileNotFoundError`` / ``ValueError`` name what is wrong."""
+    from runtime.data import EventSet, load_events
+    from runtime.data.events import write_tidy
+    from runtime.data.ngsim import require_event_files
+    from runtime.data.split import Split, make_split, split_for
+
+    events = load_events(list(files) if files else require_event_files())
+    if max_events is not None:
+        events = EventSet(list(events)[:max_events], events.per_file, events.duplicates_removed)
+    if len(events) < MIN_EVENTS:
+        raise ValueError(f"{len(events)} events: a sweep needs at least {MIN_EVENTS} (train, validation, test)")
+    full = split_for(events)
+    train_all, test = full.apply(events)
+    inner = make_split(train_all.hashes, VALIDATION_SEED, 1.0 - VALIDATION_SHARE_OF_TRAIN)
+    train, validation = train_all.select(inner.train), train_all.select(inner.test)
+    if not len(train) or not len(validation) or not len(test):
+        raise ValueError(f"the split of these {len(events)} events leaves a part empty")
+    write_tidy(list(events), events_out)
+    split = Split(tuple(train_all.hashes), tuple(test.hashes), full.seed, full.train_fraction)
+    return TrialData(tuple(train), tuple(validation), tuple(test), split, str(Path(events_out).resolve()))
+
+
+# --- one trial ----------------------------------------------------------------------------------
+def _val(row: dict) -> dict[str, float]:
+    """Validation metrics of a trainer metrics row (the trainer's ``test_*``: see the module doc)."""
+    return {f"val_{k}": float(row[f"test_{k}"]) for k in (*METRICS, "collisions")}
+
+
+def selection_score(val: dict[str, Any]) -> float:
+    """Higher is better: how a trial's model is chosen on validation, within and across trials
+    (the trainer's "quality" rule: models meeting the quality bar first, then by reward)."""
+    from train.config import selection_score as score
+
+    m = {k[len("val_"):]: v for k, v in val.items() if k.startswith("val_")}
+    return score(m, "quality") if all(math.isfinite(float(v)) for v in m.values()) else -math.inf
+
+
+def _audit(run_dir: Path, event: str, **extra: Any) -> None:
+    line = json.dumps({"event": event, "time": time.time(), "pid": os.getpid(), **extra})
+    with open(run_dir / ATTEMPTS_FILE, "a", encoding="utf-8") as fh:
+        fh.write(line + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def attempts(run_dir: Path) -> list[dict]:
+    """The trial's audit lines: {"event": "start" | "end" | "already-finished", ...}."""
+    path = Path(run_dir) / ATTEMPTS_FILE
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+
+
+def _identity(params: dict[str, Any], cfg) -> dict[str, Any]:
+    return {"seed": cfg.seed, "preset": params.get("preset", DEFAULT_PRESET),
+            "personality": params.get("personality", DEFAULT_PERSONALITY)}
+
+
+def run_trial(params: dict[str, Any], data: TrialData, run_dir: str | Path,
+              report: Callable[[dict[str, Any]], None]) -> dict[str, Any]:
+    """Train one trial in ``run_dir`` and return its results row; ``report`` gets the metrics
+    of the model selected so far (on validation) after each evaluation."""
+    import torch
+
+    from runtime.simulation import Trajectories
+    from train import ddpg
+    from train.config import to_dict
+
+    torch.set_num_threads(1)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    final_path = run_dir / FINAL_FILE
+    if final_path.is_file():  # finished before the driver was stopped: never train twice
+        _audit(run_dir, "already-finished")
+        return json.loads(final_path.read_text(encoding="utf-8"))
+    cfg = build_config(params)
+    trainer_dir = run_dir / TRAINER_DIR
+    resume = (trainer_dir / ddpg.STATE_FILE).is_file()
+    _audit(run_dir, "start", resume=resume)
+    write_text_atomic(run_dir / "config.json", json.dumps({**to_dict(cfg), "select_on": "validation"},
+                                                          indent=1, sort_keys=True) + "\n")
+    write_json_atomic(run_dir / "run.json", {"preset": params.get("preset", DEFAULT_PRESET),
+                                             "event_files": [data.event_file], "sweep_params": params}, indent=1)
+    data.split.save(run_dir / "split.json")
+
+    identity = _identity(params, cfg)
+    selected = partial_row(run_dir, params) if resume else None
+    t0 = time.perf_counter()
+
+    def on_eval(row: dict) -> None:
+        nonlocal selected
+        if row["best"] or selected is None:
+            selected = {**_val(row), "selected_episode": int(row["episode"]), "selected_eval": int(row["eval"])}
+        evaluation = (int(row["episode"]) - 1) * cfg.evals_per_episode + int(row["eval"])
+        report({"evaluation": evaluation, **identity, **selected, "val_score": selection_score(selected),
+                "val_mean_step_reward_now": float(row["test_mean_step_reward"]),
+                "attempt_wall_s": time.perf_counter() - t0})
+
+    result = ddpg.train(cfg, list(data.train), list(data.validation), trainer_dir, resume=resume, progress=False,
+                        on_eval=on_eval)
+    if result.interrupted:
+        raise KeyboardInterrupt(f"{run_dir}: training interrupted")
+    best = _val(result.best)
+    actor = ddpg.load_actor(trainer_dir / ddpg.BEST_FILE)
+    test = ddpg.evaluate(actor, list(data.test), Trajectories.human(list(data.test)))
+    summary = json.loads((trainer_dir / ddpg.SUMMARY_FILE).read_text(encoding="utf-8"))
+    final = {
+        "trial_id": run_dir.name, **identity, **params,
+        **{f"val_{k}": best[f"val_{k}"] for k in METRICS},
+        **{f"test_{k}": float(test[k]) for k in METRICS},
+        "collisions": int(test["collisions"]), "train_wall_s": float(summary["train_wall_s"]),
+        "status": STATUS_FINISHED,
+        "val_collisions": int(best["val_collisions"]), "val_score": selection_score(best),
+        "selected_episode": int(result.best["episode"]), "selected_eval": int(result.best["eval"]),
+        "evaluations": len(result.rows), "train_events": len(data.train), "validation_events": len(data.validation),
+        "test_events": int(test["events"]),
+    }
+    write_json_atomic(final_path, final, indent=1)
+    # cf-export's model card reads the training wall time from the run folder's timing.csv.
+    write_text_atomic(run_dir / "timing.csv", f"train_wall_s\n{final['train_wall_s']!r}\n")
+    _audit(run_dir, "end")
+    return final
+
+
+# --- what a trial folder holds --------------------------------------------------------------------
+def final_row(run_dir: str | Path) -> dict[str, Any] | None:
+    path = Path(run_dir) / FINAL_FILE
+    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
+
+
+def _metrics_rows(run_dir: Path) -> list[dict[str, float]]:
+    from train import ddpg
+    from train.figures import read_metrics_csv
+
+    try:
+        return read_metrics_csv(run_dir / TRAINER_DIR) if (run_dir / TRAINER_DIR / ddpg.METRICS_FILE).is_file() else []
+    except ValueError:
+        return []
+
+
+def partial_row(run_dir: str | Path, params: dict[str, Any]) -> dict[str, Any] | None:
+    """The validation metrics of the model selected so far by an unfinished trial (None before
+    its first evaluation)."""
+    rows = [r for r in _metrics_rows(Path(run_dir)) if r.get("best")]
+    if not rows:
+        return None
+    r = rows[-1]
+    return {**_val(r), "selected_episode": int(r["episode"]), "selected_eval": int(r["eval"])}
+
+
+def history(run_dir: str | Path) -> list[tuple[float, float]]:
+    """(training episodes done, validation mean step reward) after each evaluation."""
+    rows = _metrics_rows(Path(run_dir))
+    evals = max((r.get("eval", 1.0) for r in rows), default=1.0) or 1.0
+    return [(r["episode"] - 1 + r.get("eval", evals) / evals, r["test_mean_step_reward"]) for r in rows]
+
+
+def export_inputs(run_dir: str | Path) -> tuple[Path, Path]:
+    """(checkpoint, run folder) of a finished trial, as ``cf-export --checkpoint --run-dir`` take them."""
+    from train import ddpg
+
+    run_dir = Path(run_dir)
+    return run_dir / TRAINER_DIR / ddpg.BEST_FILE, run_dir
+
+
+def identity_of(params: dict[str, Any]) -> dict[str, Any]:
+    """seed, preset and personality of a trial from its parameters (the preset's seed by default)."""
+    return _identity(params, build_config(params))
+
