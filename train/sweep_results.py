@@ -87,6 +87,7 @@ def write_table(rows: Sequence[dict[str, Any]], cols: Sequence[str], out: Path) 
     import pandas as pd
 
     frame = pd.DataFrame([{c: r.get(c) for c in cols} for r in rows], columns=list(cols))
+    frame["collisions"] = frame["collisions"].astype("Int64")  # integers, empty where not scored
     csv_path, parquet_path = Path(out) / TABLE_FILE, Path(out) / PARQUET_FILE
     with atomic_path(csv_path) as tmp:
         frame.to_csv(tmp, index=False)

@@ -9,6 +9,7 @@ restored sweep. The trainer itself is reached only through ``train.sweep_trial``
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from pathlib import Path
@@ -83,14 +84,17 @@ def _scheduler(cfg: SweepConfig):
         return None
     from ray.tune.schedulers import ASHAScheduler
 
-    return ASHAScheduler(time_attr=TIME_ATTR, max_t=horizon(cfg), grace_period=cfg.grace_period,
+    # One past the last evaluation: ASHA stops every trial that reaches max_t, and a trial must
+    # live past its last evaluation to score its selected model on test and write its row.
+    return ASHAScheduler(time_attr=TIME_ATTR, max_t=horizon(cfg) + 1, grace_period=cfg.grace_period,
                          reduction_factor=cfg.reduction_factor)
 
 
-def trial_name(trial) -> str:
-    """``trial_NNNN``: the trial's number in the search algorithm's order (its tag's prefix)."""
+def trial_name(trial, first: int = 0) -> str:
+    """``trial_NNNN``, from 0: the trial's number in the search algorithm's order (its tag's
+    prefix, which Tune's grid/random generator counts from 0 and its searcher wrapper from 1)."""
     number = str(trial.experiment_tag).split("_", 1)[0]
-    return f"trial_{int(number):04d}" if number.isdigit() else f"trial_{trial.trial_id}"
+    return f"trial_{int(number) - first:04d}" if number.isdigit() else f"trial_{trial.trial_id}"
 
 
 def _trainable(params: dict[str, Any], data: sweep_trial.TrialData | None = None, trials_dir: str = "") -> None:
@@ -103,8 +107,8 @@ def _trainable(params: dict[str, Any], data: sweep_trial.TrialData | None = None
 
 
 class _Progress:
-    """A progress bar over trials on the driver (a ``tune.Callback``; the bar is not pickled
-    with the experiment, so a restored sweep draws a new one)."""
+    """A progress bar over trials on the driver (a ``tune.Callback``). The bar is not pickled with
+    the experiment: a restored sweep draws a new one, counting the trials already done."""
 
     def __init__(self, total: int, enabled: bool) -> None:
         self.total, self.enabled, self.bar = total, enabled, None
@@ -112,18 +116,17 @@ class _Progress:
     def __getstate__(self) -> dict:
         return {"total": self.total, "enabled": self.enabled, "bar": None}
 
-    def _bar(self):
+    def open(self) -> None:
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(total=self.total, unit="trial", desc="cf-sweep", disable=not self.enabled, dynamic_ncols=True)
+
+    def done(self, trials, trial, how: str) -> None:
         if self.bar is None:
-            from tqdm.auto import tqdm
-
-            self.bar = tqdm(total=self.total, unit="trial", desc="cf-sweep", disable=not self.enabled,
-                            dynamic_ncols=True)
-        return self.bar
-
-    def done(self, trial, how: str) -> None:
-        bar = self._bar()
-        bar.update(1)
-        bar.set_postfix_str(f"{trial_name(trial)} {how}")
+            self.open()
+        self.bar.n = sum(t.status in ("TERMINATED", "ERROR") for t in trials) + (trial.status not in
+                                                                                 ("TERMINATED", "ERROR"))
+        self.bar.set_postfix_str(f"{trial} {how}")
 
     def close(self) -> None:
         if self.bar is not None:
@@ -134,11 +137,14 @@ def _callback(total: int, enabled: bool):
     from ray import tune
 
     class Progress(_Progress, tune.Callback):
+        def setup(self, *args, **info):
+            self.open()
+
         def on_trial_complete(self, iteration, trials, trial, **info):
-            self.done(trial, "done")
+            self.done(trials, trial, "done")
 
         def on_trial_error(self, iteration, trials, trial, **info):
-            self.done(trial, "error")
+            self.done(trials, trial, "error")
 
         def on_experiment_end(self, trials, **info):
             self.close()
@@ -175,15 +181,16 @@ def fit(cfg: SweepConfig, data: sweep_trial.TrialData, out: Path, *, progress: b
         tuner = tune.Tuner.restore(str(exp_dir), trainable, resume_unfinished=True, resume_errored=False,
                                    restart_errored=True, param_space=param_space(cfg))
     else:
+        name = functools.partial(trial_name, first=1 if cfg.algorithm == "optuna" else 0)
         tuner = tune.Tuner(
             trainable, param_space=param_space(cfg),
             tune_config=tune.TuneConfig(metric=METRIC, mode=MODE, search_alg=_search_alg(cfg),
                                         scheduler=_scheduler(cfg), num_samples=cfg.num_samples,
-                                        trial_name_creator=trial_name, trial_dirname_creator=trial_name,
+                                        trial_name_creator=name, trial_dirname_creator=name,
                                         # one worker process (Ray, torch imported) serves trial after trial
                                         reuse_actors=True),
             run_config=tune.RunConfig(name=cfg.name, storage_path=str(storage), verbose=0,
                                       callbacks=[_callback(expected_trials(cfg), progress)]))
     results = tuner.fit()
     analysis = tune.ExperimentAnalysis(str(exp_dir))
-    return results, {trial_name(t): t.status for t in analysis.trials}
+    return results, {str(t): t.status for t in analysis.trials}
