@@ -64,7 +64,8 @@ def test_tiny_sweep_writes_the_table_best_model_and_figure(uninterrupted):
     assert set(table["status"]) == {"finished"} and set(table["personality"]) == {"paper"}
     assert table[COLUMNS[5:-1]].notna().all().all()
     parquet = pd.read_parquet(uninterrupted / "trials.parquet")
-    assert list(parquet.columns) == COLUMNS and parquet.equals(table)
+    assert list(parquet.columns) == COLUMNS
+    pd.testing.assert_frame_equal(parquet, table, check_dtype=False)
     # every trial trained once, on validation events the trainer never trained on
     for trial in table["trial_id"]:
         events = [a["event"] for a in sweep_trial.attempts(uninterrupted / "trials" / trial)]

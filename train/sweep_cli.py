@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as exc:
         print(f"cf-sweep: error: {exc}", file=sys.stderr)
         return EXIT_TRIAL_ERRORS
-    for line in sweep_results.summary_lines(rows, best):
+    for line in sweep_results.summary_lines(rows, best, total):
         print(f"cf-sweep: {line}", file=sys.stderr)
     print(f"cf-sweep: wrote {csv_path}, {out / sweep_results.PARQUET_FILE}, {out / sweep_figure.FIGURE_FILE}"
           f"{', ' + str(out / sweep_results.BEST_FOLDER) if best else ''}", file=sys.stderr)

@@ -129,11 +129,11 @@ def export_best(best: dict[str, dict[str, Any]], trials_dir: Path, out: Path, ev
     return written
 
 
-def summary_lines(rows: Sequence[dict[str, Any]], best: dict[str, dict[str, Any]]) -> list[str]:
+def summary_lines(rows: Sequence[dict[str, Any]], best: dict[str, dict[str, Any]], total: int) -> list[str]:
     counts: dict[str, int] = {}
     for r in rows:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
-    lines = [f"{len(rows)} trial(s): " + ", ".join(f"{n} {s}" for s, n in sorted(counts.items()))]
+    lines = [f"{len(rows)} of {total} trial(s) created: " + ", ".join(f"{n} {s}" for s, n in sorted(counts.items()))]
     for p, r in sorted(best.items()):
         lines.append(f"best {p}: {r['trial_id']} (seed {r['seed']}, preset {r['preset']}): validation reward "
                      f"{r['val_mean_step_reward']:.4f}, |jerk| p99 {r['val_jerk_abs_p99_mps3']:.2f}; "
@@ -142,4 +142,5 @@ def summary_lines(rows: Sequence[dict[str, Any]], best: dict[str, dict[str, Any]
 
 
 def dumps_meanings() -> str:
+    """trials.columns.json: what each column of the table holds."""
     return json.dumps(column_meanings(), indent=1) + "\n"

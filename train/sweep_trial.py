@@ -178,6 +178,21 @@ def _identity(params: dict[str, Any], cfg) -> dict[str, Any]:
             "personality": params.get("personality", DEFAULT_PERSONALITY)}
 
 
+def _set_aside_if_other(run_dir: Path, params: dict[str, Any]) -> None:
+    """A folder left by a trial of the same name but other parameters (a search algorithm that
+    suggested anew after a restore) is renamed ``<name>.discarded-N``, never resumed."""
+    run_file = run_dir / "run.json"
+    if not run_file.is_file():
+        return
+    recorded = json.loads(run_file.read_text(encoding="utf-8")).get("sweep_params")
+    if recorded == json.loads(json.dumps(params)):
+        return
+    n = 1
+    while run_dir.with_name(f"{run_dir.name}.discarded-{n}").exists():
+        n += 1
+    run_dir.rename(run_dir.with_name(f"{run_dir.name}.discarded-{n}"))
+
+
 def run_trial(params: dict[str, Any], data: TrialData, run_dir: str | Path,
               report: Callable[[dict[str, Any]], None]) -> dict[str, Any]:
     """Train one trial in ``run_dir`` and return its results row; ``report`` gets the metrics
@@ -190,6 +205,7 @@ def run_trial(params: dict[str, Any], data: TrialData, run_dir: str | Path,
 
     torch.set_num_threads(1)
     run_dir = Path(run_dir)
+    _set_aside_if_other(run_dir, params)
     run_dir.mkdir(parents=True, exist_ok=True)
     final_path = run_dir / FINAL_FILE
     if final_path.is_file():  # finished before the driver was stopped: never train twice

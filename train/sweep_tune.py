@@ -158,12 +158,11 @@ def start_ray(address: str | None, num_cpus: int | None, object_store_mb: int, v
 
     import ray
 
-    common = {"include_dashboard": False, "log_to_driver": verbose,
-              "logging_level": logging.INFO if verbose else logging.WARNING}
-    if address:
+    common = {"log_to_driver": verbose, "logging_level": logging.INFO if verbose else logging.WARNING}
+    if address:  # a cluster is sized and configured by its own `ray start`
         ray.init(address=address, **common)
     else:
-        ray.init(num_cpus=num_cpus, object_store_memory=object_store_mb * 2**20, **common)
+        ray.init(num_cpus=num_cpus, object_store_memory=object_store_mb * 2**20, include_dashboard=False, **common)
 
 
 def fit(cfg: SweepConfig, data: sweep_trial.TrialData, out: Path, *, progress: bool = True):
