@@ -162,7 +162,10 @@ def start_ray(address: str | None, num_cpus: int | None, object_store_mb: int, v
     if address:  # a cluster is sized and configured by its own `ray start`
         ray.init(address=address, **common)
     else:
-        ray.init(num_cpus=num_cpus, object_store_memory=object_store_mb * 2**20, include_dashboard=False, **common)
+        # "local": a new Ray of our own, even where `ray start` left a cluster on this machine
+        # (plain ray.init() would join that one)
+        ray.init(address="local", num_cpus=num_cpus, object_store_memory=object_store_mb * 2**20,
+                 include_dashboard=False, **common)
 
 
 def fit(cfg: SweepConfig, data: sweep_trial.TrialData, out: Path, *, progress: bool = True):
