@@ -74,7 +74,7 @@ def collect(cfg: SweepConfig, results, statuses: dict[str, str], trials_dir: Pat
             status = "stopped"
         else:
             status = "unfinished"
-        so_far = sweep_trial.partial_row(run_dir, params) or {}
+        so_far = sweep_trial.partial_row(run_dir) or {}
         wall = (result.metrics or {}).get("attempt_wall_s", math.nan)
         rows.append({"trial_id": name, **params, **sweep_trial.identity_of(params),
                      **{k: so_far.get(k, math.nan) for k in VAL}, **{k: math.nan for k in TEST},

@@ -149,12 +149,14 @@ def _val(row: dict) -> dict[str, float]:
 
 
 def selection_score(val: dict[str, Any]) -> float:
-    """Higher is better: how a trial's model is chosen on validation, within and across trials
-    (the trainer's "quality" rule: models meeting the quality bar first, then by reward)."""
+    """Higher is better: the score of a row's validation metrics by the trainer's "quality" rule
+    (models meeting the quality bar first, then by reward). Tune optimises it, and the best
+    trial per personality is chosen by it; within a trial the trainer selects by its preset's
+    ``select_metric``."""
     from train.config import selection_score as score
 
-    m = {k[len("val_"):]: v for k, v in val.items() if k.startswith("val_")}
-    return score(m, "quality") if all(math.isfinite(float(v)) for v in m.values()) else -math.inf
+    m = {k: float(val[f"val_{k}"]) for k in (*METRICS, "collisions")}
+    return score(m, "quality") if all(math.isfinite(v) for v in m.values()) else -math.inf
 
 
 def _audit(run_dir: Path, event: str, **extra: Any) -> None:
@@ -222,7 +224,7 @@ def run_trial(params: dict[str, Any], data: TrialData, run_dir: str | Path,
     data.split.save(run_dir / "split.json")
 
     identity = _identity(params, cfg)
-    selected = partial_row(run_dir, params) if resume else None
+    selected = partial_row(run_dir) if resume else None
     t0 = time.perf_counter()
 
     def on_eval(row: dict) -> None:
@@ -276,7 +278,7 @@ def _metrics_rows(run_dir: Path) -> list[dict[str, float]]:
         return []
 
 
-def partial_row(run_dir: str | Path, params: dict[str, Any]) -> dict[str, Any] | None:
+def partial_row(run_dir: str | Path) -> dict[str, Any] | None:
     """The validation metrics of the model selected so far by an unfinished trial (None before
     its first evaluation)."""
     rows = [r for r in _metrics_rows(Path(run_dir)) if r.get("best")]
