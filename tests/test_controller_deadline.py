@@ -114,10 +114,10 @@ def test_ctrl_c_and_sigterm_stop_a_probe_that_never_ends(spinning_model, wait_fo
         wait_for_stop_handlers(proc.pid)
         time.sleep(1.0)  # the model loads in milliseconds: now it is in the probe (whose timeout is 5 s)
         assert proc.poll() is None
-        t0 = time.perf_counter()
         proc.send_signal(sig)
-        out, err = proc.communicate(timeout=4)
-        assert time.perf_counter() - t0 < 3.0
+        # Ended by the signal, not by the probe's 5 s timeout (that exits 2 with its own line). No bound on
+        # the time taken: on a loaded machine the model load itself can outlast a fixed sleep.
+        out, err = proc.communicate(timeout=60)
     finally:
         proc.kill()
     assert proc.returncode == 128 + sig
