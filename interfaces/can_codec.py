@@ -1,25 +1,18 @@
 """The car-following CAN messages: pack, unpack and check them (``car_following.dbc``).
 
-The DBC file beside this module is the single description of the bus; cantools packs
-and unpacks its signals. This module adds what a DBC cannot say: the CRC-8, the rolling
-counter and the receiver's checks.
-
-Frames (little-endian signals; details and comments in the DBC):
-
-================  ======  ===  =====================================================
-frame             id      dlc  signals (resolution, valid range)
-================  ======  ===  =====================================================
-``CF_SENSOR``     0x200   8    GAP_M (0.01 m, 0..250), EGO_SPEED_MPS (0.01 m/s, 0..70),
-                               REL_SPEED_MPS (0.01 m/s, -50..50), LEAD_VALID, COUNTER, CRC
-``CF_ACCEL_CMD``  0x180   4    ACCEL_CMD_MPS2 (0.001 m/s^2, -3.5..3.5),
-                               CONTROLLER_STATE (0 ACTIVE, 1 FALLBACK, 2 OVERRIDE), COUNTER, CRC
-================  ======  ===  =====================================================
+The DBC file beside this module is the single description of the bus: every frame id,
+signal name, scale and valid range used anywhere in the project is read from it here
+(``python -m interfaces.can_codec`` prints them as the table in ``docs/can.md``). The
+decoded frame types are generated from it too: a ``CF_SENSOR`` frame has one field per
+signal, named after it (``GAP_M`` -> ``gap_m``), plus ``counter``. This module adds what a
+DBC cannot say: the CRC-8, the rolling counter and the receiver's checks, the way
+opendbc's ``CANPacker`` / ``CANParser`` fill and check counters and checksums.
 
 **Values out of range.** The sender saturates a finite value into the signal's valid
 range (a radar reports 250 m, not 300 m) and encodes a non-finite value as the
 signal-not-available raw value (all ones unsigned, most negative signed), which lies
 outside the valid range. The receiver rejects every frame whose decoded value is outside
-the valid range (status ``range``): a NaN never comes out of :func:`decode_sensor`.
+the valid range (status ``range``): a NaN never comes out of :meth:`CanCodec.decode`.
 
 **CRC.** AUTOSAR CRC8H2F (polynomial 0x2F, initial value 0xFF, final XOR 0xFF, not
 reflected; check value 0xDF for ``b"123456789"``), computed over the frame id as two
@@ -27,53 +20,75 @@ bytes (low, high), so a frame cannot pass for another id, then over every payloa
 before the CRC byte (the CRC is the last byte of each frame).
 
 **Receiver checks** (:class:`RxChecker`, one per received message, fed every frame from
-the bus and told when each period ends), in order: unknown id (counted, ignored), wrong
-DLC, CRC, counter, range. The counter rules, with ``d = (counter - last) mod 16``:
+the bus with its receive time, and told when each period begins and ends), in order:
 
-* ``d == 0``: the same counter again, a duplicated frame or a frozen counter -> ``repeated``.
-* ``1 <= d <= MAX_COUNTER_JUMP`` (13): accepted; ``d - 1`` frames are missing. Frames
-  that arrived corrupt (CRC, DLC) in between are already counted as such, so
-  ``frames_lost`` grows by ``d - 1`` minus those: every frame sent ends up in exactly one
-  bucket (accepted, crc, dlc, repeated, late, range, or lost).
-* ``d`` in 14, 15 (at most ``MAX_LATE_FRAMES`` = 2 behind): an old frame arriving after
-  newer ones -> ``late`` (rejected; if it was counted lost, it is taken off ``frames_lost``).
-* After more than ``MAX_COUNTER_JUMP`` periods without a trusted frame (a long outage),
-  the counter cannot tell how many frames were lost (it wraps at 16): the next frame is
-  accepted as a resynchronisation (``resyncs``) and no loss is inferred.
+1. unknown id (counted, ignored); frames of the other message (ignored);
+2. **age**: a frame received more than ``max_age_s`` (one period) before the period's
+   deadline is ``aged``: it is never used as fresh, whatever it carries (a frame that sat
+   in a queue behind a flood);
+3. wrong DLC, CRC;
+4. the rolling counter, with ``d = (counter - last) mod 16``:
 
-**Stale**: no accepted frame for ``STALE_PERIODS`` (3, the runtime's rule) consecutive
-periods, or none yet.
+   * ``d == 0``: the same counter again, a duplicated frame or a frozen counter ->
+     ``repeated``; but a *different* frame with the counter just accepted, in the same
+     period, is a second sender -> ``replayed``. This is how a replay shows: a captured
+     frame sent again just before the real one, with the counter the receiver expects
+     next, is accepted, and the real frame then arrives with the same counter.
+   * ``1 <= d <= MAX_COUNTER_JUMP`` (13): ``d - 1`` frames are missing, which must be
+     possible: at one frame per period, no more frames can be missing than periods (or
+     periods of receive time) have passed since the last trusted frame. A jump beyond
+     that (a replayed or forged frame from further ahead, a sender that reset its
+     counter) -> ``impossible_loss``, rejected. Two frames in one period received less
+     than half a period apart cannot both come from one sender at one frame per period
+     -> ``replayed``. Otherwise accepted; frames that arrived corrupt, aged or impossible
+     in between are already counted as such, so ``frames_lost`` grows by ``d - 1`` minus
+     those: every frame sent ends up in exactly one bucket (accepted, crc, dlc, repeated,
+     late, range, aged, impossible_loss, replayed, or lost).
+   * ``d`` in 14, 15 (at most ``MAX_LATE_FRAMES`` = 2 behind): an old frame arriving after
+     newer ones -> ``late`` (rejected; if it was counted lost, it is taken off ``frames_lost``).
+   * After more than ``MAX_COUNTER_JUMP`` periods without a trusted frame (a long outage),
+     the counter cannot tell how many frames were lost (it wraps at 16): the next frame is
+     accepted as a resynchronisation (``resyncs``) and no loss is inferred.
+5. range.
+
+What the checks cannot do: without message authentication (a MAC and freshness value
+per frame, as AUTOSAR SecOC adds), a forged frame that carries a valid counter, a valid
+CRC and new values, sent in place of the real one, cannot be told apart from it. The
+counter and CRC guard against faults, not against an attacker on the bus; the checks
+above only catch the attacks that leave a trace (two frames for one counter, two frames
+closer than one sender sends them, a jump the clock rules out). A copy of an earlier
+frame is not recognised by its bytes: frames repeat legitimately (a command saturated at
+3 m/s^2, a car standing still, with the counter where it was 16 frames before).
+
+Staleness over several periods (no fresh frame for ``runtime.supervisor.STALE_PERIODS``)
+is the supervisor's rule, applied to the readings; the receiver only says whether a
+period brought a fresh frame.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, make_dataclass
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import cantools
-
-from runtime.contracts import ControllerState
 
 DBC_PATH = Path(__file__).with_name("car_following.dbc")
 
 SENSOR_MESSAGE = "CF_SENSOR"
+"""Vehicle -> controller: the radar and ego-speed measurement."""
 COMMAND_MESSAGE = "CF_ACCEL_CMD"
-SENSOR_FRAME_ID = 0x200
-COMMAND_FRAME_ID = 0x180
+"""Controller -> vehicle: the acceleration command."""
 COUNTER_SIGNAL = "COUNTER"
 CRC_SIGNAL = "CRC"
-COUNTER_MODULO = 16
 
-STALE_PERIODS = 3
-"""Periods without an accepted sensor frame after which the input is stale (runtime rule)."""
-MAX_COUNTER_JUMP = 13
-"""Largest counter step still read as 'frames lost' (up to 12 in a row); also the number
-of periods without a trusted frame after which the counter is resynchronised."""
-MAX_LATE_FRAMES = COUNTER_MODULO - 1 - MAX_COUNTER_JUMP
-"""How far behind the newest frame an old frame may be to be recognised as late (2)."""
+MAX_LATE_FRAMES = 2
+"""How far behind the newest frame an old frame may be to be recognised as late."""
+MIN_SPACING_PERIODS = 0.5
+"""Two frames of one sender are at least this many periods apart (it sends one per period)."""
 
 # Receiver statuses. The ones that reject a frame of the checked message map to the
 # ``SensorReading.fault`` names below.
@@ -83,9 +98,18 @@ DLC = "dlc"
 REPEATED = "repeated"
 LATE = "late"
 RANGE = "range"
+AGED = "aged"
+REPLAYED = "replayed"
+IMPOSSIBLE_LOSS = "impossible_loss"
 UNKNOWN_ID = "unknown_id"
 IGNORED = "ignored"
-FAULT_OF_STATUS: Mapping[str, str] = {CRC: "crc", DLC: "dlc", REPEATED: "counter", LATE: "counter", RANGE: "range"}
+FAULT_OF_STATUS: Mapping[str, str] = {
+    CRC: "crc", DLC: "dlc", REPEATED: "counter", LATE: "counter", RANGE: "range", AGED: "stale_age",
+    REPLAYED: "replayed", IMPOSSIBLE_LOSS: "impossible_loss",
+}
+INTRUSION_FAULTS = frozenset({FAULT_OF_STATUS[REPLAYED], FAULT_OF_STATUS[IMPOSSIBLE_LOSS]})
+"""Faults that mark the whole period, even when a valid frame came too: someone else is
+sending this message, so no frame of the period can be trusted."""
 
 
 # --- CRC-8 ---------------------------------------------------------------------------------
@@ -124,28 +148,7 @@ def frame_crc(frame_id: int, payload: bytes | bytearray) -> int:
     return crc8_h2f(bytes((frame_id & 0xFF, (frame_id >> 8) & 0xFF)) + bytes(payload))
 
 
-# --- decoded frames ------------------------------------------------------------------------
-@dataclass(frozen=True)
-class SensorFrame:
-    """A decoded, checked ``CF_SENSOR`` frame (physical values, within the valid ranges)."""
-
-    gap_m: float
-    ego_speed_mps: float
-    relative_speed_mps: float
-    """Lead minus ego speed; positive: the gap opens."""
-    lead_valid: bool
-    counter: int
-
-
-@dataclass(frozen=True)
-class CommandFrame:
-    """A decoded, checked ``CF_ACCEL_CMD`` frame."""
-
-    accel_mps2: float
-    state: ControllerState
-    counter: int
-
-
+# --- the DBC, read once ----------------------------------------------------------------------
 class FrameError(ValueError):
     """A frame that fails a check; ``reason`` is one of ``dlc``, ``crc``, ``range``, ``unknown_id``."""
 
@@ -155,18 +158,62 @@ class FrameError(ValueError):
 
 
 @dataclass(frozen=True)
-class _SignalSpec:
+class SignalSpec:
+    """One signal of the DBC, as the codec uses it."""
+
     name: str
+    """The DBC's name (``GAP_M``)."""
+    field: str
+    """The decoded frame's field (``gap_m``)."""
+    kind: type
+    """bool (one unsigned bit), int (an enumeration, ``VAL_``) or float (scaled)."""
     scale: float
     offset: float
     minimum: float
     maximum: float
+    unit: str
     raw_min: int
     raw_max: int
     """Valid raw range, from the DBC's [min|max]."""
     sna: int
     """Signal-not-available raw value (outside the valid range)."""
-    is_signed: bool
+    choices: Mapping[int, str]
+    comment: str
+
+
+@dataclass(frozen=True)
+class MessageSpec:
+    """One message of the DBC: its id, length, payload signals and generated frame type."""
+
+    name: str
+    frame_id: int
+    length: int
+    senders: tuple[str, ...]
+    signals: tuple[SignalSpec, ...]
+    """Every signal but COUNTER and CRC, in DBC order."""
+    counter_modulo: int
+    frame_type: type
+    """The frozen dataclass of a decoded frame: one field per signal, then ``counter``."""
+    comment: str
+    by_name: Mapping[str, SignalSpec] = field(repr=False)
+
+
+def _field_name(signal: str) -> str:
+    return signal.lower()
+
+
+def _class_name(message: str) -> str:
+    return "".join(part.title() for part in message.split("_")) + "Frame"
+
+
+def _signal_spec(s: Any) -> SignalSpec:
+    lo = round((s.minimum - s.offset) / s.scale)
+    hi = round((s.maximum - s.offset) / s.scale)
+    sna = -(1 << (s.length - 1)) if s.is_signed else (1 << s.length) - 1
+    choices = {int(k): str(v) for k, v in (s.choices or {}).items()}
+    kind = bool if (s.length == 1 and not s.is_signed) else int if choices else float
+    return SignalSpec(s.name, _field_name(s.name), kind, float(s.scale), float(s.offset), float(s.minimum),
+                      float(s.maximum), s.unit or "", min(lo, hi), max(lo, hi), sna, choices, s.comment or "")
 
 
 class CanCodec:
@@ -175,9 +222,8 @@ class CanCodec:
     def __init__(self, dbc_path: str | Path = DBC_PATH) -> None:
         self.path = Path(dbc_path)
         self.db = cantools.database.load_file(str(self.path), database_format="dbc", strict=True)
-        self.sensor = self.db.get_message_by_name(SENSOR_MESSAGE)
-        self.command = self.db.get_message_by_name(COMMAND_MESSAGE)
-        self._specs: dict[int, dict[str, _SignalSpec]] = {}
+        self.messages: dict[str, MessageSpec] = {}
+        self._by_id: dict[int, MessageSpec] = {}
         for msg in self.db.messages:
             names = [s.name for s in msg.signals]
             if names[-1] != CRC_SIGNAL or COUNTER_SIGNAL not in names:
@@ -186,29 +232,40 @@ class CanCodec:
             crc = msg.get_signal_by_name(CRC_SIGNAL)
             if crc.start != 8 * (msg.length - 1) or crc.length != 8:
                 raise ValueError(f"{self.path}: {msg.name}.{CRC_SIGNAL} must be the last byte")
-            specs = {}
-            for s in msg.signals:
-                lo = round((s.minimum - s.offset) / s.scale)
-                hi = round((s.maximum - s.offset) / s.scale)
-                sna = -(1 << (s.length - 1)) if s.is_signed else (1 << s.length) - 1
-                specs[s.name] = _SignalSpec(s.name, float(s.scale), float(s.offset), float(s.minimum),
-                                            float(s.maximum), min(lo, hi), max(lo, hi), sna, s.is_signed)
-            self._specs[msg.frame_id] = specs
-        self.frame_ids = frozenset(self._specs)
+            signals = tuple(_signal_spec(s) for s in msg.signals if s.name not in (COUNTER_SIGNAL, CRC_SIGNAL))
+            frame_type = make_dataclass(
+                _class_name(msg.name), [(s.field, s.kind) for s in signals] + [("counter", int)], frozen=True,
+                namespace={"__doc__": f"A decoded, checked {msg.name} frame (fields from {self.path.name}): "
+                                      f"{msg.comment or ''}",
+                           "__module__": __name__})
+            spec = MessageSpec(msg.name, int(msg.frame_id), int(msg.length), tuple(msg.senders), signals,
+                               1 << msg.get_signal_by_name(COUNTER_SIGNAL).length, frame_type, msg.comment or "",
+                               {s.name: s for s in signals})
+            self.messages[msg.name] = spec
+            self._by_id[spec.frame_id] = spec
+        self.frame_ids = frozenset(self._by_id)
 
-    # -- generic ---------------------------------------------------------------------------
-    def message(self, frame_id: int):
-        return self.db.get_message_by_frame_id(frame_id)
+    # -- lookup ------------------------------------------------------------------------------
+    def message(self, key: str | int) -> MessageSpec:
+        """A message by name or frame id."""
+        return self.messages[key] if isinstance(key, str) else self._by_id[key]
 
-    def length(self, frame_id: int) -> int:
-        return int(self.message(frame_id).length)
+    def frame_id(self, message: str) -> int:
+        return self.messages[message].frame_id
 
-    def spec(self, frame_id: int, signal: str) -> _SignalSpec:
-        return self._specs[frame_id][signal]
+    def spec(self, message: str | int, signal: str) -> SignalSpec:
+        """A payload signal by its DBC name."""
+        return self.message(message).by_name[signal]
 
-    def to_raw(self, frame_id: int, signal: str, value: float) -> int:
-        """Raw value of a physical one: saturated into the valid range; non-finite -> SNA."""
-        spec = self._specs[frame_id][signal]
+    # -- raw values ----------------------------------------------------------------------------
+    @staticmethod
+    def to_raw(spec: SignalSpec, value: Any) -> int:
+        """Raw value of a physical one: saturated into the valid range; non-finite -> SNA;
+        an enumeration passes unchanged (the receiver rejects an invalid one)."""
+        if spec.kind is bool:
+            return int(bool(value))
+        if spec.kind is int:
+            return int(value)
         value = float(value)
         if not math.isfinite(value):
             return spec.sna
@@ -216,7 +273,7 @@ class CanCodec:
 
     def encode_raw(self, frame_id: int, raw: Mapping[str, int]) -> bytes:
         """Pack raw signal values (every signal but CRC) and append the CRC byte."""
-        msg = self.message(frame_id)
+        msg = self.db.get_message_by_frame_id(frame_id)
         values = {name: int(v) for name, v in raw.items()}
         values[CRC_SIGNAL] = 0
         data = bytearray(msg.encode(values, scaling=False, strict=False))
@@ -225,78 +282,64 @@ class CanCodec:
 
     def decode_raw(self, frame_id: int, data: bytes | bytearray) -> dict[str, int]:
         """Raw signal values of a frame after the DLC and CRC checks (raises FrameError)."""
-        if frame_id not in self._specs:
+        spec = self._by_id.get(frame_id)
+        if spec is None:
             raise FrameError(UNKNOWN_ID, f"unknown frame id 0x{frame_id:X}")
-        msg = self.message(frame_id)
         data = bytes(data)
-        if len(data) != msg.length:
-            raise FrameError(DLC, f"{msg.name}: {len(data)} data bytes, expected {msg.length}")
+        if len(data) != spec.length:
+            raise FrameError(DLC, f"{spec.name}: {len(data)} data bytes, expected {spec.length}")
         crc = frame_crc(frame_id, data[:-1])
         if data[-1] != crc:
-            raise FrameError(CRC, f"{msg.name}: CRC 0x{data[-1]:02X}, expected 0x{crc:02X}")
+            raise FrameError(CRC, f"{spec.name}: CRC 0x{data[-1]:02X}, expected 0x{crc:02X}")
+        msg = self.db.get_message_by_frame_id(frame_id)
         return {k: int(v) for k, v in msg.decode(data, decode_choices=False, scaling=False).items()}
 
-    def to_physical(self, frame_id: int, raw: Mapping[str, int]) -> dict[str, float]:
-        """Physical values of raw ones; raises FrameError('range') outside a valid range."""
-        out = {}
-        for name, spec in self._specs[frame_id].items():
-            if name in (CRC_SIGNAL, COUNTER_SIGNAL):
-                continue
-            r = raw[name]
-            if not spec.raw_min <= r <= spec.raw_max:
-                what = "not available" if r == spec.sna else f"{r * spec.scale + spec.offset:g}"
-                raise FrameError(RANGE, f"{name} = {what}, valid {spec.minimum:g}..{spec.maximum:g}")
-            out[name] = r * spec.scale + spec.offset
-        return out
+    # -- frames ------------------------------------------------------------------------------
+    def encode(self, message: str | int, counter: int = 0, **fields: Any) -> bytes:
+        """A frame of ``message`` from its physical values, one keyword per signal
+        (``codec.encode("CF_SENSOR", 3, gap_m=31.5, ...)``); counter mod the counter's range,
+        CRC filled in. Saturating; NaN/inf -> SNA, which the receiver rejects."""
+        spec = self.message(message)
+        missing = [s.field for s in spec.signals if s.field not in fields]
+        unknown = sorted(set(fields) - {s.field for s in spec.signals})
+        if missing or unknown:
+            raise TypeError(f"{spec.name}: missing {missing}, unknown {unknown}")
+        raw = {s.name: self.to_raw(s, fields[s.field]) for s in spec.signals}
+        raw[COUNTER_SIGNAL] = int(counter) % spec.counter_modulo
+        return self.encode_raw(spec.frame_id, raw)
 
-    # -- CF_SENSOR --------------------------------------------------------------------------
-    def encode_sensor(self, gap_m: float, ego_speed_mps: float, relative_speed_mps: float,
-                      lead_valid: bool = True, counter: int = 0) -> bytes:
-        """A ``CF_SENSOR`` payload (saturating; NaN/inf -> SNA, which the receiver rejects)."""
-        fid = SENSOR_FRAME_ID
-        return self.encode_raw(fid, {
-            "GAP_M": self.to_raw(fid, "GAP_M", gap_m),
-            "EGO_SPEED_MPS": self.to_raw(fid, "EGO_SPEED_MPS", ego_speed_mps),
-            "REL_SPEED_MPS": self.to_raw(fid, "REL_SPEED_MPS", relative_speed_mps),
-            "LEAD_VALID": int(bool(lead_valid)),
-            COUNTER_SIGNAL: counter % COUNTER_MODULO,
-        })
+    def frame_from_raw(self, frame_id: int, raw: Mapping[str, int]) -> Any:
+        """The typed frame of raw values that passed the DLC and CRC checks (raises FrameError('range'))."""
+        spec = self._by_id[frame_id]
+        values: dict[str, Any] = {}
+        for s in spec.signals:
+            r = raw[s.name]
+            if not s.raw_min <= r <= s.raw_max:
+                what = "not available" if r == s.sna else f"{r * s.scale + s.offset:g}"
+                raise FrameError(RANGE, f"{s.name} = {what}, valid {s.minimum:g}..{s.maximum:g}")
+            values[s.field] = s.kind(r) if s.kind is not float else r * s.scale + s.offset
+        return spec.frame_type(counter=raw[COUNTER_SIGNAL], **values)
 
-    def decode_sensor(self, data: bytes | bytearray) -> SensorFrame:
-        """A checked ``CF_SENSOR`` frame (raises FrameError: dlc, crc, range)."""
-        return self.frame_from_raw(SENSOR_FRAME_ID, self.decode_raw(SENSOR_FRAME_ID, data))
-
-    # -- CF_ACCEL_CMD -----------------------------------------------------------------------
-    def encode_command(self, accel_mps2: float, state: ControllerState | int = ControllerState.ACTIVE,
-                       counter: int = 0) -> bytes:
-        """A ``CF_ACCEL_CMD`` payload (saturating into [-3.5, 3.5]; NaN/inf -> SNA)."""
-        fid = COMMAND_FRAME_ID
-        return self.encode_raw(fid, {
-            "ACCEL_CMD_MPS2": self.to_raw(fid, "ACCEL_CMD_MPS2", accel_mps2),
-            "CONTROLLER_STATE": int(state),
-            COUNTER_SIGNAL: counter % COUNTER_MODULO,
-        })
-
-    def decode_command(self, data: bytes | bytearray) -> CommandFrame:
-        """A checked ``CF_ACCEL_CMD`` frame (raises FrameError: dlc, crc, range)."""
-        return self.frame_from_raw(COMMAND_FRAME_ID, self.decode_raw(COMMAND_FRAME_ID, data))
-
-    def decode(self, frame_id: int, data: bytes | bytearray) -> SensorFrame | CommandFrame:
-        """A checked frame of either message (raises FrameError: unknown_id, dlc, crc, range)."""
+    def decode(self, frame_id: int, data: bytes | bytearray) -> Any:
+        """A checked frame of any message of the DBC (raises FrameError: unknown_id, dlc, crc, range)."""
         return self.frame_from_raw(frame_id, self.decode_raw(frame_id, data))
 
-    def frame_from_raw(self, frame_id: int, raw: Mapping[str, int]) -> SensorFrame | CommandFrame:
-        """The typed frame of raw values that passed the DLC and CRC checks (raises FrameError('range'))."""
-        phys = self.to_physical(frame_id, raw)
-        if frame_id == SENSOR_FRAME_ID:
-            return SensorFrame(phys["GAP_M"], phys["EGO_SPEED_MPS"], phys["REL_SPEED_MPS"], bool(raw["LEAD_VALID"]),
-                               raw[COUNTER_SIGNAL])
-        if frame_id == COMMAND_FRAME_ID:
-            return CommandFrame(phys["ACCEL_CMD_MPS2"], ControllerState(raw["CONTROLLER_STATE"]), raw[COUNTER_SIGNAL])
-        raise FrameError(UNKNOWN_ID, f"no typed frame for id 0x{frame_id:X}")
-
-    def resolution(self, frame_id: int, signal: str) -> float:
-        return self._specs[frame_id][signal].scale
+    # -- documentation ---------------------------------------------------------------------------
+    def markdown_table(self) -> str:
+        """The frames as the markdown table of ``docs/can.md`` (kept equal by a test)."""
+        lines = ["| frame | id | DLC | sender | signal | resolution | valid range | unit |",
+                 "|---|---|---|---|---|---|---|---|"]
+        for spec in sorted(self.messages.values(), key=lambda m: m.frame_id, reverse=True):
+            first = f"`{spec.name}` | 0x{spec.frame_id:03X} | {spec.length} | {', '.join(spec.senders)}"
+            for s in spec.signals:
+                rng = ", ".join(f"{k} {v}" for k, v in sorted(s.choices.items())) if s.choices else \
+                    f"{s.minimum:g} .. {s.maximum:g}"
+                lines.append(f"| {first} | `{s.name}` | {s.scale:g} | {rng} | {s.unit} |")
+                first = " |  |  | "
+            bits = self.db.get_message_by_frame_id(spec.frame_id).get_signal_by_name(COUNTER_SIGNAL).length
+            lines.append(f"| {first} | `{COUNTER_SIGNAL}` | 1 | 0 .. {spec.counter_modulo - 1} ({bits} bit) | |")
+            lines.append(f"|  |  |  |  | `{CRC_SIGNAL}` | 1 | CRC8H2F, last byte | |")
+        return "\n".join(lines)
 
 
 @lru_cache(maxsize=1)
@@ -305,28 +348,22 @@ def default_codec() -> CanCodec:
     return CanCodec()
 
 
-def encode_sensor(gap_m: float, ego_speed_mps: float, relative_speed_mps: float, lead_valid: bool = True,
-                  counter: int = 0) -> bytes:
-    return default_codec().encode_sensor(gap_m, ego_speed_mps, relative_speed_mps, lead_valid, counter)
-
-
-def decode_sensor(data: bytes | bytearray) -> SensorFrame:
-    return default_codec().decode_sensor(data)
-
-
-def encode_command(accel_mps2: float, state: ControllerState | int = ControllerState.ACTIVE, counter: int = 0) -> bytes:
-    return default_codec().encode_command(accel_mps2, state, counter)
-
-
-def decode_command(data: bytes | bytearray) -> CommandFrame:
-    return default_codec().decode_command(data)
+SENSOR_FRAME_ID = default_codec().frame_id(SENSOR_MESSAGE)
+COMMAND_FRAME_ID = default_codec().frame_id(COMMAND_MESSAGE)
+COUNTER_MODULO = default_codec().message(SENSOR_MESSAGE).counter_modulo
+MAX_COUNTER_JUMP = COUNTER_MODULO - 1 - MAX_LATE_FRAMES
+"""Largest counter step still read as 'frames lost' (up to 12 in a row); also the number
+of periods without a trusted frame after which the counter is resynchronised (13)."""
+SensorFrame = default_codec().message(SENSOR_MESSAGE).frame_type
+CommandFrame = default_codec().message(COMMAND_MESSAGE).frame_type
 
 
 # --- receiver-side checks --------------------------------------------------------------------
 @dataclass
 class RxCounts:
     """What a receiver saw; each frame of the checked message sent is counted in exactly
-    one of accepted, crc, dlc, repeated, late, range and frames_lost (see the module doc)."""
+    one of accepted, crc, dlc, repeated, late, range, aged, impossible_loss and frames_lost
+    (see the module doc); frames someone else sent are counted as replayed."""
 
     frames: int = 0
     """Frames received, any id."""
@@ -339,6 +376,12 @@ class RxCounts:
     """Old frames arriving after newer ones (delayed, reordered)."""
     range: int = 0
     """Decoded value outside the valid range (SNA / NaN sent, corrupt sender)."""
+    aged: int = 0
+    """Received more than one period before the deadline of the period that read them."""
+    replayed: int = 0
+    """A second frame for one counter in one period, or two frames closer than one sender sends them."""
+    impossible_loss: int = 0
+    """Counter jumps claiming more lost frames than the elapsed time allows."""
     frames_lost: int = 0
     """Frames that never arrived, from the counter."""
     counter_jumps: int = 0
@@ -350,14 +393,11 @@ class RxCounts:
     ignored: int = 0
     """Frames of other DBC messages, remote and error frames (ignored)."""
     periods: int = 0
-    stale_periods: int = 0
-    """Periods that ended stale (after the first accepted frame)."""
-    stale_events: int = 0
-    """Entries into stale (after the first accepted frame)."""
 
     @property
     def rejected(self) -> int:
-        return self.crc + self.dlc + self.repeated + self.late + self.range
+        return (self.crc + self.dlc + self.repeated + self.late + self.range + self.aged + self.replayed
+                + self.impossible_loss)
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -368,8 +408,9 @@ class RxResult:
     """The verdict on one received frame."""
 
     status: str
-    """``ok`` or why not: crc, dlc, repeated, late, range, unknown_id, ignored."""
-    frame: SensorFrame | CommandFrame | None = None
+    """``ok`` or why not: aged, crc, dlc, replayed, repeated, impossible_loss, late, range,
+    unknown_id, ignored."""
+    frame: Any = None
     lost: int = 0
     """Frames found missing before this one (counter jump)."""
     detail: str = ""
@@ -387,30 +428,63 @@ class RxResult:
 class RxChecker:
     """Receiver-side checks of one message (default ``CF_SENSOR``) over a stream of frames.
 
-    Feed every frame from the bus to :meth:`check`; call :meth:`end_period` once per
-    control period (after the frames of that period). Counts in :attr:`counts`.
+    Each control period: :meth:`begin_period` with the period's deadline (optional: without
+    it no frame is aged), :meth:`check` for every frame from the bus with its receive time,
+    then :meth:`end_period`. ``period_s`` is the sender's period, for the age limit (one
+    period, unless ``max_age_s`` says otherwise) and the time allowance of a counter jump.
+    Counts in :attr:`counts`.
     """
 
-    def __init__(self, frame_id: int = SENSOR_FRAME_ID, codec: CanCodec | None = None,
-                 stale_periods: int = STALE_PERIODS) -> None:
+    def __init__(self, message: str | int = SENSOR_MESSAGE, codec: CanCodec | None = None, *,
+                 period_s: float | None = None, max_age_s: float | None = None) -> None:
         self.codec = codec or default_codec()
-        if frame_id not in self.codec.frame_ids:
-            raise ValueError(f"frame id 0x{frame_id:X} is not in {self.codec.path}")
-        self.frame_id = frame_id
-        self.stale_periods = stale_periods
+        try:
+            spec = self.codec.message(message)
+        except KeyError:
+            what = message if isinstance(message, str) else f"frame id 0x{message:X}"
+            raise ValueError(f"{what} is not in {self.codec.path}") from None
+        self.frame_id = spec.frame_id
+        self.modulo = spec.counter_modulo
+        self.period_s = period_s
+        self.max_age_s = max_age_s if max_age_s is not None else period_s
         self.counts = RxCounts()
         self._period = 0
+        self._deadline_s: float | None = None
         self._last_counter: int | None = None
         self._last_trusted_period = 0
-        self._integrity_rejects = 0  # corrupt frames of this id since the last trusted one
+        self._last_trusted_time_s: float | None = None
+        self._last_bytes = b""
+        self._between = 0  # frames of this id since the last trusted one that the sender did send (crc, dlc, aged, ...)
         self._missing: set[int] = set()  # counters counted lost that a late frame may still bring
         self._accepted_this_period = False
         self._periods_without_valid: int | None = None  # None: nothing accepted yet
-        self.last_frame: SensorFrame | CommandFrame | None = None
+        self.last_frame: Any = None
+
+    # -- per period ------------------------------------------------------------------------
+    def begin_period(self, deadline_s: float | None) -> None:
+        """The deadline of the period whose frames come next (None: no age check)."""
+        self._deadline_s = deadline_s
+
+    def end_period(self) -> None:
+        """Close the current period."""
+        self.counts.periods += 1
+        if self._accepted_this_period:
+            self._periods_without_valid = 0
+        elif self._periods_without_valid is not None:
+            self._periods_without_valid += 1
+        self._accepted_this_period = False
+        self._period += 1
+
+    @property
+    def periods_without_valid(self) -> int | None:
+        """Periods ended since the last accepted frame (None: none accepted yet)."""
+        return self._periods_without_valid
 
     # -- per frame -------------------------------------------------------------------------
     def check(self, frame_id: int, data: bytes | bytearray, is_extended_id: bool = False,
-              is_remote_frame: bool = False, is_error_frame: bool = False) -> RxResult:
+              is_remote_frame: bool = False, is_error_frame: bool = False,
+              rx_time_s: float | None = None) -> RxResult:
+        """The verdict on one frame received at ``rx_time_s`` (the bus's clock; None: unknown)."""
         c = self.counts
         c.frames += 1
         if is_error_frame or is_remote_frame:
@@ -422,16 +496,21 @@ class RxChecker:
         if frame_id != self.frame_id:
             c.ignored += 1
             return RxResult(IGNORED, detail=f"id 0x{frame_id:X} is not checked here")
+        if (rx_time_s is not None and self._deadline_s is not None and self.max_age_s is not None
+                and self._deadline_s - rx_time_s > self.max_age_s):
+            c.aged += 1
+            self._between += 1
+            return RxResult(AGED, detail=f"received {self._deadline_s - rx_time_s:.3f} s before the deadline")
         try:
             raw = self.codec.decode_raw(frame_id, data)
         except FrameError as exc:
-            self._integrity_rejects += 1
+            self._between += 1
             if exc.reason == DLC:
                 c.dlc += 1
             else:
                 c.crc += 1
             return RxResult(exc.reason, detail=str(exc))
-        status, lost = self._check_counter(raw[COUNTER_SIGNAL])
+        status, lost = self._check_counter(raw[COUNTER_SIGNAL], bytes(data), rx_time_s)
         if status != OK:
             return RxResult(status, lost=lost)
         try:
@@ -444,27 +523,50 @@ class RxChecker:
         self.last_frame = frame
         return RxResult(OK, frame, lost)
 
-    def _check_counter(self, counter: int) -> tuple[str, int]:
+    def _possible_loss(self, rx_time_s: float | None) -> int:
+        """Frames the sender can have sent since the last trusted one, less one: the periods
+        passed, or the periods of receive time passed, whichever is more."""
+        periods = self._period - self._last_trusted_period
+        if rx_time_s is not None and self._last_trusted_time_s is not None and self.period_s:
+            periods = max(periods, round((rx_time_s - self._last_trusted_time_s) / self.period_s))
+        return periods
+
+    def _too_close(self, rx_time_s: float | None) -> bool:
+        last = self._last_trusted_time_s
+        return (rx_time_s is not None and last is not None and self.period_s is not None
+                and rx_time_s - last < MIN_SPACING_PERIODS * self.period_s)
+
+    def _check_counter(self, counter: int, key: bytes, rx_time_s: float | None) -> tuple[str, int]:
         c = self.counts
         since = self._period - self._last_trusted_period
         if self._last_counter is None or since > MAX_COUNTER_JUMP:
             if self._last_counter is not None:
                 c.resyncs += 1
-            self._trust(counter)
+            self._trust(counter, key, rx_time_s)
             return OK, 0
-        d = (counter - self._last_counter) % COUNTER_MODULO
+        d = (counter - self._last_counter) % self.modulo
         if d == 0:
+            if since == 0 and key != self._last_bytes:
+                c.replayed += 1  # two different frames for one counter in one period: a second sender
+                return REPLAYED, 0
             c.repeated += 1
             self._last_trusted_period = self._period  # a frozen counter keeps arriving: no resync
             return REPEATED, 0
         if d <= MAX_COUNTER_JUMP:
-            lost = max(0, d - 1 - self._integrity_rejects)
+            if d - 1 > self._possible_loss(rx_time_s):
+                c.impossible_loss += 1
+                self._between += 1
+                return IMPOSSIBLE_LOSS, 0
+            if since == 0 and self._too_close(rx_time_s):
+                c.replayed += 1
+                return REPLAYED, 0
+            lost = max(0, d - 1 - self._between)
             if lost:
                 c.counter_jumps += 1
             c.frames_lost += lost
             if lost == d - 1:  # unambiguous: these counters never arrived
-                self._missing.update((self._last_counter + k) % COUNTER_MODULO for k in range(1, d))
-            self._trust(counter)
+                self._missing.update((self._last_counter + k) % self.modulo for k in range(1, d))
+            self._trust(counter, key, rx_time_s)
             return OK, lost
         c.late += 1
         if counter in self._missing:  # it was counted lost; it did arrive, only late
@@ -472,36 +574,20 @@ class RxChecker:
             c.frames_lost -= 1
         return LATE, 0
 
-    def _trust(self, counter: int) -> None:
+    def _trust(self, counter: int, key: bytes, rx_time_s: float | None) -> None:
         self._last_counter = counter
         self._last_trusted_period = self._period
-        self._integrity_rejects = 0
+        self._last_trusted_time_s = rx_time_s
+        self._last_bytes = key
+        self._between = 0
         # keep only the counters a late frame may still carry (at most MAX_LATE_FRAMES behind)
-        self._missing = {m for m in self._missing if 0 < (counter - m) % COUNTER_MODULO <= MAX_LATE_FRAMES}
+        self._missing = {m for m in self._missing if 0 < (counter - m) % self.modulo <= MAX_LATE_FRAMES}
 
-    # -- per period ------------------------------------------------------------------------
-    def end_period(self) -> bool:
-        """Close the current period; True when the input is now stale."""
-        c = self.counts
-        c.periods += 1
-        if self._accepted_this_period:
-            self._periods_without_valid = 0
-        elif self._periods_without_valid is not None:
-            self._periods_without_valid += 1
-            if self._periods_without_valid >= self.stale_periods:
-                c.stale_periods += 1
-                if self._periods_without_valid == self.stale_periods:
-                    c.stale_events += 1
-        self._accepted_this_period = False
-        self._period += 1
-        return self.stale
 
-    @property
-    def stale(self) -> bool:
-        """No accepted frame in the last ``stale_periods`` periods (or none yet)."""
-        return self._periods_without_valid is None or self._periods_without_valid >= self.stale_periods
+def main() -> None:
+    """Print the frames of the DBC as the markdown table of docs/can.md."""
+    print(default_codec().markdown_table())
 
-    @property
-    def periods_without_valid(self) -> int | None:
-        """Periods ended since the last accepted frame (None: none accepted yet)."""
-        return self._periods_without_valid
+
+if __name__ == "__main__":
+    main()

@@ -1,60 +1,45 @@
 """The CAN source: observations from ``CF_SENSOR`` frames, commands as ``CF_ACCEL_CMD``.
 
-Signature (for the runtime's source registry)::
-
-    CanSource(channel: str = "vcan0", interface: str = "socketcan", period_s: float = 0.1, *,
-              bus: can.BusABC | None = None, own_bus: bool = True, rx_wait_s: float = 0.0,
-              send_timeout_s: float = 0.01, stale_periods: int = 3, codec: CanCodec | None = None,
-              **bus_kwargs)
+``CanSource(channel="vcan0", interface="socketcan", period_s=0.1, *, rx_wait_s=0.0, **endpoint)``
+is a :class:`interfaces.can_endpoint.CanEndpoint` (the bus, the bounded receive, the
+counters, the CRC and rolling counter; its keywords ``bus``, ``own_bus``, ``rx_budget_s``,
+``max_frames``, ``max_age_s``, ``clock``, ...) and a ``runtime.contracts.Source``.
 
 ``interface`` is any python-can interface name: ``socketcan`` on Linux (``vcan0`` or a real
 ``can0``), ``virtual`` for python-can's in-process bus (two buses on the same channel name
-see each other's frames; what the tests and ``--with-vehicle-sim`` use). A ``bus`` passed
-in (for example an :class:`interfaces.faults.FaultyBus`) is used instead of opening one,
-and shut down by :meth:`close` unless ``own_bus=False``. A socketcan channel that does not
-exist raises :class:`BusUnavailableError` saying how to create it.
+see each other's frames; what the tests and ``--with-vehicle-sim`` use), ``remote`` for
+python-can-remote's bus server (two processes on one machine without a kernel vcan; the
+channel is ``ws://127.0.0.1:PORT/``).
 
-Each period the runtime calls :meth:`read` once: it drains every frame waiting on the bus
-(non-blocking; with ``rx_wait_s > 0`` it first waits up to that long for a frame), checks
-each with :class:`interfaces.can_codec.RxChecker` and returns the newest accepted one:
+Each period the runtime calls :meth:`CanSource.read` once: one receive of the endpoint
+(bounded in time and frames; with ``rx_wait_s > 0`` it first waits up to that long for a
+frame), which returns the newest accepted frame of the period:
 
-* ``fresh=True, fault=None``: a valid frame arrived this period (other frames rejected in
-  the same period are only counted).
-* ``fresh=False, fault=<name>``: no valid frame, and the newest rejected one failed a
-  check: ``crc``, ``dlc``, ``counter`` (repeated or late), ``range`` (out of range / SNA).
-* ``fresh=False, fault="bus"``: the bus failed (closed, interface down).
+* ``fresh=True, fault=None``: a valid frame received within one period of this period's
+  deadline (frames rejected in the same period are only counted).
+* ``fresh=False, fault=<name>``: the period cannot be trusted: ``crc``, ``dlc``, ``counter``
+  (repeated or late), ``range`` (out of range / SNA), ``stale_age`` (only frames older than
+  one period), ``replayed``, ``impossible_loss``, ``rx_overload`` (the drain hit its bound),
+  ``bus`` (the bus failed). The supervisor falls back at once on any of them.
 * ``fresh=False, fault=None``: nothing arrived. The values are those of the last valid
-  frame (NaN before the first one); the supervisor's stale rule (3 periods) applies.
+  frame (NaN before the first one); the supervisor's stale rule applies.
 
-:meth:`send` packs the command with its own rolling counter and CRC; a failed send is
-counted (``send_errors``), never raised. ``counts``/:meth:`summary` give the receiver's
-counters for the run summary.
+:meth:`CanSource.send` packs the command with the node's rolling counter and CRC; a
+failed send is counted, never raised. :meth:`CanSource.summary` gives the receiver's and
+sender's counters for the run summary.
 """
 
 from __future__ import annotations
 
 import math
 import re
-import time
 from collections.abc import Iterator
 from typing import Any
 
-import can
-
-from interfaces.can_codec import (
-    COMMAND_FRAME_ID,
-    COUNTER_MODULO,
-    SENSOR_FRAME_ID,
-    STALE_PERIODS,
-    CanCodec,
-    RxChecker,
-    RxCounts,
-    SensorFrame,
-    default_codec,
-)
+from interfaces.can_codec import COMMAND_MESSAGE, SENSOR_MESSAGE
+from interfaces.can_endpoint import DEFAULT_PERIOD_S, BusUnavailableError, CanEndpoint, open_bus
 from runtime.contracts import (
     Command,
-    ControllerState,
     Run,
     RunContext,
     SensorReading,
@@ -63,141 +48,43 @@ from runtime.contracts import (
     SourcePlugin,
 )
 
-DEFAULT_PERIOD_S = 0.1
-MAX_FRAMES_PER_READ = 1000
-"""Upper bound on the frames one read drains, so a flooded bus cannot stall the loop."""
+__all__ = ["BusUnavailableError", "CanPlugin", "CanSource", "PLUGIN", "open_bus"]
 
 
-class BusUnavailableError(OSError):
-    """The CAN channel cannot be opened; the message says how to fix it."""
-
-
-def vcan_hint(channel: str) -> str:
-    return (f"create it with: sudo ip link add dev {channel} type vcan && sudo ip link set up {channel}, "
-            f"or use --can-interface virtual")
-
-
-def open_bus(channel: str, interface: str = "socketcan", **bus_kwargs: object) -> can.BusABC:
-    """A python-can bus, or BusUnavailableError naming the channel and how to create it."""
-    try:
-        return can.Bus(channel=channel, interface=interface, **bus_kwargs)
-    except (OSError, can.CanError, ValueError, ImportError) as exc:
-        hint = vcan_hint(channel) if interface == "socketcan" else "check --can-interface and the channel name"
-        raise BusUnavailableError(
-            f"CAN channel {channel!r} (interface {interface!r}) cannot be opened ({exc}); {hint}") from exc
-
-
-class CanSource(Source):
-    """A :class:`interfaces.base.Source` on a python-can bus with the ``car_following.dbc`` frames."""
+class CanSource(CanEndpoint, Source):
+    """A ``runtime.contracts.Source`` on a python-can bus with the ``car_following.dbc`` frames."""
 
     name = "can"
+    rx_message = SENSOR_MESSAGE
+    tx_message = COMMAND_MESSAGE
 
-    def __init__(
-        self,
-        channel: str = "vcan0",
-        interface: str = "socketcan",
-        period_s: float = DEFAULT_PERIOD_S,
-        *,
-        bus: can.BusABC | None = None,
-        own_bus: bool = True,
-        rx_wait_s: float = 0.0,
-        send_timeout_s: float = 0.01,
-        stale_periods: int = STALE_PERIODS,
-        codec: CanCodec | None = None,
-        **bus_kwargs: object,
-    ) -> None:
-        if not period_s > 0:
-            raise ValueError(f"period_s must be positive, got {period_s}")
-        self.channel = channel
-        self.interface = interface
-        self.period_s = period_s
+    def __init__(self, channel: str = "vcan0", interface: str = "socketcan", period_s: float = DEFAULT_PERIOD_S,
+                 *, rx_wait_s: float = 0.0, **endpoint: Any) -> None:
+        super().__init__(channel, interface, period_s, **endpoint)
         self.rx_wait_s = min(max(rx_wait_s, 0.0), period_s)
-        self.send_timeout_s = send_timeout_s
-        self.codec = codec or default_codec()
-        self.bus = bus if bus is not None else open_bus(channel, interface, **bus_kwargs)
-        self._own_bus = own_bus
         self.name = f"can:{channel}"
-        self.checker = RxChecker(SENSOR_FRAME_ID, self.codec, stale_periods)
-        self._last: SensorFrame | None = None
-        self._tx_counter = 0
-        self.commands_sent = 0
-        self.send_errors = 0
-        self.bus_errors = 0
-        """Periods in which receiving failed (bus closed or down)."""
-        self._closed = False
+        self._last: Any = None
 
-    # -- Source ---------------------------------------------------------------------------
     @property
     def label(self) -> str:
         return f"{self.interface}:{self.channel}"
 
     def read(self) -> SensorReading:
-        accepted: SensorFrame | None = None
-        fault: str | None = None
-        try:
-            timeout = self.rx_wait_s
-            for _ in range(MAX_FRAMES_PER_READ):
-                msg = self.bus.recv(timeout=timeout)
-                if msg is None:
-                    break
-                timeout = 0.0
-                res = self.checker.check(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
-                                         msg.is_error_frame)
-                if res.ok:
-                    accepted = res.frame  # type: ignore[assignment]
-                    fault = None
-                elif res.fault is not None:
-                    fault = res.fault
-        except (can.CanError, OSError, ValueError):
-            # python-can raises CanOperationError on a closed bus, OSError when the interface goes down
-            self.bus_errors += 1
-            fault = "bus"
-        self.checker.end_period()
-        if accepted is not None:
-            self._last = accepted
-            fault = None
-        return self._reading(fresh=accepted is not None, fault=fault)
-
-    def _reading(self, fresh: bool, fault: str | None) -> SensorReading:
+        got = self.receive(self.rx_wait_s)
+        if got.frame is not None:
+            self._last = got.frame
         f = self._last
         if f is None:
-            return SensorReading(math.nan, math.nan, math.nan, lead_valid=False, fresh=False, fault=fault)
-        return SensorReading(f.gap_m, f.ego_speed_mps, f.relative_speed_mps, lead_valid=f.lead_valid, fresh=fresh,
-                             fault=fault, leader_speed_mps=f.ego_speed_mps + f.relative_speed_mps)
+            return SensorReading(math.nan, math.nan, math.nan, lead_valid=False, fresh=False, fault=got.fault)
+        return SensorReading(f.gap_m, f.ego_speed_mps, f.rel_speed_mps, lead_valid=f.lead_valid, fresh=got.fresh,
+                             fault=got.fault, leader_speed_mps=f.ego_speed_mps + f.rel_speed_mps)
 
     def send(self, command: Command) -> None:
-        data = self.codec.encode_command(command.accel_mps2, ControllerState(command.state), self._tx_counter)
-        # the counter advances even when the send fails: the receiver then sees the frame as lost
-        self._tx_counter = (self._tx_counter + 1) % COUNTER_MODULO
-        msg = can.Message(arbitration_id=COMMAND_FRAME_ID, data=data, is_extended_id=False,
-                          timestamp=time.time())
-        try:
-            self.bus.send(msg, timeout=self.send_timeout_s)
-            self.commands_sent += 1
-        except (can.CanError, OSError, ValueError):
-            self.send_errors += 1
+        self.transmit(accel_cmd_mps2=command.accel_mps2, controller_state=int(command.state))
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        if self._own_bus:
-            self.bus.shutdown()
-
-    # -- state for the run summary --------------------------------------------------------
-    @property
-    def counts(self) -> RxCounts:
-        return self.checker.counts
-
-    @property
-    def stale(self) -> bool:
-        return self.checker.stale
-
-    def summary(self) -> dict[str, int]:
+    def summary(self) -> dict[str, Any]:
         """Receiver and sender counters, flat, for the run's JSON summary."""
-        out = {f"rx_{k}": v for k, v in self.counts.as_dict().items()}
-        out.update(tx_commands=self.commands_sent, tx_errors=self.send_errors, bus_errors=self.bus_errors)
-        return out
+        return self.endpoint_counters()
 
 
 DEFAULT_INTERFACE = "socketcan"
@@ -210,15 +97,18 @@ class CanPlugin(SourcePlugin):
     """``--source CHANNEL``: a CAN bus through python-can (``--source can`` is vcan0)."""
 
     name = "can"
-    summary = ("a CAN bus through python-can: --source CHANNEL (can0, vcan0, slcan0, a URL; any name with "
-               "--can-interface), the vehicle at the other end (cf-vehicle-sim); real time unless --fast")
+    summary = ("a CAN bus through python-can: --source CHANNEL (can0, vcan0, slcan0, a URL such as "
+               "ws://127.0.0.1:PORT/ for --can-interface remote; any name with --can-interface), the vehicle at "
+               "the other end (cf-vehicle-sim); real time unless --fast")
     realtime_by_default = True
 
     def add_arguments(self, parser: Any) -> None:
         parser.add_argument("--can-interface", default=None, metavar="NAME",
                             help=f"python-can interface of the channel: {DEFAULT_INTERFACE} (Linux, the default), "
-                                 "virtual (a bus inside this process, for tests and the one-process demo), or any "
-                                 "other python-can interface; giving it makes any --source name a CAN channel")
+                                 "virtual (a bus inside this process, for tests and the one-process demo), remote "
+                                 "(python-can-remote's bus server, two processes without a kernel vcan: --source "
+                                 "ws://127.0.0.1:PORT/), or any other python-can interface; giving it makes any "
+                                 "--source name a CAN channel")
         parser.add_argument("--with-vehicle-sim", action="store_true",
                             help="run the vehicle simulator (the other end of the bus) inside this process, "
                                  "stepped once per period by the loop, over --events / --event; use with "

@@ -34,6 +34,13 @@ Faults (each counted in :class:`InjectedCounts`; receiver's count in brackets):
 ``wrong_dlc(dlc)``   frame truncated to ``dlc`` bytes (default one byte short)       [dlc]
 ``unknown_id(id)``   an extra frame with an id the DBC does not know (the real one   [unknown_id]
                      is sent too)
+``replay(age)``      an attacker's copy of the frame sent ``age`` frames earlier     [replayed, or
+                     (captured, byte for byte), sent just before the real frame;      impossible_loss]
+                     ``age`` 16 (or 32, ...) gives the counter expected next (the
+                     real frame is then the one flagged), 4..14 mod 16 a counter
+                     too far ahead
+``counter_jump(by)`` the frame's counter is ``by`` ahead (a forged counter, a        [impossible_loss]
+                     sender that reset), its values new; the next frame is normal
 ``close_bus(at)``    the wrapped bus is shut down at that frame; every later send or  (stale; the
                      recv raises ``CanOperationError`` like a closed python-can bus   sender's errors)
 ===================  ==============================================================  ===============
@@ -58,7 +65,7 @@ import can
 from interfaces.can_codec import COUNTER_SIGNAL, CRC_SIGNAL, SENSOR_FRAME_ID, CanCodec, default_codec
 
 FAULT_KINDS = ("drop", "outage", "delay", "duplicate", "corrupt_crc", "freeze_counter", "nan_payload", "wrong_dlc",
-               "unknown_id", "close_bus")
+               "unknown_id", "replay", "counter_jump", "close_bus")
 UNKNOWN_ID_DEFAULT = 0x7FF
 CRC_FLIP = 0x5A
 """XORed into the CRC byte: changes it, and a CRC never equals itself XOR a non-zero byte."""
@@ -81,7 +88,8 @@ class Fault:
     probability: float = 1.0
     """Chance that a frame of the window is hit (``drop``)."""
     by: int = 1
-    """``delay``: frames sent before the held one."""
+    """``delay``: frames sent before the held one; ``replay``: how many frames earlier the copied
+    frame was sent; ``counter_jump``: how far the counter jumps ahead."""
     dlc: int | None = None
     """``wrong_dlc``: the length sent (None: one byte short)."""
     arbitration_id: int = UNKNOWN_ID_DEFAULT
@@ -98,6 +106,9 @@ class Fault:
             raise ValueError("delay: by must be >= 1")
         if self.dlc is not None and not 0 <= self.dlc <= 8:
             raise ValueError("wrong_dlc: dlc must be in 0..8 (classic CAN)")
+        if self.kind == "replay" and not (self.by % 16 == 0 or 4 <= self.by % 16 <= 14):
+            raise ValueError("replay: age must be a multiple of 16 (the counter expected next) or 4..14 mod 16 "
+                             "(a counter 3..13 ahead); the others pass for a loss or a late frame")
 
     def covers(self, index: int) -> bool:
         return index >= self.start and (self.frames is None or index < self.start + self.frames)
@@ -140,6 +151,14 @@ class Fault:
         return cls("unknown_id", start, frames, arbitration_id=arbitration_id)
 
     @classmethod
+    def replay(cls, start: int, frames: int = 1, age: int = 16) -> Fault:
+        return cls("replay", start, frames, by=age)
+
+    @classmethod
+    def counter_jump(cls, start: int, frames: int = 1, by: int = 5) -> Fault:
+        return cls("counter_jump", start, frames, by=by)
+
+    @classmethod
     def close_bus(cls, at: int) -> Fault:
         return cls("close_bus", at, 1)
 
@@ -167,6 +186,11 @@ class InjectedCounts:
     nan_payload: int = 0
     wrong_dlc: int = 0
     unknown_id: int = 0
+    replayed: int = 0
+    """Copies of earlier frames sent (extra frames: the real one is sent too)."""
+    replayed_ahead: int = 0
+    """Of ``replayed``, the copies whose counter is 3 or more ahead (impossible losses)."""
+    counter_jumps: int = 0
     closed: int = 0
     """1 once a ``close_bus`` fault fired."""
     after_close: int = 0
@@ -205,6 +229,8 @@ class FaultyBus(can.BusABC):
         self._max_emitted = -1
         self._counter_offset = 0  # frames the counter stood still (freeze_counter)
         self._last_counter: int | None = None
+        self._sent_data: dict[int, bytes] = {}  # target frames as sent, by index, for ``replay``
+        self._replay_depth = max([f.by for f in self.faults if f.kind == "replay"], default=0) + 1
         self._bus_closed = False
         self.channel_info = f"faulty({getattr(bus, 'channel_info', bus)})"
         super().__init__(channel=getattr(bus, "channel", None), **kwargs)
@@ -250,9 +276,16 @@ class FaultyBus(can.BusABC):
             msg.data = bytearray(self._with_raw(msg.data, **{COUNTER_SIGNAL: self._last_counter}))
         elif kind == "nan_payload":
             n.nan_payload += 1
-            sna = {name: spec.sna for name, spec in self.codec._specs[self.target_id].items()
-                   if name not in (COUNTER_SIGNAL, CRC_SIGNAL)}
+            sna = {s.name: s.sna for s in self.codec.message(self.target_id).signals}
             msg.data = bytearray(self._with_raw(msg.data, **sna))
+        elif kind == "counter_jump":
+            n.counter_jumps += 1
+            msg.data = bytearray(self._with_raw(msg.data, **{COUNTER_SIGNAL: counter + fault.by}))
+        elif kind == "replay" and i - fault.by in self._sent_data:
+            n.replayed += 1
+            n.replayed_ahead += fault.by % 16 != 0
+            self.inner.send(can.Message(arbitration_id=self.target_id, is_extended_id=False,
+                                        data=self._sent_data[i - fault.by]), timeout)
         elif kind == "corrupt_crc":
             n.corrupt_crc += 1
             msg.data[-1] ^= CRC_FLIP
@@ -261,6 +294,8 @@ class FaultyBus(can.BusABC):
             length = fault.dlc if fault.dlc is not None else len(msg.data) - 1
             msg.data = bytearray((bytes(msg.data) + bytes(8))[:length])
             msg.dlc = length
+        self._sent_data[i] = bytes(msg.data)
+        self._sent_data.pop(i - self._replay_depth, None)
         if kind not in ("drop", "outage", "delay"):
             self._emit(i, msg, timeout)
             if kind == "duplicate":
@@ -287,7 +322,7 @@ class FaultyBus(can.BusABC):
         (frames of the target id only; see the module doc for when this is exact)."""
         n = self.injected
         lost = n.dropped + n.held
-        rejected = n.corrupt_crc + n.wrong_dlc + n.frozen + n.nan_payload + n.late
+        rejected = n.corrupt_crc + n.wrong_dlc + n.frozen + n.nan_payload + n.late + n.counter_jumps
         return {
             "accepted": n.offered - lost - rejected,
             "crc": n.corrupt_crc,
@@ -295,6 +330,8 @@ class FaultyBus(can.BusABC):
             "repeated": n.duplicated + n.frozen,
             "late": n.late,
             "range": n.nan_payload,
+            "replayed": n.replayed - n.replayed_ahead,
+            "impossible_loss": n.counter_jumps + n.replayed_ahead,
             "frames_lost": lost,
             "unknown_id": n.unknown_id,
         }
@@ -334,7 +371,7 @@ class FaultyBus(can.BusABC):
     def _with_raw(self, data: bytes | bytearray, **raw: int) -> bytes:
         values = self.codec.decode_raw(self.target_id, data)
         values.update(raw)
-        values[COUNTER_SIGNAL] %= 16
+        values[COUNTER_SIGNAL] %= self.codec.message(self.target_id).counter_modulo
         values.pop(CRC_SIGNAL, None)
         return self.codec.encode_raw(self.target_id, values)
 

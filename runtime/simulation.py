@@ -101,7 +101,12 @@ class BatchSimulator:
         n_slots: int | None = None,
         reward: RewardConfig = RewardConfig(),
         dt_s: float = C.DT_S,
+        accel_range_mps2: tuple[float, float] = (C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2),
     ) -> None:
+        """``accel_range_mps2``: the commands ``step`` accepts (clipped into it); the paper's
+        bounds by default, wider for a plant that must take emergency braking (the CAN
+        vehicle simulator takes the DBC's command range)."""
+        self.accel_range_mps2 = (float(accel_range_mps2[0]), float(accel_range_mps2[1]))
         self._events = _EventRows.of(events)
         self.lengths = self._events.lengths
         self.n_events = len(self.lengths)
@@ -151,9 +156,9 @@ class BatchSimulator:
         return self._row(ev, self.t, LEADER_SPEED)
 
     def step(self, accel_mps2: np.ndarray) -> StepResult:
-        """Apply one acceleration per slot (clipped to the paper's bounds); idle slots ignore it."""
+        """Apply one acceleration per slot (clipped to ``accel_range_mps2``); idle slots ignore it."""
         accel = np.clip(np.nan_to_num(np.asarray(accel_mps2, dtype=np.float64).reshape(self.n_slots), nan=0.0),
-                        C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2)
+                        *self.accel_range_mps2)
         act = self.active
         ev = np.maximum(self.event_of_slot, 0)
         t_next = np.minimum(self.t + 1, self.lengths[ev] - 1)

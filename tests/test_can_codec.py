@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import cantools
@@ -15,6 +16,23 @@ from runtime.contracts import ControllerState
 codec = cc.default_codec()
 
 
+def encode_sensor(gap_m, speed_mps, rel_mps, lead=True, counter=0) -> bytes:
+    return codec.encode(cc.SENSOR_MESSAGE, counter, gap_m=gap_m, ego_speed_mps=speed_mps, rel_speed_mps=rel_mps,
+                        lead_valid=lead)
+
+
+def encode_command(accel_mps2, state=ControllerState.ACTIVE, counter=0) -> bytes:
+    return codec.encode(cc.COMMAND_MESSAGE, counter, accel_cmd_mps2=accel_mps2, controller_state=int(state))
+
+
+def decode_sensor(data):
+    return codec.decode(cc.SENSOR_FRAME_ID, data)
+
+
+def decode_command(data):
+    return codec.decode(cc.COMMAND_FRAME_ID, data)
+
+
 # --- DBC ---------------------------------------------------------------------------------
 def test_dbc_describes_both_frames_with_counter_and_crc():
     db = cantools.database.load_file(str(cc.DBC_PATH))
@@ -26,7 +44,8 @@ def test_dbc_describes_both_frames_with_counter_and_crc():
                                                 "CRC"]
     assert [s.name for s in command.signals] == ["ACCEL_CMD_MPS2", "CONTROLLER_STATE", "COUNTER", "CRC"]
     accel = command.get_signal_by_name("ACCEL_CMD_MPS2")
-    assert accel.minimum <= -3.5 and accel.maximum >= 3.5 and accel.scale <= 0.001
+    # the emergency envelope's braking (-8 m/s^2, issue 10) fits, at 0.001 m/s^2 in 16 bits
+    assert accel.minimum <= -8.0 and accel.maximum >= 3.0 and accel.scale <= 0.001
     assert accel.unit == "m/s^2"
     ranges = {s.name: (s.minimum, s.maximum) for s in sensor.signals}
     assert ranges["GAP_M"] == (0, 250) and ranges["EGO_SPEED_MPS"] == (0, 70) and ranges["REL_SPEED_MPS"] == (-50, 50)
@@ -54,13 +73,13 @@ def test_crc8h2f_autosar_vectors(data, crc):
 
 
 def test_frame_crc_covers_the_id_and_every_bit():
-    data = codec.encode_sensor(31.5, 20.0, -1.0, True, 5)
+    data = encode_sensor(31.5, 20.0, -1.0, True, 5)
     assert data[-1] == cc.frame_crc(cc.SENSOR_FRAME_ID, data[:-1]) != cc.frame_crc(cc.COMMAND_FRAME_ID, data[:-1])
     for bit in range(8 * len(data)):  # CRC-8 catches every single-bit error
         bad = bytearray(data)
         bad[bit // 8] ^= 1 << (bit % 8)
         with pytest.raises(cc.FrameError) as e:
-            codec.decode_sensor(bad)
+            decode_sensor(bad)
         assert e.value.reason == cc.CRC
 
 
@@ -69,31 +88,41 @@ def test_frame_crc_covers_the_id_and_every_bit():
 @given(gap=st.floats(0, 250), speed=st.floats(0, 70), rel=st.floats(-50, 50), lead=st.booleans(),
        counter=st.integers(0, 1000))
 def test_sensor_round_trip_within_resolution(gap, speed, rel, lead, counter):
-    f = codec.decode_sensor(codec.encode_sensor(gap, speed, rel, lead, counter))
+    f = decode_sensor(encode_sensor(gap, speed, rel, lead, counter))
     half = 0.005 + 1e-9
     assert abs(f.gap_m - gap) <= half and abs(f.ego_speed_mps - speed) <= half
-    assert abs(f.relative_speed_mps - rel) <= half
+    assert abs(f.rel_speed_mps - rel) <= half
     assert f.lead_valid == lead and f.counter == counter % 16
 
 
 @settings(max_examples=300, deadline=None)
-@given(accel=st.floats(-3.5, 3.5), state=st.sampled_from(list(ControllerState)), counter=st.integers(0, 15))
+@given(accel=st.floats(-10.0, 10.0), state=st.sampled_from(list(ControllerState)), counter=st.integers(0, 15))
 def test_command_round_trip_within_resolution(accel, state, counter):
-    f = codec.decode_command(codec.encode_command(accel, state, counter))
-    assert abs(f.accel_mps2 - accel) <= 0.0005 + 1e-12
-    assert f.state is state and f.counter == counter
+    f = decode_command(encode_command(accel, state, counter))
+    assert abs(f.accel_cmd_mps2 - accel) <= 0.0005 + 1e-12
+    assert ControllerState(f.controller_state) is state and f.counter == counter
+
+
+def test_command_carries_the_emergency_range():
+    """Issue 10: the envelope brakes down to -8 m/s^2; the command signal carries it, bit-exact
+    at its resolution, and saturates only beyond its valid range."""
+    for accel in (-8.0, -7.999, -9.5, -10.0, 9.25):
+        assert decode_command(encode_command(accel)).accel_cmd_mps2 == pytest.approx(accel, abs=1e-9)
+    assert decode_command(encode_command(-12.0)).accel_cmd_mps2 == -10.0
+    assert decode_command(encode_command(15.0)).accel_cmd_mps2 == 10.0
+    spec = codec.spec(cc.COMMAND_MESSAGE, "ACCEL_CMD_MPS2")
+    assert (spec.raw_min, spec.raw_max, spec.sna) == (-10000, 10000, -32768)  # 16 bits, SNA outside
 
 
 def test_encoder_saturates_finite_values_and_marks_non_finite_not_available():
-    f = codec.decode_sensor(codec.encode_sensor(300.0, -1.0, 80.0))
-    assert (f.gap_m, f.ego_speed_mps, f.relative_speed_mps) == (250.0, 0.0, 50.0)
-    assert codec.decode_command(codec.encode_command(-9.0)).accel_mps2 == -3.5
+    f = decode_sensor(encode_sensor(300.0, -1.0, 80.0))
+    assert (f.gap_m, f.ego_speed_mps, f.rel_speed_mps) == (250.0, 0.0, 50.0)
     for bad in (math.nan, math.inf, -math.inf):
         with pytest.raises(cc.FrameError) as e:
-            codec.decode_sensor(codec.encode_sensor(10.0, bad, 0.0))
+            decode_sensor(encode_sensor(10.0, bad, 0.0))
         assert e.value.reason == cc.RANGE and "EGO_SPEED_MPS" in str(e.value)
         with pytest.raises(cc.FrameError) as e:
-            codec.decode_command(codec.encode_command(bad))
+            decode_command(encode_command(bad))
         assert e.value.reason == cc.RANGE
 
 
@@ -101,44 +130,76 @@ def test_decoder_rejects_out_of_range_raw_values_wrong_length_and_bad_state():
     raw_gap = codec.encode_raw(cc.SENSOR_FRAME_ID, {"GAP_M": 25001, "EGO_SPEED_MPS": 0, "REL_SPEED_MPS": 0,
                                                     "LEAD_VALID": 1, "COUNTER": 0})
     with pytest.raises(cc.FrameError, match="GAP_M") as e:
-        codec.decode_sensor(raw_gap)
+        decode_sensor(raw_gap)
     assert e.value.reason == cc.RANGE
     state3 = codec.encode_raw(cc.COMMAND_FRAME_ID, {"ACCEL_CMD_MPS2": 0, "CONTROLLER_STATE": 3, "COUNTER": 0})
     with pytest.raises(cc.FrameError, match="CONTROLLER_STATE"):
-        codec.decode_command(state3)
-    good = codec.encode_sensor(10, 10, 0)
+        decode_command(state3)
+    good = encode_sensor(10, 10, 0)
     for data in (good[:7], good + b"\0", b""):
         with pytest.raises(cc.FrameError) as e:
-            codec.decode_sensor(data)
+            decode_sensor(data)
         assert e.value.reason == cc.DLC
+
+
+# --- the DBC is the one description ----------------------------------------------------------
+def test_frame_types_and_ids_come_from_the_dbc():
+    db = cantools.database.load_file(str(cc.DBC_PATH))
+    for message, frame_type in ((cc.SENSOR_MESSAGE, cc.SensorFrame), (cc.COMMAND_MESSAGE, cc.CommandFrame)):
+        msg = db.get_message_by_name(message)
+        payload = [s.name.lower() for s in msg.signals if s.name not in (cc.COUNTER_SIGNAL, cc.CRC_SIGNAL)]
+        assert [f.name for f in dataclasses.fields(frame_type)] == payload + ["counter"]
+        assert codec.frame_id(message) == msg.frame_id
+    assert (cc.SENSOR_FRAME_ID, cc.COMMAND_FRAME_ID, cc.COUNTER_MODULO) == (0x200, 0x180, 16)
+
+
+def test_a_changed_dbc_changes_the_codec(tmp_path):
+    """Nothing repeats the DBC: a copy with another id, range and signal name is read as such."""
+    text = cc.DBC_PATH.read_text()
+    text = text.replace("BO_ 512 CF_SENSOR", "BO_ 513 CF_SENSOR").replace(" 512 ", " 513 ")
+    text = text.replace("[0|250]", "[0|200]").replace("GAP_M", "RANGE_M")
+    other = cc.CanCodec(tmp_path / "other.dbc") if (tmp_path / "other.dbc").write_text(text) else None
+    spec = other.message(cc.SENSOR_MESSAGE)
+    assert spec.frame_id == 513 and spec.by_name["RANGE_M"].maximum == 200
+    frame = other.decode(513, other.encode(cc.SENSOR_MESSAGE, 1, range_m=300.0, ego_speed_mps=1.0,
+                                           rel_speed_mps=0.0, lead_valid=True))
+    assert frame.range_m == 200.0 and frame.lead_valid is True
+
+
+def test_docs_table_is_the_dbc():
+    doc = (cc.DBC_PATH.parents[1] / "docs" / "can.md").read_text()
+    assert codec.markdown_table() in doc, "docs/can.md: paste `python -m interfaces.can_codec`"
 
 
 # --- receiver checks (frames fed directly; the bus tests are in test_can_source.py) ---------
 def sensor(counter: int, gap: float = 20.0) -> bytes:
-    return codec.encode_sensor(gap, 15.0, 0.5, True, counter)
+    return encode_sensor(gap, 15.0, 0.5, True, counter)
 
 
-def feed(chk: cc.RxChecker, *frames: bytes, fid: int = cc.SENSOR_FRAME_ID) -> list[cc.RxResult]:
+def feed(chk: cc.RxChecker, *frames: bytes, fid: int = cc.SENSOR_FRAME_ID, deadline_s=None,
+         rx_time_s=None) -> list[cc.RxResult]:
     """One period: these frames, then end_period."""
-    out = [chk.check(fid, f) for f in frames]
+    chk.begin_period(deadline_s)
+    out = [chk.check(fid, f, rx_time_s=rx_time_s) for f in frames]
     chk.end_period()
     return out
 
 
-def test_checker_accepts_a_clean_stream_and_is_never_stale():
+def test_checker_accepts_a_clean_stream():
     chk = cc.RxChecker()
-    assert chk.stale  # nothing yet
     for k in range(40):
         (r,) = feed(chk, sensor(k, gap=20 + k))
-        assert r.ok and r.frame.gap_m == pytest.approx(20 + k) and not chk.stale
+        assert r.ok and r.frame.gap_m == pytest.approx(20 + k) and chk.periods_without_valid == 0
     c = chk.counts
-    assert (c.accepted, c.frames_lost, c.rejected, c.stale_periods, c.periods) == (40, 0, 0, 0, 40)
+    assert (c.accepted, c.frames_lost, c.rejected, c.periods) == (40, 0, 0, 40)
 
 
 def test_checker_counts_repeated_jumps_late_and_corrupt_frames_exactly():
     chk = cc.RxChecker()
     feed(chk, sensor(0))
     assert feed(chk, sensor(1), sensor(1))[1].status == cc.REPEATED  # duplicate
+    feed(chk)
+    feed(chk)
     (r,) = feed(chk, sensor(4))  # 2 and 3 never arrived
     assert r.ok and r.lost == 2
     bad = bytearray(sensor(5))
@@ -146,10 +207,11 @@ def test_checker_counts_repeated_jumps_late_and_corrupt_frames_exactly():
     assert feed(chk, bytes(bad))[0].status == cc.CRC
     (r,) = feed(chk, sensor(6))  # 5 arrived corrupt: counted as crc, not as lost
     assert r.ok and r.lost == 0
+    feed(chk)
     r8, r7 = feed(chk, sensor(8), sensor(7))  # 7 overtaken by 8
     assert r8.lost == 1 and r7.status == cc.LATE and r7.fault == "counter"
     assert feed(chk, sensor(9)[:5])[0].status == cc.DLC
-    assert feed(chk, codec.encode_sensor(math.nan, 1, 1, True, 10))[0].status == cc.RANGE
+    assert feed(chk, encode_sensor(math.nan, 1, 1, True, 10))[0].status == cc.RANGE
     assert feed(chk, sensor(11))[0].ok
     c = chk.counts
     assert (c.repeated, c.frames_lost, c.counter_jumps, c.crc, c.late, c.dlc, c.range) == (1, 2, 2, 1, 1, 1, 1)
@@ -159,23 +221,20 @@ def test_checker_counts_repeated_jumps_late_and_corrupt_frames_exactly():
 def test_checker_frozen_counter_is_rejected_until_the_counter_moves():
     chk = cc.RxChecker()
     feed(chk, sensor(3))
-    for _ in range(30):  # longer than MAX_COUNTER_JUMP periods: a frozen counter never resyncs
-        assert feed(chk, sensor(3))[0].status == cc.REPEATED
-    assert chk.stale and feed(chk, sensor(4))[0].ok and not chk.stale
+    for k in range(30):  # longer than MAX_COUNTER_JUMP periods: a frozen counter never resyncs
+        assert feed(chk, sensor(3, gap=21 + k))[0].status == cc.REPEATED
+    assert chk.periods_without_valid == 30 and feed(chk, sensor(4))[0].ok
     assert (chk.counts.repeated, chk.counts.frames_lost, chk.counts.resyncs) == (30, 0, 0)
 
 
-def test_checker_stale_rule_and_outages():
+def test_checker_outages_count_losses_then_resynchronise():
     chk = cc.RxChecker()
     feed(chk, sensor(0))
-    stale = []
-    for _ in range(10):  # a 1 s outage
+    for k in range(10):  # a 1 s outage
         feed(chk)
-        stale.append(chk.stale)
-    assert stale == [False, False] + [True] * 8 and chk.periods_without_valid == 10
+        assert chk.periods_without_valid == k + 1
     (r,) = feed(chk, sensor(11))
-    assert r.ok and r.lost == 10 and not chk.stale
-    assert (chk.counts.stale_events, chk.counts.stale_periods, chk.counts.frames_lost) == (1, 8, 10)
+    assert r.ok and r.lost == 10 and chk.periods_without_valid == 0 and chk.counts.frames_lost == 10
     for _ in range(30):  # a 3 s outage: the counter wrapped, resync without inferring a loss
         feed(chk)
     (r,) = feed(chk, sensor(5))
@@ -186,15 +245,70 @@ def test_checker_ignores_other_and_unknown_ids():
     chk = cc.RxChecker()
     assert chk.check(0x7FF, bytes(8)).status == cc.UNKNOWN_ID
     assert chk.check(cc.SENSOR_FRAME_ID, sensor(0), is_extended_id=True).status == cc.UNKNOWN_ID
-    assert chk.check(cc.COMMAND_FRAME_ID, codec.encode_command(1.0)).status == cc.IGNORED
+    assert chk.check(cc.COMMAND_FRAME_ID, encode_command(1.0)).status == cc.IGNORED
     assert chk.check(cc.SENSOR_FRAME_ID, b"", is_remote_frame=True).status == cc.IGNORED
     assert chk.check(cc.SENSOR_FRAME_ID, sensor(0)).ok
     assert (chk.counts.unknown_id, chk.counts.ignored, chk.counts.accepted, chk.counts.frames) == (2, 2, 1, 5)
 
 
 def test_command_checker():
-    chk = cc.RxChecker(cc.COMMAND_FRAME_ID)
-    (r,) = feed(chk, codec.encode_command(-1.234, ControllerState.FALLBACK, 0), fid=cc.COMMAND_FRAME_ID)
-    assert r.ok and r.frame == cc.CommandFrame(-1.234, ControllerState.FALLBACK, 0)
-    with pytest.raises(ValueError):
+    chk = cc.RxChecker(cc.COMMAND_MESSAGE)
+    (r,) = feed(chk, encode_command(-1.234, ControllerState.FALLBACK, 0), fid=cc.COMMAND_FRAME_ID)
+    assert r.ok and r.frame == cc.CommandFrame(-1.234, int(ControllerState.FALLBACK), 0)
+    with pytest.raises(ValueError, match="not in"):
         cc.RxChecker(0x123)
+
+
+# --- fresh means recent; replays and impossible losses (issue 13, item 2) ---------------------
+def test_a_frame_older_than_one_period_is_never_accepted():
+    chk = cc.RxChecker(period_s=0.1)
+    assert feed(chk, sensor(0), deadline_s=10.0, rx_time_s=9.95)[0].ok  # 50 ms old: fresh
+    (r,) = feed(chk, sensor(1), deadline_s=10.1, rx_time_s=9.99)  # 110 ms old: it sat in a queue
+    assert r.status == cc.AGED and r.fault == "stale_age" and chk.counts.aged == 1
+    (r,) = feed(chk, sensor(2), deadline_s=10.2, rx_time_s=10.15)
+    assert r.ok and r.lost == 0  # the aged frame did arrive: not counted lost
+
+
+def test_a_replayed_frame_is_detected():
+    """A captured frame sent again 16 frames later carries the counter the receiver expects next:
+    it passes, and the real frame then arrives with the same counter (one sender never does that)."""
+    chk = cc.RxChecker(period_s=0.1)
+    frames = [sensor(k, gap=20 + 0.1 * k) for k in range(40)]
+    for k in range(20):
+        assert feed(chk, frames[k])[0].ok
+    replay, genuine = feed(chk, frames[4], frames[20])  # frames[4] has counter 4 == 20 % 16
+    assert replay.ok and genuine.status == cc.REPLAYED and genuine.fault == "replayed"
+    # injected between two real frames, in the same period: closer than one sender sends
+    chk.begin_period(None)
+    assert chk.check(cc.SENSOR_FRAME_ID, frames[21], rx_time_s=102.1).ok
+    r = chk.check(cc.SENSOR_FRAME_ID, frames[6], rx_time_s=102.13)  # counter 6 == 22 % 16, 30 ms later
+    chk.end_period()
+    assert r.status == cc.REPLAYED
+    assert (chk.counts.replayed, chk.counts.frames_lost) == (2, 0)
+
+
+def test_repeating_frames_are_no_replay():
+    """A command saturated at 3 m/s^2 again and again: byte-identical frames 16 apart are normal."""
+    chk = cc.RxChecker(cc.COMMAND_MESSAGE, period_s=0.1)
+    for k in range(200):
+        accel = 3.0 if (k // 7) % 2 else 0.1 * (k % 7)
+        (r,) = feed(chk, encode_command(accel, counter=k), fid=cc.COMMAND_FRAME_ID, rx_time_s=50.0 + 0.1 * k)
+        assert r.ok
+    assert chk.counts.accepted == 200
+
+
+def test_impossible_loss_counts_are_rejected_with_their_own_reason():
+    chk = cc.RxChecker(period_s=0.1)
+    for k in range(5):
+        feed(chk, sensor(k), rx_time_s=100.0 + 0.1 * k)
+    # one period later the counter claims 9 frames lost: at 10 Hz at most 1 can be
+    (r,) = feed(chk, sensor(14), rx_time_s=100.5)
+    assert r.status == cc.IMPOSSIBLE_LOSS and r.fault == "impossible_loss"
+    (r,) = feed(chk, sensor(6), rx_time_s=100.6)  # the sender goes on: frame 5 arrived, as the jump
+    assert r.ok and r.lost == 0
+    # a real loss of 3 frames takes 3 periods (or 0.3 s of receive time): accepted
+    feed(chk)
+    feed(chk)
+    (r,) = feed(chk, sensor(9), rx_time_s=100.9)
+    assert r.ok and r.lost == 2
+    assert (chk.counts.impossible_loss, chk.counts.frames_lost) == (1, 2)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import time
 
 import can
 import numpy as np
@@ -15,7 +16,9 @@ import pytest
 
 from interfaces.can_codec import (
     COMMAND_FRAME_ID,
+    COMMAND_MESSAGE,
     SENSOR_FRAME_ID,
+    SENSOR_MESSAGE,
     RxChecker,
     default_codec,
 )
@@ -47,7 +50,7 @@ def run(faults: list[Fault], steps: int = 300, seed: int = 0, rows: int = 400):
     ch = channel()
     faulty = FaultyBus(can.Bus(channel=ch, interface="virtual"), faults, seed=seed)
     readings = []
-    with VehicleSim(ch, "virtual", event(rows), bus=faulty) as sim, CanSource(ch, "virtual") as src:
+    with VehicleSim(ch, "virtual", [event(rows)], bus=faulty) as sim, CanSource(ch, "virtual") as src:
         for _ in range(steps):
             sim.step()
             r = src.read()
@@ -58,18 +61,27 @@ def run(faults: list[Fault], steps: int = 300, seed: int = 0, rows: int = 400):
 
 def counts_of(src: CanSource) -> dict[str, int]:
     c = src.counts.as_dict()
-    return {k: c[k] for k in ("accepted", "crc", "dlc", "repeated", "late", "range", "frames_lost", "unknown_id")}
+    return {k: c[k] for k in ("accepted", "crc", "dlc", "repeated", "late", "range", "replayed", "impossible_loss",
+                              "frames_lost", "unknown_id")}
+
+
+def sensor_msg(gap_m: float, speed_mps: float = 10.0, rel_mps: float = 0.0, lead: bool = True, counter: int = 0,
+               timestamp: float = 0.0) -> can.Message:
+    data = default_codec().encode(SENSOR_MESSAGE, counter, gap_m=gap_m, ego_speed_mps=speed_mps,
+                                  rel_speed_mps=rel_mps, lead_valid=lead)
+    return can.Message(arbitration_id=SENSOR_FRAME_ID, data=data, is_extended_id=False, timestamp=timestamp)
 
 
 def test_clean_run_accepts_every_frame():
     src, faulty, readings = run([])
     assert counts_of(src) == faulty.expected_rx_counts() == {
-        "accepted": 300, "crc": 0, "dlc": 0, "repeated": 0, "late": 0, "range": 0, "frames_lost": 0, "unknown_id": 0}
+        "accepted": 300, "crc": 0, "dlc": 0, "repeated": 0, "late": 0, "range": 0, "replayed": 0, "impossible_loss": 0,
+        "frames_lost": 0, "unknown_id": 0}
     assert all(r.fresh and r.fault is None for r in readings)
     assert readings[0].spacing_m == pytest.approx(25.0, abs=0.005)
     assert readings[10].leader_speed_mps == pytest.approx(readings[10].follower_speed_mps
                                                           + readings[10].relative_speed_mps)
-    assert src.summary()["tx_commands"] == 300 and src.stale is False
+    assert src.summary()["tx_frames"] == 300 and src.summary()["rx_max_accepted_age_ms"] < 100.0
 
 
 def test_ten_percent_dropped_frames_are_counted_exactly():
@@ -88,14 +100,13 @@ def test_one_second_outage_goes_stale_and_recovers():
     assert outage == 10 and src.counts.frames_lost == 10
     assert [r.fresh for r in readings[99:112]] == [True] + [False] * 10 + [True, True]
     assert readings[105].spacing_m == readings[99].spacing_m  # held values while nothing arrives
-    c = src.counts
-    assert (c.stale_events, c.stale_periods, c.resyncs) == (1, 8, 0)
+    assert src.counts.resyncs == 0
     assert counts_of(src) == faulty.expected_rx_counts()
 
 
 def test_long_outage_resynchronises_the_counter():
     src, faulty, readings = run([Fault.outage(start=100, frames=40)])
-    assert src.counts.resyncs == 1 and src.counts.stale_events == 1 and src.counts.stale_periods == 38
+    assert src.counts.resyncs == 1
     assert readings[140].fresh and src.counts.frames_lost == 0  # documented: loss unknown after a resync
 
 
@@ -128,7 +139,6 @@ def test_frozen_counter_is_rejected_for_the_whole_freeze():
     src, faulty, readings = run([Fault.freeze_counter(start=80, frames=6)])
     assert (src.counts.repeated, src.counts.frames_lost, src.counts.accepted) == (6, 0, 294)
     assert [r.fault for r in readings[80:86]] == ["counter"] * 6 and readings[86].fresh
-    assert src.counts.stale_events == 1  # 6 periods without a valid frame
     assert counts_of(src) == faulty.expected_rx_counts()
 
 
@@ -158,6 +168,7 @@ def test_all_faults_in_one_run_match_the_injected_counts():
     faults = [Fault.drop(0.10, start=0, frames=40), Fault.outage(start=50, frames=10), Fault.delay(start=70),
               Fault.duplicate(start=80), Fault.corrupt_crc(start=90), Fault.freeze_counter(start=100, frames=4),
               Fault.nan_payload(start=110), Fault.wrong_dlc(start=120), Fault.unknown_id(start=130),
+              Fault.replay(start=135, age=16), Fault.counter_jump(start=138, by=6),
               Fault.drop(0.10, start=140, frames=100)]
     src, faulty, _ = run(faults, steps=260, seed=11)
     expected = faulty.expected_rx_counts()
@@ -165,18 +176,99 @@ def test_all_faults_in_one_run_match_the_injected_counts():
     assert expected["frames_lost"] > 10 and all(expected[k] >= 1 for k in expected)
 
 
+def test_a_replayed_frame_on_the_bus_is_a_fault():
+    """Issue 13: a captured valid frame sent again, its counter the one expected next."""
+    src, faulty, readings = run([Fault.replay(start=100, age=16), Fault.replay(start=200, age=32),
+                                 Fault.replay(start=250, age=13)])
+    assert faulty.injected.replayed == 3 and (src.counts.replayed, src.counts.impossible_loss) == (2, 1)
+    assert [(r.fresh, r.fault) for r in readings[99:102]] == [(True, None), (False, "replayed"), (True, None)]
+    assert readings[200].fault == "replayed"
+    assert readings[250].fault == "impossible_loss"  # a copy from 13 frames back: its counter 4 ahead
+    assert counts_of(src) == faulty.expected_rx_counts()
+
+
+def test_an_impossible_counter_jump_is_a_fault_and_no_loss():
+    src, faulty, readings = run([Fault.counter_jump(start=120, by=6), Fault.counter_jump(start=150, by=12)])
+    assert src.counts.impossible_loss == 2 and src.counts.frames_lost == 0  # before: 16 "lost" per jump
+    assert [(r.fresh, r.fault) for r in readings[119:122]] == [(True, None), (False, "impossible_loss"),
+                                                              (True, None)]
+    assert counts_of(src) == faulty.expected_rx_counts()
+
+
+class PeriodClock:
+    """time.time() plus one period per read: reads as a 10 Hz loop would make them, at once."""
+
+    def __init__(self, period_s: float = 0.1) -> None:
+        self.period_s = period_s
+        self.reads = 0
+
+    def __call__(self) -> float:
+        self.reads += 1
+        return time.time() + (self.reads - 1) * self.period_s
+
+
+def garbage(n: int) -> list[can.Message]:
+    """Frames with the sensor id and a wrong CRC: each must be checked."""
+    return [can.Message(arbitration_id=SENSOR_FRAME_ID, data=bytes(8), is_extended_id=False) for _ in range(n)]
+
+
+def test_a_frame_that_waited_in_a_queue_is_not_fresh():
+    ch = channel()
+    with can.Bus(channel=ch, interface="virtual", preserve_timestamps=True) as sender, \
+            CanSource(ch, "virtual") as src:
+        sender.send(sensor_msg(30.0, counter=0, timestamp=time.time()))
+        assert src.read().fresh
+        sender.send(sensor_msg(31.0, counter=1, timestamp=time.time() - 0.25))  # received 0.25 s ago
+        r = src.read()
+        assert not r.fresh and r.fault == "stale_age" and r.spacing_m == 30.0 and src.counts.aged == 1
+        sender.send(sensor_msg(32.0, counter=2, timestamp=time.time()))
+        r = src.read()
+        assert r.fresh and r.spacing_m == 32.0 and src.counts.frames_lost == 0
+
+
+def test_a_flood_above_the_drain_limit_never_yields_old_data_as_fresh():
+    """5,000 garbage frames, then one valid frame: the drain limit (1,000 frames per read, and
+    the one that shows more are waiting) holds it back for four periods; when it comes out it
+    is 0.4 s old."""
+    ch = channel()
+    with can.Bus(channel=ch, interface="virtual") as attacker, \
+            CanSource(ch, "virtual", max_frames=1000, rx_budget_s=10.0, clock=PeriodClock()) as src:
+        for msg in garbage(5000):
+            attacker.send(msg)
+        attacker.send(sensor_msg(30.0))
+        readings = [src.read() for _ in range(7)]
+    faults = [r.fault for r in readings]
+    assert faults[:5] == ["rx_overload"] * 4 + ["stale_age"] and faults[5:] == [None, None]
+    assert not any(r.fresh for r in readings) and math.isnan(readings[-1].spacing_m)  # never taken
+    # what a read did not reach in time was old by the next: skipped without its CRC checked
+    assert src.overloaded_periods == 4 and src.counts.crc + src.counts.aged == 5001
+
+
+def test_the_receive_is_bounded_in_time_not_only_in_frames():
+    """A bus whose every frame costs 1 ms (here: a timer that says so): 10 ms of budget is 10 frames."""
+    ticks = itertools.count()
+    ch = channel()
+    with can.Bus(channel=ch, interface="virtual") as attacker, \
+            CanSource(ch, "virtual", rx_budget_s=0.010, timer=lambda: next(ticks) * 1e-3) as src:
+        for msg in garbage(2000):
+            attacker.send(msg)
+        r = src.read()
+        assert r.fault == "rx_overload" and not r.fresh
+        assert src.counts.frames <= 12 and src.counts.crc == src.counts.frames
+
+
 def test_sim_bus_closed_mid_run():
     src, faulty, readings = run([Fault.close_bus(at=150)], steps=200)
     assert faulty.injected.closed == 1 and faulty.injected.offered == 150
     assert all(r.fresh for r in readings[:150]) and not any(r.fresh for r in readings[150:])
-    assert src.stale and src.counts.stale_events == 1 and src.counts.accepted == 150
+    assert src.checker.periods_without_valid == 50 and src.counts.accepted == 150
     assert all(r.fault is None for r in readings)  # the receiver's bus is fine: it just hears nothing
 
 
 def test_receiver_bus_closed_mid_run_never_raises():
     ch = channel()
     own = FaultyBus(can.Bus(channel=ch, interface="virtual"), [Fault.close_bus(at=40)], target_id=COMMAND_FRAME_ID)
-    with VehicleSim(ch, "virtual", event(), bus=FaultyBus(can.Bus(channel=ch, interface="virtual"))) as sim, \
+    with VehicleSim(ch, "virtual", [event()], bus=FaultyBus(can.Bus(channel=ch, interface="virtual"))) as sim, \
             CanSource(ch, bus=own) as src:
         faults = []
         for _ in range(60):
@@ -185,7 +277,7 @@ def test_receiver_bus_closed_mid_run_never_raises():
             faults.append(r.fault)
             src.send(Command(0.0))
     assert faults[:41] == [None] * 41 and faults[41:] == ["bus"] * 19
-    assert (src.commands_sent, src.send_errors, src.bus_errors) == (40, 20, 19)
+    assert (src.frames_sent, src.tx_errors, src.rx_errors) == (40, 20, 19)
     assert own.inner._is_shutdown and own._is_shutdown
 
 
@@ -201,8 +293,8 @@ def test_commands_on_the_bus_carry_counter_and_crc():
             assert msg.arbitration_id == COMMAND_FRAME_ID and not msg.is_extended_id
             res = chk.check(msg.arbitration_id, msg.data)
             chk.end_period()
-            assert res.ok and res.frame.counter == k % 16 and res.frame.state is state
-            assert res.frame.accel_mps2 == pytest.approx(accel, abs=5e-4)
+            assert res.ok and res.frame.counter == k % 16 and res.frame.controller_state == state
+            assert res.frame.accel_cmd_mps2 == pytest.approx(accel, abs=5e-4)
         src.send(Command(math.nan))  # never sent as a number: SNA, rejected by the vehicle
         assert chk.check(COMMAND_FRAME_ID, listener.recv(timeout=1.0).data).status == "range"
     assert chk.counts.accepted == 20
@@ -211,11 +303,10 @@ def test_commands_on_the_bus_carry_counter_and_crc():
 def test_frames_of_other_nodes_and_other_messages_are_ignored():
     ch = channel()
     with can.Bus(channel=ch, interface="virtual") as other, CanSource(ch, "virtual") as src:
-        other.send(can.Message(arbitration_id=COMMAND_FRAME_ID, data=default_codec().encode_command(1.0),
-                               is_extended_id=False))
+        other.send(can.Message(arbitration_id=COMMAND_FRAME_ID, is_extended_id=False,
+                               data=default_codec().encode(COMMAND_MESSAGE, accel_cmd_mps2=1.0, controller_state=0)))
         other.send(can.Message(arbitration_id=0x18FF0000, data=bytes(8), is_extended_id=True))
-        other.send(can.Message(arbitration_id=SENSOR_FRAME_ID, data=default_codec().encode_sensor(30, 10, 1),
-                               is_extended_id=False))
+        other.send(sensor_msg(30, 10, 1))
         r = src.read()
         assert r.fresh and r.spacing_m == pytest.approx(30.0) and r.fault is None
         assert (src.counts.ignored, src.counts.unknown_id, src.counts.accepted) == (1, 1, 1)
@@ -226,8 +317,7 @@ def test_bounded_wait_for_the_first_frame():
     with can.Bus(channel=ch, interface="virtual") as other, CanSource(ch, "virtual", rx_wait_s=0.05) as src:
         r = src.read()  # nothing comes: waits at most rx_wait_s
         assert not r.fresh and math.isnan(r.spacing_m) and not r.lead_valid and r.fault is None
-        other.send(can.Message(arbitration_id=SENSOR_FRAME_ID, data=default_codec().encode_sensor(5, 1, 0, False),
-                               is_extended_id=False))
+        other.send(sensor_msg(5, 1, 0, lead=False))
         r = src.read()
         assert r.fresh and not r.lead_valid
 

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import itertools
 import math
-import tracemalloc
+import threading
+import time
 
 import can
 
-from interfaces.can_codec import COMMAND_FRAME_ID
+from interfaces.can_codec import COMMAND_FRAME_ID, SENSOR_FRAME_ID
 from interfaces.can_source import CanSource
 from interfaces.faults import Fault, FaultyBus
 from interfaces.vehicle_sim import VehicleSim
@@ -22,6 +23,7 @@ from runtime.scenarios import SCENARIOS, scenario_events
 
 _channels = itertools.count()
 A, F = int(ControllerState.ACTIVE), int(ControllerState.FALLBACK)
+__all__ = ["Flood"]
 
 
 def channel() -> str:
@@ -118,7 +120,7 @@ def test_runtime_bus_closed_mid_run_never_crashes():
     assert rbus.injected.closed == 1
     s = loop.summary()
     assert s["interventions"] == {"bus": 99}  # every read after the close: fault 'bus', fallback
-    assert loop.states[-1] == F and src.send_errors == 100
+    assert loop.states[-1] == F and src.tx_errors == 100
     # the vehicle lost its commands and brakes on its own after its timeout
     assert sim.timeout_periods > 0
 
@@ -144,27 +146,18 @@ def test_one_process_cli_over_the_virtual_bus(tmp_path):
     assert s["interventions"] == {} and s["pacing"] == "fast"
 
 
-def test_soak_30_minutes_simulated_over_can_no_missed_steps_no_memory_growth(tmp_path):
-    steps = 18000  # 30 min at 10 Hz
+def test_no_missed_step_over_the_can_path(tmp_path):
+    """2,000 steps with the ONNX policy and Rerun on: every frame fresh and accepted, none lost
+    (the 24 h soak with memory is the benchmark `cf-bench soak`)."""
+    steps = 2000
     events = scenario_events()
-    rows = sum(e.steps for e in events)
     ch = channel()
-    sim = VehicleSim(ch, "virtual", events * (steps // rows + 1), None)
+    sim = VehicleSim(ch, "virtual", events, None)
     src = CanSource(ch, "virtual")
-    log = RerunLog(RerunOptions(rrd_path=tmp_path / "soak.rrd"))
+    log = RerunLog(RerunOptions(rrd_path=tmp_path / "run.rrd"))
     loop = Loop(make_controller("ddpg"), log=log)
-    mem: dict[str, int] = {}
-
-    def on_step(n: int) -> None:
-        if n == 3000:  # after warm-up (caches, first Rerun batches): measure from here
-            tracemalloc.start()
-            mem["start"] = tracemalloc.get_traced_memory()[0]
-        elif n == steps:
-            mem["end"] = tracemalloc.get_traced_memory()[0]
-            tracemalloc.stop()
-
     try:
-        loop.run(src, max_steps=steps, peers=[sim], on_step=on_step)
+        loop.run(src, max_steps=steps, peers=[sim])
     finally:
         src.close()
         sim.close()
@@ -172,9 +165,74 @@ def test_soak_30_minutes_simulated_over_can_no_missed_steps_no_memory_growth(tmp
     s = loop.summary()
     assert s["steps"] == steps and sim.steps == steps
     assert s["not_fresh_steps"] == 0 and src.counts.accepted == steps and src.counts.frames_lost == 0
-    assert sim.command_counts.accepted == steps - 1
-    assert "stale" not in s["interventions"] and not s["source_errors"]
-    growth = mem["end"] - mem["start"]
-    assert growth < 256 * 1024, f"python heap grew by {growth} bytes over {steps - 3000} steps"
-    steps_logged, _ = read_series(tmp_path / "soak.rrd", "accel/command_mps2")
+    assert sim.command_counts.accepted == steps - 1 and not s["interventions"] and not s["source_errors"]
+    steps_logged, _ = read_series(tmp_path / "run.rrd", "accel/command_mps2")
     assert len(steps_logged) == steps
+
+
+class Flood:
+    """A second thread of this process sending ``rate_hz`` garbage frames per second (in bursts
+    every 10 ms) on ``channel``, for the flood tests (issue 13, item 3)."""
+
+    def __init__(self, channel: str, rate_hz: float, data: bytes = bytes(8), arbitration_id: int = SENSOR_FRAME_ID):
+        self.bus = can.Bus(channel=channel, interface="virtual")
+        self.msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        self.burst = max(1, int(rate_hz / 100))
+        self.sent = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        nxt = time.perf_counter()
+        while not self._stop.is_set():
+            for _ in range(self.burst):
+                self.bus.send(self.msg)
+            self.sent += self.burst
+            nxt += 0.01
+            time.sleep(max(0.0, nxt - time.perf_counter()))
+
+    def __enter__(self) -> Flood:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.bus.shutdown()
+
+
+def test_a_20k_frames_per_second_flood_from_a_thread_never_silently_slows_the_loop():
+    """Real time, 30 periods, a thread flooding 20,000 frames/s with bad-CRC sensor frames: the
+    loop keeps 10 Hz (the receive is bounded in time), and whatever the flood does to the input
+    is a fault with its reason (a logged fallback), never data older than 0.2 s acted on."""
+    ch = channel()
+    sim = VehicleSim(ch, "virtual", [SCENARIOS["stop_and_go"]()], 0)
+    src = CanSource(ch, "virtual")
+    loop = Loop(make_controller("idm"), realtime=True, keep_commands=True)
+    seen: list[tuple[float, float | None]] = []  # per period: read time, receive time of the newest fresh frame
+    read = src.read
+
+    def read_and_note():
+        r = read()
+        seen.append((time.time(), src.last_accepted_rx_s))
+        return r
+
+    src.read = read_and_note
+    try:
+        with Flood(ch, 20000) as flood:
+            t0 = time.perf_counter()
+            loop.run(src, max_steps=30, peers=[sim])
+            wall = time.perf_counter() - t0
+    finally:
+        src.close()
+        sim.close()
+    s = loop.summary()
+    assert flood.sent / wall > 10000  # the flood did run
+    rate_hz = s["steps"] / wall
+    reasons = {reason for _, _, reason in loop.transitions}
+    assert rate_hz > 8.0 or "rx_overload" in reasons, (rate_hz, s["interventions"])
+    assert set(s["interventions"]) <= {"crc", "rx_overload", "stale_age", "stale"}
+    assert s["steps"] == 30 and all(math.isfinite(c) and -3.0 <= c <= 3.0 for c in loop.commands)
+    # every period the controller ran in acted on a frame received less than 0.2 s before
+    ages = [now - rx for (now, rx), state in zip(seen, loop.states) if state == A and rx is not None]
+    assert max(ages, default=0.0) < 0.2, ages

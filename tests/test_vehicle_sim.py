@@ -14,19 +14,15 @@ import pytest
 
 from interfaces.can_codec import (
     COMMAND_FRAME_ID,
-    SENSOR_FRAME_ID,
+    COMMAND_MESSAGE,
+    SENSOR_MESSAGE,
     RxChecker,
     default_codec,
 )
 from interfaces.can_source import CanSource
 from interfaces.faults import Fault, FaultyBus
-from interfaces.vehicle_sim import (
-    TIMEOUT_DECEL_MPS2,
-    VehicleSim,
-    main,
-    resolve_event,
-    resolve_events,
-)
+from interfaces.vehicle_sim import TIMEOUT_DECEL_MPS2, VehicleSim, as_events
+from interfaces.vehicle_sim_cli import main
 from runtime.contracts import Command, ControllerState
 from runtime.data.events import write_tidy
 from runtime.simulation import BatchSimulator
@@ -64,14 +60,20 @@ def drive(events, event_index: int = 0, steps: int | None = None):
             readings.append(r)
             a = follow(r.spacing_m, r.follower_speed_mps, r.relative_speed_mps)
             src.send(Command(a))
-            received.append(codec.decode_command(codec.encode_command(a)).accel_mps2)
+            received.append(quantised(a))
         summary = sim.summary()
     return states, readings, received, summary
 
 
+def quantised(accel_mps2: float) -> float:
+    """The command as the vehicle decodes it (0.001 m/s^2 steps)."""
+    return codec.decode(COMMAND_FRAME_ID, codec.encode(COMMAND_MESSAGE, accel_cmd_mps2=accel_mps2,
+                                                       controller_state=0)).accel_cmd_mps2
+
+
 def check_following(events, event_index=0):
     states, readings, received, summary = drive(events, event_index)
-    matrix = resolve_event(events, event_index).matrix
+    matrix = as_events(events)[event_index].matrix
     rows = len(matrix)
     assert len(states) == rows and summary["finished"] and summary["collisions"] == 0
     assert [s.row for s in states] == list(range(rows)) and states[-1].finished
@@ -126,16 +128,18 @@ def test_sim_waits_for_the_first_command_then_holds_and_times_out():
     ch = channel()
     with VehicleSim(ch, "virtual", [wave_event()], command_timeout_s=0.5) as sim, \
             can.Bus(channel=ch, interface="virtual") as ctl:
-        chk = RxChecker(SENSOR_FRAME_ID)
+        chk = RxChecker(SENSOR_MESSAGE)
         waiting = [sim.step() for _ in range(4)]
         assert [s.moved for s in waiting] == [False] * 4 and all(s.row == 0 and s.frame_sent for s in waiting)
         for _ in range(4):  # frames keep coming, each with the next counter
-            assert chk.check(SENSOR_FRAME_ID, ctl.recv(timeout=1).data).ok
+            msg = ctl.recv(timeout=1)
+            assert chk.check(msg.arbitration_id, msg.data).ok
             chk.end_period()
 
         def command(a, counter):
             ctl.send(can.Message(arbitration_id=COMMAND_FRAME_ID, is_extended_id=False,
-                                 data=codec.encode_command(a, ControllerState.ACTIVE, counter)))
+                                 data=codec.encode(COMMAND_MESSAGE, counter, accel_cmd_mps2=a,
+                                                   controller_state=int(ControllerState.ACTIVE))))
 
         command(1.0, 0)
         s = sim.step()
@@ -181,7 +185,7 @@ def test_collision_ends_the_event():
     m[:, 0] = 15.0 + np.concatenate([[0.0], np.cumsum(0.5 * (m[1:, 2] + m[:-1, 2]) * 0.1)])
     m[:, 0] = np.maximum(m[:, 0], 0.5)  # only row 0 matters to the closed loop
     ch = channel()
-    with VehicleSim(ch, "virtual", m, wait_for_command=False) as sim, CanSource(ch, "virtual") as src:
+    with VehicleSim(ch, "virtual", [m], wait_for_command=False) as sim, CanSource(ch, "virtual") as src:
         while not sim.finished:
             state = sim.step()
             r = src.read()
@@ -195,20 +199,34 @@ def test_collision_ends_the_event():
 def test_gap_beyond_the_radar_range_means_no_lead():
     m = wave_event(50, spacing0_m=300.0)
     ch = channel()
-    with VehicleSim(ch, "virtual", m, wait_for_command=False) as sim, CanSource(ch, "virtual") as src:
+    with VehicleSim(ch, "virtual", [m], wait_for_command=False) as sim, CanSource(ch, "virtual") as src:
         sim.step()
         r = src.read()
         assert r.fresh and not r.lead_valid and r.spacing_m == 250.0
 
 
-def test_resolve_event_inputs(tmp_path):
+def test_events_are_chosen_by_the_data_layer(tmp_path):
     m = wave_event(30)
-    assert np.array_equal(resolve_event(m).matrix, m)
-    path = write_tidy([wave_event(20), m], tmp_path / "ev.csv")
-    assert resolve_event(path, 1).steps == 30
-    with pytest.raises(IndexError, match="event 5 does not exist: the data has 2 events"):
-        resolve_event(path, 5)
-    assert [e.steps for e in resolve_events(path, None)] == [20, 30]
+    ch = channel()
+    with VehicleSim(ch, "virtual", [wave_event(20), m], -1) as sim:
+        assert len(sim.events) == 1 and np.array_equal(sim.event.matrix, m) and sim.event.source == "array"
+    with pytest.raises(ValueError, match="out of range; 2 events loaded"):
+        VehicleSim(ch, "virtual", [wave_event(20), m], 5)
+    with pytest.raises(ValueError, match="no events"):
+        VehicleSim(ch, "virtual", [], 0)
+
+
+def test_the_vehicle_takes_the_emergency_braking_the_dbc_carries():
+    """Issue 10: the envelope's -8 m/s^2 reaches the plant over the bus, not clipped to the policy's -3."""
+    ch = channel()
+    with VehicleSim(ch, "virtual", [wave_event()]) as sim, CanSource(ch, "virtual") as src:
+        applied = []
+        for accel in (0.0, -8.0, -8.0, -9.999, -12.0):
+            applied.append(sim.step().accel_applied_mps2)
+            src.read()
+            src.send(Command(accel))
+        applied.append(sim.step().accel_applied_mps2)
+    assert applied[1:] == [0.0, -8.0, -8.0, -9.999, -10.0]  # -12 saturates at the signal's range
 
 
 # --- CLI ---------------------------------------------------------------------------------
@@ -221,7 +239,7 @@ def test_cli_help_and_bad_input(tmp_path, capsys):
         assert opt in out
     path = write_tidy([wave_event(20)], tmp_path / "ev.csv")
     assert main(["--events", str(path), "--event", "3", "--can-interface", "virtual"]) == 2
-    assert "--event: event 3 does not exist" in capsys.readouterr().err
+    assert "--event: index 3 out of range; 1 events loaded" in capsys.readouterr().err
     assert main(["--events", str(tmp_path / "none.csv"), "--can-interface", "virtual"]) == 2
     assert "none.csv" in capsys.readouterr().err
     assert main(["--events", str(path), "--channel", "cfnone0"]) == 2

@@ -1,0 +1,257 @@
+"""One node on the car-following CAN bus: the part the runtime's source and the vehicle
+simulator share (python-can's ``BusABC`` pattern: the receive loop and the checks exist
+once, here; a subclass says which message it receives and which it sends).
+
+* **Bus**: opened by name (``open_bus``: any python-can interface, one-line error that
+  says how to fix it) or handed in (``bus=``, e.g. a fault injector); shut down by
+  :meth:`CanEndpoint.close` unless ``own_bus=False``. ``close`` is idempotent and the
+  endpoint is a context manager.
+* **Send** (:meth:`CanEndpoint.transmit`): the frame packed from the DBC with this node's
+  own rolling counter and the CRC. The counter advances even when the send fails (the
+  receiver then sees the frame as lost). A failed send is counted, never raised.
+* **Receive** (:meth:`CanEndpoint.receive`, once per period): the template method. It
+  drains the frames waiting on the bus without blocking (after an optional bounded wait
+  for the first) and checks each with :class:`interfaces.can_codec.RxChecker` against the
+  period's deadline. The drain is bounded per period **in time** (``rx_budget_s``, a fifth
+  of the period by default) and in frames (``max_frames``). A drain that hits either bound
+  has frames still waiting, older ones first: its period gets the fault ``rx_overload``,
+  and the frames left are read, aged, in later periods. A flood of any size therefore
+  costs each period at most its budget and leads to fallback, never to stale data used
+  as fresh.
+
+**Fresh means recent.** Each frame is judged by its receive time (python-can's
+``Message.timestamp``: the kernel's for socketcan, the sending bus's for ``virtual``, the
+server's for ``remote``; all on the ``time.time()`` clock) against the deadline of the
+period that reads it. A frame received more than one period before that deadline is
+``aged`` and never used as fresh. The deadline is this node's own estimate of its grid:
+a read within one period after the last deadline plus one period is on the grid (that
+deadline); an earlier read (a loop run as fast as possible) or a later one (a loop that
+missed a whole period, counted in ``late_reads``) starts the grid anew at the read.
+
+The period's verdict, in order: ``bus`` (receiving failed), ``rx_overload``, an intrusion
+(``replayed``, ``impossible_loss``: someone else sends this message, so nothing of the
+period is trusted), else fresh when a frame was accepted, else the reason of the newest
+rejected frame (``crc``, ``dlc``, ``counter``, ``range``, ``stale_age``), else nothing
+arrived.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from interfaces.can_codec import INTRUSION_FAULTS, CanCodec, RxChecker, RxCounts, default_codec
+
+DEFAULT_PERIOD_S = 0.1
+RX_BUDGET_FRACTION = 0.2
+"""Share of the period one receive may spend draining: 20 ms at 10 Hz."""
+MAX_FRAMES_PER_PERIOD = 4096
+"""Frames one receive checks at most: above a 1 Mbit/s bus's ~2,000 frames per 100 ms."""
+SEND_TIMEOUT_S = 0.01
+OVERLOAD_FAULT = "rx_overload"
+BUS_FAULT = "bus"
+BUS_ERRORS = (can.CanError, OSError, ValueError)
+"""What python-can raises on a closed bus (CanOperationError), a downed interface (OSError)."""
+
+
+class BusUnavailableError(OSError):
+    """The CAN channel cannot be opened; the message says how to fix it."""
+
+
+def bus_hint(channel: str, interface: str) -> str:
+    """How to make ``channel`` of ``interface`` available."""
+    if interface == "socketcan":
+        return (f"create it with: sudo ip link add dev {channel} type vcan && sudo ip link set up {channel}, "
+                f"or use --can-interface virtual (one process) or remote (two processes, no vcan)")
+    if interface == "remote":
+        return ("start the bus server first: python -m can_remote -i virtual -c vcan0 -H 127.0.0.1 -p PORT, "
+                "then use --channel / --source ws://127.0.0.1:PORT/")
+    return "check --can-interface and the channel name"
+
+
+def open_bus(channel: str, interface: str = "socketcan", **bus_kwargs: object) -> can.BusABC:
+    """A python-can bus, or BusUnavailableError naming the channel and how to make it available."""
+    try:
+        return can.Bus(channel=channel, interface=interface, **bus_kwargs)
+    except (OSError, can.CanError, ValueError, ImportError, AssertionError) as exc:
+        raise BusUnavailableError(f"CAN channel {channel!r} (interface {interface!r}) cannot be opened ({exc}); "
+                                  f"{bus_hint(channel, interface)}") from exc
+
+
+@dataclass(frozen=True)
+class Received:
+    """What one period's receive brought."""
+
+    frame: Any
+    """The newest accepted frame of the period (None: none)."""
+    fault: str | None
+    """Why the period cannot be trusted (see the module doc); None: it can."""
+
+    @property
+    def fresh(self) -> bool:
+        return self.frame is not None and self.fault is None
+
+
+class CanEndpoint:
+    """A node of the bus that receives ``rx_message`` and sends ``tx_message`` once per period."""
+
+    rx_message: str
+    tx_message: str
+
+    def __init__(
+        self,
+        channel: str = "vcan0",
+        interface: str = "socketcan",
+        period_s: float = DEFAULT_PERIOD_S,
+        *,
+        bus: can.BusABC | None = None,
+        own_bus: bool = True,
+        codec: CanCodec | None = None,
+        rx_budget_s: float | None = None,
+        max_frames: int = MAX_FRAMES_PER_PERIOD,
+        max_age_s: float | None = None,
+        send_timeout_s: float = SEND_TIMEOUT_S,
+        clock: Callable[[], float] = time.time,
+        timer: Callable[[], float] = time.perf_counter,
+        **bus_kwargs: object,
+    ) -> None:
+        """``clock`` is the receive timestamps' clock (``time.time``); ``timer`` measures the
+        receive budget (``time.perf_counter``); both injectable for tests."""
+        if not period_s > 0:
+            raise ValueError(f"period_s must be positive, got {period_s}")
+        if max_frames < 1:
+            raise ValueError(f"max_frames must be >= 1, got {max_frames}")
+        self.channel = channel
+        self.interface = interface
+        self.period_s = period_s
+        self.codec = codec or default_codec()
+        self.rx_budget_s = RX_BUDGET_FRACTION * period_s if rx_budget_s is None else rx_budget_s
+        self.max_frames = max_frames
+        self.send_timeout_s = send_timeout_s
+        self._clock = clock
+        self._timer = timer
+        self.checker = RxChecker(self.rx_message, self.codec, period_s=period_s, max_age_s=max_age_s)
+        self._tx = self.codec.message(self.tx_message)
+        self._tx_counter = 0
+        self._deadline_s: float | None = None
+        self.frames_sent = 0
+        self.tx_errors = 0
+        self.rx_errors = 0
+        """Periods in which receiving failed (bus closed or down)."""
+        self.overloaded_periods = 0
+        """Periods whose drain hit its time or frame bound."""
+        self.late_reads = 0
+        """Receives more than one period after their deadline (the caller missed a period)."""
+        self.max_accepted_age_s = 0.0
+        """Oldest frame accepted as fresh, against its period's deadline."""
+        self.last_accepted_rx_s: float | None = None
+        """Receive time of the newest frame accepted as fresh (``clock``'s time)."""
+        self.bus = bus if bus is not None else open_bus(channel, interface, **bus_kwargs)
+        self._own_bus = own_bus
+        self._closed = False
+
+    # -- receive: the template method -------------------------------------------------------
+    def _period_deadline(self, now_s: float) -> float:
+        deadline = self._deadline_s
+        if deadline is not None:
+            late_by = now_s - (deadline + self.period_s)
+            if 0.0 <= late_by < self.period_s:
+                self._deadline_s = deadline + self.period_s
+                return self._deadline_s
+            if late_by >= self.period_s:
+                self.late_reads += 1
+        self._deadline_s = now_s
+        return now_s
+
+    def receive(self, wait_s: float = 0.0) -> Received:
+        """Drain and check this period's frames (see the module doc); never raises."""
+        checker = self.checker
+        deadline = self._period_deadline(self._clock())
+        checker.begin_period(deadline)
+        accepted = accepted_time = None
+        fault: str | None = None
+        intrusion: str | None = None
+        overloaded = False
+        timer = self._timer
+        try:
+            msg = self.bus.recv(timeout=wait_s) if wait_s > 0 else self.bus.recv(timeout=0.0)
+            end = timer() + self.rx_budget_s
+            n = 0
+            while msg is not None:
+                rx_time = msg.timestamp if msg.timestamp else self._clock()
+                res = checker.check(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
+                                    msg.is_error_frame, rx_time_s=rx_time)
+                if res.ok:
+                    accepted, accepted_time, fault = res.frame, rx_time, None
+                elif res.fault in INTRUSION_FAULTS:
+                    intrusion = res.fault
+                elif res.fault is not None:
+                    fault = res.fault
+                n += 1
+                if overloaded:
+                    break
+                msg = self.bus.recv(timeout=0.0)
+                # out of budget with frames still waiting: this one is checked (no frame goes
+                # uncounted), the rest wait for the next period (a preempted drain that had
+                # emptied the queue is no overload)
+                overloaded = msg is not None and (n >= self.max_frames or timer() >= end)
+        except BUS_ERRORS:
+            self.rx_errors += 1
+            fault = BUS_FAULT
+        checker.end_period()
+        if fault != BUS_FAULT:
+            if overloaded:
+                self.overloaded_periods += 1
+                fault = OVERLOAD_FAULT
+            elif intrusion is not None:
+                fault = intrusion
+            elif accepted is not None:
+                fault = None
+                self.max_accepted_age_s = max(self.max_accepted_age_s, deadline - accepted_time)
+                self.last_accepted_rx_s = accepted_time
+        return Received(accepted, fault)
+
+    # -- send ------------------------------------------------------------------------------
+    def transmit(self, **fields: Any) -> bool:
+        """Send one ``tx_message`` frame with this node's next counter; False when the send failed."""
+        data = self.codec.encode(self._tx.name, self._tx_counter, **fields)
+        self._tx_counter = (self._tx_counter + 1) % self._tx.counter_modulo
+        msg = can.Message(arbitration_id=self._tx.frame_id, data=data, is_extended_id=False)
+        try:
+            self.bus.send(msg, timeout=self.send_timeout_s)
+        except BUS_ERRORS:
+            self.tx_errors += 1
+            return False
+        self.frames_sent += 1
+        return True
+
+    # -- lifetime and counters ------------------------------------------------------------------
+    @property
+    def counts(self) -> RxCounts:
+        return self.checker.counts
+
+    def endpoint_counters(self) -> dict[str, Any]:
+        """The receiver's and sender's counters, flat (``rx_*``, ``tx_*``)."""
+        out: dict[str, Any] = {f"rx_{k}": v for k, v in self.counts.as_dict().items()}
+        out.update(rx_errors=self.rx_errors, rx_overloaded_periods=self.overloaded_periods,
+                   rx_late_reads=self.late_reads, rx_max_accepted_age_ms=round(self.max_accepted_age_s * 1e3, 3),
+                   tx_frames=self.frames_sent, tx_errors=self.tx_errors)
+        return out
+
+    def close(self) -> None:
+        """Shut the bus down (when this endpoint owns it); safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._own_bus:
+            self.bus.shutdown()
+
+    def __enter__(self) -> CanEndpoint:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

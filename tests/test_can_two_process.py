@@ -1,0 +1,87 @@
+"""A real two-process CAN bus without a kernel vcan (issue 13, item 7): python-can-remote's bus
+server on a free loopback port, ``cf-vehicle-sim`` in one OS process and ``cf-runtime`` in
+another, both with ``--can-interface remote`` and the server's URL as the channel — the
+commands of the README's demo, run as they are typed."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+BIN = Path(sys.executable).parent
+RUNTIME_SECONDS = 10
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for_port(port: int, proc: subprocess.Popen, timeout_s: float = 20.0) -> None:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the bus server exited with {proc.returncode}")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise TimeoutError(f"no bus server on 127.0.0.1:{port}")
+
+
+@pytest.fixture
+def bus_server(tmp_path):
+    """``python -m can_remote -i virtual -c vcan0 -H 127.0.0.1 -p PORT``; yields the channel URL."""
+    port = free_port()
+    log = (tmp_path / "server.log").open("w")
+    proc = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-c", "vcan0", "-H", "127.0.0.1",
+                             "-p", str(port)], stdout=log, stderr=subprocess.STDOUT)
+    try:
+        wait_for_port(port, proc)
+        yield f"ws://127.0.0.1:{port}/"
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        log.close()
+
+
+def test_vehicle_sim_and_runtime_in_two_processes_over_the_remote_bus(bus_server, tmp_path):
+    url = bus_server
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    sim_json, out_json = tmp_path / "sim.json", tmp_path / "OUT.json"
+    sim = subprocess.Popen([str(BIN / "cf-vehicle-sim"), "--can-interface", "remote", "--channel", url,
+                            "--event", "3", "--quiet", "--json", str(sim_json)],
+                           cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        runtime = subprocess.run([str(BIN / "cf-runtime"), "--source", url, "--can-interface", "remote",
+                                  "--seconds", str(RUNTIME_SECONDS), "--json", str(out_json)],
+                                 cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    finally:
+        sim.send_signal(signal.SIGINT)  # Ctrl-C: the sim stops and writes its summary
+        sim_out, sim_err = sim.communicate(timeout=30)
+    assert runtime.returncode == 0, runtime.stderr
+    assert sim.returncode == 0, sim_err
+    s = json.loads(out_json.read_text())
+    steps = RUNTIME_SECONDS * 10
+    assert s["steps"] == steps and s["pacing"] == "realtime" and s["collisions"] == 0
+    can_counts = s["can"]
+    # the vehicle's frames reached the runtime across the two processes, fresh, none lost
+    assert can_counts["rx_accepted"] >= steps - 3 and can_counts["rx_frames_lost"] == 0
+    assert can_counts["rx_crc"] == can_counts["rx_replayed"] == can_counts["rx_impossible_loss"] == 0
+    assert can_counts["rx_max_accepted_age_ms"] < 100.0 and can_counts["tx_frames"] == steps
+    assert set(s["interventions"]) <= {"stale"} and s["interventions"].get("stale", 0) <= 3
+    v = json.loads(sim_json.read_text())
+    # and the runtime's commands moved the vehicle
+    assert v["interrupted"] and v["commands"]["accepted"] >= steps - 3 and v["commands"]["crc"] == 0
+    assert v["moved_steps"] >= steps - 5 and v["collisions"] == 0
+    assert "on remote:ws://127.0.0.1:" in sim_err
