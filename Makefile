@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 BASE_STAMP := $(VENV)/.installed-base
 DEV_STAMP  := $(VENV)/.installed-dev
 
-.PHONY: run test data train eval bench sweep-tiny clean
+.PHONY: run test data train eval bench sweep-tiny soak clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -57,6 +57,12 @@ bench: $(DEV_STAMP)
 	$(BIN)/cf-bench train --json runs/bench_train.json
 	$(BIN)/cf-bench memory --json runs/bench_memory.json
 	$(BIN)/cf-bench c --json runs/bench_c.json
+
+# One hour of simulated driving over the CAN path, as fast as possible (36,000 steps, about
+# half a minute): exits non-zero on a missed step or more than 1 MiB of memory growth after
+# warm-up. `cf-bench soak` without --steps drives 24 h (864,000 steps).
+soak: $(BASE_STAMP)
+	$(BIN)/cf-bench soak --steps 36000 --json runs/soak.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis

@@ -12,21 +12,25 @@ once, here; a subclass says which message it receives and which it sends).
 * **Receive** (:meth:`CanEndpoint.receive`, once per period): the template method. It
   drains the frames waiting on the bus without blocking (after an optional bounded wait
   for the first) and checks each with :class:`interfaces.can_codec.RxChecker` against the
-  period's deadline. The drain is bounded per period **in time** (``rx_budget_s``, a fifth
-  of the period by default) and in frames (``max_frames``). A drain that hits either bound
-  has frames still waiting, older ones first: its period gets the fault ``rx_overload``,
-  and the frames left are read, aged, in later periods. A flood of any size therefore
-  costs each period at most its budget and leads to fallback, never to stale data used
-  as fresh.
+  period's deadline. The drain is bounded per period **in time** (``rx_budget_s`` of this
+  thread's CPU time, a tenth of the period by default; and three times that in wall time)
+  and in frames (``max_frames``). A drain that spends its budget or its frames with frames
+  still waiting gives its period the fault ``rx_overload`` (a drain cut short by wall time
+  alone, preempted, does not); the frames left are read, aged, in later periods. A flood
+  of any size therefore costs each period at most its budget and leads to fallback, never
+  to stale data used as fresh.
 
 **Fresh means recent.** Each frame is judged by its receive time (python-can's
 ``Message.timestamp``: the kernel's for socketcan, the sending bus's for ``virtual``, the
 server's for ``remote``; all on the ``time.time()`` clock) against the deadline of the
 period that reads it. A frame received more than one period before that deadline is
 ``aged`` and never used as fresh. The deadline is this node's own estimate of its grid:
-a read within one period after the last deadline plus one period is on the grid (that
-deadline); an earlier read (a loop run as fast as possible) or a later one (a loop that
-missed a whole period, counted in ``late_reads``) starts the grid anew at the read.
+the grid starts when the endpoint is made; a read within one period after the last
+deadline plus one period is on the grid (that deadline); an earlier read (a loop run as
+fast as possible) or a later one (a loop that missed a whole period, counted in
+``late_reads``) starts the grid anew at the read. So a frame is aged only when it was
+received more than one period before the grid's deadline: a reader that pauses for less
+than two periods between a frame's arrival and its read still finds it fresh.
 
 The period's verdict, in order: ``bus`` (receiving failed), ``rx_overload``, an intrusion
 (``replayed``, ``impossible_loss``: someone else sends this message, so nothing of the
@@ -47,8 +51,11 @@ import can
 from interfaces.can_codec import INTRUSION_FAULTS, CanCodec, RxChecker, RxCounts, default_codec
 
 DEFAULT_PERIOD_S = 0.1
-RX_BUDGET_FRACTION = 0.2
-"""Share of the period one receive may spend draining: 20 ms at 10 Hz."""
+RX_BUDGET_FRACTION = 0.1
+"""Share of the period one receive may spend draining: 10 ms at 10 Hz (a clean period takes ~0.1 ms)."""
+WALL_BUDGET_FACTOR = 3.0
+"""The drain also stops after this many budgets of wall time (the thread preempted, or another
+thread holding the GIL): the rest waits for the next period, without an overload fault."""
 MAX_FRAMES_PER_PERIOD = 4096
 """Frames one receive checks at most: above a 1 Mbit/s bus's ~2,000 frames per 100 ms."""
 SEND_TIMEOUT_S = 0.01
@@ -116,11 +123,13 @@ class CanEndpoint:
         max_age_s: float | None = None,
         send_timeout_s: float = SEND_TIMEOUT_S,
         clock: Callable[[], float] = time.time,
-        timer: Callable[[], float] = time.perf_counter,
+        timer: Callable[[], float] = time.thread_time,
         **bus_kwargs: object,
     ) -> None:
         """``clock`` is the receive timestamps' clock (``time.time``); ``timer`` measures the
-        receive budget (``time.perf_counter``); both injectable for tests."""
+        receive budget: this thread's CPU time (``time.thread_time``), so a drain that the
+        scheduler or another thread holding the GIL interrupts is not taken for a flood;
+        both injectable for tests."""
         if not period_s > 0:
             raise ValueError(f"period_s must be positive, got {period_s}")
         if max_frames < 1:
@@ -137,7 +146,7 @@ class CanEndpoint:
         self.checker = RxChecker(self.rx_message, self.codec, period_s=period_s, max_age_s=max_age_s)
         self._tx = self.codec.message(self.tx_message)
         self._tx_counter = 0
-        self._deadline_s: float | None = None
+        self._deadline_s = clock()  # the grid starts at construction, as if a period ended then
         self.frames_sent = 0
         self.tx_errors = 0
         self.rx_errors = 0
@@ -156,16 +165,13 @@ class CanEndpoint:
 
     # -- receive: the template method -------------------------------------------------------
     def _period_deadline(self, now_s: float) -> float:
-        deadline = self._deadline_s
-        if deadline is not None:
-            late_by = now_s - (deadline + self.period_s)
-            if 0.0 <= late_by < self.period_s:
-                self._deadline_s = deadline + self.period_s
-                return self._deadline_s
-            if late_by >= self.period_s:
-                self.late_reads += 1
-        self._deadline_s = now_s
-        return now_s
+        late_by = now_s - (self._deadline_s + self.period_s)
+        if 0.0 <= late_by < self.period_s:
+            self._deadline_s += self.period_s
+        else:
+            self.late_reads += late_by >= self.period_s
+            self._deadline_s = now_s
+        return self._deadline_s
 
     def receive(self, wait_s: float = 0.0) -> Received:
         """Drain and check this period's frames (see the module doc); never raises."""
@@ -175,11 +181,11 @@ class CanEndpoint:
         accepted = accepted_time = None
         fault: str | None = None
         intrusion: str | None = None
-        overloaded = False
-        timer = self._timer
+        overloaded = stop = False
         try:
             msg = self.bus.recv(timeout=wait_s) if wait_s > 0 else self.bus.recv(timeout=0.0)
-            end = timer() + self.rx_budget_s
+            cpu_end = self._timer() + self.rx_budget_s
+            wall_end = time.perf_counter() + WALL_BUDGET_FACTOR * self.rx_budget_s
             n = 0
             while msg is not None:
                 rx_time = msg.timestamp if msg.timestamp else self._clock()
@@ -192,13 +198,14 @@ class CanEndpoint:
                 elif res.fault is not None:
                     fault = res.fault
                 n += 1
-                if overloaded:
+                if stop:
                     break
                 msg = self.bus.recv(timeout=0.0)
-                # out of budget with frames still waiting: this one is checked (no frame goes
-                # uncounted), the rest wait for the next period (a preempted drain that had
-                # emptied the queue is no overload)
-                overloaded = msg is not None and (n >= self.max_frames or timer() >= end)
+                if msg is not None:
+                    # out of budget with frames still waiting: this one is checked (no frame goes
+                    # uncounted), the rest wait for the next period, where they may be aged
+                    overloaded = n >= self.max_frames or self._timer() >= cpu_end
+                    stop = overloaded or time.perf_counter() >= wall_end
         except BUS_ERRORS:
             self.rx_errors += 1
             fault = BUS_FAULT

@@ -10,16 +10,22 @@
 
 Targets (issue 5): jitter p99 <= 1 ms, compute p99 <= 1 ms, 0 overruns. The figures
 depend on the machine and its load; the JSON records the load average next to them.
+
+``--stress N`` keeps N CPUs busy during the real-time part: N processes that spin at normal
+priority (issue 13: both cores of a 2-core machine busy, with and without ``--rt-priority``).
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import platform
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -30,15 +36,29 @@ TARGETS = {"period_jitter_p99_ms": 1.0, "compute_p99_ms": 1.0, "overruns": 0}
 
 
 def _events() -> tuple[list, str]:
-    from runtime.data import load_events
-    from runtime.data.ngsim import NGSIM_FILES, default_event_files
+    from runtime.data.selection import choose_events
 
-    files = default_event_files()
-    if len(files) == len(NGSIM_FILES):
-        return list(load_events(files).events), "NGSIM"
-    from runtime.scenarios import scenario_events
+    choice = choose_events(None)
+    return choice.events, choice.description
 
-    return scenario_events(), "bundled scenarios"
+
+def _spin() -> None:
+    while True:
+        pass
+
+
+@contextmanager
+def stress(n: int) -> Iterator[None]:
+    """``n`` processes spinning at normal priority for the duration of the block."""
+    procs = [multiprocessing.get_context("spawn").Process(target=_spin, daemon=True) for _ in range(n)]
+    for proc in procs:
+        proc.start()
+    try:
+        yield
+    finally:
+        for proc in procs:
+            proc.terminate()
+            proc.join(5)
 
 
 def bench_realtime(seconds: float, controller_name: str, rrd: Path, events: list) -> dict[str, Any]:
@@ -98,12 +118,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--controller", default="ddpg", help="controller to run (default ddpg, the shipped ONNX model)")
     p.add_argument("--rt-priority", type=int, metavar="P",
                    help="run the real-time part under SCHED_FIFO priority P (needs CAP_SYS_NICE; default: normal)")
+    p.add_argument("--stress", type=int, default=0, metavar="N",
+                   help="keep N CPUs busy during the real-time part (N spinning processes; default 0)")
     p.add_argument("--json", metavar="FILE", help="write the figures as JSON here (atomically)")
     p.add_argument("--rrd-dir", metavar="DIR",
                    help="keep the two Rerun recordings here (default: a temporary folder, deleted)")
     args = p.parse_args(argv)
-    if not args.seconds > 0 or args.replay_steps < 1:
-        print("cf-bench runtime: error: --seconds and --replay-steps must be positive", file=sys.stderr)
+    if not args.seconds > 0 or args.replay_steps < 1 or args.stress < 0:
+        print("cf-bench runtime: error: --seconds and --replay-steps must be positive, --stress >= 0",
+              file=sys.stderr)
         return 2
     check_outputs({"--json": args.json}, folders={"--rrd-dir": args.rrd_dir})
     events, what = _events()
@@ -120,8 +143,12 @@ def main(argv: list[str] | None = None) -> int:
         out_dir.mkdir(parents=True, exist_ok=True)
         load_before = os.getloadavg()
         print(f"real time: {args.seconds:g} s at 10 Hz on the virtual CAN bus, vehicle sim in-process, "
-              f"Rerun on, controller {args.controller}, events {what} ...", file=sys.stderr)
-        rt = bench_realtime(args.seconds, args.controller, out_dir / "realtime.rrd", events)
+              f"Rerun on, controller {args.controller}, events {what}, {args.stress} CPUs kept busy ...",
+              file=sys.stderr)
+        with stress(args.stress):
+            load_stressed = os.getloadavg()
+            rt = bench_realtime(args.seconds, args.controller, out_dir / "realtime.rrd", events)
+            load_stressed = max(load_stressed[0], os.getloadavg()[0])
         if args.rt_priority is not None:  # the CPU-bound replay part must not hog a core under SCHED_FIFO
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         print(f"as fast as possible: {args.replay_steps} replay steps, Rerun on ...", file=sys.stderr)
@@ -145,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
         "replay_compute_p99_ms": rp["compute_p99_ms"],
         "controller": args.controller,
         "rt_priority": args.rt_priority,
+        "stress_processes": args.stress,
+        "loadavg_1m_during_realtime": round(load_stressed, 2),
         "events": what,
         "loadavg_1m_before_after": [round(load_before[0], 2), round(load_after[0], 2)],
         "cpu_count": os.cpu_count(),

@@ -1,0 +1,24 @@
+"""The CAN benchmarks still run (their figures are in docs/can.md; they are not timed here)."""
+
+from __future__ import annotations
+
+import json
+
+from train import bench_can_attacks, bench_soak
+
+
+def test_soak_benchmark_reports_missed_steps_and_memory(tmp_path, capsys):
+    out = tmp_path / "soak.json"
+    rc = bench_soak.main(["--steps", "1500", "--warmup", "500", "--sample-every", "500", "--controller", "idm",
+                          "--no-progress", "--json", str(out)])
+    r = json.loads(out.read_text())
+    assert rc == 0 and r["steps"] == 1500 and r["not_fresh_steps"] == 0 and r["commands_not_accepted"] == 0
+    assert [n for n, _ in r["rss_samples"]] == [500, 1000, 1500] and r["rss_growth_after_warmup_bytes"] is not None
+    assert "missed steps: 0" in capsys.readouterr().out
+    assert bench_soak.main(["--steps", "10", "--warmup", "20"]) == 2
+
+
+def test_attack_benchmark_finds_every_attack_handled(capsys):
+    assert bench_can_attacks.main(["--only", "queued_frame", "replay", "impossible_loss"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("safe") == 3 and "UNSAFE" not in out
