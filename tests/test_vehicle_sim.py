@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import socket
 import threading
 import time
 
@@ -245,6 +246,12 @@ def test_cli_help_and_bad_input(tmp_path, capsys):
     assert main(["--events", str(path), "--channel", "cfnone0"]) == 2
     err = capsys.readouterr().err
     assert "sudo ip link add dev cfnone0 type vcan" in err and err.count("\n") == 1
+    with socket.socket() as s:  # a loopback port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        url = f"ws://127.0.0.1:{s.getsockname()[1]}/"
+    assert main(["--events", str(path), "--can-interface", "remote", "--channel", url]) == 2
+    err = capsys.readouterr().err
+    assert "start the bus server first: python -m can_remote" in err and err.count("\n") == 1
     assert main(["--events", str(path), "--seconds", "0"]) == 2
     assert main(["--events", str(path), "--event", "first"]) == 2
 
