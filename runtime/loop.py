@@ -70,6 +70,7 @@ class RingStats:
 
     def __init__(self, capacity: int = TIMING_WINDOW) -> None:
         self._buf = np.zeros(capacity)
+        self._buf.fill(0.0)  # touch every page now: resident memory must not grow as the ring fills
         self.count = 0
         self.max = float("nan")
 

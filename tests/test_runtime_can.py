@@ -1,5 +1,6 @@
 """End to end over python-can's virtual bus: the runtime against the vehicle simulator,
-with faults injected on the bus, and a 30-minute soak run as fast as possible."""
+with faults injected on the bus, a flood from a second thread, and a short run as fast as possible
+(the long soak is the benchmark `cf-bench soak`)."""
 
 from __future__ import annotations
 
@@ -23,7 +24,6 @@ from runtime.scenarios import SCENARIOS, scenario_events
 
 _channels = itertools.count()
 A, F = int(ControllerState.ACTIVE), int(ControllerState.FALLBACK)
-__all__ = ["Flood"]
 
 
 def channel() -> str:

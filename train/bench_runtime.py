@@ -18,9 +18,9 @@ priority (issue 13: both cores of a 2-core machine busy, with and without ``--rt
 from __future__ import annotations
 
 import argparse
-import multiprocessing
 import os
 import platform
+import subprocess
 import sys
 import tempfile
 import time
@@ -42,23 +42,24 @@ def _events() -> tuple[list, str]:
     return choice.events, choice.description
 
 
-def _spin() -> None:
-    while True:
-        pass
+SPIN = ("import os\n"
+        "if hasattr(os, 'sched_setscheduler'):\n"  # never inherit the benchmark's SCHED_FIFO: a spinning
+        "    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\n"  # real-time task starves the machine
+        "while True:\n"
+        "    pass\n")
+"""What each stress process runs: a busy loop at normal priority."""
 
 
 @contextmanager
 def stress(n: int) -> Iterator[None]:
     """``n`` processes spinning at normal priority for the duration of the block."""
-    procs = [multiprocessing.get_context("spawn").Process(target=_spin, daemon=True) for _ in range(n)]
-    for proc in procs:
-        proc.start()
+    procs = [subprocess.Popen([sys.executable, "-c", SPIN]) for _ in range(n)]
     try:
         yield
     finally:
         for proc in procs:
-            proc.terminate()
-            proc.join(5)
+            proc.kill()
+            proc.wait(5)
 
 
 def bench_realtime(seconds: float, controller_name: str, rrd: Path, events: list) -> dict[str, Any]:

@@ -101,6 +101,8 @@ def soak(steps: int, controller_name: str, warmup: int, sample_every: int, rrd: 
         "rx_rejected": rx.rejected,
         "rx_max_accepted_age_ms": round(src.max_accepted_age_s * 1e3, 3),
         "commands_not_accepted": sim.steps - 1 - sim.command_counts.accepted,
+        "vehicle_command_rejects": {k: v for k, v in sim.command_counts.as_dict().items()
+                                    if v and k not in ("frames", "accepted", "periods")},
         "interventions": s["interventions"],
         "source_errors": s["source_errors"],
         "collisions": s["collisions"],
