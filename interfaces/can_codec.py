@@ -38,12 +38,11 @@ the bus with its receive time, and told when each period begins and ends), in or
      possible: at one frame per period, no more frames can be missing than periods (or
      periods of receive time) have passed since the last trusted frame. A jump beyond
      that (a replayed or forged frame from further ahead, a sender that reset its
-     counter) -> ``impossible_loss``, rejected. Two frames in one period received less
-     than half a period apart cannot both come from one sender at one frame per period
-     -> ``replayed``. Otherwise accepted; frames that arrived corrupt, aged or impossible
-     in between are already counted as such, so ``frames_lost`` grows by ``d - 1`` minus
-     those: every frame sent ends up in exactly one bucket (accepted, crc, dlc, repeated,
-     late, range, aged, impossible_loss, replayed, or lost).
+     counter) -> ``impossible_loss``, rejected. Otherwise accepted; frames that arrived
+     corrupt, aged or impossible in between are already counted as such, so
+     ``frames_lost`` grows by ``d - 1`` minus those: every frame sent ends up in exactly
+     one bucket (accepted, crc, dlc, repeated, late, range, aged, impossible_loss, replayed,
+     or lost).
    * ``d`` in 14, 15 (at most ``MAX_LATE_FRAMES`` = 2 behind): an old frame arriving after
      newer ones -> ``late`` (rejected; if it was counted lost, it is taken off ``frames_lost``).
    * After more than ``MAX_COUNTER_JUMP`` periods without a trusted frame (a long outage),
@@ -55,8 +54,9 @@ What the checks cannot do: without message authentication (a MAC and freshness v
 per frame, as AUTOSAR SecOC adds), a forged frame that carries a valid counter, a valid
 CRC and new values, sent in place of the real one, cannot be told apart from it. The
 counter and CRC guard against faults, not against an attacker on the bus; the checks
-above only catch the attacks that leave a trace (two frames for one counter, two frames
-closer than one sender sends them, a jump the clock rules out). A copy of an earlier
+above only catch the attacks that leave a trace (two frames for one counter, a jump the
+clock rules out). Frame spacing is no evidence: a sender that catches up after a stall
+(the in-process vehicle sim behind a lagging loop) sends frames closer than a period. A copy of an earlier
 frame is not recognised by its bytes: frames repeat legitimately (a command saturated at
 3 m/s^2, a car standing still, with the counter where it was 16 frames before).
 
@@ -87,8 +87,6 @@ CRC_SIGNAL = "CRC"
 
 MAX_LATE_FRAMES = 2
 """How far behind the newest frame an old frame may be to be recognised as late."""
-MIN_SPACING_PERIODS = 0.5
-"""Two frames of one sender are at least this many periods apart (it sends one per period)."""
 
 # Receiver statuses. The ones that reject a frame of the checked message map to the
 # ``SensorReading.fault`` names below.
@@ -379,7 +377,7 @@ class RxCounts:
     aged: int = 0
     """Received more than one period before the deadline of the period that read them."""
     replayed: int = 0
-    """A second frame for one counter in one period, or two frames closer than one sender sends them."""
+    """A second, different frame for one counter in one period."""
     impossible_loss: int = 0
     """Counter jumps claiming more lost frames than the elapsed time allows."""
     frames_lost: int = 0
@@ -531,11 +529,6 @@ class RxChecker:
             periods = max(periods, round((rx_time_s - self._last_trusted_time_s) / self.period_s))
         return periods
 
-    def _too_close(self, rx_time_s: float | None) -> bool:
-        last = self._last_trusted_time_s
-        return (rx_time_s is not None and last is not None and self.period_s is not None
-                and rx_time_s - last < MIN_SPACING_PERIODS * self.period_s)
-
     def _check_counter(self, counter: int, key: bytes, rx_time_s: float | None) -> tuple[str, int]:
         c = self.counts
         since = self._period - self._last_trusted_period
@@ -557,9 +550,6 @@ class RxChecker:
                 c.impossible_loss += 1
                 self._between += 1
                 return IMPOSSIBLE_LOSS, 0
-            if since == 0 and self._too_close(rx_time_s):
-                c.replayed += 1
-                return REPLAYED, 0
             lost = max(0, d - 1 - self._between)
             if lost:
                 c.counter_jumps += 1

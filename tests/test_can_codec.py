@@ -278,12 +278,14 @@ def test_a_replayed_frame_is_detected():
         assert feed(chk, frames[k])[0].ok
     replay, genuine = feed(chk, frames[4], frames[20])  # frames[4] has counter 4 == 20 % 16
     assert replay.ok and genuine.status == cc.REPLAYED and genuine.fault == "replayed"
-    # injected between two real frames, in the same period: closer than one sender sends
+    # the real frame first, then the copy: the same conflict, found at the copy
+    assert feed(chk, frames[21])[0].ok
+    real, copy = feed(chk, frames[22], frames[6])  # frames[6] has counter 6 == 22 % 16
+    assert real.ok and copy.status == cc.REPLAYED
+    # a sender catching up after a stall sends frames close together: no replay
     chk.begin_period(None)
-    assert chk.check(cc.SENSOR_FRAME_ID, frames[21], rx_time_s=102.1).ok
-    r = chk.check(cc.SENSOR_FRAME_ID, frames[6], rx_time_s=102.13)  # counter 6 == 22 % 16, 30 ms later
+    assert all(chk.check(cc.SENSOR_FRAME_ID, frames[k], rx_time_s=103.0 + 0.001 * k).ok for k in (23, 24, 25))
     chk.end_period()
-    assert r.status == cc.REPLAYED
     assert (chk.counts.replayed, chk.counts.frames_lost) == (2, 0)
 
 

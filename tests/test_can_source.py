@@ -27,6 +27,9 @@ from interfaces.faults import Fault, FaultyBus, seconds_to_frames
 from interfaces.vehicle_sim import VehicleSim
 from runtime.contracts import Command, ControllerState
 
+NO_AGE = math.inf
+"""Fault-count runs go as fast as possible: without the wall-clock age check, a loaded machine's
+scheduler cannot add an aged frame to their exact counts (the age check has its own tests)."""
 _channels = itertools.count()
 
 
@@ -50,7 +53,8 @@ def run(faults: list[Fault], steps: int = 300, seed: int = 0, rows: int = 400):
     ch = channel()
     faulty = FaultyBus(can.Bus(channel=ch, interface="virtual"), faults, seed=seed)
     readings = []
-    with VehicleSim(ch, "virtual", [event(rows)], bus=faulty) as sim, CanSource(ch, "virtual") as src:
+    with VehicleSim(ch, "virtual", [event(rows)], bus=faulty, max_age_s=NO_AGE) as sim, \
+            CanSource(ch, "virtual", max_age_s=NO_AGE) as src:
         for _ in range(steps):
             sim.step()
             r = src.read()

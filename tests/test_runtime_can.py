@@ -22,6 +22,9 @@ from runtime.loop import Loop
 from runtime.rerun_log import RerunLog, RerunOptions, read_series
 from runtime.scenarios import SCENARIOS, scenario_events
 
+NO_AGE = math.inf
+"""Fault-count runs go as fast as possible: without the wall-clock age check, a loaded machine's
+scheduler cannot add an aged frame to their exact counts (the age check has its own tests)."""
 _channels = itertools.count()
 A, F = int(ControllerState.ACTIVE), int(ControllerState.FALLBACK)
 
@@ -37,8 +40,8 @@ def drive(steps: int, sensor_faults=(), command_faults=(), controller: str = "id
     events = [event if event is not None else SCENARIOS["stop_and_go"]()]
     vbus = FaultyBus(can.Bus(channel=ch, interface="virtual"), list(sensor_faults), seed=seed)
     rbus = FaultyBus(can.Bus(channel=ch, interface="virtual"), list(command_faults), target_id=COMMAND_FRAME_ID)
-    sim = VehicleSim(ch, "virtual", events, 0, bus=vbus)
-    src = CanSource(ch, "virtual", bus=rbus)
+    sim = VehicleSim(ch, "virtual", events, 0, bus=vbus, max_age_s=NO_AGE)
+    src = CanSource(ch, "virtual", bus=rbus, max_age_s=NO_AGE)
     loop = Loop(make_controller(controller), log=log, keep_commands=True)
     try:
         loop.run(src, max_steps=steps, peers=[sim], stop=lambda: sim.finished, on_step=on_step)

@@ -28,6 +28,9 @@ from runtime.contracts import Command, ControllerState
 from runtime.data.events import write_tidy
 from runtime.simulation import BatchSimulator
 
+NO_AGE = math.inf
+"""Fault-count runs go as fast as possible: without the wall-clock age check, a loaded machine's
+scheduler cannot add an aged frame to their exact counts (the age check has its own tests)."""
 _channels = itertools.count()
 codec = default_codec()
 
@@ -54,7 +57,8 @@ def drive(events, event_index: int = 0, steps: int | None = None):
     """Closed loop over the bus; returns (states, readings, commands as received by the sim)."""
     ch = channel()
     states, readings, received = [], [], []
-    with VehicleSim(ch, "virtual", events, event_index) as sim, CanSource(ch, "virtual") as src:
+    with VehicleSim(ch, "virtual", events, event_index, max_age_s=NO_AGE) as sim, \
+            CanSource(ch, "virtual", max_age_s=NO_AGE) as src:
         while not sim.finished and (steps is None or len(states) < steps):
             states.append(sim.step())
             r = src.read()
