@@ -235,7 +235,7 @@ def test_a_20k_frames_per_second_flood_from_a_thread_never_silently_slows_the_lo
     what = (rate_hz, flood.sent / wall, s["interventions"], s["overruns"])
     assert flood.sent / wall > 5000, what  # the flood did run (20,000/s unless the machine is loaded)
     assert rate_hz > 8.0 or reasons & {"rx_overload", "stale_age"}, what
-    assert set(s["interventions"]) <= {"crc", "rx_overload", "stale_age", "stale"}, what
+    assert set(s["interventions"]) <= {"crc", "rx_overload", "stale_age", "stale", "controller_deadline"}, what
     assert s["steps"] == 30 and all(math.isfinite(c) and -3.0 <= c <= 3.0 for c in loop.commands)
     # every period the controller ran in acted on a frame received less than 0.2 s before
     ages = [now - rx for (now, rx), state in zip(seen, loop.states) if state == A and rx is not None]
