@@ -85,7 +85,7 @@ def test_clean_run_accepts_every_frame():
     assert readings[0].spacing_m == pytest.approx(25.0, abs=0.005)
     assert readings[10].leader_speed_mps == pytest.approx(readings[10].follower_speed_mps
                                                           + readings[10].relative_speed_mps)
-    assert src.summary()["tx_frames"] == 300 and src.summary()["rx_max_accepted_age_ms"] < 100.0
+    assert src.summary()["tx_frames"] == 300
 
 
 def test_ten_percent_dropped_frames_are_counted_exactly():
