@@ -130,3 +130,14 @@ class FakeClock:
 def fake_clock():
     """``fake_clock()`` -> a new :class:`FakeClock` (pass it as ``clock=`` and its ``sleep`` as ``sleep=``)."""
     return FakeClock
+
+
+def sigint_as_at_a_terminal() -> None:
+    """``preexec_fn`` for a command a test interrupts with SIGINT: SIGINT back to its default.
+
+    A shell starts background jobs with SIGINT ignored (and ``make test &`` or a CI runner may
+    do so); a child inherits that, and Python then installs no KeyboardInterrupt handler, so
+    the test's Ctrl-C would be ignored. At a terminal, Ctrl-C reaches the command."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import sigint_as_at_a_terminal
 
 BIN = Path(sys.executable).parent
 RUNTIME_SECONDS = 10
@@ -61,7 +62,8 @@ def test_vehicle_sim_and_runtime_in_two_processes_over_the_remote_bus(bus_server
     sim_json, out_json = tmp_path / "sim.json", tmp_path / "OUT.json"
     sim = subprocess.Popen([str(BIN / "cf-vehicle-sim"), "--can-interface", "remote", "--channel", url,
                             "--event", "3", "--quiet", "--json", str(sim_json)],
-                           cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                           cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           preexec_fn=sigint_as_at_a_terminal)
     try:
         runtime = subprocess.run([str(BIN / "cf-runtime"), "--source", url, "--can-interface", "remote",
                                   "--seconds", str(RUNTIME_SECONDS), "--json", str(out_json)],

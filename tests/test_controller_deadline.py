@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import sigint_as_at_a_terminal
 
 from interfaces.replay import ReplaySource
 from runtime.cli import main
@@ -109,7 +110,7 @@ def test_ctrl_c_and_sigterm_stop_a_probe_that_never_ends(spinning_model, wait_fo
     forever = spinning_model(FOREVER)
     proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--source", "replay", "--no-rerun",
                              "--model", str(forever)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=sigint_as_at_a_terminal)
     try:
         wait_for_stop_handlers(proc.pid)
         time.sleep(1.0)  # the model loads in milliseconds: now it is in the probe (whose timeout is 5 s)

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import sigint_as_at_a_terminal
 
 from interfaces.replay import ReplaySource
 from runtime.cli import main
@@ -190,7 +191,7 @@ def test_a_stop_signal_finishes_the_summary_and_the_recording(tmp_path, events_c
     rrd, out = tmp_path / "run.rrd", tmp_path / "s.json"
     proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--events", str(events_csv), "--realtime",
                              "--rrd", str(rrd), "--json", str(out)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=sigint_as_at_a_terminal)
     try:
         read_until(proc, b"replay:")  # the progress bar is drawn as the loop starts
         time.sleep(0.5)
