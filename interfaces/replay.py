@@ -10,7 +10,9 @@ One ``read()`` then one ``send()`` per period: ``send`` steps the simulator. The
 is ``finished`` after the event's last data row or a collision (``collided``).
 
 ``PLUGIN`` registers it as ``cf-runtime --source replay`` (entry point ``cf.sources``): one
-run per event chosen by ``--events`` / ``--event``.
+run per event chosen by ``--events`` / ``--event``. Its options are the simulated car's
+(``runtime.plant``): ``--actuator-delay-s``, ``--actuator-lag-s``, ``--sensor-delay-s``,
+``--gap-noise-m``, ``--relative-speed-noise-mps``, ``--noise-seed``; all off by default.
 """
 
 from __future__ import annotations
@@ -26,9 +28,11 @@ from runtime.contracts import (
     RunContext,
     SensorReading,
     Source,
+    SourceOpenError,
     SourcePlugin,
 )
 from runtime.data.events import Event
+from runtime.plant import PlantConfig, add_plant_arguments, plant_from_args
 from runtime.simulation import BatchSimulator
 
 
@@ -37,10 +41,11 @@ class ReplaySource(Source):
 
     name = "replay"
 
-    def __init__(self, event: Event | np.ndarray, label: str | None = None) -> None:
+    def __init__(self, event: Event | np.ndarray, label: str | None = None, plant: PlantConfig = PlantConfig(),
+                 dt_s: float | None = None) -> None:
         matrix = event.matrix if isinstance(event, Event) else np.asarray(event, dtype=np.float64)
         self._label = label or (f"{event.source}#{event.index}" if isinstance(event, Event) else "event")
-        self._sim = BatchSimulator([matrix], n_slots=1)
+        self._sim = BatchSimulator([matrix], n_slots=1, plant=plant, **({} if dt_s is None else {"dt_s": dt_s}))
         self._sim.load([0], [0])
         self.steps_total = int(len(matrix) - 1)
         """Commands the event takes (one per data row but the last)."""
@@ -89,12 +94,19 @@ class ReplayPlugin(SourcePlugin):
     summary = ("drive the events closed loop in-process (--events files, else the NGSIM files, else the bundled "
                "scenarios); as fast as possible unless --realtime")
 
+    def add_arguments(self, parser: Any) -> None:
+        add_plant_arguments(parser)
+
     def uses_events(self, args: Any) -> bool:
         return True
 
     def runs(self, name: str, args: Any, context: RunContext) -> Iterator[Run]:
+        try:
+            plant = plant_from_args(args, context.dt_s)
+        except ValueError as exc:
+            raise SourceOpenError(str(exc)) from None
         for event in context.events():
-            yield Run(ReplaySource(event), steps=event.steps - 1)
+            yield Run(ReplaySource(event, plant=plant), steps=event.steps - 1)
 
 
 PLUGIN = ReplayPlugin()

@@ -95,6 +95,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, list[argparse.Act
     ctl.add_argument("--collision-override", action="store_true",
                      help="enable the supervisor's stopping-distance collision override (full braking while the "
                           "follower could not stop behind the leader); off by default")
+    from runtime.envelope import add_envelope_arguments
+
+    add_envelope_arguments(ctl)
     run = p.add_argument_group("pacing")
     pace = run.add_mutually_exclusive_group()
     pace.add_argument("--realtime", dest="realtime", action="store_true", default=None,
@@ -185,6 +188,10 @@ def print_summary(s: dict[str, Any]) -> None:
           f"wall {s['wall_s']:.2f} s, {f(s['steps_per_s'])} steps/s)")
     print(f"collisions {s['collisions']}, min TTC {f(s['min_ttc_s'], ' s')}, "
           f"interventions {s['interventions'] or 'none'}, fallback steps {s['fallback_steps']}")
+    if "envelope" in s:
+        e = s["envelope"]
+        print(f"safety envelope {'on' if e['enabled'] else 'off'}" + (f": acted in {e['steps']} of {s['steps']} steps"
+                                                                      if e["enabled"] else ""))
     print(f"compute p50/p99/max {f(s['compute_p50_ms'])}/{f(s['compute_p99_ms'])}/{f(s['compute_max_ms'])} ms, "
           f"controller p99 {f(s['controller_p99_ms'])} ms, overruns {s['overruns']}")
     if s["pacing"] == "realtime":
@@ -241,8 +248,14 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
     from runtime.loop import Loop
     from runtime.supervisor import Supervisor, SupervisorConfig
 
+    from runtime.envelope import envelope_from_args, envelope_summary
+
     plugin = resolve_source(args.source, args)
     _check_options(args, plugin, own)
+    try:
+        envelope = envelope_from_args(args)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     rrd_path = _rrd_path(args)
     _check_output_paths(args, plugin, rrd_path)
     realtime = args.realtime if args.realtime is not None else plugin.realtime_by_default
@@ -271,7 +284,8 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
         except Exception as exc:
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise CliError(f"--rrd/--spawn/--connect: cannot start the Rerun recording: {first}") from None
-    supervisor = Supervisor(SupervisorConfig(collision_override=args.collision_override), dt_s=dt_s)
+    supervisor = Supervisor(SupervisorConfig(collision_override=args.collision_override, envelope=envelope),
+                            dt_s=dt_s)
     budget_s = args.controller_budget_ms / 1e3 if args.controller_budget_ms is not None else None
     loop = Loop(controller, supervisor, realtime=realtime, dt_s=dt_s, log=log, controller_budget_s=budget_s)
     interrupted: str | None = None
@@ -303,6 +317,7 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
         events=events.description,
         event=args.event if plugin.uses_events(args) else None,
         collision_override=args.collision_override,
+        envelope=envelope_summary(envelope, dt_s) | {"steps": supervisor.envelope_steps},
         rrd=str(saved) if saved else None,
         interrupted=interrupted is not None,
         model=controller.describe(),

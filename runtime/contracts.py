@@ -36,7 +36,7 @@ class ControllerState(enum.IntEnum):
     FALLBACK = 1
     """Bad, stale or corrupt input: bounded deceleration ramp (runtime.supervisor)."""
     OVERRIDE = 2
-    """Collision-avoidance override (optional, stopping-distance rule)."""
+    """Collision avoidance: the safety envelope (runtime.envelope), or the optional stopping-distance rule."""
 
 
 @dataclass(frozen=True)

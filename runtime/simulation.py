@@ -17,6 +17,12 @@ index, so finished events can be replaced by new ones (training) or left idle
   leaving an acceleration of 0 that the car never had.
 * An event ends (truncated) at its last data row, or (terminated) on collision
   (``runtime.kinematics.is_collision``).
+* The plant (``runtime.plant.PlantConfig``): commands are clipped to [-8, 3] m/s^2 (the
+  safety envelope's emergency braking reaches below the policy's -3; every controller clips
+  its own output to [-3, 3]); an optional actuator delay and lag act on the command, and an
+  optional sensor delay and noise on what ``observation()`` reports. The defaults are the
+  paper's ideal plant. ``rollout`` can put the safety envelope (``runtime.envelope``)
+  between the controller and the simulator, as the runtime's supervisor does.
 
 Memory grows with the data, not with events x longest event (issue 13, item 6). The
 events' rows are stored one after the other (``_EventRows``: a (sum T, 4) array and where
@@ -30,6 +36,7 @@ every number is what it was.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -44,7 +51,9 @@ from runtime.data.events import (
     SPACING,
     Event,
 )
+from runtime.envelope import Envelope, EnvelopeConfig
 from runtime.kinematics import is_collision, kinematic_step
+from runtime.plant import Actuator, PlantConfig, Sensor
 from runtime.reward import RewardConfig, RewardTerms, reward_terms
 
 
@@ -53,7 +62,8 @@ class StepResult:
     """What one step of every slot produced; inactive slots hold zeros / False."""
 
     observation: np.ndarray
-    """(n_slots, 3) float32 next observation (spacing_m, follower_speed_mps, relative_speed_mps)."""
+    """(n_slots, 3) float32 next observation (spacing_m, follower_speed_mps, relative_speed_mps), as the
+    sensors report it (the true state unless the plant has sensor faults)."""
     terms: RewardTerms
     terminated: np.ndarray
     truncated: np.ndarray
@@ -101,19 +111,26 @@ class BatchSimulator:
         n_slots: int | None = None,
         reward: RewardConfig = RewardConfig(),
         dt_s: float = C.DT_S,
-        accel_range_mps2: tuple[float, float] = (C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2),
+        plant: PlantConfig = PlantConfig(),
+        accel_range_mps2: tuple[float, float] | None = None,
     ) -> None:
-        """``accel_range_mps2``: the commands ``step`` accepts (clipped into it); the paper's
-        bounds by default, wider for a plant that must take emergency braking (the CAN
-        vehicle simulator takes the DBC's command range)."""
-        self.accel_range_mps2 = (float(accel_range_mps2[0]), float(accel_range_mps2[1]))
+        """``plant``: the simulated car (``runtime.plant``; commands clipped to [-8, 3] m/s^2, the
+        safety envelope's emergency braking included). ``accel_range_mps2`` replaces the plant's
+        command bounds (the CAN vehicle simulator takes the DBC's command range)."""
+        if accel_range_mps2 is not None:
+            plant = dataclasses.replace(plant, accel_min_mps2=float(accel_range_mps2[0]),
+                                        accel_max_mps2=float(accel_range_mps2[1]))
+        self.accel_range_mps2 = (plant.accel_min_mps2, plant.accel_max_mps2)
         self._events = _EventRows.of(events)
         self.lengths = self._events.lengths
         self.n_events = len(self.lengths)
         self.n_slots = n_slots or self.n_events
         self.reward_config = reward
         self.dt_s = dt_s
+        self.plant = plant
         n = self.n_slots
+        self.actuator = Actuator(plant, n, dt_s)
+        self.sensor = Sensor(plant, n, dt_s, self._events.rows, self._events.starts, self.lengths)
         self.event_of_slot = np.full(n, -1, dtype=np.int64)
         self.t = np.zeros(n, dtype=np.int64)
         self.spacing_m = np.zeros(n)
@@ -135,6 +152,8 @@ class BatchSimulator:
         second_mps = self._row(ev, np.minimum(1, self.lengths[ev] - 1), FOLLOWER_SPEED)  # one row: that row
         self.accel_prev_mps2[slots] = (second_mps - first[:, FOLLOWER_SPEED]) / self.dt_s
         self.active[slots] = True
+        self.actuator.load(slots, self.accel_prev_mps2[slots])
+        self.sensor.load(slots, first[:, :3])
 
     def _row(self, event_ids: np.ndarray, t: np.ndarray | int, column: int | slice = slice(None)) -> np.ndarray:
         """Row ``t`` (< the event's length) of each event: (n, 4), or (n,) for one column."""
@@ -146,9 +165,16 @@ class BatchSimulator:
             raise ValueError("load_all needs one slot per event")
         self.load(np.arange(self.n_events), np.arange(self.n_events))
 
+    def true_observation(self) -> np.ndarray:
+        """(n_slots, 3) float64 true state: spacing_m, follower_speed_mps, relative_speed_mps."""
+        return np.stack([self.spacing_m, self.follower_speed_mps, self.relative_speed_mps], axis=1)
+
     def observation(self) -> np.ndarray:
-        """(n_slots, 3) float32: spacing_m, follower_speed_mps, relative_speed_mps."""
-        return np.stack([self.spacing_m, self.follower_speed_mps, self.relative_speed_mps], axis=1).astype(np.float32)
+        """(n_slots, 3) float32 reading: spacing_m, follower_speed_mps, relative_speed_mps (the true
+        state, unless the plant's sensor is delayed or noisy)."""
+        if not self.sensor.enabled:
+            return self.true_observation().astype(np.float32)
+        return self.sensor.read(self.event_of_slot, self.t).astype(np.float32)
 
     def leader_speed_mps(self) -> np.ndarray:
         """The leader's speed now, from the data, per slot."""
@@ -156,10 +182,10 @@ class BatchSimulator:
         return self._row(ev, self.t, LEADER_SPEED)
 
     def step(self, accel_mps2: np.ndarray) -> StepResult:
-        """Apply one acceleration per slot (clipped to ``accel_range_mps2``); idle slots ignore it."""
-        accel = np.clip(np.nan_to_num(np.asarray(accel_mps2, dtype=np.float64).reshape(self.n_slots), nan=0.0),
-                        *self.accel_range_mps2)
+        """Apply one command per slot (clipped to the plant's bounds, through its actuator); idle slots ignore it."""
+        accel = self.bounded(accel_mps2)
         act = self.active
+        accel = self.actuator.apply(accel, act)
         ev = np.maximum(self.event_of_slot, 0)
         t_next = np.minimum(self.t + 1, self.lengths[ev] - 1)
         leader_next = self._row(ev, t_next, LEADER_SPEED)
@@ -175,11 +201,17 @@ class BatchSimulator:
         self.relative_speed_mps = np.where(act, nxt.relative_speed_mps, self.relative_speed_mps)
         self.accel_prev_mps2 = np.where(act, nxt.accel_realised_mps2, self.accel_prev_mps2)
         self.t = np.where(act, t_next, self.t)
+        self.sensor.push(self.true_observation(), act)
         terminated = act & is_collision(self.spacing_m)
         truncated = act & ~terminated & (self.t >= self.lengths[ev] - 1)
         self.active = act & ~(terminated | truncated)
         return StepResult(self.observation(), terms, terminated, truncated, act.copy(),
                           np.where(act, nxt.accel_realised_mps2, 0.0))
+
+    def bounded(self, accel_mps2: np.ndarray) -> np.ndarray:
+        """The commands as the actuator takes them: NaN -> 0, clipped to the plant's bounds."""
+        return np.clip(np.nan_to_num(np.asarray(accel_mps2, dtype=np.float64).reshape(self.n_slots), nan=0.0),
+                       self.plant.accel_min_mps2, self.plant.accel_max_mps2)
 
 
 class Trajectories:
@@ -192,7 +224,7 @@ class Trajectories:
 
     The padded arrays of the first version, ``spacing_m``, ``follower_speed_mps``,
     ``leader_speed_mps`` ((N, width), padded with each event's last value) and
-    ``accel_command_mps2`` ((N, width - 1), padded with 0), are built anew on every access,
+    ``accel_command_mps2`` and ``envelope_reason`` ((N, width - 1), padded with 0), are built anew on every access,
     for figures and hand checks; writing into one changes nothing here. ``width`` is the
     longest event of the data (a rollout cut short by a collision keeps its event's width),
     or the width of the arrays given. The constructor takes that padded form (values beyond
@@ -200,20 +232,26 @@ class Trajectories:
     """
 
     def __init__(self, spacing_m: np.ndarray, follower_speed_mps: np.ndarray, leader_speed_mps: np.ndarray,
-                 lengths: np.ndarray, collided: np.ndarray, accel_command_mps2: np.ndarray | None = None) -> None:
+                 lengths: np.ndarray, collided: np.ndarray, accel_command_mps2: np.ndarray | None = None,
+                 envelope_reason: np.ndarray | None = None) -> None:
         spacing = np.asarray(spacing_m, dtype=np.float64)
         width = spacing.shape[1]
         lengths = np.minimum(np.asarray(lengths, dtype=np.int64), width)  # no more steps than columns
         valid = np.arange(width)[None, :] < lengths[:, None]
-        commands = None
+        commands = reasons = None
         if accel_command_mps2 is not None:
             cmd = np.asarray(accel_command_mps2, dtype=np.float64)
             commands = cmd[np.arange(cmd.shape[1])[None, :] < lengths[:, None] - 1]
+        if envelope_reason is not None:
+            why = np.asarray(envelope_reason, dtype=np.int8)
+            reasons = why[np.arange(why.shape[1])[None, :] < lengths[:, None] - 1]
         self._init_steps(spacing[valid], np.asarray(follower_speed_mps, dtype=np.float64)[valid],
-                         np.asarray(leader_speed_mps, dtype=np.float64)[valid], lengths, collided, commands, width)
+                         np.asarray(leader_speed_mps, dtype=np.float64)[valid], lengths, collided, commands, width,
+                         reasons)
 
     def _init_steps(self, spacing: np.ndarray, speed: np.ndarray, leader: np.ndarray, lengths: np.ndarray,
-                    collided: np.ndarray, commands: np.ndarray | None, width: int | None) -> None:
+                    collided: np.ndarray, commands: np.ndarray | None, width: int | None,
+                    reasons: np.ndarray | None = None) -> None:
         self.lengths = np.asarray(lengths, dtype=np.int64)
         self.starts = _starts(self.lengths)
         self.width = int(self.lengths.max(initial=0)) if width is None else int(width)
@@ -225,17 +263,21 @@ class Trajectories:
         self.leader_speed_steps = np.asarray(leader, dtype=np.float64)
         self.collided = np.asarray(collided, dtype=bool)
         self.command_steps = None if commands is None else np.asarray(commands, dtype=np.float64)
-        """(sum of max(lengths - 1, 0),) the controller's commands, where known (not for humans)."""
+        """(sum of max(lengths - 1, 0),) the controller's commands, where known (not for humans), as sent
+        (after the safety envelope)."""
+        self.reason_steps = None if reasons is None else np.asarray(reasons, dtype=np.int8)
+        """Aligned with ``command_steps``: what the safety envelope did each step (``runtime.envelope.REASONS``;
+        0: nothing); None when the rollout ran without it."""
 
     @classmethod
     def from_steps(cls, spacing_steps: np.ndarray, follower_speed_steps: np.ndarray, leader_speed_steps: np.ndarray,
                    lengths: np.ndarray, collided: np.ndarray, command_steps: np.ndarray | None = None,
-                   width: int | None = None) -> Trajectories:
+                   width: int | None = None, reason_steps: np.ndarray | None = None) -> Trajectories:
         """From the flat form: every event's steps one after the other, event by event;
         ``width`` (default: the longest event) is that of the padded arrays."""
         traj = cls.__new__(cls)
         traj._init_steps(spacing_steps, follower_speed_steps, leader_speed_steps, lengths, collided, command_steps,
-                         width)
+                         width, reason_steps)
         return traj
 
     @classmethod
@@ -255,7 +297,7 @@ class Trajectories:
     def nbytes(self) -> int:
         """Bytes held by the stored arrays (for checks that memory follows the steps)."""
         arrays = (self.spacing_steps, self.follower_speed_steps, self.leader_speed_steps, self.lengths,
-                  self.starts, self.collided, self.command_steps)
+                  self.starts, self.collided, self.command_steps, self.reason_steps)
         return sum(a.nbytes for a in arrays if a is not None)
 
     @staticmethod
@@ -295,6 +337,15 @@ class Trajectories:
         return self._padded(self.command_steps, np.maximum(self.lengths - 1, 0), max(self.width - 1, 0),
                             fill_last=False)
 
+    @property
+    def envelope_reason(self) -> np.ndarray | None:
+        """(N, width - 1) int8 reason codes of the safety envelope, 0 beyond each event (built on access), or
+        None when the rollout ran without it."""
+        if self.reason_steps is None:
+            return None
+        return self._padded(self.reason_steps, np.maximum(self.lengths - 1, 0), max(self.width - 1, 0),
+                            fill_last=False).astype(np.int8)
+
 
 def segment_min(values: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     """Minimum of each of consecutive segments of ``values`` with these lengths (+inf when empty)."""
@@ -305,14 +356,17 @@ def segment_min(values: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return out
 
 
-def rollout(controller: Controller, events: Sequence[Event | np.ndarray], reward: RewardConfig = RewardConfig()
-            ) -> Trajectories:
+def rollout(controller: Controller, events: Sequence[Event | np.ndarray], reward: RewardConfig = RewardConfig(),
+            envelope: EnvelopeConfig | None = None, plant: PlantConfig = PlantConfig()) -> Trajectories:
     """Drive every event closed loop with ``controller``, all events at once (one batch).
 
-    Each event's steps are recorded into its own stretch of flat arrays as long as its data,
-    so the recording costs the data's size, whatever the longest event.
+    The controller's commands are clipped to the policy's [-3, 3] m/s^2 (as the supervisor
+    does); ``envelope`` (when given and enabled) then limits them as the runtime's supervisor
+    does; ``plant`` is the simulated car's actuator and sensors. Each event's steps are
+    recorded into its own stretch of flat arrays as long as its data, so the recording costs
+    the data's size, whatever the longest event.
     """
-    sim = BatchSimulator(events, reward=reward)
+    sim = BatchSimulator(events, reward=reward, plant=plant)
     sim.load_all()
     n, data_lengths = sim.n_events, sim.lengths
     starts = _starts(data_lengths)
@@ -323,15 +377,23 @@ def rollout(controller: Controller, events: Sequence[Event | np.ndarray], reward
     lengths = np.ones(n, dtype=np.int64)
     collided = np.zeros(n, dtype=bool)
     controller.reset(n)
+    guard = Envelope(envelope, n, sim.dt_s) if envelope is not None and envelope.enabled else None
+    reasons = np.zeros(total - n, dtype=np.int8) if guard is not None else None
     rows = np.arange(n)
     while sim.active.any():
         obs = sim.observation()
-        accel = np.asarray(controller.act(obs), dtype=np.float64).reshape(n)
+        accel = np.clip(np.nan_to_num(np.asarray(controller.act(obs), dtype=np.float64).reshape(n), nan=0.0),
+                        C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2)
+        code = None
+        if guard is not None:
+            accel, code = guard.limit(obs, accel)
+            guard.sent(accel)
         t = sim.t.copy()
         res = sim.step(accel)
         idx = rows[res.stepped]
-        commands[command_starts[idx] + t[idx]] = np.clip(np.nan_to_num(accel[idx], nan=0.0), C.ACCEL_MIN_MPS2,
-                                                         C.ACCEL_MAX_MPS2)  # as step() applied it
+        commands[command_starts[idx] + t[idx]] = sim.bounded(accel)[idx]  # as step() applied it
+        if reasons is not None and code is not None:
+            reasons[command_starts[idx] + t[idx]] = code[idx]
         spacing[starts[idx] + t[idx] + 1] = sim.spacing_m[idx]
         speed[starts[idx] + t[idx] + 1] = sim.follower_speed_mps[idx]
         lengths[idx] = t[idx] + 2
@@ -340,7 +402,8 @@ def rollout(controller: Controller, events: Sequence[Event | np.ndarray], reward
     keep = _positions(data_lengths) < np.repeat(lengths, data_lengths)
     keep_cmd = _positions(data_lengths - 1) < np.repeat(lengths - 1, data_lengths - 1)
     return Trajectories.from_steps(spacing[keep], speed[keep], sim._events.rows[keep, LEADER_SPEED], lengths,
-                                   collided, commands[keep_cmd], width=int(data_lengths.max()))
+                                   collided, commands[keep_cmd], width=int(data_lengths.max()),
+                                   reason_steps=None if reasons is None else reasons[keep_cmd])
 
 
 def _positions(lengths: np.ndarray) -> np.ndarray:

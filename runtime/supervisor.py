@@ -1,7 +1,9 @@
 """Safety supervisor: between the controller and the actuator, whatever either does.
 
-Guarantee: the command it returns is always finite and within
-[ACCEL_MIN_MPS2, ACCEL_MAX_MPS2] = [-3, 3] m/s^2.
+Guarantees: the command it returns is always finite and within [-8, 3] m/s^2, and below
+the policy's -3 m/s^2 only when the safety envelope brakes (reason ``envelope_emergency``;
+with the envelope off, within [ACCEL_MIN_MPS2, ACCEL_MAX_MPS2] = [-3, 3]). With the envelope
+on (the default) and its assumptions met, the follower never reaches the leader (below).
 
 Each period the loop calls :meth:`Supervisor.check_input` with the source's reading, runs
 the controller only when that says the observation is usable, and passes the controller's
@@ -25,6 +27,24 @@ raw command to :meth:`Supervisor.decide`. The rules, in order:
 * **Collision override** (optional, off by default): the stopping-distance rule of
   :meth:`Supervisor.stopping_distance_violated`; while violated the command is
   ACCEL_MIN_MPS2 (full braking), state OVERRIDE, reason ``collision_override``.
+* **Safety envelope** (on by default, ``SupervisorConfig.envelope``; the rule lives in
+  ``runtime.envelope``, which batch rollouts use too): whenever the controller ran, its
+  command becomes the smaller of itself and the braking that keeps the gap at least the
+  RSS safe distance (Shalev-Shwartz, Shammah, Shashua 2017, Definition 1) against a leader
+  braking at 8 m/s^2, with authority down to -8 m/s^2; state OVERRIDE, reason
+  ``envelope_limit`` (lowered within [-3, 3]), ``envelope_emergency`` (lowered below -3)
+  or ``envelope_release`` (rising back at most 10 m/s^3 after the envelope let go).
+
+**The envelope's assumptions** (``runtime.envelope.EnvelopeConfig``; its docstring has the
+rule step by step and the argument): the leader never brakes harder than 8 m/s^2; the car
+brakes at least 8 m/s^2 when commanded -8 and never accelerates more than commanded; the
+response time rho = one period (0.1 s) + an actuator delay of at most 0.15 s (openpilot's
+default) covers the car's real delay; during rho the follower accelerates at most 3 m/s^2;
+the readings are exact and fresh; the drive starts with a gap of at least the RSS distance
+plus 1 m. Then no controller, not even one that always asks for +3 m/s^2, makes the
+follower collide (``tests/test_envelope.py`` property-tests it). The envelope acts only on
+periods in which the controller ran on a trusted observation; the fallback ramp holds
+braking harder than -2 m/s^2 (an emergency stop is not released when the input fails).
 
 **Fallback** is a bounded deceleration ramp: from the last command sent, the command
 falls toward ``fallback_accel_mps2`` = -2 m/s^2 by at most ``fallback_jerk_mps3`` * dt
@@ -35,15 +55,18 @@ the state returns to ACTIVE and the controller's command is used again (the fram
 between still get the ramp: one good frame after an outage is not yet trusted).
 
 Every period in which a rule fires is one *intervention*, counted by reason in
-:attr:`Supervisor.interventions`; entries into the fallback and periods spent in it are
-counted too.
+:attr:`Supervisor.interventions` (one reason per period: the envelope's before the clamp);
+entries into the fallback, periods spent in it and periods the envelope acted
+(:attr:`Supervisor.envelope_steps`) are counted too.
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+import numpy as np
 
 from runtime import constants as C
 from runtime.contracts import (
@@ -53,6 +76,7 @@ from runtime.contracts import (
     Observation,
     SensorReading,
 )
+from runtime.envelope import REASONS, Envelope, EnvelopeConfig
 
 STALE_PERIODS = 3
 """Consecutive periods without a valid fresh frame after which the input is stale: the one
@@ -85,6 +109,8 @@ class SupervisorConfig:
     """Reaction time of the rule: one control period."""
     override_min_gap_m: float = 2.0
     """Gap that must remain when both cars have stopped."""
+    envelope: EnvelopeConfig = field(default_factory=EnvelopeConfig)
+    """The safety envelope (on by default; ``EnvelopeConfig(enabled=False)`` or ``--envelope off`` turns it off)."""
 
 
 class Supervisor:
@@ -97,6 +123,10 @@ class Supervisor:
         self.fallback_entries = 0
         self.fallback_steps = 0
         self.override_steps = 0
+        self.envelope_steps = 0
+        self._envelope = Envelope(config.envelope, 1, dt_s) if config.envelope.enabled else None
+        self._obs = np.zeros((1, 3))
+        self._cmd = np.zeros(1)
         self.reset()
 
     def reset(self) -> None:
@@ -106,6 +136,8 @@ class Supervisor:
         self._last_valid: Observation | None = None
         self._periods_without_valid = 0
         self._valid_streak = 0
+        if self._envelope is not None:
+            self._envelope.reset(1)
 
     # -- input ---------------------------------------------------------------------
     def _bad_input(self, r: SensorReading) -> str | None:
@@ -204,11 +236,24 @@ class Supervisor:
                 accel = C.ACCEL_MIN_MPS2
                 self.state = ControllerState.OVERRIDE
                 self.override_steps += 1
+            if self._envelope is not None and obs is not None:
+                self._obs[0] = obs
+                self._cmd[0] = accel
+                limited, code = self._envelope.limit(self._obs, self._cmd)
+                if code[0]:
+                    reason = REASONS[code[0]]
+                    accel = float(limited[0])
+                    self.state = ControllerState.OVERRIDE
+                    self.envelope_steps += 1
         # belt and braces: whatever happened above, the actuator gets a bounded finite number
         if not math.isfinite(accel):
             accel = cfg.fallback_accel_mps2
-        accel = min(max(accel, C.ACCEL_MIN_MPS2), C.ACCEL_MAX_MPS2)
+        lowest = cfg.envelope.emergency_accel_mps2 if self._envelope is not None else C.ACCEL_MIN_MPS2
+        accel = min(max(accel, lowest), C.ACCEL_MAX_MPS2)
         if reason is not None:
             self.interventions[reason] += 1
         self.last_command_mps2 = accel
+        if self._envelope is not None:
+            self._cmd[0] = accel
+            self._envelope.sent(self._cmd)
         return Decision(accel, self.state, reason)

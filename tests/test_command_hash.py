@@ -14,9 +14,11 @@ from runtime.scenarios import scenario_events
 # model sha256 -> (command sha256 of NGSIM event 0 of the loaded shared files, of the bundled scenarios)
 PINNED: dict[str, tuple[str, str]] = {
     # cf-runtime --source replay --event 0 --no-rerun; CF_DATA_DIR=/nowhere cf-runtime --source replay --no-rerun
+    # (the safety envelope, on by default since issue 10, leaves event 0 as it was and acts in two bundled
+    # scenarios: hard_braking and stop_and_go; before it the scenarios' hash was 576460a44b1d0d2d...)
     "3fc6645de32ea0ad51af764c3563aba995654578de671f2039c95bb39d2b3209": (
         "b20d2729bac8f3e5cab0499a3bc3c2ecc69434749b62618f0b1659ddaf24b3fb",
-        "576460a44b1d0d2da350472197095deb7808d4541ab8e9afcf791ee13975bac4",
+        "7ddebd6259709ab73e5e6d01b6399fdce6d624eeb7077aca76d8f4978df0d90c",
     ),
     # the same actor re-exported as a float32 graph (cf-export --from-onnx, see MODEL_CARD.md): commands
     # within float32 rounding of the above, so new hashes

@@ -15,7 +15,8 @@ from train.evaluate import evaluate
 from train.report import comparison_lines
 
 EXPECTED_KEYS = {"events", "steps", "collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "headway_p1_s",
-                 "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio", "spacing_rmse_m"}
+                 "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio", "spacing_rmse_m",
+                 "envelope_intervention_share"}
 ALL = "ddpg,idm,idm-calibrated,acc,mpc,human"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -38,13 +39,16 @@ def test_end_to_end_writes_json_figures_and_report(few_events_file, tmp_path, ca
                        str(figs), "--report", str(report), "--run-dir", str(run_dir), "--no-progress"])
     assert rc == 0
     body = json.loads(out.read_text())
-    assert set(body) == {"events", "controllers"} and body["events"] == 6
+    assert set(body) == {"events", "envelope", "plant", "controllers"} and body["events"] == 6
+    assert body["envelope"]["enabled"] is True and body["envelope"]["response_time_s"] == 0.25
     assert list(body["controllers"]) == ALL.split(",")
     for name, m in body["controllers"].items():
         assert set(m) == EXPECTED_KEYS, name
         assert m["events"] == 6
     human = body["controllers"]["human"]
     assert human["spacing_rmse_m"] == 0.0 and human["collisions"] == 0
+    assert human["envelope_intervention_share"] is None and 0.0 <= body["controllers"]["ddpg"][
+        "envelope_intervention_share"] <= 0.005
     assert body["controllers"]["mpc"]["spacing_rmse_m"] > 0
     for name in ("min_ttc_cdf", "headway_hist", "jerk_hist", "example_events", "reward_curve"):
         assert (figs / f"{name}.png").read_bytes()[:8] == PNG_MAGIC, name
@@ -63,7 +67,7 @@ def test_metrics_are_the_metric_module_s_on_the_same_rollout(few_events_file, tm
     events = load_events([few_events_file])
     ev = evaluate(events, ["acc", "human"], progress=False)
     human = Trajectories.human(list(events))
-    assert ev.metrics["human"] == score(human, human)
+    assert ev.metrics["human"] == score(human, human) | {"envelope_intervention_share": None}
     np.testing.assert_array_equal(ev.trajectories["human"].spacing_m, human.spacing_m)
     assert ev.metrics["acc"]["steps"] > 0
 
@@ -76,8 +80,24 @@ def test_default_events_use_the_test_split(ngsim_files, tmp_path):
     assert json.loads(out.read_text())["events"] == 557
 
 
+def test_envelope_on_and_off(few_events_file, tmp_path):
+    # on by default; off scores the controllers alone; on ordinary driving it barely acts
+    on, off = tmp_path / "on.json", tmp_path / "off.json"
+    base = ["--events", str(few_events_file), "--controllers", "ddpg,acc", "--no-progress"]
+    assert eval_cli.main([*base, "--json", str(on)]) == 0
+    assert eval_cli.main([*base, "--json", str(off), "--envelope", "off"]) == 0
+    a, b = json.loads(on.read_text()), json.loads(off.read_text())
+    assert a["envelope"]["enabled"] and not b["envelope"]["enabled"]
+    for name in ("ddpg", "acc"):
+        assert b["controllers"][name]["envelope_intervention_share"] is None
+        assert a["controllers"][name]["envelope_intervention_share"] <= 0.005
+        for key in ("min_ttc_below_5s_share", "headway_1_2s_share", "mean_step_reward"):
+            assert abs(a["controllers"][name][key] - b["controllers"][name][key]) <= 0.005
+        assert abs(a["controllers"][name]["jerk_abs_p99_mps3"] - b["controllers"][name]["jerk_abs_p99_mps3"]) <= 0.1
+
+
 @pytest.mark.parametrize("case", ["missing_events", "bad_events", "bad_model", "unknown_controller",
-                                  "model_without_ddpg"])
+                                  "model_without_ddpg", "bad_envelope", "bad_plant"])
 def test_bad_input_is_one_line_and_exit_2(case, few_events_file, tmp_path, capsys):
     out = tmp_path / "x.json"
     args = ["--events", str(few_events_file), "--controllers", "acc,human", "--json", str(out), "--no-progress"]
@@ -96,12 +116,17 @@ def test_bad_input_is_one_line_and_exit_2(case, few_events_file, tmp_path, capsy
         args[3] = "acc,pid"
     elif case == "model_without_ddpg":
         args += ["--model", str(few_events_file)]
+    elif case == "bad_envelope":
+        args += ["--envelope-brake", "9"]  # more than the leader's 8 m/s^2: RSS's argument fails
+    elif case == "bad_plant":
+        args += ["--sensor-delay-s", "0.15"]  # not a whole number of 0.1 s periods
     assert eval_cli.main(args) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("cf-eval: error:") and "\n" not in err
     assert not out.exists()
     needle = {"missing_events": "nope.csv", "bad_events": "bad.csv", "bad_model": "m.onnx",
-              "unknown_controller": "pid", "model_without_ddpg": "ddpg"}[case]
+              "unknown_controller": "pid", "model_without_ddpg": "ddpg", "bad_envelope": "--envelope-brake",
+              "bad_plant": "--sensor-delay-s"}[case]
     assert needle in err
 
 

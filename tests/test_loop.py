@@ -12,6 +12,7 @@ import pytest
 from interfaces.replay import ReplaySource
 from runtime.contracts import Command, ControllerBase, SensorReading, Source
 from runtime.controllers import make_controller
+from runtime.envelope import EnvelopeConfig
 from runtime.loop import Loop, RingStats
 from runtime.scenarios import scenario_events
 from runtime.simulation import rollout
@@ -42,9 +43,10 @@ def events():
 
 @pytest.mark.parametrize("name", ["idm", "ddpg"])
 def test_loop_drives_exactly_like_rollout(events, name):
+    # the loop's supervisor and the batch rollout apply the one safety envelope (on by default)
     ctrl = make_controller(name)
     loop = run_events(ctrl, events)
-    traj = rollout(make_controller(name), events)
+    traj = rollout(make_controller(name), events, envelope=EnvelopeConfig())
     expected = np.concatenate([traj.accel_command_mps2[i, : traj.lengths[i] - 1] for i in range(len(events))])
     assert loop.steps == len(expected)
     got = np.array(loop.commands, dtype=np.float32)
@@ -57,7 +59,7 @@ def test_loop_drives_exactly_like_rollout(events, name):
 
 def test_loop_with_act_only_controller_matches_rollout(events):
     loop = run_events(Proportional(), events)
-    traj = rollout(Proportional(), events)
+    traj = rollout(Proportional(), events, envelope=EnvelopeConfig())
     expected = np.concatenate([traj.accel_command_mps2[i, : traj.lengths[i] - 1] for i in range(len(events))])
     np.testing.assert_array_equal(np.array(loop.commands, dtype=np.float32), expected.astype(np.float32))
 

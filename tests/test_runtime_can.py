@@ -58,7 +58,9 @@ def assert_commands_safe(loop: Loop) -> None:
 def test_clean_run_matches_the_vehicle_and_is_deterministic():
     a, src, sim, _, _ = drive(300, controller="ddpg")
     b, *_ = drive(300, controller="ddpg")
-    assert a.steps == 300 and a.not_fresh == 0 and not a.supervisor.interventions
+    assert a.steps == 300 and a.not_fresh == 0
+    # no input rule fires on a clean bus (the safety envelope may limit in the slow phase of the waves)
+    assert not [r for r in a.supervisor.interventions if not r.startswith("envelope_")]
     assert a.command_sha256 == b.command_sha256
     assert src.counts.accepted == 300 and src.counts.frames_lost == 0
     assert sim.command_counts.accepted == 299  # the last command is sent after the vehicle's last step

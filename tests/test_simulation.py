@@ -147,12 +147,13 @@ def test_slots_are_reloaded_with_new_events(events):
         np.testing.assert_allclose(got[i], reference(m, policy)["reward"], rtol=1e-12, atol=1e-12)
 
 
-def test_actions_are_clipped_and_nan_is_zero():
+def test_actions_are_clipped_to_the_plant_bounds_and_nan_is_zero():
+    # the actuator takes the envelope's emergency braking (-8 m/s^2), below the policy's -3
     m = make_event(10, seed=4)
-    a = BatchSimulator([m, m, m])
+    a = BatchSimulator([m, m, m, m])
     a.load_all()
-    res = a.step(np.array([100.0, np.nan, -100.0]))
-    np.testing.assert_allclose(res.accel_realised_mps2, [3.0, 0.0, -3.0])
+    res = a.step(np.array([100.0, np.nan, -100.0, -5.0]))
+    np.testing.assert_allclose(res.accel_realised_mps2, [3.0, 0.0, -8.0, -5.0])
 
 
 def test_rollout_matches_the_loop_and_the_collision(events):

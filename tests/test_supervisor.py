@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from runtime.contracts import ControllerState, SensorReading
+from runtime.envelope import OFF
 from runtime.supervisor import Supervisor, SupervisorConfig
 
 GOOD = SensorReading(30.0, 20.0, 0.0)
@@ -100,9 +101,9 @@ def test_policy_nan_and_out_of_range_commands():
 
 def test_collision_override_is_off_by_default_and_brakes_when_on():
     closing = SensorReading(8.0, 25.0, -10.0)  # 8 m gap, closing at 10 m/s: cannot stop behind the leader
-    off = Supervisor()
+    off = Supervisor(SupervisorConfig(envelope=OFF))  # (the envelope, on by default, would brake here too)
     assert step(off, closing, 1.0)[1].state == ControllerState.ACTIVE
-    on = Supervisor(SupervisorConfig(collision_override=True))
+    on = Supervisor(SupervisorConfig(collision_override=True, envelope=OFF))
     assert on.stopping_distance_violated((8.0, 25.0, -10.0))
     assert not on.stopping_distance_violated((60.0, 20.0, 0.0))
     d = step(on, closing, 1.0)[1]
@@ -118,12 +119,17 @@ finite_or_not = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.flo
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.tuples(finite_or_not, finite_or_not, finite_or_not, st.booleans(), st.booleans(),
                           st.sampled_from([None, "crc", "counter", "dlc"]), finite_or_not), min_size=1, max_size=30),
-       st.booleans())
-def test_command_always_finite_and_bounded(seq, override):
-    sup = Supervisor(SupervisorConfig(collision_override=override))
+       st.booleans(), st.booleans())
+def test_command_always_finite_and_bounded(seq, override, envelope):
+    sup = Supervisor(SupervisorConfig(collision_override=override, envelope=SupervisorConfig().envelope if envelope
+                                      else OFF))
     for gap, v, rel, fresh, lead, fault, raw in seq:
         verdict = sup.check_input(SensorReading(gap, v, rel, lead_valid=lead, fresh=fresh, fault=fault))
         obs = verdict.observation
         d = sup.decide(raw if obs is not None else None, verdict)
-        assert math.isfinite(d.accel_mps2) and -3.0 <= d.accel_mps2 <= 3.0
+        assert math.isfinite(d.accel_mps2) and -8.0 <= d.accel_mps2 <= 3.0
+        # below the policy's bound only by the envelope's emergency braking (or its release), or the fallback holding it
+        if d.accel_mps2 < -3.0:
+            assert envelope and (d.reason in ("envelope_emergency", "envelope_release")
+                                 or d.state == ControllerState.FALLBACK)
         assert (d.state == ControllerState.FALLBACK) == (obs is None or not math.isfinite(raw))

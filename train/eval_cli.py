@@ -4,11 +4,12 @@
     cf-eval --events my_events.csv --model my.onnx --controllers ddpg,mpc,human --json out.json
 
 Every controller drives every event closed loop through ``runtime.simulation.rollout``
-(the training kinematics, all events at once, deterministic) and is scored by
-``runtime.metrics.score``, the module that also scores the humans (their recorded
-trajectories, ``Trajectories.human``). The JSON holds exactly
-``{"events": N, "controllers": {name: {METRIC: value}}}`` with the keys of
-``EVAL_KEYS``; the report adds the paper's numbers beside ours, says where the learned
+(the training kinematics, all events at once, deterministic), under the runtime's safety
+envelope (``--envelope on``, the default; ``--envelope off`` scores the controllers alone),
+and is scored by ``runtime.metrics.score``, the module that also scores the humans (their
+recorded trajectories, ``Trajectories.human``). The JSON holds exactly
+``{"events": N, "envelope": {...}, "plant": {...}, "controllers": {name: {METRIC: value}}}``
+with the keys of ``EVAL_KEYS``; the report adds the paper's numbers beside ours, says where the learned
 controller beats the classical ones and where it does not, and the MPC's solve times.
 
 Errors (unreadable events, a model that does not load or fit, a bad option, an output
@@ -29,6 +30,8 @@ from runtime.data.events import EventDataError, EventSet, load_events
 from runtime.data.ngsim import DATA_DIR_ENV, default_event_files, require_event_files
 from runtime.outputs import check_outputs
 from runtime.data.split import load_split, split_for
+from runtime.envelope import add_envelope_arguments, envelope_from_args
+from runtime.plant import add_plant_arguments, plant_from_args
 from train.evaluate import DEFAULT_CONTROLLERS, PROG, CliError, evaluate, mpc_single_event_times_s, parse_controllers
 from train.report import num, pct, best_classical, write_report
 
@@ -60,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", type=Path, metavar="runs/NAME",
                    help="a training run folder; its metrics.csv gives the reward-curve figure (needs --figures)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_envelope_arguments(p.add_argument_group("safety envelope (runtime.envelope; the supervisor's rule)"))
+    add_plant_arguments(p.add_argument_group("simulated car (runtime.plant; the defaults are the paper's ideal plant)"))
     return p
 
 
@@ -114,9 +119,13 @@ def _main(args, command: str) -> int:
             raise CliError(f"--model: {args.model}: no such file")
     if args.run_dir is not None and args.figures is None:
         raise CliError("--run-dir draws the reward curve, which needs --figures DIR")
+    try:
+        envelope, plant = envelope_from_args(args), plant_from_args(args)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     _check_outputs(args, controllers)
     events, split_desc = _load(args)
-    ev = evaluate(events, controllers, args.model, progress=not args.no_progress)
+    ev = evaluate(events, controllers, args.model, progress=not args.no_progress, envelope=envelope, plant=plant)
     figures: dict[str, Path] = {}
     if args.figures is not None:
         from train.figures import write_figures
@@ -129,11 +138,14 @@ def _main(args, command: str) -> int:
         single = mpc_single_event_times_s(ev.events[0]) if ev.mpc_solve_s else None
         write_report(args.report, ev, command, split_desc, figures, single, args.model)
     width = max(len(k) for k in body["controllers"])
-    print(f"{'controller':<{width}}  collisions  minTTC<5s  hw1-2s  |jerk|p99  reward  spacingRMSE")
+    print(f"safety envelope {args.envelope}")
+    print(f"{'controller':<{width}}  collisions  minTTC<5s  hw1-2s  |jerk|p99  reward  spacingRMSE  envelope")
     for name, x in body["controllers"].items():
+        share = x["envelope_intervention_share"]
         print(f"{name:<{width}}  {x['collisions']:>10}  {pct(x['min_ttc_below_5s_share']):>9}  "
               f"{pct(x['headway_1_2s_share']):>6}  {num(x['jerk_abs_p99_mps3'], 2):>9}  "
-              f"{num(x['mean_step_reward']):>6}  {num(x['spacing_rmse_m'], 2):>11}")
+              f"{num(x['mean_step_reward']):>6}  {num(x['spacing_rmse_m'], 2):>11}  "
+              f"{'-' if share is None else pct(share, 2):>8}")
     print(f"wrote {args.json}" + (f", {args.report}" if args.report else "")
           + (f", {len(figures)} figures in {args.figures}" if figures else ""))
     return 0

@@ -1,10 +1,12 @@
 """Score controllers and the human drivers alike, closed loop on the same events.
 
 Every controller drives every event closed loop through ``runtime.simulation.rollout``
-(the training kinematics, all events at once, deterministic) and is scored by
-``runtime.metrics.score``, the module that also scores the humans (their recorded
+(the training kinematics, all events at once, deterministic), under the runtime's safety
+envelope unless it is off (``runtime.envelope``; the same rule as the supervisor's), and is
+scored by ``runtime.metrics.score``, the module that also scores the humans (their recorded
 trajectories, ``Trajectories.human``). ``Evaluation.as_json`` is exactly
-``{"events": N, "controllers": {name: {METRIC: value}}}`` with the keys of ``EVAL_KEYS``.
+``{"events": N, "envelope": {...}, "plant": {...}, "controllers": {name: {METRIC: value}}}``
+with the keys of ``EVAL_KEYS`` per controller.
 """
 
 from __future__ import annotations
@@ -12,14 +14,16 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from runtime.contracts import Controller, ControllerBase
 from runtime.data.events import EventSet
+from runtime.envelope import EnvelopeConfig, envelope_summary
 from runtime.metrics import score
+from runtime.plant import PlantConfig
 from runtime.simulation import Trajectories, rollout
 
 PROG = "cf-eval"
@@ -29,8 +33,11 @@ CLASSICAL = ("idm", "idm-calibrated", "acc", "mpc")
 EVAL_KEYS: tuple[str, ...] = (
     "events", "steps", "collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "headway_p1_s",
     "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio", "spacing_rmse_m",
+    "envelope_intervention_share",
 )
-"""The metric keys of the JSON, per controller (scripts read them; runtime.metrics defines them)."""
+"""The metric keys of the JSON, per controller (scripts read them; runtime.metrics defines them, but
+``envelope_intervention_share``: the share of steps in which the safety envelope changed the command;
+null for the humans and with the envelope off)."""
 
 
 class CliError(Exception):
@@ -38,7 +45,7 @@ class CliError(Exception):
     fit); ``cf-eval`` prints it as one line."""
 
 
-class _Progress(ControllerBase):
+class StepProgress(ControllerBase):
     """Counts the steps of a rollout on a progress bar; passes everything else through."""
 
     def __init__(self, inner: Controller, bar) -> None:
@@ -57,13 +64,16 @@ class Evaluation:
     """What one evaluation produced: metrics, trajectories and run facts per controller."""
 
     events: EventSet
+    envelope: EnvelopeConfig = field(default_factory=EnvelopeConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
     metrics: dict[str, dict] = field(default_factory=dict)
     trajectories: dict[str, Trajectories] = field(default_factory=dict)
     wall_s: dict[str, float] = field(default_factory=dict)
     mpc_solve_s: list[float] = field(default_factory=list)
 
     def as_json(self) -> dict:
-        return {"events": len(self.events),
+        return {"events": len(self.events), "envelope": envelope_summary(self.envelope),
+                "plant": asdict(self.plant),
                 "controllers": {k: {key: _finite(m[key]) for key in EVAL_KEYS} for k, m in self.metrics.items()}}
 
 
@@ -103,14 +113,23 @@ def make(name: str, model_path: Path | None) -> Controller:
         raise CliError(f"{name}: {exc}") from None
 
 
+def intervention_share(traj: Trajectories) -> float | None:
+    """Share of a rollout's steps in which the safety envelope changed the command (None: it ran without)."""
+    if traj.reason_steps is None:
+        return None
+    return float((traj.reason_steps > 0).mean()) if traj.reason_steps.size else 0.0
+
+
 def evaluate(events: EventSet, controllers: Sequence[str], model_path: Path | None = None,
-             progress: bool = True) -> Evaluation:
-    """Roll out and score every controller (and the humans) on ``events``."""
+             progress: bool = True, envelope: EnvelopeConfig = EnvelopeConfig(),
+             plant: PlantConfig = PlantConfig()) -> Evaluation:
+    """Roll out and score every controller (and the humans) on ``events``, under ``envelope``
+    (on by default) in the simulated car ``plant``."""
     from tqdm import tqdm
 
     ev = list(events)
     human = Trajectories.human(ev)
-    out = Evaluation(events)
+    out = Evaluation(events, envelope, plant)
     steps_each = int(max(e.steps for e in ev)) - 1
     built = {name: make(name, model_path) for name in controllers if name != HUMAN}  # fail before any work
     with tqdm(total=steps_each * len(built), desc=PROG, unit="step", disable=not progress, leave=False) as bar:
@@ -122,13 +141,13 @@ def evaluate(events: EventSet, controllers: Sequence[str], model_path: Path | No
                 bar.set_description(f"{PROG} {name}")
                 ctrl = built[name]
                 try:
-                    traj = rollout(_Progress(ctrl, bar), ev)
+                    traj = rollout(StepProgress(ctrl, bar), ev, envelope=envelope, plant=plant)
                 except ValueError as exc:  # e.g. an ONNX model whose input does not fit
                     raise CliError(f"{name}: the controller failed on these events: {exc}") from None
                 out.mpc_solve_s = list(getattr(ctrl, "solve_times_s", [])) or out.mpc_solve_s
                 bar.update(steps_each * (list(built).index(name) + 1) - bar.n)
             out.trajectories[name] = traj
-            out.metrics[name] = score(traj, human)
+            out.metrics[name] = score(traj, human) | {"envelope_intervention_share": intervention_share(traj)}
             out.wall_s[name] = time.perf_counter() - t0
     return out
 

@@ -115,6 +115,13 @@ def write_report(path: Path, ev: Evaluation, command: str, split_desc: str, figu
                      f"{num(x['jerk_abs_p99_mps3'], 2)} | {num(x['mean_step_reward'])} | "
                      f"{num(x['mean_speed_ratio'])} | {num(x['spacing_rmse_m'], 2)} | "
                      f"{ev.wall_s.get(name, float('nan')):.2f} |")
+    if ev.envelope.enabled:
+        shares = ", ".join(f"{k} {pct(x['envelope_intervention_share'], 2)}" for k, x in m.items()
+                           if x.get("envelope_intervention_share") is not None)
+        lines += ["", f"Under the runtime's safety envelope (`runtime.envelope`, RSS safe distance; `--envelope off` "
+                  f"scores the controllers alone). Steps in which it changed the command: {shares}."]
+    else:
+        lines += ["", "Without the safety envelope (`--envelope off`): the controllers alone."]
     d, h = m.get("ddpg"), m.get(HUMAN)
     lines += ["", "## The paper's numbers beside ours", "",
               "| claim (Zhu et al. 2020, Results) | paper | ours |", "|---|---|---|"]

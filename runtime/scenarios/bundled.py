@@ -20,7 +20,7 @@ from runtime import constants as C
 from runtime.data.events import Event, validate_event
 
 
-def _event(leader_speed_mps: np.ndarray, spacing0_m: float, follower_speed0_mps: float) -> np.ndarray:
+def event_from_leader(leader_speed_mps: np.ndarray, spacing0_m: float, follower_speed0_mps: float) -> np.ndarray:
     """A (T, 4) event whose follower holds its initial speed (only row 0 matters to a replay)."""
     leader = np.asarray(leader_speed_mps, dtype=np.float64)
     follower = np.full_like(leader, follower_speed0_mps)
@@ -32,7 +32,7 @@ def _event(leader_speed_mps: np.ndarray, spacing0_m: float, follower_speed0_mps:
 def constant_speed(seconds: float = 60.0, speed_mps: float = 20.0) -> np.ndarray:
     """The leader cruises at 20 m/s; the follower starts 30 m behind at the same speed."""
     n = int(round(seconds / C.DT_S)) + 1
-    return _event(np.full(n, speed_mps), 30.0, speed_mps)
+    return event_from_leader(np.full(n, speed_mps), 30.0, speed_mps)
 
 
 def hard_braking(seconds: float = 40.0, speed_mps: float = 20.0, decel_mps2: float = 3.0,
@@ -40,7 +40,7 @@ def hard_braking(seconds: float = 40.0, speed_mps: float = 20.0, decel_mps2: flo
     """The leader cruises at 20 m/s, then brakes at -3 m/s^2 (the follower's own limit) to a stop."""
     t = np.arange(int(round(seconds / C.DT_S)) + 1) * C.DT_S
     leader = np.clip(speed_mps - decel_mps2 * np.maximum(t - brake_at_s, 0.0), 0.0, None)
-    return _event(leader, 30.0, speed_mps)
+    return event_from_leader(leader, 30.0, speed_mps)
 
 
 def stop_and_go(seconds: float = 120.0, mean_speed_mps: float = 6.0, amplitude_mps: float = 6.0,
@@ -48,7 +48,7 @@ def stop_and_go(seconds: float = 120.0, mean_speed_mps: float = 6.0, amplitude_m
     """Congestion waves: the leader's speed swings between 0 and 12 m/s every 30 s."""
     t = np.arange(int(round(seconds / C.DT_S)) + 1) * C.DT_S
     leader = np.clip(mean_speed_mps + amplitude_mps * np.sin(2 * np.pi * t / wave_period_s), 0.0, None)
-    return _event(leader, 15.0, mean_speed_mps)
+    return event_from_leader(leader, 15.0, mean_speed_mps)
 
 
 def pulling_away(seconds: float = 60.0, speed0_mps: float = 10.0, accel_mps2: float = 1.5,
@@ -56,7 +56,7 @@ def pulling_away(seconds: float = 60.0, speed0_mps: float = 10.0, accel_mps2: fl
     """The leader accelerates from 10 to 30 m/s at 1.5 m/s^2 and opens the gap."""
     t = np.arange(int(round(seconds / C.DT_S)) + 1) * C.DT_S
     leader = np.minimum(speed0_mps + accel_mps2 * np.maximum(t - 5.0, 0.0), speed1_mps)
-    return _event(leader, 20.0, speed0_mps)
+    return event_from_leader(leader, 20.0, speed0_mps)
 
 
 SCENARIOS: dict[str, Callable[[], np.ndarray]] = {
