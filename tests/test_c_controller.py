@@ -23,6 +23,7 @@ from runtime.controllers import make_controller
 from runtime.controllers.c_policy import (CController, CPolicy, default_source_dir, drive, source_files,
                                           write_readings_csv)
 from runtime.controllers.onnx_policy import OnnxPolicy, default_model_path
+from runtime.envelope import OFF
 from runtime.scenarios import scenario_events
 from runtime.simulation import BatchSimulator
 from runtime.supervisor import Supervisor, SupervisorConfig
@@ -65,11 +66,16 @@ def command_lines(output: str) -> list[list[str]]:
 
 
 # --- the Python runtime and the C step, side by side ---------------------------------------------
+PY_REFERENCE = SupervisorConfig(envelope=OFF)
+"""The Python supervisor the C step is compared with: the C port has no safety envelope yet (issue 10;
+train.export.codegen_c.NOT_IN_C), so the reference runs without it."""
+
+
 class RecordingSupervisor(Supervisor):
     """The Python supervisor, keeping every reading and decision (state and reason per period)."""
 
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
+    def __init__(self, config: SupervisorConfig = PY_REFERENCE, **kwargs) -> None:
+        super().__init__(config, **kwargs)
         self.readings: list[SensorReading] = []
         self.decisions: list = []
 
@@ -127,7 +133,7 @@ def assert_equivalent(py: list, c: list, tol: float = COMMAND_TOL_MPS2) -> float
 def shared_runs(ngsim_events):
     """Every shared event closed loop, C step and Python runtime, each on its own trajectories."""
     policy = OnnxPolicy()
-    sups = [Supervisor() for _ in ngsim_events]
+    sups = [Supervisor(PY_REFERENCE) for _ in ngsim_events]
     py, _ = lockstep(ngsim_events, [lambda r, s=s: python_step(s, policy, r) for s in sups])
     ctls = [CController() for _ in ngsim_events]
     c, readings = lockstep(ngsim_events, [c.step for c in ctls])
@@ -154,6 +160,8 @@ def test_thresholds_come_from_the_supervisor_config():
     assert "#define CF_STALE_PERIODS 5u" in source and "#define CF_MAX_SPACING_M 1.235e+02f" in source
     assert "#define CF_FALLBACK_ACCEL_MPS2 (-1.75e+00f)" in source
     for field in dataclasses.fields(SupervisorConfig):  # every threshold is in the C, by name and value
+        if field.name in codegen_c.NOT_IN_C:
+            continue
         assert f"{field.name} = {getattr(SupervisorConfig(), field.name)!r}" in \
             codegen_c.generate(default_model_path())["cf_controller.c"]
 
@@ -249,7 +257,8 @@ def random_readings(n: int, seed: int) -> list[SensorReading]:
 def test_every_supervisor_rule_matches_the_python_supervisor(override):
     readings = random_readings(6000, seed=int(override))
     policy = OnnxPolicy()
-    sup, ctl = Supervisor(SupervisorConfig(collision_override=override)), CController(collision_override=override)
+    sup = Supervisor(dataclasses.replace(PY_REFERENCE, collision_override=override))
+    ctl = CController(collision_override=override)
     py = [python_step(sup, policy, r) for r in readings]
     c = [ctl.step(r) for r in readings]
     assert_equivalent(py, c)
@@ -315,8 +324,8 @@ def test_ddpg_c_in_the_runtime_loop_and_cf_runtime(tmp_path):
     from runtime.loop import Loop
 
     runs = {}
-    for name in ("ddpg", "ddpg-c"):
-        loop = Loop(make_controller(name), keep_commands=True)
+    for name in ("ddpg", "ddpg-c"):  # (without the envelope, whose state can flip on a 1e-7 difference)
+        loop = Loop(make_controller(name), Supervisor(PY_REFERENCE), keep_commands=True)
         for ev in scenario_events():
             with ReplaySource(ev) as src:
                 loop.run(src)

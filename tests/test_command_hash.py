@@ -14,17 +14,17 @@ from runtime.scenarios import scenario_events
 # model sha256 -> (command sha256 of NGSIM event 0 of the loaded shared files, of the bundled scenarios)
 PINNED: dict[str, tuple[str, str]] = {
     # cf-runtime --source replay --event 0 --no-rerun; CF_DATA_DIR=/nowhere cf-runtime --source replay --no-rerun
-    # (the safety envelope, on by default since issue 10, leaves event 0 as it was and acts in two bundled
-    # scenarios: hard_braking and stop_and_go; before it the scenarios' hash was 576460a44b1d0d2d...)
     "3fc6645de32ea0ad51af764c3563aba995654578de671f2039c95bb39d2b3209": (
         "b20d2729bac8f3e5cab0499a3bc3c2ecc69434749b62618f0b1659ddaf24b3fb",
-        "7ddebd6259709ab73e5e6d01b6399fdce6d624eeb7077aca76d8f4978df0d90c",
+        "7ddebd6259709ab73e5e6d01b6399fdce6d624eeb7077aca76d8f4978df0d90c",  # with the envelope (was 576460a4...)
     ),
     # the same actor re-exported as a float32 graph (cf-export --from-onnx, see MODEL_CARD.md): commands
-    # within float32 rounding of the above, so new hashes
+    # within float32 rounding of the above, so new hashes. The safety envelope (issue 10, on by default)
+    # leaves event 0 as it was and acts in two bundled scenarios (hard_braking: the stop behind the standing
+    # leader; stop_and_go: the slow phases): the scenarios' hash before it was 1db1d772c1ca960d...
     "485061f98bb0f9a34feb19cbeae2c902aa6eb72be3456c08267ae1fb3213469e": (
         "74af3beb28dbbd231b6069ba202ae52435019abdb18c363c1e98334fc685c8f8",
-        "1db1d772c1ca960d9aa29745b549bbd17a030bd8f8fe6a01398c96cbef0d377c",
+        "b13c17c84f9c9eb737f1d80b4117d1ac7c0aac4e39e220cc59b5ce1cf63a8d19",
     ),
 }
 

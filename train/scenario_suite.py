@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from runtime.atomic import write_json_atomic, write_text_atomic
+from runtime.command import run_command
 from runtime.data.events import EventDataError, load_events
 from runtime.data.ngsim import DATA_DIR_ENV, default_event_files
 from runtime.envelope import (
@@ -41,6 +42,7 @@ from runtime.envelope import (
     envelope_options,
     envelope_summary,
 )
+from runtime.outputs import check_outputs
 from runtime.plant import PlantConfig, add_plant_arguments, plant_from_args, plant_options
 from runtime.scenarios.suite import (
     BUILDERS,
@@ -270,47 +272,56 @@ def manifest(families: Sequence[Family], files: dict[str, Path], plant: PlantCon
     return out
 
 
+def _check_outputs(args, names: Sequence[str]) -> None:
+    """Every file ``--out`` will hold: writable, and none of them an input."""
+    out = args.out
+    files = {f"--out ({name})": out / name for name in ("scenarios.json", "table.json", "table.md")}
+    files.update({f"--out (events/{n}.npy)": out / "events" / f"{n}.npy" for n in names})
+    if not args.no_figure:
+        files["--out (scenarios.png)"] = out / "scenarios.png"
+    check_outputs(files, folders={"--out": out}, inputs={"--events": args.events, "--model": args.model})
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     command = f"{PROG} " + " ".join(argv if argv is not None else sys.argv[1:])
-    try:
-        from runtime.controllers import available_controllers
+    return run_command(PROG, lambda: _main(args, command), errors=(CliError, EventDataError, ValueError))
 
-        names = _names(args.families, FAMILY_NAMES, "--families")
-        controllers = _names(args.controllers, available_controllers(), "--controllers")
-        if args.model is not None and not args.model.is_file():
-            raise CliError(f"--model: {args.model}: no such file")
-        try:
-            envelope, plant = envelope_from_args(args), plant_from_args(args)
-        except ValueError as exc:
-            raise CliError(str(exc)) from None
-        settings = SETTINGS if args.envelope == "both" else (args.envelope,)
-        shared, names, note = _shared(args, names, explicit=args.families != ",".join(FAMILY_NAMES))
-        if note:
-            print(f"{PROG}: note: {note}", file=sys.stderr)
-        if not names:
-            raise CliError("--families: nothing left to run")
-        families = build(names, shared)
-        results = run_suite(families, controllers, settings, envelope, plant, args.model, not args.no_progress,
-                            told=not args.sensor_untold)
-    except (CliError, EventDataError, ValueError, FileNotFoundError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+
+def _main(args, command: str) -> int:
+    from runtime.controllers import available_controllers
+
+    names = _names(args.families, FAMILY_NAMES, "--families")
+    controllers = _names(args.controllers, available_controllers(), "--controllers")
+    if args.model is not None and not args.model.is_file():
+        raise CliError(f"--model: {args.model}: no such file")
+    try:
+        envelope, plant = envelope_from_args(args), plant_from_args(args)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    settings = SETTINGS if args.envelope == "both" else (args.envelope,)
+    _check_outputs(args, names)
+    shared, names, note = _shared(args, names, explicit=args.families != ",".join(FAMILY_NAMES))
+    if note:
+        print(f"{PROG}: note: {note}", file=sys.stderr)
+    if not names:
+        raise CliError("--families: nothing left to run")
+    families = build(names, shared)
+    told = not args.sensor_untold
+    results = run_suite(families, controllers, settings, envelope, plant, args.model, not args.no_progress, told)
     out = args.out
     files = {f.name: write_events(f, out / "events" / f"{f.name}.npy") for f in families}
     unsafe = {f.name: next(iter(next(iter(results[f.name].values())).values()))["started_unsafe"] for f in families}
-    write_json_atomic(out / "scenarios.json", manifest(families, files, plant, unsafe, envelope,
-                                                       not args.sensor_untold), indent=1)
+    write_json_atomic(out / "scenarios.json", manifest(families, files, plant, unsafe, envelope, told), indent=1)
     body = {"command": command, "envelope": envelope_summary(envelope), "plant": dataclasses.asdict(plant),
             "score_keys": list(SCORE_KEYS),
             "families": {f.name: {"runs": len(f.events), "description": f.description,
                                   "plant": dataclasses.asdict(family_plant(f, plant)),
-                                  "envelope": envelope_summary(envelope_for(f, envelope) if not args.sensor_untold
-                                                               else envelope),
+                                  "envelope": envelope_summary(envelope_for(f, envelope) if told else envelope),
                                   "controllers": results[f.name]} for f in families}}
     write_json_atomic(out / "table.json", body, indent=1, allow_nan=False)
     figure = None if args.no_figure else write_figure(out / "scenarios.png", results, families)
-    write_markdown(out / "table.md", results, families, command, envelope, plant, figure, not args.sensor_untold)
+    write_markdown(out / "table.md", results, families, command, envelope, plant, figure, told)
     for line in table_lines(results, families):
         print(line)
     for line in unsafe_start_lines(results, families):

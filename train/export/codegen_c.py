@@ -58,7 +58,10 @@ SUPERVISOR_CONSTANTS: tuple[tuple[str, str, str], ...] = (
     ("override_min_gap_m", "CF_OVERRIDE_MIN_GAP_M", "f"),
 )
 """SupervisorConfig field -> C macro, and its kind (u: unsigned count, f: float, b: flag).
-Every field must be here (``supervisor_constants`` refuses a config with one more)."""
+Every field must be here or in NOT_IN_C (``supervisor_constants`` refuses a config with one more)."""
+NOT_IN_C: tuple[str, ...] = ("envelope",)
+"""SupervisorConfig fields the C supervisor does not have yet: the safety envelope (runtime.envelope,
+issue 10) is still to be ported, so the C step equals the Python supervisor with the envelope off."""
 
 
 class CodegenError(ValueError):
@@ -92,7 +95,7 @@ def _rows(values: np.ndarray, per_line: int = 4, indent: str = "    ") -> str:
 
 def supervisor_constants(config: SupervisorConfig) -> list[tuple[str, str, str]]:
     """(C macro, C value, Python field = value) for every field of ``config``."""
-    fields = [f.name for f in dataclasses.fields(config)]
+    fields = [f.name for f in dataclasses.fields(config) if f.name not in NOT_IN_C]
     known = [f for f, _, _ in SUPERVISOR_CONSTANTS]
     if sorted(fields) != sorted(known):
         raise CodegenError(f"SupervisorConfig fields {sorted(set(fields) ^ set(known))} have no C counterpart "
