@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from interfaces.can_codec import default_codec
+from interfaces.can_codec import COMMAND_FRAME_ID, COMMAND_MESSAGE, default_codec
 from interfaces.can_source import CanSource
 from interfaces.vehicle_sim import VehicleSim
 from runtime import constants as C
@@ -249,17 +249,17 @@ _channels = itertools.count()
 
 def test_emergency_braking_travels_over_can_and_the_vehicle_applies_it():
     codec = default_codec()
-    assert codec.decode_command(codec.encode_command(-8.0)).accel_mps2 == -8.0
+    frame = codec.decode(COMMAND_FRAME_ID, codec.encode(COMMAND_MESSAGE, 0, accel_cmd_mps2=-8.0, controller_state=2))
+    assert frame.accel_cmd_mps2 == -8.0
     ch = f"test-envelope-{next(_channels)}"
     m = event(np.full(40, 20.0), 20.0, 50.0)
-    with VehicleSim(ch, "virtual", m, wait_for_command=False) as sim, CanSource(ch, "virtual") as src:
+    with VehicleSim(ch, "virtual", [m], wait_for_command=False) as sim, CanSource(ch, "virtual") as src:
         sim.step()
         src.read()
         src.send(Command(-8.0, ControllerState.OVERRIDE))
         state = sim.step()
     assert state.accel_applied_mps2 == -8.0 and math.isclose(state.follower_speed_mps, 19.2, abs_tol=1e-9)
     assert state.command_state == ControllerState.OVERRIDE
-
 
 def test_one_car_on_floats_and_a_batch_on_numpy_give_identical_commands():
     rng = np.random.default_rng(5)
