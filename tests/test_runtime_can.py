@@ -170,7 +170,9 @@ def test_no_missed_step_over_the_can_path(tmp_path):
     s = loop.summary()
     assert s["steps"] == steps and sim.steps == steps
     assert s["not_fresh_steps"] == 0 and src.counts.accepted == steps and src.counts.frames_lost == 0
-    assert sim.command_counts.accepted == steps - 1 and not s["interventions"] and not s["source_errors"]
+    # no input rule fires (the safety envelope acts in the bundled scenarios' slow phases and stops)
+    assert not [r for r in s["interventions"] if not r.startswith("envelope_")]
+    assert sim.command_counts.accepted == steps - 1 and not s["source_errors"]
     steps_logged, _ = read_series(tmp_path / "run.rrd", "accel/command_mps2")
     assert len(steps_logged) == steps
 
