@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 BASE_STAMP := $(VENV)/.installed-base
 DEV_STAMP  := $(VENV)/.installed-dev
 
-.PHONY: run test data train eval bench clean
+.PHONY: run test data train eval bench sweep-tiny soak clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -17,9 +17,10 @@ $(BASE_STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e .
 	touch $@
 
-# Everything the suite needs: training (torch CPU), tests.
+# Everything the suite needs: training (torch CPU), tests, and Ray Tune for cf-sweep's tests
+# (the base install stays free of Ray and torch).
 $(DEV_STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e '.[train,test]'
+	$(BIN)/python -m pip install --quiet -e '.[train,test,sweep]'
 	touch $@ $(BASE_STAMP)
 
 # The main job, on the base install (no torch): fetch the NGSIM events (skipped when
@@ -45,6 +46,10 @@ train: $(DEV_STAMP)
 eval: $(DEV_STAMP)
 	$(BIN)/cf-eval --json runs/eval/test.json --figures runs/eval --report runs/eval/report.md
 
+# The tiny sweep of the tests (4 trials, seconds each) on a local Ray.
+sweep-tiny: $(DEV_STAMP)
+	$(BIN)/cf-sweep --config examples/sweep-tiny.yaml --out runs/sweep-tiny
+
 # Benchmarks (figures and ratios, never part of the tests); cf-bench train needs .[bench].
 bench: $(DEV_STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[train,test,bench]'
@@ -53,6 +58,12 @@ bench: $(DEV_STAMP)
 	$(BIN)/cf-bench train --json runs/bench_train.json
 	$(BIN)/cf-bench memory --json runs/bench_memory.json
 	$(BIN)/cf-bench c --json runs/bench_c.json
+
+# One hour of simulated driving over the CAN path, as fast as possible (36,000 steps, about
+# half a minute): exits non-zero on a missed step or more than 1 MiB of memory growth after
+# warm-up. `cf-bench soak` without --steps drives 24 h (864,000 steps).
+soak: $(BASE_STAMP)
+	$(BIN)/cf-bench soak --steps 36000 --json runs/soak.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis

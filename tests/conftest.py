@@ -46,3 +46,98 @@ def event_from_leader():
     """``event_from_leader(leader_mps, follower_mps, spacing_m)`` -> an event matrix (a fixture, so
     test modules share it without importing each other)."""
     return _event_from_leader
+
+
+def _spinning_model(path, iterations: int):
+    """An ONNX model that meets the runtime's contract (output 0 m/s^2, the shipped model's
+    metadata) after an ONNX ``Loop`` of ``iterations`` 16x16 matrix products: ~2 us each, so
+    1e4 is a ~20 ms call and 2**62 a call that never ends."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from runtime.controllers.onnx_policy import INPUT_NAME, OUTPUT_NAME, OnnxPolicy, default_model_path
+
+    f32 = TensorProto.FLOAT
+    body = helper.make_graph(
+        [helper.make_node("MatMul", ["acc_in", "w_loop"], ["acc_out"]), helper.make_node("Identity", ["c_in"], ["c_out"])],
+        "spin", [helper.make_tensor_value_info("i", TensorProto.INT64, []),
+                 helper.make_tensor_value_info("c_in", TensorProto.BOOL, []),
+                 helper.make_tensor_value_info("acc_in", f32, [16, 16])],
+        [helper.make_tensor_value_info("c_out", TensorProto.BOOL, []), helper.make_tensor_value_info("acc_out", f32, [16, 16])],
+        initializer=[numpy_helper.from_array(np.eye(16, dtype=np.float32) * 0.5, "w_loop")])
+    inits = [numpy_helper.from_array(np.array(iterations, np.int64), "trips"), numpy_helper.from_array(np.array(True), "go"),
+             numpy_helper.from_array(np.ones((16, 16), np.float32), "acc0"),
+             numpy_helper.from_array(np.zeros((3, 1), np.float32), "w"), numpy_helper.from_array(np.float32(0.0), "zero")]
+    nodes = [helper.make_node("Loop", ["trips", "go", "acc0"], ["acc"], body=body),
+             helper.make_node("ReduceSum", ["acc"], ["total"], keepdims=0),
+             helper.make_node("Mul", ["total", "zero"], ["nothing"]),
+             helper.make_node("MatMul", [INPUT_NAME, "w"], ["y"]),
+             helper.make_node("Add", ["y", "nothing"], [OUTPUT_NAME])]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info(INPUT_NAME, f32, ["N", 3])],
+                              [helper.make_tensor_value_info(OUTPUT_NAME, f32, ["N", 1])], initializer=inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], ir_version=8)
+    helper.set_model_props(model, OnnxPolicy(default_model_path()).metadata)
+    onnx.checker.check_model(model, full_check=True)
+    path.write_bytes(model.SerializeToString())
+    return path
+
+
+@pytest.fixture
+def spinning_model(tmp_path):
+    """``spinning_model(iterations)`` -> the path of a contract-abiding model that spends
+    ``iterations`` Loop steps per call (a slow or a never-ending controller)."""
+    return lambda iterations: _spinning_model(tmp_path / f"spin{iterations}.onnx", iterations)
+
+
+def _wait_for_stop_handlers(pid: int, timeout_s: float = 60.0) -> None:
+    """Until process ``pid`` catches SIGTERM and SIGHUP (``runtime.signals.stop_on_signals`` is
+    on): bits 15 and 1 of SigCgt in /proc/PID/status."""
+    import signal
+    import time
+    from pathlib import Path
+
+    want = (1 << (signal.SIGTERM - 1)) | (1 << (signal.SIGHUP - 1))
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("SigCgt:") and int(line.split()[1], 16) & want == want:
+                return
+        time.sleep(0.05)
+    raise AssertionError(f"process {pid} never installed its SIGTERM/SIGHUP handlers")
+
+
+@pytest.fixture
+def wait_for_stop_handlers():
+    """``wait_for_stop_handlers(pid)``: returns once the command's stop-signal handlers are in place."""
+    return _wait_for_stop_handlers
+
+
+class FakeClock:
+    """A wall clock that moves only when slept on (or when a test moves it): the loop's timing
+    with no real time passing."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.t += s
+
+
+@pytest.fixture
+def fake_clock():
+    """``fake_clock()`` -> a new :class:`FakeClock` (pass it as ``clock=`` and its ``sleep`` as ``sleep=``)."""
+    return FakeClock
+
+
+def sigint_as_at_a_terminal() -> None:
+    """``preexec_fn`` for a command a test interrupts with SIGINT: SIGINT back to its default.
+
+    A shell starts background jobs with SIGINT ignored (and ``make test &`` or a CI runner may
+    do so); a child inherits that, and Python then installs no KeyboardInterrupt handler, so
+    the test's Ctrl-C would be ignored. At a terminal, Ctrl-C reaches the command."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

@@ -6,6 +6,8 @@
     cf-bench runtime    the 10 Hz loop on the virtual CAN bus, jitter and compute time
     cf-bench memory     peak RSS of cf-calibrate and cf-eval with one 1e5-step event added
     cf-bench c          the generated C controller's step time beside onnxruntime, and its Cortex-M4 sizes
+    cf-bench can-attacks  hostile CAN input against the CAN source, before/after any change
+    cf-bench soak       hours of simulated driving over the CAN path, missed steps and memory
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ import argparse
 import importlib
 import sys
 
+from runtime.command import run_command
+
 SUBCOMMANDS = {
     "train": ("train.bench_train", "population DDPG trainer at K = 1, 16, 64 vs Stable-Baselines3, env steps per second"),
     "quality": ("train.bench_quality", "learned controllers vs the quality bars and the goal of issue 12 (test split)"),
@@ -21,6 +25,8 @@ SUBCOMMANDS = {
     "runtime": ("train.bench_runtime", "runtime loop: real-time jitter, compute time, overruns, replay steps/s"),
     "memory": ("train.bench_memory", "peak RSS of cf-calibrate and cf-eval, NGSIM events with and without a long one"),
     "c": ("train.bench_c", "generated C controller: step time inside C vs onnxruntime act_one, Cortex-M4 sizes"),
+    "can-attacks": ("train.bench_can_attacks", "hostile CAN input: queued, flooded, replayed frames, impossible losses"),
+    "soak": ("train.bench_soak", "24 h of simulated driving over the CAN path: missed steps, memory growth"),
 }
 
 
@@ -32,7 +38,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.parse_args(argv[:1])
         return 2
     module = importlib.import_module(SUBCOMMANDS[argv[0]][0])
-    return int(module.main(argv[1:]) or 0)
+    # each benchmark checks its --json first (runtime.outputs); here: SIGTERM/SIGHUP like Ctrl-C, and an
+    # unwritable output or a full disk as one line with status 2
+    return run_command(f"cf-bench {argv[0]}", lambda: module.main(argv[1:]))
 
 
 if __name__ == "__main__":

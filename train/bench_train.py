@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 from runtime.atomic import write_text_atomic
+from runtime.outputs import check_outputs
 
 POPULATIONS = (1, 16, 64)
 
@@ -86,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.repeats < 1 or args.steps < 200:
         print("cf-bench train: error: --repeats >= 1 and --steps >= 200 needed", file=sys.stderr)
         return 2
+    check_outputs({"--json": args.json})
     try:
         import stable_baselines3  # noqa: F401
     except ImportError:

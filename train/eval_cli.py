@@ -4,15 +4,17 @@
     cf-eval --events my_events.csv --model my.onnx --controllers ddpg,mpc,human --json out.json
 
 Every controller drives every event closed loop through ``runtime.simulation.rollout``
-(the training kinematics, all events at once, deterministic) and is scored by
-``runtime.metrics.score``, the module that also scores the humans (their recorded
-trajectories, ``Trajectories.human``). The JSON holds exactly
-``{"events": N, "controllers": {name: {METRIC: value}}}`` with the keys of
-``EVAL_KEYS``; the report adds the paper's numbers beside ours, says where the learned
+(the training kinematics, all events at once, deterministic), under the runtime's safety
+envelope (``--envelope on``, the default; ``--envelope off`` scores the controllers alone),
+and is scored by ``runtime.metrics.score``, the module that also scores the humans (their
+recorded trajectories, ``Trajectories.human``). The JSON holds exactly
+``{"events": N, "envelope": {...}, "plant": {...}, "controllers": {name: {METRIC: value}}}``
+with the keys of ``EVAL_KEYS``; the report adds the paper's numbers beside ours, says where the learned
 controller beats the classical ones and where it does not, and the MPC's solve times.
 
-Errors (unreadable events, a model that does not load or fit, a bad option) print one
-line on stderr and exit with status 2.
+Errors (unreadable events, a model that does not load or fit, a bad option, an output
+that cannot be written: checked before the rollouts) print one line on stderr and exit
+with status 2; SIGTERM and SIGHUP stop it like Ctrl-C (``runtime.command``).
 """
 
 
@@ -23,10 +25,14 @@ import sys
 from pathlib import Path
 
 from runtime.atomic import write_json_atomic
+from runtime.command import run_command
 from runtime.controllers.onnx_policy import personality_model_path
 from runtime.data.events import EventDataError, EventSet, load_events
-from runtime.data.ngsim import DATA_DIR_ENV, require_event_files
+from runtime.data.ngsim import DATA_DIR_ENV, default_event_files, require_event_files
+from runtime.outputs import check_outputs
 from runtime.data.split import load_split, split_for
+from runtime.envelope import add_envelope_arguments, envelope_from_args
+from runtime.plant import add_plant_arguments, plant_from_args
 from runtime.reward import PERSONALITY_TARGET_GAP_S
 from train.evaluate import DEFAULT_CONTROLLERS, PROG, CliError, evaluate, mpc_single_event_times_s, parse_controllers
 from train.report import num, pct, best_classical, write_report
@@ -66,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", type=Path, metavar="runs/NAME",
                    help="a training run folder; its metrics.csv gives the reward-curve figure (needs --figures)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_envelope_arguments(p.add_argument_group("safety envelope (runtime.envelope; the supervisor's rule)"))
+    add_plant_arguments(p.add_argument_group("simulated car (runtime.plant; the defaults are the paper's ideal plant)"))
     return p
 
 
@@ -88,47 +96,69 @@ def _load(args) -> tuple[EventSet, str]:
     return test, f"test split {s.sha256[:12]}"
 
 
+def _check_outputs(args, controllers: list[str]) -> None:
+    """--json, --report and the figures in --figures: writable, and none of them an input."""
+    from runtime.controllers.onnx_policy import default_model_path
+    from train.figures import FIGURE_FILES
+
+    files = {"--json": args.json, "--report": args.report}
+    if args.figures is not None:
+        files.update({f"--figures ({name})": args.figures / name for name in FIGURE_FILES.values()})
+    model = args.model or (default_model_path() if "ddpg" in controllers else None)
+    metrics = args.run_dir / "metrics.csv" if args.run_dir is not None else None
+    check_outputs(files, folders={"--figures": args.figures},
+                  inputs={"--events": args.events or default_event_files(), "--model": model,
+                          "--split-file": args.split_file, "--run-dir": metrics})
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     command = "cf-eval " + " ".join(argv if argv is not None else sys.argv[1:])
-    try:
-        controllers = parse_controllers(args.controllers)
-        if args.model is not None:
-            if "ddpg" not in controllers:
-                raise CliError("--model is the 'ddpg' controller's model, but ddpg is not in --controllers")
-            if not args.model.is_file():
-                raise CliError(f"--model: {args.model}: no such file")
-        if args.run_dir is not None and args.figures is None:
-            raise CliError("--run-dir draws the reward curve, which needs --figures DIR")
-        events, split_desc = _load(args)
-        model = args.model
-        if args.personality and model is None and "ddpg" in controllers:
-            model = personality_model_path(args.personality)
-        ev = evaluate(events, controllers, model, progress=not args.no_progress, personality=args.personality)
-        figures: dict[str, Path] = {}
-        if args.figures is not None:
-            from train.figures import write_figures
+    # ValueError: e.g. a run folder without a usable metrics.csv
+    return run_command(PROG, lambda: _main(args, command), errors=(CliError, EventDataError, ValueError))
 
-            names = [f"{Path(e.source).name} #{e.index}" for e in ev.events]
-            figures = write_figures(ev.trajectories, args.figures, best_classical(ev.metrics), args.run_dir, names)
-    except (CliError, EventDataError, FileNotFoundError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:  # e.g. a run folder without a usable metrics.csv
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+
+def _main(args, command: str) -> int:
+    controllers = parse_controllers(args.controllers)
+    if args.model is not None:
+        if "ddpg" not in controllers:
+            raise CliError("--model is the 'ddpg' controller's model, but ddpg is not in --controllers")
+        if not args.model.is_file():
+            raise CliError(f"--model: {args.model}: no such file")
+    if args.run_dir is not None and args.figures is None:
+        raise CliError("--run-dir draws the reward curve, which needs --figures DIR")
+    try:
+        envelope, plant = envelope_from_args(args), plant_from_args(args)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    _check_outputs(args, controllers)
+    events, split_desc = _load(args)
+    model = args.model
+    if args.personality and model is None and "ddpg" in controllers:
+        model = personality_model_path(args.personality)
+    ev = evaluate(events, controllers, model, progress=not args.no_progress, envelope=envelope, plant=plant,
+                  personality=args.personality)
+    figures: dict[str, Path] = {}
+    if args.figures is not None:
+        from train.figures import write_figures
+
+        names = [f"{Path(e.source).name} #{e.index}" for e in ev.events]
+        figures = write_figures(ev.trajectories, args.figures, best_classical(ev.metrics), args.run_dir, names)
     body = ev.as_json()
     write_json_atomic(args.json, body, indent=1, allow_nan=False)
     if args.report is not None:
         single = mpc_single_event_times_s(ev.events[0]) if ev.mpc_solve_s else None
         write_report(args.report, ev, command, split_desc, figures, single, model)
     width = max(len(k) for k in body["controllers"])
-    print(f"{'controller':<{width}}  collisions  minTTC<5s  hw1-2s  |jerk|p99  reward  spacingRMSE")
+    print(f"safety envelope {args.envelope}")
+    print(f"{'controller':<{width}}  collisions  minTTC<5s  hw1-2s  |jerk|p99  reward  spacingRMSE  envelope")
     for name, x in body["controllers"].items():
+        share = x["envelope_intervention_share"]
         print(f"{name:<{width}}  {x['collisions']:>10}  {pct(x['min_ttc_below_5s_share']):>9}  "
               f"{pct(x['headway_1_2s_share']):>6}  {num(x['jerk_abs_p99_mps3'], 2):>9}  "
-              f"{num(x['mean_step_reward']):>6}  {num(x['spacing_rmse_m'], 2):>11}")
+              f"{num(x['mean_step_reward']):>6}  {num(x['spacing_rmse_m'], 2):>11}  "
+              f"{'-' if share is None else pct(share, 2):>8}")
     print(f"wrote {args.json}" + (f", {args.report}" if args.report else "")
           + (f", {len(figures)} figures in {args.figures}" if figures else ""))
     return 0

@@ -1,10 +1,12 @@
 """Score controllers and the human drivers alike, closed loop on the same events.
 
 Every controller drives every event closed loop through ``runtime.simulation.rollout``
-(the training kinematics, all events at once, deterministic) and is scored by
-``runtime.metrics.score``, the module that also scores the humans (their recorded
+(the training kinematics, all events at once, deterministic), under the runtime's safety
+envelope unless it is off (``runtime.envelope``; the same rule as the supervisor's), and is
+scored by ``runtime.metrics.score``, the module that also scores the humans (their recorded
 trajectories, ``Trajectories.human``). ``Evaluation.as_json`` is exactly
-``{"events": N, "controllers": {name: {METRIC: value}}}`` with the keys of ``EVAL_KEYS``.
+``{"events": N, "envelope": {...}, "plant": {...}, "controllers": {name: {METRIC: value}}}``
+with the keys of ``EVAL_KEYS`` per controller.
 """
 
 from __future__ import annotations
@@ -12,14 +14,16 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from runtime.contracts import Controller, ControllerBase
 from runtime.data.events import EventSet
+from runtime.envelope import EnvelopeConfig, envelope_summary
 from runtime.metrics import TARGET_GAP_KEYS, score
+from runtime.plant import PlantConfig
 from runtime.reward import RewardConfig, personality_reward, target_gap_s
 from runtime.simulation import Trajectories, rollout
 
@@ -30,10 +34,12 @@ CLASSICAL = ("idm", "idm-calibrated", "acc", "mpc")
 EVAL_KEYS: tuple[str, ...] = (
     "events", "steps", "collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "headway_p1_s",
     "headway_median_s", "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio",
-    "spacing_rmse_m",
+    "spacing_rmse_m", "envelope_intervention_share",
 )
-"""The metric keys of the JSON, per controller (scripts read them; runtime.metrics defines them);
-with a personality, ``runtime.metrics.TARGET_GAP_KEYS`` follow."""
+"""The metric keys of the JSON, per controller (scripts read them; runtime.metrics defines them, but
+``envelope_intervention_share``: the share of steps in which the safety envelope changed the command;
+null for the humans and with the envelope off); with a personality, ``runtime.metrics.TARGET_GAP_KEYS``
+follow."""
 
 
 class CliError(Exception):
@@ -41,7 +47,7 @@ class CliError(Exception):
     fit); ``cf-eval`` prints it as one line."""
 
 
-class _Progress(ControllerBase):
+class StepProgress(ControllerBase):
     """Counts the steps of a rollout on a progress bar; passes everything else through."""
 
     def __init__(self, inner: Controller, bar) -> None:
@@ -60,6 +66,8 @@ class Evaluation:
     """What one evaluation produced: metrics, trajectories and run facts per controller."""
 
     events: EventSet
+    envelope: EnvelopeConfig = field(default_factory=EnvelopeConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
     metrics: dict[str, dict] = field(default_factory=dict)
     trajectories: dict[str, Trajectories] = field(default_factory=dict)
     wall_s: dict[str, float] = field(default_factory=dict)
@@ -70,7 +78,8 @@ class Evaluation:
 
     def as_json(self) -> dict:
         keys = EVAL_KEYS + (TARGET_GAP_KEYS if self.personality else ())
-        body = {"events": len(self.events),
+        body = {"events": len(self.events), "envelope": envelope_summary(self.envelope),
+                "plant": asdict(self.plant),
                 "controllers": {k: {key: _finite(m[key]) for key in keys} for k, m in self.metrics.items()}}
         return {**body, "personality": self.personality} if self.personality else body
 
@@ -111,15 +120,24 @@ def make(name: str, model_path: Path | None) -> Controller:
         raise CliError(f"{name}: {exc}") from None
 
 
+def intervention_share(traj: Trajectories) -> float | None:
+    """Share of a rollout's steps in which the safety envelope changed the command (None: it ran without)."""
+    if traj.reason_steps is None:
+        return None
+    return float((traj.reason_steps > 0).mean()) if traj.reason_steps.size else 0.0
+
+
 def evaluate(events: EventSet, controllers: Sequence[str], model_path: Path | None = None,
-             progress: bool = True, personality: str | None = None) -> Evaluation:
-    """Roll out and score every controller (and the humans) on ``events``; with a driving
-    ``personality``, with its reward (the headway mode at its target gap) and target gap."""
+             progress: bool = True, envelope: EnvelopeConfig = EnvelopeConfig(),
+             plant: PlantConfig = PlantConfig(), personality: str | None = None) -> Evaluation:
+    """Roll out and score every controller (and the humans) on ``events``, under ``envelope``
+    (on by default) in the simulated car ``plant``; with a driving ``personality``, with its
+    reward (the headway mode at its target gap) and target gap."""
     from tqdm import tqdm
 
     ev = list(events)
     human = Trajectories.human(ev)
-    out = Evaluation(events, personality=personality)
+    out = Evaluation(events, envelope, plant, personality=personality)
     reward = personality_reward(personality) if personality else RewardConfig()
     gap = target_gap_s(personality) if personality else None
     steps_each = int(max(e.steps for e in ev)) - 1
@@ -133,13 +151,14 @@ def evaluate(events: EventSet, controllers: Sequence[str], model_path: Path | No
                 bar.set_description(f"{PROG} {name}")
                 ctrl = built[name]
                 try:
-                    traj = rollout(_Progress(ctrl, bar), ev)
+                    traj = rollout(StepProgress(ctrl, bar), ev, envelope=envelope, plant=plant)
                 except ValueError as exc:  # e.g. an ONNX model whose input does not fit
                     raise CliError(f"{name}: the controller failed on these events: {exc}") from None
                 out.mpc_solve_s = list(getattr(ctrl, "solve_times_s", [])) or out.mpc_solve_s
                 bar.update(steps_each * (list(built).index(name) + 1) - bar.n)
             out.trajectories[name] = traj
-            out.metrics[name] = score(traj, human, reward=reward, target_gap_s=gap)
+            out.metrics[name] = (score(traj, human, reward=reward, target_gap_s=gap)
+                                 | {"envelope_intervention_share": intervention_share(traj)})
             out.wall_s[name] = time.perf_counter() - t0
     return out
 
