@@ -17,8 +17,10 @@ from interfaces.can_endpoint import BusUnavailableError
 from interfaces.vehicle_sim import COMMAND_TIMEOUT_S, TIMEOUT_DECEL_MPS2, VehicleSim
 from interfaces.vehicle_sim_run import run_realtime
 from runtime.atomic import write_json_atomic
+from runtime.command import run_command
 from runtime.data.events import EventDataError
 from runtime.data.selection import choose_events, select_events
+from runtime.outputs import check_outputs
 
 PROG = "cf-vehicle-sim"
 
@@ -91,12 +93,16 @@ def print_summary(summary: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Errors (bad input, a bus that cannot be opened, a --json that cannot be written) are one
+    line and status 2; SIGTERM and SIGHUP end the run like Ctrl-C, with its summary written
+    (``runtime.command``)."""
     args = build_parser().parse_args(argv)
-    try:
-        sim = _open(args)
-    except _UsageError as exc:
-        print(f"{PROG}: {exc}", file=sys.stderr)
-        return 2
+    return run_command(PROG, lambda: _main(args), errors=(_UsageError,))
+
+
+def _main(args: argparse.Namespace) -> int:
+    check_outputs({"--json": args.json}, inputs={"--events": args.events or []})
+    sim = _open(args)
     with sim:
         what = (f"event {sim.event.source}#{sim.event.index} ({sim.event.steps} rows)" if len(sim.events) == 1
                 else f"{len(sim.events)} events ({sum(e.steps for e in sim.events)} rows)")

@@ -65,7 +65,7 @@ def _with(body: dict, path: str, value) -> dict:
     ("space.batch_size", [32, "x"], "space.batch_size[1]", "integer"),
     ("space.actor_lr", [], "space.actor_lr", "at least one value"),
     ("space.actor_lr", 0.001, "space.actor_lr", "must be a list"),
-    ("space.personality", ["relaxed"], "space.personality[0]", "not available"),
+    ("space.personality", ["calm"], "space.personality[0]", "not available"),
     ("space.preset", ["fastest"], "space.preset[0]", "unknown preset"),
     ("fixed.select_on", "train", "fixed.select_on", "validation"),
     ("fixed.episodes", 0.5, "fixed.episodes", "integer"),

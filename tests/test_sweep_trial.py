@@ -9,7 +9,9 @@ import json
 import pytest
 import torch
 
-from train import ddpg, sweep_trial
+from runtime.metrics import score
+from runtime.simulation import rollout
+from train import checkpoint, sweep_trial
 
 torch.set_num_threads(1)
 PARAMS = {"preset": "fast", "personality": "paper", "seed": 1, "episodes": 1, "evals_per_episode": 2, "n_envs": 4,
@@ -25,8 +27,8 @@ def test_the_split_is_three_disjoint_parts_of_the_events(data, ngsim_events):
     parts = [{e.hash for e in part} for part in (data.train, data.validation, data.test)]
     assert all(parts) and not (parts[0] & parts[1] or parts[0] & parts[2] or parts[1] & parts[2])
     assert set().union(*parts) == {e.hash for e in list(ngsim_events)[:24]}
-    # the shipped split's test events stay test events; validation comes out of its train part
-    assert set(data.split.test) == parts[2] and set(data.split.train) == parts[0] | parts[1]
+    # the shipped 60/15/25 split's parts, as cf-train uses them
+    assert (set(data.split.train), set(data.split.validation), set(data.split.test)) == tuple(parts)
 
 
 def test_a_trial_reports_validation_and_scores_test_once(data, tmp_path):
@@ -36,13 +38,14 @@ def test_a_trial_reports_validation_and_scores_test_once(data, tmp_path):
     assert [r["evaluation"] for r in reports] == [1, 2]
     assert final["status"] == "finished" and final["evaluations"] == 2 and final["seed"] == 1
     # val_* are the selected model's scores on the validation events, test_* on the test events
-    actor = ddpg.load_actor(sweep_trial.export_inputs(run_dir)[0])
-    val = ddpg.evaluate(actor, list(data.validation))
-    test = ddpg.evaluate(actor, list(data.test))
-    assert final["val_mean_step_reward"] == val["mean_step_reward"]
-    assert final["test_mean_step_reward"] == test["mean_step_reward"] and final["collisions"] == test["collisions"]
+    policy = checkpoint.actor_controller(checkpoint.load_actor(sweep_trial.export_inputs(run_dir)[0]))
+    val = score(rollout(policy, list(data.validation)))
+    test = score(rollout(policy, list(data.test)))
+    assert final["val_mean_step_reward"] == pytest.approx(val["mean_step_reward"], abs=1e-4)
+    assert final["test_mean_step_reward"] == pytest.approx(test["mean_step_reward"], abs=1e-4)
+    assert final["collisions"] == test["collisions"]
     assert reports[-1]["val_mean_step_reward"] == final["val_mean_step_reward"]
-    assert json.loads((run_dir / "config.json").read_text())["select_on"] == "validation"
+    assert json.loads((run_dir / sweep_trial.TRAINER_DIR / "config.json").read_text())["select_on"] == "validation"
     assert [p for p, _ in sweep_trial.history(run_dir)] == [0.5, 1.0]
 
     # the same trial again (Tune restarting it after a driver was killed): no training
@@ -54,3 +57,17 @@ def test_a_trial_reports_validation_and_scores_test_once(data, tmp_path):
     other = sweep_trial.run_trial({**PARAMS, "seed": 2}, data, run_dir, reports.append)
     assert other["seed"] == 2 and [a["event"] for a in sweep_trial.attempts(run_dir)] == ["start", "end"]
     assert json.loads((tmp_path / "trial_0000.discarded-1" / sweep_trial.FINAL_FILE).read_text()) == final
+
+
+def test_a_personality_trial_trains_and_is_chosen_with_that_personality():
+    cfg = sweep_trial.build_config({**PARAMS, "personality": "relaxed"})
+    assert cfg.personality == "relaxed" and cfg.select_on == "validation"
+    assert set(sweep_trial.personalities()) == {"paper", "relaxed", "standard", "aggressive"}
+    # the relaxed bar reads the target-gap figures: a model far from 1.75 s ranks below one at it
+    at = {"val_mean_step_reward": 0.4, "val_collisions": 0, "val_min_ttc_below_5s_share": 0.05,
+          "val_headway_1_2s_share": 0.9, "val_jerk_abs_p99_mps3": 2.0, "val_headway_median_s": 1.75,
+          "val_headway_within_0_5s_of_target_share": 0.95, "val_target_gap_s": 1.75}
+    far = {**at, "val_headway_median_s": 1.30, "val_headway_within_0_5s_of_target_share": 0.5,
+           "val_mean_step_reward": 0.6}
+    assert sweep_trial.selection_score(at, "relaxed") > sweep_trial.selection_score(far, "relaxed")
+    assert sweep_trial.selection_score(far, "paper") > sweep_trial.selection_score(at, "paper")

@@ -53,6 +53,13 @@ def test_missing_event_file_is_one_clear_line(tmp_path, capsys):
     assert rc == 2 and len(err) == 1 and "nope.csv" in err[0]
 
 
+def test_an_out_that_is_a_file_is_one_clear_line(tmp_path, capsys):
+    (tmp_path / "taken").write_text("not a folder")
+    assert cli.main(["--out", str(tmp_path / "taken"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == f"cf-train: error: --out: {tmp_path / 'taken'}: is not a folder"
+
+
 def test_resume_without_a_run_is_refused(tmp_path, capsys):
     rc = cli.main(["--out", str(tmp_path / "empty"), "--resume"])
     assert rc == 2 and "nothing to resume" in capsys.readouterr().err
@@ -114,6 +121,13 @@ def test_tiny_population_run_then_resume(ngsim_events, tmp_path, capsys):
                                   "body.2.bias"}
     actor = checkpoint.load_actor(out / "agents" / "paper-seed7" / "best.pt")
     assert torch.equal(actor.obs_offset, torch.tensor([15.0, 9.0, 0.0]))
+    # a torn state.pt is one line naming it, never a traceback
+    (out / "state.pt").write_bytes((out / "state.pt").read_bytes()[:1000])
+    capsys.readouterr()
+    assert cli.main(["--out", str(out), "--resume", "--episodes", "3", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("cf-train: error: ") and "state.pt" in last and "Traceback" not in err
 
 
 def test_several_presets_make_one_population_when_their_shapes_agree(tmp_path, capsys):

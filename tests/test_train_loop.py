@@ -113,12 +113,6 @@ def test_a_short_run_learns_and_its_checkpoint_is_the_scored_actor(ngsim_events,
     print(f"short run: test reward {res.test[0]['mean_step_reward']:.3f}, random policy {random_reward:.3f}")
     assert res.test[0]["mean_step_reward"] > random_reward + 0.3
     actor = checkpoint.load_actor(tmp_path / "best.pt")  # one agent: the run folder is its folder
-
-    class _Torch(ControllerBase):
-        def act(self, obs):
-            with torch.no_grad():
-                return actor(torch.from_numpy(obs))[:, 0].double().numpy()
-
-    m = score(rollout(_Torch(), events.test), reward=cfg.eval_reward_config())
+    m = score(rollout(checkpoint.actor_controller(actor), events.test), reward=cfg.eval_reward_config())
     assert m["mean_step_reward"] == pytest.approx(res.test[0]["mean_step_reward"], abs=1e-4)
     assert (tmp_path / "config.json").is_file() and not (tmp_path / "agents").exists()

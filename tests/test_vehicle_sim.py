@@ -258,6 +258,12 @@ def test_cli_help_and_bad_input(tmp_path, capsys):
     assert "start the bus server first: python -m can_remote" in err and err.count("\n") == 1
     assert main(["--events", str(path), "--seconds", "0"]) == 2
     assert main(["--events", str(path), "--event", "first"]) == 2
+    capsys.readouterr()
+    # an output that cannot be written is refused before the bus opens, and the input is never overwritten
+    assert main(["--events", str(path), "--can-interface", "virtual", "--json", str(tmp_path)]) == 2
+    assert capsys.readouterr().err.startswith(f"cf-vehicle-sim: error: --json: {tmp_path}")
+    assert main(["--events", str(path), "--can-interface", "virtual", "--json", str(path)]) == 2
+    assert "would destroy the input" in capsys.readouterr().err
 
 
 def test_cli_runs_in_real_time_against_a_controller(tmp_path):

@@ -26,26 +26,14 @@ CLASSICAL = ("idm", "idm-calibrated", "acc", "mpc")
 
 def _candidates(args) -> dict[str, tuple[object, str]]:
     """name -> (controller, personality): torch checkpoints, or the shipped ONNX models."""
-    import numpy as np
-    import torch
-
-    from runtime.contracts import ControllerBase
     from runtime.controllers import make_controller
-    from train.checkpoint import load_actor, load_checkpoint
-
-    class _Actor(ControllerBase):
-        def __init__(self, actor) -> None:
-            self.actor = actor
-
-        def act(self, obs):
-            with torch.no_grad():
-                return self.actor(torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)))[:, 0].double().numpy()
+    from train.checkpoint import actor_controller, load_actor, load_checkpoint
 
     out = {}
     for path in args.checkpoints or []:
         cfg = load_checkpoint(path).get("config", {})
         name = str(load_checkpoint(path).get("agent") or Path(path).parent.name)
-        out[name] = (_Actor(load_actor(path)), str(cfg.get("personality", "paper")))
+        out[name] = (actor_controller(load_actor(path)), str(cfg.get("personality", "paper")))
     if not out:
         for personality, file in shipped_models().items():
             out[file.stem] = (make_controller("ddpg", model_path=str(file)), personality)

@@ -69,3 +69,22 @@ def load_actor(path: str | Path):
         first = (str(exc).strip().splitlines() or ["mismatch"])[0]
         raise CheckpointError(f"{path}: actor weights do not fit train.networks.Actor: {first}") from None
     return actor.eval()
+
+
+def actor_controller(actor):
+    """A ``runtime.contracts`` controller that drives with a torch ``Actor`` (float32 inputs,
+    no gradients): how a checkpoint is rolled out without exporting it."""
+    import numpy as np
+    import torch
+
+    from runtime.contracts import ControllerBase
+
+    class ActorController(ControllerBase):
+        label = "torch-actor"
+
+        def act(self, obs):
+            with torch.no_grad():
+                x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))
+                return actor(x)[:, 0].double().numpy()
+
+    return ActorController()

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from runtime.atomic import write_text_atomic
+from runtime.outputs import check_outputs
 from train.config import PRESETS, STRUCTURAL, TrainConfig, dumps, field_docs, preset
 
 EXIT_BAD_INPUT = 2
@@ -113,7 +114,17 @@ def _overrides(args: argparse.Namespace) -> dict[str, list]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Errors (bad input, a corrupt checkpoint or state.pt, an output that cannot be written) are
+    one line and status 2; SIGTERM and SIGHUP stop the run like Ctrl-C (``runtime.command``)."""
     args = build_parser().parse_args(argv)
+    from runtime.command import run_command
+    from runtime.data import EventDataError
+    from train.checkpoint import CheckpointError
+
+    return run_command("cf-train", lambda: _main(args, argv), errors=(CheckpointError, EventDataError))
+
+
+def _main(args: argparse.Namespace, argv: list[str] | None) -> int:
     # Import the heavy parts after --help has been answered.
     import torch
 
@@ -130,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         return _error("--device cuda: no CUDA device is available to torch here")
     out: Path = args.out
     overrides = _overrides(args)
+    check_outputs(folders={"--out": out})
     try:
         if args.resume:
             if not (out / POPULATION_FILE).is_file() or not (out / STATE_FILE).is_file():

@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -81,12 +81,13 @@ class Schedule:
 
 
 def train(population: Population, events: SplitEvents, run_dir: str | Path, *, device: str = "cpu",
-          resume: bool = False, progress: bool = True, split: Split | None = None, run_info: dict | None = None
-          ) -> TrainResult:
+          resume: bool = False, progress: bool = True, split: Split | None = None, run_info: dict | None = None,
+          on_eval: Callable[[list[dict], list[dict | None]], None] | None = None) -> TrainResult:
     """Train every agent of ``population`` on ``events.train``, select on ``events.validation``,
     score the selected models on ``events.test`` once; write the run folder (train.run_folder:
     ``split`` is saved as its split.json, default: the events' own hashes; ``run_info`` goes
-    into run.json).
+    into run.json). ``on_eval(rows, selected)`` is called after every evaluation with each
+    agent's new row of metrics.csv and its selected row so far (what ``cf-sweep`` reports).
 
     Ctrl-C writes each agent's ``interrupted.pt`` and returns; ``resume=True`` continues from
     ``state.pt`` (the last finished episode) and gives the same results as an uninterrupted run.
@@ -143,6 +144,8 @@ def train(population: Population, events: SplitEvents, run_dir: str | Path, *, d
                 clock["loop_wall_s"] += time.perf_counter() - tick
                 episode_end = label["eval"] == schedule.evals
                 _evaluate(label, it, run, selector, stats, learner, clock, bar, k, n, episode_end)
+                if on_eval is not None:
+                    on_eval(selector.rows[-k:], selector.best_row)
                 if episode_end:  # the episode is finished: save everything to continue here
                     clock["start"] = it + 1
                     for j in range(k):

@@ -138,8 +138,7 @@ def check_value(name: str, value: Any, key: str) -> Any:
     if name == "personality":
         available = sweep_trial.personalities()
         if value not in available:
-            raise _err(key, f"personality {value!r} is not available; choose from {', '.join(available)}"
-                       f" ({sweep_trial.PERSONALITY_NOTE})")
+            raise _err(key, f"personality {value!r} is not available; choose from {', '.join(available)}")
         return value
     kind = sweep_trial.field_kinds()[name]
     choices = sweep_trial.FIELD_CHOICES.get(name)

@@ -103,7 +103,7 @@ def best_per_personality(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, 
         if r["status"] != sweep_trial.STATUS_FINISHED:
             continue
         p = r["personality"]
-        if p not in best or sweep_trial.selection_score(r) > sweep_trial.selection_score(best[p]):
+        if p not in best or sweep_trial.selection_score(r, p) > sweep_trial.selection_score(best[p], p):
             best[p] = r
     return best
 

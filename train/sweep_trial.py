@@ -7,24 +7,19 @@ trial's parameters, train, report validation metrics after each evaluation, retu
 row), ``partial_row`` and ``history`` (what a trial folder holds so far) and
 ``export_inputs`` (the checkpoint and run folder ``cf-export`` reads).
 
-Built on today's trainer, ``train.ddpg.train(cfg, train_events, test_events, run_dir,
-on_eval=...)``, which knows two splits. The sweep needs three, so this adapter:
+Built on the population trainer, ``train.loop.train``, as a population of one agent: it
+trains on the split's train part, selects on its validation part (the agent's
+``select_metric``) and scores the selected model on the test part once, at the end, with the
+same rollout and metric code as ``cf-train``. Every personality of ``runtime.reward`` can
+be swept (its reward and quality bar).
 
-* carves a validation split out of the training split (``VALIDATION_SHARE_OF_TRAIN`` of it,
-  seeded, by content hash: ``runtime.data.split.make_split``), trains on the rest, and hands
-  the trainer the validation events in its ``test_events`` slot. The trainer's ``test_*``
-  metrics, and its selection with ``select_on="test"``, are therefore validation;
-* scores the trial's selected model on the real test split once, at the end
-  (``train.ddpg.evaluate``: the same rollout and metric code as the trainer's evaluations);
-* knows one personality, ``paper`` (the paper's reward): the relaxed / standard /
-  aggressive rewards come with the population trainer (issue 12).
-
-A trial's folder (``DIR/trials/<trial_id>``): ``config.json``, ``run.json``, ``split.json``
-(what cf-export reads), ``attempts.jsonl`` (one line per start, resume and end: the audit of
-"each trial runs to the end once"), ``trainer/`` (the trainer's run folder) and, once the
-trial has finished, ``final.json`` (its results row). A trial restarted by Tune after the
-driver was killed continues from ``trainer/state.pt`` (the last finished episode), and one
-whose ``final.json`` exists returns it without training again.
+A trial's folder (``DIR/trials/<trial_id>``): ``attempts.jsonl`` (one line per start, resume
+and end: the audit of "each trial runs to the end once"), ``params.json`` (the trial's
+parameters), ``trainer/`` (the trainer's run
+folder of one agent: config.json, split.json, run.json, metrics.csv, best.pt, what cf-export
+reads) and, once the trial has finished, ``final.json`` (its results row). A trial restarted
+by Tune after the driver was killed continues from ``trainer/state.pt`` (the last finished
+episode), and one whose ``final.json`` exists returns it without training again.
 """
 
 from __future__ import annotations
@@ -39,21 +34,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from runtime.atomic import write_json_atomic, write_text_atomic
+from runtime.atomic import write_json_atomic
 
-DEFAULT_PRESET = "paper"
+DEFAULT_PRESET = "default"
 DEFAULT_PERSONALITY = "paper"
-PERSONALITY_NOTE = "relaxed, standard and aggressive arrive with the population trainer, issue 12"
 NOT_SWEEPABLE = {"select_on": "a sweep always selects on the validation split"}
-FIELD_CHOICES = {"select_metric": ("reward", "quality")}
-VALIDATION_SHARE_OF_TRAIN = 0.15 / 0.70
-"""The validation split is 15 % of all events (issue 12's 60/15/25), taken from the 70 % train split."""
-VALIDATION_SEED = 0
+FIELD_CHOICES = {"select_metric": ("reward", "quality", "margin"), "action": ("accel", "delta")}
 MIN_EVENTS = 5
 """Fewest events a sweep can split into train, validation and test."""
 METRICS = ("mean_step_reward", "min_ttc_below_5s_share", "headway_1_2s_share", "jerk_abs_p99_mps3")
 """The quality metrics of the results table, per split (``val_*``, ``test_*``)."""
-FINAL_FILE, ATTEMPTS_FILE, TRAINER_DIR = "final.json", "attempts.jsonl", "trainer"
+FINAL_FILE, ATTEMPTS_FILE, TRAINER_DIR, PARAMS_FILE = "final.json", "attempts.jsonl", "trainer", "params.json"
 STATUS_FINISHED = "finished"
 
 
@@ -65,7 +56,9 @@ def presets() -> tuple[str, ...]:
 
 
 def personalities() -> tuple[str, ...]:
-    return (DEFAULT_PERSONALITY,)
+    from runtime.reward import PERSONALITIES
+
+    return tuple(PERSONALITIES)
 
 
 def field_kinds() -> dict[str, str]:
@@ -89,8 +82,8 @@ def build_config(params: dict[str, Any]):
 
     fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in params.items()
               if k not in ("preset", "personality")}
-    # The trainer's "test" slot holds the validation events: this is selection on validation.
-    return preset(params.get("preset", DEFAULT_PRESET), **fields, select_on="test")
+    return preset(params.get("preset", DEFAULT_PRESET), **fields, select_on="validation",
+                  personality=params.get("personality", DEFAULT_PERSONALITY))
 
 
 def total_evaluations(params: dict[str, Any]) -> int:
@@ -108,8 +101,7 @@ class TrialData:
     validation: tuple
     test: tuple
     split: Any
-    """A ``runtime.data.split.Split`` of exactly these events (train = train + validation), for
-    the run folder's split.json: what cf-export scores the test split with."""
+    """A ``runtime.data.split.Split`` of exactly these events, for the trial's split.json."""
     event_file: str
     """The events, written once (tidy Parquet) for cf-export and for reproduction."""
 
@@ -119,44 +111,44 @@ class TrialData:
 
 def prepare_data(files: Sequence[Path] | None, max_events: int | None, events_out: Path) -> TrialData:
     """Load the events (the NGSIM files by default), keep the first ``max_events``, split them
-    (the shipped split where it covers them) and write them to ``events_out``.
-    ``EventDataError`` / ``FileNotFoundError`` / ``ValueError`` name what is wrong."""
+    60/15/25 (the shipped split where it covers them, as cf-train does) and write them to
+    ``events_out``. ``EventDataError`` / ``FileNotFoundError`` / ``ValueError`` name what is wrong."""
     from runtime.data import EventSet, load_events
     from runtime.data.events import write_tidy
     from runtime.data.ngsim import require_event_files
-    from runtime.data.split import Split, make_split, split_for
+    from runtime.data.split import split_for
 
     events = load_events(list(files) if files else require_event_files())
     if max_events is not None:
         events = EventSet(list(events)[:max_events], events.per_file, events.duplicates_removed)
     if len(events) < MIN_EVENTS:
         raise ValueError(f"{len(events)} events: a sweep needs at least {MIN_EVENTS} (train, validation, test)")
-    full = split_for(events)
-    train_all, test = full.apply(events)
-    inner = make_split(train_all.hashes, VALIDATION_SEED, 1.0 - VALIDATION_SHARE_OF_TRAIN)
-    train, validation = train_all.select(inner.train), train_all.select(inner.test)
-    if not len(train) or not len(validation) or not len(test):
+    split = split_for(events).restricted_to(events)
+    train, validation, test = (tuple(split.part(events, name)) for name in ("train", "validation", "test"))
+    if not train or not validation or not test:
         raise ValueError(f"the split of these {len(events)} events leaves a part empty")
     write_tidy(list(events), events_out)
-    split = Split(tuple(train_all.hashes), tuple(test.hashes), full.seed, full.train_fraction)
-    return TrialData(tuple(train), tuple(validation), tuple(test), split, str(Path(events_out).resolve()))
+    return TrialData(train, validation, test, split, str(Path(events_out).resolve()))
 
 
 # --- one trial ----------------------------------------------------------------------------------
 def _val(row: dict) -> dict[str, float]:
-    """Validation metrics of a trainer metrics row (the trainer's ``test_*``: see the module doc)."""
-    return {f"val_{k}": float(row[f"test_{k}"]) for k in (*METRICS, "collisions")}
+    """Validation metrics of a trainer metrics row (every ``val_*`` figure: the personality bars
+    read the target-gap keys too)."""
+    return {k: float(v) for k, v in row.items() if k.startswith("val_")}
 
 
-def selection_score(val: dict[str, Any]) -> float:
+def selection_score(val: dict[str, Any], personality: str = DEFAULT_PERSONALITY) -> float:
     """Higher is better: the score of a row's validation metrics by the trainer's "quality" rule
     (models meeting the quality bar first, then by reward). Tune optimises it, and the best
     trial per personality is chosen by it; within a trial the trainer selects by its preset's
     ``select_metric``."""
-    from train.config import selection_score as score
+    from runtime.quality import bar_for, selection_score as score
 
-    m = {k: float(val[f"val_{k}"]) for k in (*METRICS, "collisions")}
-    return score(m, "quality") if all(math.isfinite(v) for v in m.values()) else -math.inf
+    from train.run_folder import SCORED
+
+    m = {k: float(val[f"val_{k}"]) for k in SCORED if f"val_{k}" in val}
+    return score(m, "quality", bar_for(personality)) if all(math.isfinite(v) for v in m.values()) else -math.inf
 
 
 def _audit(run_dir: Path, event: str, **extra: Any) -> None:
@@ -183,10 +175,10 @@ def _identity(params: dict[str, Any], cfg) -> dict[str, Any]:
 def _set_aside_if_other(run_dir: Path, params: dict[str, Any]) -> None:
     """A folder left by a trial of the same name but other parameters (a search algorithm that
     suggested anew after a restore) is renamed ``<name>.discarded-N``, never resumed."""
-    run_file = run_dir / "run.json"
-    if not run_file.is_file():
+    params_file = run_dir / PARAMS_FILE
+    if not params_file.is_file():
         return
-    recorded = json.loads(run_file.read_text(encoding="utf-8")).get("sweep_params")
+    recorded = json.loads(params_file.read_text(encoding="utf-8"))
     if recorded == json.loads(json.dumps(params)):
         return
     n = 1
@@ -201,9 +193,9 @@ def run_trial(params: dict[str, Any], data: TrialData, run_dir: str | Path,
     of the model selected so far (on validation) after each evaluation."""
     import torch
 
-    from runtime.simulation import Trajectories
-    from train import ddpg
-    from train.config import to_dict
+    from train import loop
+    from train.population import Population
+    from train.run_folder import STATE_FILE, SUMMARY_FILE
 
     torch.set_num_threads(1)
     run_dir = Path(run_dir)
@@ -215,49 +207,45 @@ def run_trial(params: dict[str, Any], data: TrialData, run_dir: str | Path,
         return json.loads(final_path.read_text(encoding="utf-8"))
     cfg = build_config(params)
     trainer_dir = run_dir / TRAINER_DIR
-    resume = (trainer_dir / ddpg.STATE_FILE).is_file()
+    resume = (trainer_dir / STATE_FILE).is_file()
     _audit(run_dir, "start", resume=resume)
-    write_text_atomic(run_dir / "config.json", json.dumps({**to_dict(cfg), "select_on": "validation"},
-                                                          indent=1, sort_keys=True) + "\n")
-    write_json_atomic(run_dir / "run.json", {"preset": params.get("preset", DEFAULT_PRESET),
-                                             "event_files": [data.event_file], "sweep_params": params}, indent=1)
-    data.split.save(run_dir / "split.json")
+    write_json_atomic(run_dir / PARAMS_FILE, params, indent=1)
 
     identity = _identity(params, cfg)
-    selected = partial_row(run_dir) if resume else None
     t0 = time.perf_counter()
 
-    def on_eval(row: dict) -> None:
-        nonlocal selected
-        if row["best"] or selected is None:
-            selected = {**_val(row), "selected_episode": int(row["episode"]), "selected_eval": int(row["eval"])}
+    def on_eval(rows: list[dict], selected_rows: list[dict | None]) -> None:
+        row, chosen = rows[0], selected_rows[0] or rows[0]
+        selected = {**_val(chosen), "selected_episode": int(chosen["episode"]), "selected_eval": int(chosen["eval"])}
         evaluation = (int(row["episode"]) - 1) * cfg.evals_per_episode + int(row["eval"])
-        report({"evaluation": evaluation, **identity, **selected, "val_score": selection_score(selected),
-                "val_mean_step_reward_now": float(row["test_mean_step_reward"]),
+        report({"evaluation": evaluation, **identity, **selected,
+                "val_score": selection_score(selected, identity["personality"]),
+                "val_mean_step_reward_now": float(row["val_mean_step_reward"]),
                 "attempt_wall_s": time.perf_counter() - t0})
 
-    result = ddpg.train(cfg, list(data.train), list(data.validation), trainer_dir, resume=resume, progress=False,
+    population = Population((cfg,), (run_dir.name,), (params.get("preset", DEFAULT_PRESET),))
+    events = loop.SplitEvents(list(data.train), list(data.validation), list(data.test))
+    result = loop.train(population, events, trainer_dir, resume=resume, progress=False, split=data.split,
+                        run_info={"event_files": [data.event_file], "sweep_params": params,
+                                  "train_command": f"cf-sweep trial {run_dir.name}"},
                         on_eval=on_eval)
     if result.interrupted:
         raise KeyboardInterrupt(f"{run_dir}: training interrupted")
-    best = _val(result.best)
-    actor = ddpg.load_actor(trainer_dir / ddpg.BEST_FILE)
-    test = ddpg.evaluate(actor, list(data.test), Trajectories.human(list(data.test)))
-    summary = json.loads((trainer_dir / ddpg.SUMMARY_FILE).read_text(encoding="utf-8"))
+    best, test = _val(result.selected[0]), result.test[0]
+    summary = json.loads((trainer_dir / SUMMARY_FILE).read_text(encoding="utf-8"))
     final = {
         "trial_id": run_dir.name, **identity, **params,
-        **{f"val_{k}": best[f"val_{k}"] for k in METRICS},
+        **best,
         **{f"test_{k}": float(test[k]) for k in METRICS},
-        "collisions": int(test["collisions"]), "train_wall_s": float(summary["train_wall_s"]),
+        "collisions": int(test["collisions"]), "train_wall_s": float(summary["loop_wall_s"] + summary["eval_wall_s"]),
         "status": STATUS_FINISHED,
-        "val_collisions": int(best["val_collisions"]), "val_score": selection_score(best),
-        "selected_episode": int(result.best["episode"]), "selected_eval": int(result.best["eval"]),
+        "val_collisions": int(best["val_collisions"]), "val_score": selection_score(best, identity["personality"]),
+        "passes_bar_on_test": bool(summary["agents"][run_dir.name]["passes_bar_on_test"]),
+        "selected_episode": int(result.selected[0]["episode"]), "selected_eval": int(result.selected[0]["eval"]),
         "evaluations": len(result.rows), "train_events": len(data.train), "validation_events": len(data.validation),
         "test_events": int(test["events"]),
     }
     write_json_atomic(final_path, final, indent=1)
-    # cf-export's model card reads the training wall time from the run folder's timing.csv.
-    write_text_atomic(run_dir / "timing.csv", f"train_wall_s\n{final['train_wall_s']!r}\n")
     _audit(run_dir, "end")
     return final
 
@@ -269,11 +257,11 @@ def final_row(run_dir: str | Path) -> dict[str, Any] | None:
 
 
 def _metrics_rows(run_dir: Path) -> list[dict[str, float]]:
-    from train import ddpg
     from train.figures import read_metrics_csv
+    from train.run_folder import METRICS_FILE
 
     try:
-        return read_metrics_csv(run_dir / TRAINER_DIR) if (run_dir / TRAINER_DIR / ddpg.METRICS_FILE).is_file() else []
+        return read_metrics_csv(run_dir / TRAINER_DIR) if (run_dir / TRAINER_DIR / METRICS_FILE).is_file() else []
     except ValueError:
         return []
 
@@ -292,18 +280,18 @@ def history(run_dir: str | Path) -> list[tuple[float, float]]:
     """(training episodes done, validation mean step reward) after each evaluation."""
     rows = _metrics_rows(Path(run_dir))
     evals = max((r.get("eval", 1.0) for r in rows), default=1.0) or 1.0
-    return [(r["episode"] - 1 + r.get("eval", evals) / evals, r["test_mean_step_reward"]) for r in rows]
+    return [(r["episode"] - 1 + r.get("eval", evals) / evals, r["val_mean_step_reward"]) for r in rows]
 
 
 def export_inputs(run_dir: str | Path) -> tuple[Path, Path]:
-    """(checkpoint, run folder) of a finished trial, as ``cf-export --checkpoint --run-dir`` take them."""
-    from train import ddpg
+    """(checkpoint, run folder) of a finished trial, as ``cf-export --checkpoint --run-dir`` take them
+    (the trainer's folder of one agent is a complete run folder)."""
+    from train.run_folder import BEST_FILE
 
-    run_dir = Path(run_dir)
-    return run_dir / TRAINER_DIR / ddpg.BEST_FILE, run_dir
+    trainer = Path(run_dir) / TRAINER_DIR
+    return trainer / BEST_FILE, trainer
 
 
 def identity_of(params: dict[str, Any]) -> dict[str, Any]:
     """seed, preset and personality of a trial from its parameters (the preset's seed by default)."""
     return _identity(params, build_config(params))
-
