@@ -52,7 +52,8 @@ class SensorReading:
     fresh: bool = True
     """A new valid frame arrived this period (False: nothing new, the values are the last ones)."""
     fault: str | None = None
-    """Why the frame was rejected this period: 'crc', 'counter', 'dlc', 'decode', ... (None: none)."""
+    """Why the frame was rejected this period: 'crc', 'counter', 'dlc', 'stale_age', ... (None: none); the
+    names the sources give are listed in train.export.codegen_c.FAULT_NAMES."""
     leader_speed_mps: float | None = None
     """Ground truth for logging where the source knows it (replay, vehicle sim)."""
 
@@ -64,6 +65,9 @@ class SensorReading:
 
 Observation = tuple[float, float, float]
 """(spacing_m, follower_speed_mps, relative_speed_mps): the one input order of every controller."""
+
+SOURCE_ERROR_FAULT = "source_error"
+"""The ``SensorReading.fault`` of a period whose ``Source.read`` raised (the loop's, and the C loop's)."""
 
 
 @dataclass(frozen=True)

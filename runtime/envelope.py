@@ -63,9 +63,47 @@ still act during the delay; before any command was sent, R = A, the worst case):
 :func:`_travel` (speed v, acceleration a, duration T): if v + a T >= 0 it travels
 ``(2 v + a T) T / 2`` and ends at v + a T, else it stops after ``v^2 / (-2 a)``.
 
-Every step is plain float64 arithmetic (+, -, *, /, sqrt, min, max, select) in this order,
-written once over an operations namespace: numpy's for a batch (rollouts), Python floats for
-one car (the supervisor), with bit-identical results; a port to C gives the same numbers.
+**Arithmetic: float32, one definition for Python and the C.** The rule computes in IEEE
+binary32 (float32) on the float32 values of its inputs (the reading, the controller's command,
+the commands sent), with the constants of :class:`EnvelopeParams` (each the float32 nearest to
+its value, derived once from the config and the period: :func:`envelope_params`). Each +, -, *,
+/ and sqrt is rounded to nearest, in exactly this order (p.X: a field of the params; R, the
+last slack, the last command sent and ``engaged`` are the state):
+
+* E1 ``gap = S - p.gap_error_m``; ``v = max(v_raw, 0)``; ``v_l = max((v_raw + rel) - p.relative_speed_error_mps, 0)``
+* E2 ``keep = p.keep_share * max(slack, 0)`` if ``slack < inf``, else ``0``
+* E3 ``c* = M(0)``, ``c_rate = M(keep)``, ``c_hold = M(p.release_margin_m)``, where M(extra) is:
+  ``B = (gap - (p.min_gap_m + extra)) + (v_l * v_l) / p.two_leader_brake_mps2``;
+  ``a1 = F(v, B, rho)``; without a delay (``p.has_delay`` false) M = a1; else
+  ``(x1, v1) = T(v, R, delay)``, ``a2 = min(F(v1, B - x1, dt), R)``, M = a1 if ``a1 >= R`` else a2
+* E4 ``c* = max(c_rate, min(c*, p.policy_min_accel_mps2))``; if engaged: ``c* = min(c*, max(c_hold, 0))``
+* E5 ``bound = max(c*, p.emergency_accel_mps2)``; ``out = min(u, bound)``; code = none unless
+  ``out < u``, then emergency if ``bound < p.policy_min_accel_mps2`` else limit
+* E6 ``cap = last_sent + p.release_step_mps2``; if engaged and ``out > cap``: ``out = cap``,
+  code = release; ``engaged = out < u``
+* E7 after the command a is sent: ``slack = B0 - P(v, a, R)`` (B0: the B of M(0)), +inf where
+  not finite or where the rule did not run this period; R, last_sent take a.
+
+with F (T = rho or dt; ``half_T``, ``h = b_f T / 2`` and ``h2 = h^2`` from the params),
+T and P:
+
+* ``F(v, B, T)``: ``q = B - v * half_T``; if ``q >= 0``: ``((sqrt(h2 + p.two_follower_brake_mps2 * q) - h) - v) / T``;
+  elif ``B > 0``: ``-(v * v) / (B + B)``; else ``-inf``
+* ``T(v, a, t)``: ``w = v + a * t``; if ``w >= 0``: ``((v + w) * half_t, w)``, else ``((v * v) / -(a + a), 0)``
+* ``P(v, a, R)``: ``(x1, v1) = T(v, max(R, a), delay)``, ``(x2, v2) = T(v1, a, dt)``,
+  ``(x1 + x2) + (v2 * v2) / p.two_follower_brake_mps2`` (without a delay: x1 = 0 and v1 = v, so x2 alone)
+
+and ``max(a, b) = b if b > a else a``, ``min(a, b) = b if b < a else a`` (Python's builtins;
+:data:`NUMPY_OPS` selects the same way, signed zeros included). The rule is written once over
+an operations namespace: numpy's for a batch of cars (rollouts), numpy float32 scalars for one
+car (the supervisor), with bit-identical results. The generated C (``train.export.codegen_c``:
+the params as #defines, ``cf_envelope_*`` in the template, a correctly rounded ``cf_sqrtf``,
+built with ``-ffp-contract=off`` so no fused multiply-add) performs the same operations in the
+same order, so it gives the same bits on the same inputs: the envelope's discrete state
+(engaged, the hysteresis, the reason) never parts ways between Python and C on a rounding
+difference (``tests/test_c_controller.py`` checks it bit for bit). Against exact (float64)
+arithmetic the float32 rule's c* is off by at most a few 1e-5 m/s^2 and its distances by a few
+1e-5 m (``tests/test_envelope.py`` measures it), far inside ``min_gap_m``.
 
 **Why this never collides** (the property ``tests/test_envelope.py`` checks). Each period
 in which c* >= the emergency bound *certifies* a plan: "at most max(R, command) during the
@@ -206,174 +244,263 @@ def in_safe_set(spacing_m, follower_speed_mps, leader_speed_mps, config: Envelop
         + config.min_gap_m
 
 
+F32 = np.float32
+"""The rule's number type (IEEE binary32): what the generated C computes in."""
+
+
+@dataclass(frozen=True)
+class EnvelopeParams:
+    """The numbers the rule computes with: each the float32 nearest to its value (worked out in
+    float64 from an :class:`EnvelopeConfig` and the control period), and the two integers that
+    shape the rule. The one home of the envelope's constants: the rule reads nothing else, and the C
+    generator writes each field as ``#define CF_ENV_<FIELD>`` (``train.export.codegen_c``), so both
+    compute with the same bits. Built by :func:`envelope_params`."""
+
+    history_periods: int
+    """k: the commands sent before this period that can still act during the delay."""
+    has_delay: bool
+    """Whether rho has a part before this period's command acts (steps 3 and 7 use the pipeline)."""
+    dt_s: Any
+    half_dt_s: Any
+    delay_s: Any
+    """rho - dt: actuator delay + sensor delay."""
+    half_delay_s: Any
+    response_time_s: Any
+    """rho."""
+    half_response_time_s: Any
+    brake_half_dt: Any
+    """b_f dt / 2 (h of F over one period)."""
+    brake_half_dt_sq: Any
+    brake_half_rho: Any
+    """b_f rho / 2 (h of F over rho)."""
+    brake_half_rho_sq: Any
+    two_follower_brake_mps2: Any
+    two_leader_brake_mps2: Any
+    follower_accel_mps2: Any
+    """A: what the pipeline is taken to hold before any command was sent."""
+    emergency_accel_mps2: Any
+    policy_min_accel_mps2: Any
+    """The policy's lower bound (-3): below it the envelope's braking is an emergency."""
+    gap_error_m: Any
+    relative_speed_error_mps: Any
+    min_gap_m: Any
+    release_margin_m: Any
+    keep_share: Any
+    """1 - slack_rate: the share of the last slack the barrier keeps."""
+    release_step_mps2: Any
+    """release_jerk * dt: the largest rise of the command per period while the envelope lets go."""
+
+
+def envelope_params(config: EnvelopeConfig, dt_s: float = C.DT_S, dtype: Any = F32) -> EnvelopeParams:
+    """The rule's constants for ``config`` at the period ``dt_s``, as ``dtype`` scalars (float32: the
+    rule; float64 only to measure the float32 rule against exact arithmetic)."""
+    d, rho, b = config.delay_s, config.response_time_s(dt_s), config.follower_brake_mps2
+    return EnvelopeParams(
+        history_periods=config.history_periods(dt_s), has_delay=d > 0.0,
+        dt_s=dtype(dt_s), half_dt_s=dtype(dt_s / 2), delay_s=dtype(d), half_delay_s=dtype(d / 2),
+        response_time_s=dtype(rho), half_response_time_s=dtype(rho / 2),
+        brake_half_dt=dtype(b * dt_s / 2), brake_half_dt_sq=dtype((b * dt_s / 2) ** 2),
+        brake_half_rho=dtype(b * rho / 2), brake_half_rho_sq=dtype((b * rho / 2) ** 2),
+        two_follower_brake_mps2=dtype(2 * b), two_leader_brake_mps2=dtype(2 * config.leader_brake_mps2),
+        follower_accel_mps2=dtype(config.follower_accel_mps2), emergency_accel_mps2=dtype(config.emergency_accel_mps2),
+        policy_min_accel_mps2=dtype(C.ACCEL_MIN_MPS2), gap_error_m=dtype(config.gap_error_m),
+        relative_speed_error_mps=dtype(config.relative_speed_error_mps), min_gap_m=dtype(config.min_gap_m),
+        release_margin_m=dtype(config.release_margin_m), keep_share=dtype(1.0 - config.slack_rate),
+        release_step_mps2=dtype(config.release_jerk_mps3 * dt_s))
+
+
 class _Ops:
-    """The four non-arithmetic operations the rule uses. The rule is written once over them:
-    numpy's for a batch of cars (rollouts), plain floats for one car (the supervisor's period,
-    where numpy's per-call overhead would be most of the cost). Same IEEE float64 results."""
+    """What the rule uses besides + - * /: select, max, min (Python's and the C's semantics:
+    ``max(a, b) = b if b > a else a``), sqrt, and typed 0, 1, inf. The rule is written once
+    over them: numpy's for a batch of cars (rollouts), numpy scalars for one car (the
+    supervisor's period, where numpy's per-call overhead would be most of the cost)."""
 
-    def __init__(self, where, maximum, minimum, sqrt) -> None:
+    def __init__(self, where, maximum, minimum, sqrt, dtype) -> None:
         self.where, self.maximum, self.minimum, self.sqrt = where, maximum, minimum, sqrt
+        self.zero, self.one, self.inf = dtype(0.0), dtype(1.0), dtype(math.inf)
 
 
-NUMPY_OPS = _Ops(np.where, np.maximum, np.minimum, np.sqrt)
-FLOAT_OPS = _Ops(lambda c, a, b: a if c else b, max, min, math.sqrt)
+def _array_ops(dtype) -> _Ops:
+    return _Ops(np.where, lambda a, b: np.where(b > a, b, a), lambda a, b: np.where(b < a, b, a), np.sqrt, dtype)
 
 
-def _travel(v, a, duration_s: float, ops: _Ops = NUMPY_OPS):
-    """(distance, end speed) of a car at speed v accelerating at a for ``duration_s`` (stopping at 0)."""
+NUMPY_OPS = _array_ops(F32)
+"""A batch of cars, float32 arrays."""
+SCALAR_OPS = _Ops(lambda c, a, b: a if c else b, max, min, np.sqrt, F32)
+"""One car, numpy float32 scalars (bit-identical to NUMPY_OPS and to the C)."""
+
+
+def _travel(v, a, duration_s, half_duration_s, ops: _Ops):
+    """T: (distance, end speed) of a car at speed v accelerating at a for ``duration_s`` (stopping at 0)."""
     w = v + a * duration_s
-    moving = w >= 0.0
-    stop_m = v * v / ops.where(moving, 1.0, -2.0 * a)
-    return ops.where(moving, (v + w) * duration_s * 0.5, stop_m), ops.where(moving, w, 0.0)
+    moving = w >= ops.zero
+    stop_m = v * v / ops.where(moving, ops.one, -(a + a))
+    return ops.where(moving, (v + w) * half_duration_s, stop_m), ops.where(moving, w, ops.zero)
 
 
-def _max_accel_then_brake(v, budget_m, duration_s: float, brake_mps2: float, ops: _Ops = NUMPY_OPS):
-    """The largest a such that "a during ``duration_s``, then ``brake_mps2`` to a stop" travels at most
+def _max_accel_then_brake(v, budget_m, duration_s, half_duration_s, half_bt, half_bt_sq, p: EnvelopeParams,
+                          ops: _Ops):
+    """F: the largest a such that "a during ``duration_s``, then b_f to a stop" travels at most
     ``budget_m`` (-inf where none does)."""
-    half_bt = 0.5 * brake_mps2 * duration_s
-    q = budget_m - 0.5 * v * duration_s
-    w = ops.sqrt(half_bt * half_bt + 2.0 * brake_mps2 * ops.maximum(q, 0.0)) - half_bt
+    q = budget_m - v * half_duration_s
+    w = ops.sqrt(half_bt_sq + p.two_follower_brake_mps2 * ops.maximum(q, ops.zero)) - half_bt
     keeps_moving = (w - v) / duration_s
-    stops_within = -v * v / (2.0 * ops.where(budget_m > 0.0, budget_m, 1.0))
-    return ops.where(q >= 0.0, keeps_moving, ops.where(budget_m > 0.0, stops_within, -math.inf))
+    room = ops.where(budget_m > ops.zero, budget_m, ops.one)
+    stops_within = -(v * v) / (room + room)
+    return ops.where(q >= ops.zero, keeps_moving, ops.where(budget_m > ops.zero, stops_within, -ops.inf))
 
 
-def _budget_m(gap_m, leader_speed_mps, config: EnvelopeConfig, extra_gap_m=0.0):
+def _budget_m(gap_m, leader_speed_mps, extra_gap_m, p: EnvelopeParams):
     """Step 1: how far the follower may still travel (gap less what it keeps, plus the leader's stop)."""
-    return gap_m - (config.min_gap_m + extra_gap_m) + leader_speed_mps * leader_speed_mps / (
-        2.0 * config.leader_brake_mps2)
+    return (gap_m - (p.min_gap_m + extra_gap_m)) + leader_speed_mps * leader_speed_mps / p.two_leader_brake_mps2
 
 
-def _max_safe_accel(gap_m, v, v_l, recent_max, config: EnvelopeConfig, dt_s: float, extra_gap_m, ops: _Ops):
-    """Steps 1-3 on clean inputs (v, v_l >= 0)."""
-    budget = _budget_m(gap_m, v_l, config, extra_gap_m)
-    a1 = _max_accel_then_brake(v, budget, config.response_time_s(dt_s), config.follower_brake_mps2, ops)
-    if config.delay_s <= 0.0:
+def _max_safe_accel(gap_m, v, v_l, recent_max, extra_gap_m, p: EnvelopeParams, ops: _Ops):
+    """M: steps 1-3 on clean inputs (v, v_l >= 0)."""
+    budget = _budget_m(gap_m, v_l, extra_gap_m, p)
+    a1 = _max_accel_then_brake(v, budget, p.response_time_s, p.half_response_time_s, p.brake_half_rho,
+                               p.brake_half_rho_sq, p, ops)
+    if not p.has_delay:
         return a1
-    x1, v1 = _travel(v, recent_max, config.delay_s, ops)
-    a2 = ops.minimum(_max_accel_then_brake(v1, budget - x1, dt_s, config.follower_brake_mps2, ops), recent_max)
+    x1, v1 = _travel(v, recent_max, p.delay_s, p.half_delay_s, ops)
+    a2 = ops.minimum(_max_accel_then_brake(v1, budget - x1, p.dt_s, p.half_dt_s, p.brake_half_dt,
+                                           p.brake_half_dt_sq, p, ops), recent_max)
     return ops.where(a1 >= recent_max, a1, a2)
 
 
-def _plan_travel(v, accel, recent_max, config: EnvelopeConfig, dt_s: float, ops: _Ops):
-    """The follower's travel along the plan ``accel`` certifies: max(R, a) during the delay, a for one
-    period, then ``follower_brake_mps2`` to a stop."""
-    if config.delay_s > 0.0:
-        x1, v1 = _travel(v, ops.maximum(recent_max, accel), config.delay_s, ops)
+def _plan_travel(v, accel, recent_max, p: EnvelopeParams, ops: _Ops):
+    """P: the follower's travel along the plan ``accel`` certifies: max(R, a) during the delay, a for
+    one period, then b_f to a stop."""
+    if p.has_delay:
+        x1, v1 = _travel(v, ops.maximum(recent_max, accel), p.delay_s, p.half_delay_s, ops)
+        x2, v2 = _travel(v1, accel, p.dt_s, p.half_dt_s, ops)
+        x = x1 + x2
     else:
-        x1, v1 = 0.0, v
-    x2, v2 = _travel(v1, accel, dt_s, ops)
-    return x1 + x2 + v2 * v2 / (2.0 * config.follower_brake_mps2)
+        x, v2 = _travel(v, accel, p.dt_s, p.half_dt_s, ops)
+    return x + v2 * v2 / p.two_follower_brake_mps2
+
+
+def _vector_inputs(dtype, *values):
+    return [np.asarray(x, dtype=dtype) for x in values]
 
 
 def max_safe_accel_mps2(spacing_m, follower_speed_mps, leader_speed_mps, recent_max_mps2,
                         config: EnvelopeConfig = EnvelopeConfig(), dt_s: float = C.DT_S,
-                        extra_gap_m: float | np.ndarray = 0.0) -> np.ndarray:
+                        extra_gap_m: float | np.ndarray = 0.0, dtype: Any = F32) -> np.ndarray:
     """c*: the largest command this period that keeps the follower's worst case behind the
     leader's, ``min_gap_m + extra_gap_m`` short of it (steps 1-3 of the module docstring); -inf
-    where none does. ``recent_max_mps2`` is R. Vectorised."""
-    v = np.maximum(np.asarray(follower_speed_mps, dtype=np.float64), 0.0)
-    v_l = np.maximum(np.asarray(leader_speed_mps, dtype=np.float64), 0.0)
-    return _max_safe_accel(np.asarray(spacing_m, dtype=np.float64), v, v_l, np.asarray(recent_max_mps2, np.float64),
-                           config, dt_s, extra_gap_m, NUMPY_OPS)
+    where none does. ``recent_max_mps2`` is R. Vectorised; float32 (the rule), or ``dtype``
+    (float64: the same formulas in exact-enough arithmetic, to measure the rule's rounding)."""
+    p, ops = envelope_params(config, dt_s, dtype), _array_ops(dtype)
+    gap, v, v_l, r, extra = _vector_inputs(dtype, spacing_m, follower_speed_mps, leader_speed_mps, recent_max_mps2,
+                                           extra_gap_m)
+    with np.errstate(over="ignore"):
+        return _max_safe_accel(gap, ops.maximum(v, ops.zero), ops.maximum(v_l, ops.zero), r, extra, p, ops)
 
 
 def plan_travel_m(follower_speed_mps, accel_mps2, recent_max_mps2, config: EnvelopeConfig = EnvelopeConfig(),
-                  dt_s: float = C.DT_S) -> np.ndarray:
-    """The follower's travel along the plan ``accel_mps2`` certifies (vectorised)."""
-    v = np.maximum(np.asarray(follower_speed_mps, dtype=np.float64), 0.0)
-    return _plan_travel(v, np.asarray(accel_mps2, np.float64), np.asarray(recent_max_mps2, np.float64), config,
-                        dt_s, NUMPY_OPS)
+                  dt_s: float = C.DT_S, dtype: Any = F32) -> np.ndarray:
+    """The follower's travel along the plan ``accel_mps2`` certifies (vectorised; float32 or ``dtype``)."""
+    p, ops = envelope_params(config, dt_s, dtype), _array_ops(dtype)
+    v, a, r = _vector_inputs(dtype, follower_speed_mps, accel_mps2, recent_max_mps2)
+    with np.errstate(over="ignore"):
+        return _plan_travel(ops.maximum(v, ops.zero), a, r, p, ops)
 
 
-def envelope_step(config: EnvelopeConfig, dt_s: float, gap_m, follower_speed_mps, relative_speed_mps, accel_mps2,
-                  recent_max_mps2, last_sent_mps2, engaged, slack_m, ops: _Ops = NUMPY_OPS):
-    """Steps 1-6 for one period: (command, reason code, engaged now, budget) from the reading, the
-    controller's command, R, the last command sent, whether the envelope lowered it, and the last
-    plan's slack (inf: unknown). The one definition of the rule; :class:`Envelope` keeps its state."""
-    cfg = config
-    # the readings' error bounds against the follower: a shorter gap, a slower leader
-    gap = gap_m - cfg.gap_error_m
-    v = ops.maximum(follower_speed_mps, 0.0)
-    v_l = ops.maximum(follower_speed_mps + relative_speed_mps - cfg.relative_speed_error_mps, 0.0)
-    # steps 1-3 for the gap to keep: min_gap (c*), + (1 - gamma) * the last slack (step 4; 0 where
-    # none is known), + release_margin (step 6a)
-    keep = ops.where(slack_m < math.inf, (1.0 - cfg.slack_rate) * ops.maximum(slack_m, 0.0), 0.0)
-    c_star = _max_safe_accel(gap, v, v_l, recent_max_mps2, cfg, dt_s, 0.0, ops)
-    c_rate = _max_safe_accel(gap, v, v_l, recent_max_mps2, cfg, dt_s, keep, ops)
-    c_hold = _max_safe_accel(gap, v, v_l, recent_max_mps2, cfg, dt_s, cfg.release_margin_m, ops)
-    c_star = ops.maximum(c_rate, ops.minimum(c_star, C.ACCEL_MIN_MPS2))  # step 4: barrier rate within [-3, 3]
-    c_star = ops.where(engaged, ops.minimum(c_star, ops.maximum(c_hold, 0.0)), c_star)  # step 6a: hysteresis
-    bound = ops.maximum(c_star, cfg.emergency_accel_mps2)  # step 5
+def envelope_step(p: EnvelopeParams, gap_m, follower_speed_mps, relative_speed_mps, accel_mps2, recent_max_mps2,
+                  last_sent_mps2, engaged, slack_m, ops: _Ops = NUMPY_OPS):
+    """Steps E1-E6 for one period, on float32 values: (command, reason code, engaged now, budget
+    B0) from the reading, the controller's command, R, the last command sent, whether the envelope
+    lowered it, and the last plan's slack (inf: unknown). The one definition of the rule;
+    :class:`Envelope` keeps its state."""
+    zero = ops.zero
+    gap = gap_m - p.gap_error_m  # E1: the readings' error bounds against the follower
+    v = ops.maximum(follower_speed_mps, zero)
+    v_l = ops.maximum((follower_speed_mps + relative_speed_mps) - p.relative_speed_error_mps, zero)
+    keep = ops.where(slack_m < ops.inf, p.keep_share * ops.maximum(slack_m, zero), zero)  # E2
+    c_star = _max_safe_accel(gap, v, v_l, recent_max_mps2, zero, p, ops)  # E3
+    c_rate = _max_safe_accel(gap, v, v_l, recent_max_mps2, keep, p, ops)
+    c_hold = _max_safe_accel(gap, v, v_l, recent_max_mps2, p.release_margin_m, p, ops)
+    c_star = ops.maximum(c_rate, ops.minimum(c_star, p.policy_min_accel_mps2))  # E4: barrier rate within [-3, 3]
+    c_star = ops.where(engaged, ops.minimum(c_star, ops.maximum(c_hold, zero)), c_star)  # E4: hysteresis
+    bound = ops.maximum(c_star, p.emergency_accel_mps2)  # E5
     out = ops.minimum(accel_mps2, bound)
-    code = ops.where(out < accel_mps2, ops.where(bound < C.ACCEL_MIN_MPS2, REASON_EMERGENCY, REASON_LIMIT),
+    code = ops.where(out < accel_mps2, ops.where(bound < p.policy_min_accel_mps2, REASON_EMERGENCY, REASON_LIMIT),
                      REASON_NONE)
-    cap = last_sent_mps2 + cfg.release_jerk_mps3 * dt_s  # step 6b: rate-limited release
+    cap = last_sent_mps2 + p.release_step_mps2  # E6: rate-limited release
     ramped = engaged & (out > cap)
     out = ops.where(ramped, cap, out)
     code = ops.where(ramped, REASON_RELEASE, code)
-    return out, code, out < accel_mps2, _budget_m(gap, v_l, cfg)
+    return out, code, out < accel_mps2, _budget_m(gap, v_l, zero, p)
 
 
 class Envelope:
     """The envelope's state for ``n`` cars: the commands sent in the last k periods, the last one,
     the slack of the plan the last command certified, and whether the envelope lowered the last
-    command (then the release is held back and ramped). One car runs the rule on plain floats,
-    several on numpy arrays: the same arithmetic (``tests/test_envelope.py`` checks both agree)."""
+    command (then the release is held back and ramped); all float32, as the rule computes. One car
+    runs the rule on numpy scalars, several on arrays: the same bits (``tests/test_envelope.py``)."""
 
     def __init__(self, config: EnvelopeConfig = EnvelopeConfig(), n: int = 1, dt_s: float = C.DT_S) -> None:
         self.config = config
         self.dt_s = dt_s
-        self.k = config.history_periods(dt_s)
+        self.params = envelope_params(config, dt_s)
+        self.k = self.params.history_periods
         self.reset(n)
 
     def reset(self, n: int) -> None:
         """Before any command: the pipeline is assumed to hold the most the follower can do."""
         self.n = n
-        self.history_mps2 = np.full((n, self.k), self.config.follower_accel_mps2)
-        self.last_sent_mps2 = np.zeros(n)
+        self.history_mps2 = np.full((n, self.k), self.params.follower_accel_mps2, dtype=F32)
+        self.last_sent_mps2 = np.zeros(n, dtype=F32)
         self.engaged = np.zeros(n, dtype=bool)
-        self.slack_m = np.full(n, np.inf)
+        self.slack_m = np.full(n, np.inf, dtype=F32)
         """Slack of the plan the last sent command certified (inf: none known, no rate limit)."""
         self._pending: tuple | None = None
 
     def _recent(self) -> np.ndarray:
-        return self.history_mps2.max(axis=1) if self.k else np.full(self.n, -np.inf)
+        return self.history_mps2.max(axis=1) if self.k else np.full(self.n, -np.inf, dtype=F32)
 
     def limit(self, observation: np.ndarray, accel_mps2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(command to send, reason code per car) for the controller's commands ``accel_mps2``
         (already within the policy's bounds) at ``observation`` (n, 3): spacing_m,
-        follower_speed_mps, relative_speed_mps. Call :meth:`sent` with what was finally sent."""
-        obs = np.asarray(observation, dtype=np.float64).reshape(self.n, 3)
-        u = np.asarray(accel_mps2, dtype=np.float64).reshape(self.n)
+        follower_speed_mps, relative_speed_mps. The rule sees their float32 values; where it
+        leaves a command alone (code 0) the command is returned as given. Call :meth:`sent` with
+        what was finally sent."""
+        with np.errstate(over="ignore"):
+            obs = np.asarray(observation, dtype=F32).reshape(self.n, 3)
+        given = np.asarray(accel_mps2, dtype=np.float64).reshape(self.n)
+        u = given.astype(F32)
         recent = self._recent()
-        if self.n == 1:
-            o = obs[0]
-            out, code, engaged, budget = envelope_step(
-                self.config, self.dt_s, float(o[0]), float(o[1]), float(o[2]), float(u[0]), float(recent[0]),
-                float(self.last_sent_mps2[0]), bool(self.engaged[0]), float(self.slack_m[0]), FLOAT_OPS)
-            self.engaged[0] = engaged
-            self._pending = (budget, max(float(o[1]), 0.0), float(recent[0]))
-            return np.array([out]), np.array([code], dtype=np.int8)
-        out, code, self.engaged, budget = envelope_step(self.config, self.dt_s, obs[:, 0], obs[:, 1], obs[:, 2], u,
-                                                        recent, self.last_sent_mps2, self.engaged, self.slack_m)
-        self._pending = (budget, np.maximum(obs[:, 1], 0.0), recent)
-        return out, code.astype(np.int8)
+        with np.errstate(over="ignore"):
+            if self.n == 1:
+                o = obs[0]
+                out, code, engaged, budget = envelope_step(
+                    self.params, o[0], o[1], o[2], u[0], recent[0], self.last_sent_mps2[0], bool(self.engaged[0]),
+                    self.slack_m[0], SCALAR_OPS)
+                self.engaged[0] = engaged
+                self._pending = (budget, max(o[1], SCALAR_OPS.zero), recent[0])
+                return np.array([float(out) if code else given[0]]), np.array([code], dtype=np.int8)
+            out, code, self.engaged, budget = envelope_step(self.params, obs[:, 0], obs[:, 1], obs[:, 2], u, recent,
+                                                            self.last_sent_mps2, self.engaged, self.slack_m)
+        self._pending = (budget, NUMPY_OPS.maximum(obs[:, 1], NUMPY_OPS.zero), recent)
+        return np.where(code != REASON_NONE, out.astype(np.float64), given), code.astype(np.int8)
 
     def sent(self, accel_mps2: np.ndarray) -> None:
         """Record the commands finally sent this period (the supervisor's fallback included), and the
-        slack of the plan they certify (step 7; unknown in a period :meth:`limit` did not judge)."""
-        a = np.asarray(accel_mps2, dtype=np.float64).reshape(self.n)
+        slack of the plan they certify (step E7; unknown in a period :meth:`limit` did not judge)."""
+        a = np.asarray(accel_mps2, dtype=F32).reshape(self.n)
         if self._pending is None:
-            self.slack_m = np.full(self.n, np.inf)
+            self.slack_m = np.full(self.n, np.inf, dtype=F32)
         elif self.n == 1:
             budget, v, recent = self._pending
-            slack = budget - _plan_travel(v, float(a[0]), recent, self.config, self.dt_s, FLOAT_OPS)
+            with np.errstate(over="ignore"):
+                slack = budget - _plan_travel(v, a[0], recent, self.params, SCALAR_OPS)
             self.slack_m[0] = slack if math.isfinite(slack) else math.inf
         else:
             budget, v, recent = self._pending
-            slack = budget - _plan_travel(v, a, recent, self.config, self.dt_s, NUMPY_OPS)
-            self.slack_m = np.where(np.isfinite(slack), slack, np.inf)
+            with np.errstate(over="ignore"):
+                slack = budget - _plan_travel(v, a, recent, self.params, NUMPY_OPS)
+            self.slack_m = np.where(np.isfinite(slack), slack, F32(np.inf))
         self._pending = None
         if self.k:
             self.history_mps2 = np.concatenate([self.history_mps2[:, 1:], a[:, None]], axis=1)

@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from runtime.contracts import (
+    SOURCE_ERROR_FAULT,
     Command,
     Controller,
     ControllerState,
@@ -176,7 +177,7 @@ class Loop:
                 reading = source.read()
             except Exception as exc:  # a dead bus must not stop the supervisor from acting
                 self.source_errors[f"read:{type(exc).__name__}"] += 1
-                reading = SensorReading(math.nan, math.nan, math.nan, fresh=False, fault="source_error")
+                reading = SensorReading(math.nan, math.nan, math.nan, fresh=False, fault=SOURCE_ERROR_FAULT)
             verdict = sup.check_input(reading)
             tc0 = clock()
             raw: float | None = None

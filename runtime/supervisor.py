@@ -58,6 +58,14 @@ Every period in which a rule fires is one *intervention*, counted by reason in
 :attr:`Supervisor.interventions` (one reason per period: the envelope's before the clamp);
 entries into the fallback, periods spent in it and periods the envelope acted
 (:attr:`Supervisor.envelope_steps`) are counted too.
+
+**Arithmetic.** The rules judge the float32 values of the readings and compute in float32
+(IEEE binary32, the thresholds as their nearest float32), operation for operation as the
+generated C controller does (``train.export.codegen_c``): the range checks, the stopping-
+distance rule, the fallback ramp and the envelope (``runtime.envelope``'s steps E1-E7). Python
+and C therefore reach the same verdict on the same inputs, bit for bit, even next to a
+threshold. The command passes through unchanged where no rule computed it (an IDM's float64
+command stays float64).
 """
 
 from __future__ import annotations
@@ -76,7 +84,7 @@ from runtime.contracts import (
     Observation,
     SensorReading,
 )
-from runtime.envelope import REASONS, Envelope, EnvelopeConfig
+from runtime.envelope import F32, REASONS, Envelope, EnvelopeConfig
 
 STALE_PERIODS = 3
 """Consecutive periods without a valid fresh frame after which the input is stale: the one
@@ -125,6 +133,12 @@ class Supervisor:
         self.override_steps = 0
         self.envelope_steps = 0
         self._envelope = Envelope(config.envelope, 1, dt_s) if config.envelope.enabled else None
+        # the thresholds as float32, which the rules compute in (as the generated C does)
+        self._limits = tuple(F32(x) for x in (config.max_spacing_m, config.max_speed_mps,
+                                               config.max_relative_speed_mps))
+        self._override = tuple(F32(x) for x in (config.override_brake_mps2, config.override_reaction_s,
+                                                 config.override_min_gap_m))
+        self._ramp_consts = tuple(F32(x) for x in (config.fallback_accel_mps2, config.fallback_jerk_mps3, dt_s))
         self._obs = np.zeros((1, 3))
         self._cmd = np.zeros(1)
         self.reset()
@@ -141,19 +155,19 @@ class Supervisor:
 
     # -- input ---------------------------------------------------------------------
     def _bad_input(self, r: SensorReading) -> str | None:
-        cfg = self.config
         try:
-            values = (float(r.spacing_m), float(r.follower_speed_mps), float(r.relative_speed_mps))
+            with np.errstate(over="ignore"):  # beyond float32's range: inf, nonfinite
+                gap, v, rel = (F32(float(x)) for x in (r.spacing_m, r.follower_speed_mps, r.relative_speed_mps))
         except (TypeError, ValueError):
             return "nonfinite"
-        if not all(math.isfinite(v) for v in values):
+        if not (math.isfinite(gap) and math.isfinite(v) and math.isfinite(rel)):
             return "nonfinite"
-        if r.spacing_m < 0.0:
+        if gap < 0.0:
             return "negative_gap"
-        if r.follower_speed_mps < 0.0:
+        if v < 0.0:
             return "negative_speed"
-        if (r.spacing_m > cfg.max_spacing_m or r.follower_speed_mps > cfg.max_speed_mps
-                or abs(r.relative_speed_mps) > cfg.max_relative_speed_mps):
+        lim = self._limits
+        if gap > lim[0] or v > lim[1] or abs(rel) > lim[2]:
             return "out_of_range"
         if not r.lead_valid:
             return "no_lead"
@@ -194,20 +208,22 @@ class Supervisor:
         with ``override_min_gap_m`` left iff
         gap + v_l^2 / (2 b) >= v_f tau + v_f^2 / (2 b) + s_min.
         """
-        cfg = self.config
-        gap_m, v_f, rel = obs
-        v_l = max(v_f + rel, 0.0)
-        b = cfg.override_brake_mps2
-        need = v_f * cfg.override_reaction_s + v_f * v_f / (2 * b) + cfg.override_min_gap_m
-        have = gap_m + v_l * v_l / (2 * b)
-        return have < need
+        gap_m, v_f, rel = (F32(x) for x in obs)
+        b, tau, s_min = self._override
+        v_l = v_f + rel
+        if v_l < 0.0:
+            v_l = F32(0.0)
+        two_b = b + b
+        need = v_f * tau + v_f * v_f / two_b + s_min
+        have = gap_m + v_l * v_l / two_b
+        return bool(have < need)
 
     def _ramp(self) -> float:
-        cfg = self.config
+        target, jerk, dt = self._ramp_consts
         prev = self.last_command_mps2
-        if prev <= cfg.fallback_accel_mps2:
+        if F32(prev) <= target:
             return prev  # already braking at least as hard: hold, do not release
-        return max(cfg.fallback_accel_mps2, prev - cfg.fallback_jerk_mps3 * self.dt_s)
+        return float(max(target, F32(prev) - jerk * dt))
 
     def decide(self, raw_accel_mps2: float | None, verdict: InputVerdict, deadline_missed: bool = False) -> Decision:
         """The command to send, given this period's verdict and the controller's raw command

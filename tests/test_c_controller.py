@@ -23,7 +23,7 @@ from runtime.controllers import make_controller
 from runtime.controllers.c_policy import (CController, CPolicy, default_source_dir, drive, source_files,
                                           write_readings_csv)
 from runtime.controllers.onnx_policy import OnnxPolicy, default_model_path
-from runtime.envelope import OFF
+from runtime.envelope import OFF, EnvelopeConfig
 from runtime.scenarios import scenario_events
 from runtime.simulation import BatchSimulator
 from runtime.supervisor import Supervisor, SupervisorConfig
@@ -66,9 +66,9 @@ def command_lines(output: str) -> list[list[str]]:
 
 
 # --- the Python runtime and the C step, side by side ---------------------------------------------
-PY_REFERENCE = SupervisorConfig(envelope=OFF)
-"""The Python supervisor the C step is compared with: the C port has no safety envelope yet (issue 10;
-train.export.codegen_c.NOT_IN_C), so the reference runs without it."""
+PY_REFERENCE = SupervisorConfig()
+"""The Python supervisor the C step is compared with: its defaults, the safety envelope on, as the C's."""
+ENVELOPE_REASONS = {"envelope_limit", "envelope_emergency", "envelope_release"}
 
 
 class RecordingSupervisor(Supervisor):
@@ -125,8 +125,14 @@ def assert_equivalent(py: list, c: list, tol: float = COMMAND_TOL_MPS2) -> float
     assert [d.reason for d in c] == [d.reason for d in py]
     diff = max((abs(a.accel_mps2 - b.accel_mps2) for a, b in zip(py, c)), default=0.0)
     assert diff <= tol, diff
-    assert all(math.isfinite(d.accel_mps2) and -3.0 <= d.accel_mps2 <= 3.0 for d in c)
+    assert all(math.isfinite(d.accel_mps2) and -8.0 <= d.accel_mps2 <= 3.0 for d in c)
     return diff
+
+
+def assert_identical(py: list, c: list) -> None:
+    """The same decisions, commands equal as numbers (the C and Python computing one float32 rule)."""
+    assert len(py) == len(c)
+    assert [(d.accel_mps2, d.state, d.reason) for d in c] == [(d.accel_mps2, d.state, d.reason) for d in py]
 
 
 @pytest.fixture(scope="module")
@@ -159,11 +165,18 @@ def test_thresholds_come_from_the_supervisor_config():
     source = codegen_c.generate(default_model_path(), cfg)["cf_controller.c"]
     assert "#define CF_STALE_PERIODS 5u" in source and "#define CF_MAX_SPACING_M 1.235e+02f" in source
     assert "#define CF_FALLBACK_ACCEL_MPS2 (-1.75e+00f)" in source
+    default = codegen_c.generate(default_model_path())
     for field in dataclasses.fields(SupervisorConfig):  # every threshold is in the C, by name and value
-        if field.name in codegen_c.NOT_IN_C:
-            continue
-        assert f"{field.name} = {getattr(SupervisorConfig(), field.name)!r}" in \
-            codegen_c.generate(default_model_path())["cf_controller.c"]
+        if field.name != "envelope":
+            assert f"{field.name} = {getattr(SupervisorConfig(), field.name)!r}" in default["cf_controller.c"]
+    for field in dataclasses.fields(EnvelopeConfig):  # and every assumption of the envelope, in the header
+        assert f"{field.name} = {getattr(EnvelopeConfig(), field.name)!r}" in default["cf_controller.h"]
+    # the envelope's numbers are envelope_params's, the float32 the Python rule computes with
+    env = codegen_c.generate(default_model_path(), SupervisorConfig(envelope=EnvelopeConfig(
+        min_gap_m=1.75, actuator_delay_s=0.3, enabled=False)))["cf_controller.c"]
+    assert "#define CF_ENV_MIN_GAP_M 1.75e+00f" in env and "#define CF_ENV_HISTORY_PERIODS 3 " in env
+    assert "#define CF_ENV_DELAY_S 3e-01f" in env and "#define CF_ENVELOPE_DEFAULT 0 " in env
+    assert "#define CF_ENV_DT_S 1e-01f" in default["cf_controller.c"]
 
     @dataclasses.dataclass(frozen=True)
     class Grown(SupervisorConfig):
@@ -171,6 +184,13 @@ def test_thresholds_come_from_the_supervisor_config():
 
     with pytest.raises(codegen_c.CodegenError, match="new_rule_m"):
         codegen_c.generate(default_model_path(), Grown())
+
+    @dataclasses.dataclass(frozen=True)
+    class GrownEnvelope(EnvelopeConfig):
+        lateral_margin_m: float = 0.5
+
+    with pytest.raises(codegen_c.CodegenError, match="lateral_margin_m"):
+        codegen_c.generate(default_model_path(), SupervisorConfig(envelope=GrownEnvelope()))
 
 
 def test_cf_export_target_c_writes_the_two_files(tmp_path, capsys):
@@ -181,6 +201,60 @@ def test_cf_export_target_c_writes_the_two_files(tmp_path, capsys):
     assert (tmp_path / "c" / "cf_controller.c").read_bytes() == (default_source_dir() / "cf_controller.c").read_bytes()
     assert main(["--target", "c", "--checkpoint", "x.pt", "--out", str(tmp_path / "d")]) == 2
     assert "--from-onnx" in capsys.readouterr().err
+
+
+# --- the float helpers -----------------------------------------------------------------------------
+SQRT_HARNESS = r"""/* cf_sqrtf against the C library's sqrtf (correctly rounded by IEEE 754), bit for bit. */
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+
+#include "cf_controller.c"
+
+int main(int argc, char **argv)
+{
+    const uint32_t stride = argc > 1 ? (uint32_t)strtoul(argv[1], NULL, 10) : 1u;
+    static const float special[] = {0.0f, -0.0f, 1.0f, 4.0f, 2.0f, 1e-45f, 1.1754942e-38f, 1.17549435e-38f,
+                                    3.4028235e38f, 0.16f, 16.0f};
+    unsigned long checked = 0, wrong = 0;
+    uint64_t u;
+    size_t i;
+    for (u = 0; u <= 0x7f800000u; u += stride) { /* every stride-th non-negative float, +inf last */
+        const float x = cf_float_of_bits((uint32_t)u);
+        if (cf_bits_of_float(cf_sqrtf(x)) != cf_bits_of_float(sqrtf(x))) {
+            if (wrong < 5) {
+                printf("wrong %08lx\n", (unsigned long)u);
+            }
+            ++wrong;
+        }
+        ++checked;
+    }
+    for (i = 0; i < sizeof special / sizeof special[0]; ++i) {
+        checked += 1;
+        wrong += cf_bits_of_float(cf_sqrtf(special[i])) != cf_bits_of_float(sqrtf(special[i]));
+    }
+    checked += 2;
+    wrong += cf_sqrtf(-1.0f) == cf_sqrtf(-1.0f); /* NaN */
+    wrong += cf_sqrtf(cf_float_of_bits(0x7fc00000u)) == cf_sqrtf(cf_float_of_bits(0x7fc00000u));
+    printf("%lu %lu\n", checked, wrong);
+    return wrong != 0;
+}
+"""
+
+
+def test_c_sqrt_is_correctly_rounded(tmp_path):
+    """cf_sqrtf (integer digit-by-digit, no libm) gives the bits of the C library's sqrtf (IEEE 754:
+    correctly rounded, as numpy's float32 sqrt) on every 97th non-negative float (22 million, subnormals,
+    the largest float and +inf included), on special values, and NaN for a negative or NaN argument.
+    (Run with stride 1 it checks all 2^31 - 2^23 + 1 of them: docs/embedded.md.)"""
+    header, source = source_files()
+    (tmp_path / "sqrt.c").write_text(SQRT_HARNESS)
+    exe = tmp_path / "sqrt"
+    res = subprocess.run([CC, *bench_c.STRICT_FLAGS, "-O2", "-I", str(source.parent), str(tmp_path / "sqrt.c"),
+                          "-o", str(exe), "-lm"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    out = subprocess.run([str(exe), "97"], capture_output=True, text=True, timeout=300).stdout.split()
+    assert int(out[0]) > 22_000_000 and out[1] == "0", out
 
 
 # --- the rules of the build -----------------------------------------------------------------------
@@ -221,13 +295,13 @@ def random_readings(n: int, seed: int) -> list[SensorReading]:
     rng = np.random.default_rng(seed)
     out, last = [], (30.0, 15.0, 0.0)
     for _ in range(n):
-        kind = rng.choice(["ok"] * 12 + ["lost"] * 4 + ["crc", "counter", "bus", "weird_fault", "nan", "inf",
+        kind = rng.choice(["ok"] * 14 + ["lost"] * 4 + [*codegen_c.FAULT_NAMES, "weird_fault", "nan", "inf",
                                                           "neg_gap", "neg_speed", "far", "fast", "no_lead", "close"])
         gap, v, rel = float(rng.uniform(2, 120)), float(rng.uniform(0, 35)), float(rng.uniform(-12, 12))
         fresh, lead, fault = True, True, None
         if kind == "lost":
             (gap, v, rel), fresh = last, False
-        elif kind in ("crc", "counter", "bus", "weird_fault"):
+        elif kind in (*codegen_c.FAULT_NAMES, "weird_fault"):
             (gap, v, rel), fresh, fault = last, False, kind
         elif kind == "nan":
             gap = math.nan
@@ -254,22 +328,46 @@ def random_readings(n: int, seed: int) -> list[SensorReading]:
 
 
 @pytest.mark.parametrize("override", [False, True])
-def test_every_supervisor_rule_matches_the_python_supervisor(override):
+@pytest.mark.parametrize("envelope", [True, False])
+def test_every_supervisor_rule_matches_the_python_supervisor(override, envelope):
     readings = random_readings(6000, seed=int(override))
-    policy = OnnxPolicy()
-    sup = Supervisor(dataclasses.replace(PY_REFERENCE, collision_override=override))
-    ctl = CController(collision_override=override)
-    py = [python_step(sup, policy, r) for r in readings]
+    config = SupervisorConfig(collision_override=override, envelope=EnvelopeConfig(enabled=envelope))
+    ctl = CController(collision_override=override, envelope=envelope)
+    sup = Supervisor(config)
+    py = [python_step(sup, OnnxPolicy(), r) for r in readings]
     c = [ctl.step(r) for r in readings]
     assert_equivalent(py, c)
     reasons = {d.reason for d in py}
-    expected = {None, "crc", "counter", "bus", "weird_fault", "nonfinite", "negative_gap", "negative_speed",
-                "out_of_range", "no_lead", "stale"} | ({"collision_override"} if override else set())
+    expected = ({None, *codegen_c.FAULT_NAMES, "weird_fault", "nonfinite", "negative_gap", "negative_speed",
+                 "out_of_range", "no_lead", "stale"} | ({"collision_override"} if override else set())
+                | (ENVELOPE_REASONS if envelope else set()))
     assert reasons == expected  # every rule fired, in both, at the same periods
     assert {d.state for d in py} == ({ControllerState.ACTIVE, ControllerState.FALLBACK}
-                                     | ({ControllerState.OVERRIDE} if override else set()))
+                                     | ({ControllerState.OVERRIDE} if override or envelope else set()))
     # the fallback ramp was exercised: commands between 0 and -2 m/s^2 reached in 0.5 m/s^2 steps
     assert any(d.state == ControllerState.FALLBACK and -2.0 < d.accel_mps2 < 0.0 for d in c)
+    # the Python supervisor on the C policy: the same float32 rules, so the very same decisions
+    sup = Supervisor(config)
+    assert_identical([python_step(sup, CPolicy(), r) for r in readings], c)
+
+
+def test_the_c_names_every_fault_the_sources_report():
+    """The CAN receiver's faults (frame verdicts of interfaces.can_codec, period verdicts of
+    interfaces.can_endpoint) and a failed read: the C knows each by name (no generic CF_FAULT_OTHER),
+    and gives it as the reason, as the Python supervisor does."""
+    from interfaces.can_codec import FAULT_OF_STATUS
+    from interfaces.can_endpoint import BUS_FAULT, OVERLOAD_FAULT
+    from runtime.contracts import SOURCE_ERROR_FAULT
+
+    names = {*FAULT_OF_STATUS.values(), BUS_FAULT, OVERLOAD_FAULT, SOURCE_ERROR_FAULT}
+    assert {"stale_age", "replayed", "impossible_loss", "rx_overload"} <= names
+    ctl = CController()
+    assert set(ctl.lib.faults[1:-1]) == names and ctl.lib.faults[-1] == codegen_c.FAULT_OTHER
+    for name in sorted(names):
+        ctl.reset()
+        d = ctl.step(SensorReading(math.nan, math.nan, math.nan, fresh=False, fault=name))
+        assert ctl.lib.reasons[ctl._decision.reason] == name == d.reason  # the C's own name, not the binding's
+        assert d.state == ControllerState.FALLBACK
 
 
 def test_worked_main_c_and_the_sanitizers_agree_with_the_binding(tmp_path, main_c):
@@ -297,10 +395,37 @@ def test_worked_main_c_and_the_sanitizers_agree_with_the_binding(tmp_path, main_
 
 # --- closed loop on the shared events ---------------------------------------------------------------
 def test_closed_loop_on_every_shared_event_matches_the_python_runtime(shared_runs):
-    py, c, _ = shared_runs
+    py, c, readings = shared_runs
     worst = max(assert_equivalent(p, q) for p, q in zip(py, c))
     assert 0.0 < worst  # float32 arithmetic in two engines: close, not identical
     assert sum(map(len, c)) > 100_000
+    acted = {d.reason for run in py for d in run} & ENVELOPE_REASONS
+    assert acted >= {"envelope_emergency", "envelope_release"}  # the envelope acted, and the same in both
+    # the Python supervisor on the C policy, on the C run's readings: the very same decisions
+    policy = CPolicy()
+    for run, decisions in zip(readings, c):
+        sup = Supervisor(PY_REFERENCE)
+        assert_identical([python_step(sup, policy, r) for r in run], decisions)
+
+
+@pytest.mark.parametrize("envelope", [
+    EnvelopeConfig(actuator_delay_s=0.0),  # no pipeline: k = 0, rho = dt
+    EnvelopeConfig(actuator_delay_s=0.2, sensor_delay_s=0.1, gap_error_m=0.5, relative_speed_error_mps=0.25,
+                   min_gap_m=2.0, slack_rate=0.5, release_margin_m=1.0, release_jerk_mps3=5.0, leader_brake_mps2=9.0,
+                   follower_brake_mps2=7.0, emergency_accel_mps2=-7.5),
+], ids=["no-delay", "wide"])
+def test_c_generated_from_another_envelope_config_computes_what_python_does(tmp_path, envelope):
+    """The envelope's numbers come from the Python config: C generated from a non-default one (k = 0 and
+    k = 3; every parameter changed) gives, on readings hitting every rule, the very decisions of the
+    Python supervisor with that config on the same (C) policy."""
+    config = SupervisorConfig(envelope=envelope)
+    codegen_c.write_sources(default_model_path(), tmp_path, config)
+    readings = random_readings(4000, seed=11)
+    ctl, sup, policy = CController(tmp_path), Supervisor(config), CPolicy(tmp_path)
+    c = [ctl.step(r) for r in readings]
+    assert_identical([python_step(sup, policy, r) for r in readings], c)
+    assert {d.reason for d in c} >= ENVELOPE_REASONS
+    assert min(d.accel_mps2 for d in c) == envelope.emergency_accel_mps2
 
 
 def test_c_command_hash_is_the_same_run_to_run(shared_runs, ngsim_events):
@@ -315,23 +440,41 @@ def test_c_command_hash_is_the_same_run_to_run(shared_runs, ngsim_events):
 
 
 def test_ddpg_c_in_the_runtime_loop_and_cf_runtime(tmp_path):
-    """make_controller("ddpg-c") in runtime.loop.Loop, and cf-runtime --controller ddpg-c: the
-    commands of the C policy behind the Python supervisor, within the bound of ddpg's."""
+    """make_controller("ddpg-c") in runtime.loop.Loop, and cf-runtime --controller ddpg-c, on the bundled
+    scenarios: the C policy behind the Python supervisor behaves as ddpg does."""
     import json
 
     from interfaces.replay import ReplaySource
     from runtime.cli import main
     from runtime.loop import Loop
 
-    runs = {}
-    for name in ("ddpg", "ddpg-c"):  # (without the envelope, whose state can flip on a 1e-7 difference)
-        loop = Loop(make_controller(name), Supervisor(PY_REFERENCE), keep_commands=True)
+    def loop_runs(name: str, config: SupervisorConfig) -> list[RecordingSupervisor]:
+        sups = []
         for ev in scenario_events():
+            sups.append(RecordingSupervisor(config))
             with ReplaySource(ev) as src:
-                loop.run(src)
-        runs[name] = loop
-    assert len(runs["ddpg"].commands) == len(runs["ddpg-c"].commands) > 1000
-    assert np.abs(np.subtract(runs["ddpg"].commands, runs["ddpg-c"].commands)).max() <= COMMAND_TOL_MPS2
+                Loop(make_controller(name), sups[-1]).run(src)
+        return sups
+
+    # envelope off, closed loop: each on its own trajectory, commands within the bound
+    off = {name: loop_runs(name, SupervisorConfig(envelope=OFF)) for name in ("ddpg", "ddpg-c")}
+    for a, b in zip(off["ddpg"], off["ddpg-c"]):
+        assert_equivalent(a.decisions, b.decisions)
+    # envelope on: on the same readings, commands within the bound and the same reasons; closed loop, the
+    # same state and reason sequence and the same trajectory. (Closed loop the commands part by up to
+    # 0.012 m/s^2 where the envelope holds a creeping follower behind the stopped leader of hard_braking:
+    # there its barrier answers a 1e-5 m difference of gap with ~200 (m/s^2)/m, and the two policies'
+    # 1e-5 m/s^2 difference has moved the trajectories by 1e-5 m. See docs/embedded.md.)
+    on = {name: loop_runs(name, PY_REFERENCE) for name in ("ddpg", "ddpg-c")}
+    acted = set()
+    for a, b in zip(on["ddpg"], on["ddpg-c"]):
+        sup, policy = Supervisor(PY_REFERENCE), make_controller("ddpg-c")
+        assert_equivalent(a.decisions, [python_step(sup, policy, r) for r in a.readings])
+        assert [(d.state, d.reason) for d in a.decisions] == [(d.state, d.reason) for d in b.decisions]
+        gap = np.array([[r.spacing_m for r in x.readings] for x in (a, b)])
+        assert np.abs(gap[0] - gap[1]).max() <= 0.005
+        acted |= {d.reason for d in a.decisions} & ENVELOPE_REASONS
+    assert "envelope_limit" in acted and sum(len(x.decisions) for x in on["ddpg"]) > 1000
     out = tmp_path / "s.json"
     assert main(["--source", "replay", "--controller", "ddpg-c", "--event", "0", "--no-rerun", "--no-progress",
                  "--json", str(out)]) == 0

@@ -21,10 +21,12 @@ PINNED: dict[str, tuple[str, str]] = {
     # the same actor re-exported as a float32 graph (cf-export --from-onnx, see MODEL_CARD.md): commands
     # within float32 rounding of the above, so new hashes. The safety envelope (issue 10, on by default)
     # leaves event 0 as it was and acts in two bundled scenarios (hard_braking: the stop behind the standing
-    # leader; stop_and_go: the slow phases): the scenarios' hash before it was 1db1d772c1ca960d...
+    # leader; stop_and_go: the slow phases): the scenarios' hash before it was 1db1d772c1ca960d... The
+    # envelope computing in float32 (as the generated C does; branch c-envelope) moves the commands it sets
+    # by float32 rounding: the scenarios' hash with its float64 rule was b13c17c84f9c9eb7...; event 0 is as it was.
     "485061f98bb0f9a34feb19cbeae2c902aa6eb72be3456c08267ae1fb3213469e": (
         "74af3beb28dbbd231b6069ba202ae52435019abdb18c363c1e98334fc685c8f8",
-        "b13c17c84f9c9eb737f1d80b4117d1ac7c0aac4e39e220cc59b5ce1cf63a8d19",
+        "b3f1b36e8a2f91edad1ff8a681b74474610f21222041b7920ccf8ef74e7d4828",
     ),
 }
 

@@ -36,7 +36,8 @@ from typing import Any
 import numpy as np
 
 from runtime.assets_path import asset_path
-from runtime.contracts import Command, ControllerBase, ControllerState, Decision, Peer, SensorReading, Source
+from runtime.contracts import (SOURCE_ERROR_FAULT, Command, ControllerBase, ControllerState, Decision, Peer,
+                               SensorReading, Source)
 
 HEADER = "cf_controller.h"
 SOURCE = "cf_controller.c"
@@ -157,6 +158,7 @@ class CLibrary:
         lib.cf_controller_set_option.restype = ctypes.c_int
         self.set_option = lib.cf_controller_set_option
         self.OPTION_COLLISION_OVERRIDE = int(self._header_define("CF_OPTION_COLLISION_OVERRIDE"))
+        self.OPTION_ENVELOPE = int(self._header_define("CF_OPTION_ENVELOPE"))
 
     @staticmethod
     def _names(fn) -> list[str]:
@@ -233,9 +235,11 @@ class CDecisionRecord(Decision):
 
 
 class CController:
-    """``cf_controller_step`` over a caller-owned ``cf_state``: one vehicle, as firmware runs it."""
+    """``cf_controller_step`` over a caller-owned ``cf_state``: one vehicle, as firmware runs it.
+    ``envelope``: the safety envelope on (True), off (False), or as generated (None: on by default)."""
 
-    def __init__(self, where: str | Path | None = None, collision_override: bool = False) -> None:
+    def __init__(self, where: str | Path | None = None, collision_override: bool = False,
+                 envelope: bool | None = None) -> None:
         self.lib = load_library(where)
         self.dt_s = self.lib.dt_s()
         self._state = ctypes.create_string_buffer(self.lib.state_size)
@@ -243,8 +247,11 @@ class CController:
         self._decision = CDecision()
         self._reading_p, self._decision_p = ctypes.byref(self._reading), ctypes.byref(self._decision)
         self.lib.init(self._state)
-        if self.lib.set_option(self._state, self.lib.OPTION_COLLISION_OVERRIDE, int(collision_override)) != 0:
-            raise CBuildError(f"{self.lib.source}: cf_controller_set_option refused collision_override")
+        options = {"collision_override": (self.lib.OPTION_COLLISION_OVERRIDE, collision_override),
+                   "envelope": (self.lib.OPTION_ENVELOPE, envelope)}
+        for name, (option, value) in options.items():
+            if value is not None and self.lib.set_option(self._state, option, int(value)) != 0:
+                raise CBuildError(f"{self.lib.source}: cf_controller_set_option refused {name}")
 
     def reset(self) -> None:
         """A new drive (counters kept), like ``Supervisor.reset``."""
@@ -296,7 +303,7 @@ def drive(source: Source, controller: CController | None = None, max_steps: int 
         try:
             reading = source.read()
         except Exception:
-            reading = SensorReading(math.nan, math.nan, math.nan, fresh=False, fault="source_error")
+            reading = SensorReading(math.nan, math.nan, math.nan, fresh=False, fault=SOURCE_ERROR_FAULT)
         if readings is not None:
             readings.append(reading)
         d = ctl.step(reading)

@@ -5,11 +5,13 @@
 
 The weights come from the model's initializers (``ActorWeights.from_onnx``), the period
 and bounds from its metadata, the supervisor's thresholds from
-``runtime.supervisor.SupervisorConfig()`` (so they cannot drift from the Python
-supervisor), the fault names from the sources (``interfaces.can_codec``,
-``interfaces.can_source``, ``runtime.loop``). The templates beside this module
-(``templates/*.in``) hold the C; this module only fills them, deterministically: the
-same model gives the same bytes, and the header states the model's sha256.
+``runtime.supervisor.SupervisorConfig()`` and the safety envelope's numbers from
+``runtime.envelope.envelope_params`` of its ``envelope`` (so they cannot drift from the
+Python supervisor: a config field without a C counterpart is a ``CodegenError`` naming it),
+the fault names from the sources (``interfaces.can_codec``, ``interfaces.can_endpoint``,
+``runtime.contracts``). The templates beside this module (``templates/*.in``) hold the C;
+this module only fills them, deterministically: the same model gives the same bytes, and
+the header states the model's sha256.
 
 Floats are written as the shortest decimal that reads back as the same float32
 (``c_float``), so the C holds exactly the model's numbers.
@@ -19,23 +21,32 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import re
 from importlib import resources
 from pathlib import Path
 from string import Template
 
 import numpy as np
 
+from interfaces.can_codec import FAULT_OF_STATUS
+from interfaces.can_endpoint import BUS_FAULT, OVERLOAD_FAULT
 from runtime import constants as C
 from runtime.atomic import write_text_atomic
+from runtime.contracts import SOURCE_ERROR_FAULT
+from runtime.envelope import REASONS as ENVELOPE_REASONS
+from runtime.envelope import EnvelopeConfig, EnvelopeParams, envelope_params
 from runtime.supervisor import SupervisorConfig
 from train.export.weights import ActorWeights, WeightsError
 
 HEADER = "cf_controller.h"
 SOURCE = "cf_controller.c"
 
-FAULT_NAMES: tuple[str, ...] = ("crc", "dlc", "counter", "range", "bus", "source_error")
-"""``SensorReading.fault`` names the sources write: interfaces.can_codec.FAULT_OF_STATUS's
-values, "bus" (interfaces.can_source) and "source_error" (runtime.loop). Any other name is
+FAULT_NAMES: tuple[str, ...] = tuple(dict.fromkeys([*FAULT_OF_STATUS.values(), BUS_FAULT, OVERLOAD_FAULT,
+                                                    SOURCE_ERROR_FAULT]))
+"""``SensorReading.fault`` names the sources write, taken from where they are defined: the CAN
+receiver's frame verdicts (interfaces.can_codec.FAULT_OF_STATUS: crc, dlc, counter, range,
+stale_age, replayed, impossible_loss), its period verdicts (interfaces.can_endpoint: bus,
+rx_overload) and a read that raised (runtime.contracts: source_error). Any other name is
 CF_FAULT_OTHER in C; the supervisor treats every fault alike."""
 FAULT_OTHER = "fault"
 """The C name of a fault outside FAULT_NAMES (the Python binding reports the reading's own name)."""
@@ -58,10 +69,29 @@ SUPERVISOR_CONSTANTS: tuple[tuple[str, str, str], ...] = (
     ("override_min_gap_m", "CF_OVERRIDE_MIN_GAP_M", "f"),
 )
 """SupervisorConfig field -> C macro, and its kind (u: unsigned count, f: float, b: flag).
-Every field must be here or in NOT_IN_C (``supervisor_constants`` refuses a config with one more)."""
-NOT_IN_C: tuple[str, ...] = ("envelope",)
-"""SupervisorConfig fields the C supervisor does not have yet: the safety envelope (runtime.envelope,
-issue 10) is still to be ported, so the C step equals the Python supervisor with the envelope off."""
+Every field must be here or be ``envelope`` (``supervisor_constants`` refuses a config with one more)."""
+
+ENVELOPE_FIELDS: dict[str, str] = {
+    "enabled": "CF_ENVELOPE_DEFAULT (cf_controller_set_option CF_OPTION_ENVELOPE)",
+    "actuator_delay_s": "CF_ENV_DELAY_S, CF_ENV_RESPONSE_TIME_S, CF_ENV_HISTORY_PERIODS, CF_ENV_HAS_DELAY",
+    "sensor_delay_s": "CF_ENV_DELAY_S, CF_ENV_RESPONSE_TIME_S, CF_ENV_HISTORY_PERIODS, CF_ENV_HAS_DELAY",
+    "leader_brake_mps2": "CF_ENV_TWO_LEADER_BRAKE_MPS2",
+    "follower_brake_mps2": "CF_ENV_TWO_FOLLOWER_BRAKE_MPS2, CF_ENV_BRAKE_HALF_*",
+    "follower_accel_mps2": "CF_ENV_FOLLOWER_ACCEL_MPS2",
+    "emergency_accel_mps2": "CF_ENV_EMERGENCY_ACCEL_MPS2, CF_ENVELOPE_ACCEL_MIN_MPS2",
+    "gap_error_m": "CF_ENV_GAP_ERROR_M",
+    "relative_speed_error_mps": "CF_ENV_RELATIVE_SPEED_ERROR_MPS",
+    "min_gap_m": "CF_ENV_MIN_GAP_M",
+    "slack_rate": "CF_ENV_KEEP_SHARE",
+    "release_margin_m": "CF_ENV_RELEASE_MARGIN_M",
+    "release_jerk_mps3": "CF_ENV_RELEASE_STEP_MPS2",
+}
+"""EnvelopeConfig field -> the C it becomes. The numbers are ``runtime.envelope.EnvelopeParams`` (the
+rule's float32 constants), each written as ``#define CF_ENV_<FIELD>``; every EnvelopeConfig field must be
+here (``envelope_constants`` refuses a config with one more), and every EnvelopeParams field must be used by
+the C template (else the C would lack a part of the rule)."""
+ENVELOPE_C_REASONS: tuple[str, ...] = ("envelope_limit", "envelope_emergency", "envelope_release")
+"""The envelope's reasons the C template names (CF_REASON_ENVELOPE_*), in runtime.envelope.REASONS's order."""
 
 
 class CodegenError(ValueError):
@@ -94,8 +124,8 @@ def _rows(values: np.ndarray, per_line: int = 4, indent: str = "    ") -> str:
 
 
 def supervisor_constants(config: SupervisorConfig) -> list[tuple[str, str, str]]:
-    """(C macro, C value, Python field = value) for every field of ``config``."""
-    fields = [f.name for f in dataclasses.fields(config) if f.name not in NOT_IN_C]
+    """(C macro, C value, Python field = value) for every field of ``config`` but its envelope."""
+    fields = [f.name for f in dataclasses.fields(config) if f.name != "envelope"]
     known = [f for f, _, _ in SUPERVISOR_CONSTANTS]
     if sorted(fields) != sorted(known):
         raise CodegenError(f"SupervisorConfig fields {sorted(set(fields) ^ set(known))} have no C counterpart "
@@ -105,6 +135,35 @@ def supervisor_constants(config: SupervisorConfig) -> list[tuple[str, str, str]]
         value = getattr(config, field)
         text = {"u": lambda v: f"{int(v)}u", "f": c_macro_float, "b": lambda v: "1" if v else "0"}[kind](value)
         out.append((macro, text, f"{field} = {value!r}"))
+    return out
+
+
+def envelope_constants(config: EnvelopeConfig, dt_s: float) -> list[tuple[str, str, str]]:
+    """(C macro, C value, Python name = value) of the envelope's rule constants for ``config`` at the
+    period ``dt_s``: ``envelope_params``'s fields, which the Python rule computes with too."""
+    fields = sorted(f.name for f in dataclasses.fields(config))
+    if fields != sorted(ENVELOPE_FIELDS):
+        raise CodegenError(f"EnvelopeConfig fields {sorted(set(fields) ^ set(ENVELOPE_FIELDS))} have no C "
+                           "counterpart (add them to runtime.envelope.EnvelopeParams, "
+                           "train.export.codegen_c.ENVELOPE_FIELDS and the C template)")
+    if tuple(ENVELOPE_REASONS[1:]) != ENVELOPE_C_REASONS:
+        raise CodegenError(f"runtime.envelope.REASONS {ENVELOPE_REASONS[1:]} differ from the C template's "
+                           f"{ENVELOPE_C_REASONS}")
+    params = envelope_params(config, dt_s)
+    template = _template("cf_supervisor.c.in").template
+    out = [("CF_ENVELOPE_DEFAULT", "1" if config.enabled else "0", f"enabled = {config.enabled!r}")]
+    for f in dataclasses.fields(EnvelopeParams):
+        macro, value = f"CF_ENV_{f.name.upper()}", getattr(params, f.name)
+        if not re.search(rf"\b{macro}\b", template):
+            raise CodegenError(f"runtime.envelope.EnvelopeParams.{f.name} is not used by the C template "
+                               f"(train/export/templates/cf_supervisor.c.in has no {macro})")
+        if isinstance(value, (bool, np.bool_)):
+            text = "1" if value else "0"
+        elif isinstance(value, (int, np.integer)):
+            text = str(int(value))
+        else:
+            text = c_macro_float(value)
+        out.append((macro, text, f"{f.name} = {value}"))
     return out
 
 
@@ -142,8 +201,10 @@ def generate(model_path: str | Path, config: SupervisorConfig = SupervisorConfig
         raise CodegenError(f"{path}: bounds [{lo}, {hi}] differ from the supervisor's "
                            f"[{C.ACCEL_MIN_MPS2}, {C.ACCEL_MAX_MPS2}]")
     consts = supervisor_constants(config)
+    env_consts = envelope_constants(config.envelope, dt_s)
+    params = envelope_params(config.envelope, dt_s)
     faults = list(FAULT_NAMES) + ["other"]
-    reasons = [f"fault_{n}" for n in faults] + list(SUPERVISOR_REASONS)
+    reasons = [f"fault_{n}" for n in faults] + list(SUPERVISOR_REASONS) + list(ENVELOPE_C_REASONS)
     common = {
         "model_file": path.name,
         "model_sha256": hashlib.sha256(blob).hexdigest(),
@@ -158,12 +219,16 @@ def generate(model_path: str | Path, config: SupervisorConfig = SupervisorConfig
         dt_s=f"{dt_s:g}", dt_s_c=c_macro_float(dt_s),
         accel_min=f"{lo:g}", accel_max=f"{hi:g}", accel_min_c=c_macro_float(lo), accel_max_c=c_macro_float(hi),
         supervisor_comment="\n".join(f" *     {doc}" for _, _, doc in consts),
+        envelope_comment="\n".join(f" *     {f.name} = {getattr(config.envelope, f.name)!r}"
+                                    for f in dataclasses.fields(config.envelope)),
+        envelope_min=f"{config.envelope.emergency_accel_mps2:g}",
+        envelope_min_c=c_macro_float(config.envelope.emergency_accel_mps2),
+        envelope_default="on" if config.envelope.enabled else "off",
+        history_slots=max(params.history_periods, 1),
         fault_enum=_enum("CF_FAULT_", faults, "CF_FAULT_COUNT"),
         reason_enum=_enum("CF_REASON_", reasons, "CF_REASON_COUNT"),
-        state_fields="",
     )
     supervisor = _template("cf_supervisor.c.in").substitute(
-        reset_fields="",
         zero_interventions="\n".join(f"    s->interventions[{i}] = 0u;" for i in range(len(reasons) + 1)))
     source = _template(SOURCE + ".in").substitute(
         common,
@@ -176,8 +241,9 @@ def generate(model_path: str | Path, config: SupervisorConfig = SupervisorConfig
         out_bias=c_float(w.out_bias[0]),
         accel_bound_c=c_float(w.accel_bound_mps2),
         supervisor_constants="\n".join(f"#define {m} {v} /* {doc} */" for m, v, doc in consts),
+        envelope_constants="\n".join(f"#define {m} {v} /* {doc} */" for m, v, doc in env_consts),
         reason_cases=_cases("CF_REASON_", list(zip(reasons, list(FAULT_NAMES) + [FAULT_OTHER]
-                                                       + list(SUPERVISOR_REASONS)))),
+                                                       + list(SUPERVISOR_REASONS) + list(ENVELOPE_C_REASONS)))),
         fault_cases=_cases("CF_FAULT_", list(zip(faults, list(FAULT_NAMES) + [FAULT_OTHER]))),
         supervisor_code=supervisor.rstrip("\n"),
     )

@@ -81,6 +81,32 @@ static const float CF_ACCEL_BOUND_MPS2 = 3e+00f;
 #define CF_OVERRIDE_REACTION_S 1e-01f /* override_reaction_s = 0.1 */
 #define CF_OVERRIDE_MIN_GAP_M 2e+00f /* override_min_gap_m = 2.0 */
 
+/* ---- the safety envelope's numbers: runtime.envelope.envelope_params (float32) ------ */
+#define CF_ENVELOPE_DEFAULT 1 /* enabled = True */
+#define CF_ENV_HISTORY_PERIODS 2 /* history_periods = 2 */
+#define CF_ENV_HAS_DELAY 1 /* has_delay = True */
+#define CF_ENV_DT_S 1e-01f /* dt_s = 0.10000000149011612 */
+#define CF_ENV_HALF_DT_S 5e-02f /* half_dt_s = 0.05000000074505806 */
+#define CF_ENV_DELAY_S 1.5e-01f /* delay_s = 0.15000000596046448 */
+#define CF_ENV_HALF_DELAY_S 7.5e-02f /* half_delay_s = 0.07500000298023224 */
+#define CF_ENV_RESPONSE_TIME_S 2.5e-01f /* response_time_s = 0.25 */
+#define CF_ENV_HALF_RESPONSE_TIME_S 1.25e-01f /* half_response_time_s = 0.125 */
+#define CF_ENV_BRAKE_HALF_DT 4e-01f /* brake_half_dt = 0.4000000059604645 */
+#define CF_ENV_BRAKE_HALF_DT_SQ 1.6e-01f /* brake_half_dt_sq = 0.1599999964237213 */
+#define CF_ENV_BRAKE_HALF_RHO 1e+00f /* brake_half_rho = 1.0 */
+#define CF_ENV_BRAKE_HALF_RHO_SQ 1e+00f /* brake_half_rho_sq = 1.0 */
+#define CF_ENV_TWO_FOLLOWER_BRAKE_MPS2 1.6e+01f /* two_follower_brake_mps2 = 16.0 */
+#define CF_ENV_TWO_LEADER_BRAKE_MPS2 1.6e+01f /* two_leader_brake_mps2 = 16.0 */
+#define CF_ENV_FOLLOWER_ACCEL_MPS2 3e+00f /* follower_accel_mps2 = 3.0 */
+#define CF_ENV_EMERGENCY_ACCEL_MPS2 (-8e+00f) /* emergency_accel_mps2 = -8.0 */
+#define CF_ENV_POLICY_MIN_ACCEL_MPS2 (-3e+00f) /* policy_min_accel_mps2 = -3.0 */
+#define CF_ENV_GAP_ERROR_M 0e+00f /* gap_error_m = 0.0 */
+#define CF_ENV_RELATIVE_SPEED_ERROR_MPS 0e+00f /* relative_speed_error_mps = 0.0 */
+#define CF_ENV_MIN_GAP_M 1e+00f /* min_gap_m = 1.0 */
+#define CF_ENV_RELEASE_MARGIN_M 5e-01f /* release_margin_m = 0.5 */
+#define CF_ENV_KEEP_SHARE 7e-01f /* keep_share = 0.699999988079071 */
+#define CF_ENV_RELEASE_STEP_MPS2 1e+00f /* release_step_mps2 = 1.0 */
+
 /* ---- float helpers (no libm, so results do not depend on the C library) ---------- */
 static int cf_isfinite(float x)
 {
@@ -90,6 +116,89 @@ static int cf_isfinite(float x)
 static float cf_absf(float x)
 {
     return x < 0.0f ? -x : x;
+}
+
+static float cf_maxf(float a, float b)
+{
+    return b > a ? b : a; /* Python's max(a, b): the first of equals */
+}
+
+static float cf_minf(float a, float b)
+{
+    return b < a ? b : a; /* Python's min(a, b) */
+}
+
+static uint32_t cf_bits_of_float(float x)
+{
+    union {
+        float f;
+        uint32_t u;
+    } b;
+    b.f = x;
+    return b.u;
+}
+
+static float cf_float_of_bits(uint32_t bits)
+{
+    union {
+        float f;
+        uint32_t u;
+    } b;
+    b.u = bits;
+    return b.f;
+}
+
+#define CF_INF_BITS 0x7f800000u     /* +inf */
+#define CF_NEG_INF_BITS 0xff800000u /* -inf */
+
+/* sqrt of a positive normal float (its bits): the digit-by-digit square root of the
+ * significand in 32-bit integers (the method of fdlibm's e_sqrtf.c, rounding to nearest
+ * only). q gets 25 bits, the last one the rounding bit; the remainder m says whether the root
+ * is exact (a tie cannot happen: a root is never halfway between two floats). */
+static float cf_sqrtf_normal(uint32_t ix)
+{
+    const uint32_t e = ix >> 23; /* biased exponent, 1..254 */
+    uint32_t m = (ix & 0x007fffffu) | 0x00800000u;
+    uint32_t q = 0u;
+    uint32_t s = 0u;
+    uint32_t r = 0x01000000u;
+    int32_t i;
+    if ((e & 1u) == 0u) {
+        m += m; /* an odd unbiased exponent: take one factor 2 into the significand */
+    }
+    m += m;
+    for (i = 0; i < 25; ++i) {
+        const uint32_t t = s + r;
+        if (t <= m) {
+            s = t + r;
+            m -= t;
+            q += r;
+        }
+        m += m;
+        r >>= 1;
+    }
+    if (m != 0u) {
+        q += q & 1u; /* round to nearest */
+    }
+    return cf_float_of_bits((q >> 1) + ((((e + 127u) >> 1) - 1u) << 23));
+}
+
+/* sqrt(x), correctly rounded (what IEEE 754 requires of sqrt, so the same bits as numpy's
+ * float32 sqrt and an FPU's): +-0 and +inf are themselves, a negative x or NaN gives NaN, a
+ * subnormal x is scaled by 2^24 first and its root by 2^-12 (both exact). */
+static float cf_sqrtf(float x)
+{
+    const uint32_t ix = cf_bits_of_float(x);
+    if (ix == 0u || ix == 0x80000000u || ix == CF_INF_BITS) {
+        return x;
+    }
+    if (ix > CF_INF_BITS) {
+        return cf_float_of_bits(0x7fc00000u); /* NaN */
+    }
+    if (ix < 0x00800000u) {
+        return cf_sqrtf_normal(cf_bits_of_float(x * 1.6777216e+07f)) * 2.44140625e-04f;
+    }
+    return cf_sqrtf_normal(ix);
 }
 
 static float cf_clampf(float x, float lo, float hi)
@@ -197,8 +306,16 @@ const char *cf_reason_name(int32_t reason)
         return "counter";
     case CF_REASON_FAULT_RANGE:
         return "range";
+    case CF_REASON_FAULT_STALE_AGE:
+        return "stale_age";
+    case CF_REASON_FAULT_REPLAYED:
+        return "replayed";
+    case CF_REASON_FAULT_IMPOSSIBLE_LOSS:
+        return "impossible_loss";
     case CF_REASON_FAULT_BUS:
         return "bus";
+    case CF_REASON_FAULT_RX_OVERLOAD:
+        return "rx_overload";
     case CF_REASON_FAULT_SOURCE_ERROR:
         return "source_error";
     case CF_REASON_FAULT_OTHER:
@@ -221,6 +338,12 @@ const char *cf_reason_name(int32_t reason)
         return "clamp";
     case CF_REASON_COLLISION_OVERRIDE:
         return "collision_override";
+    case CF_REASON_ENVELOPE_LIMIT:
+        return "envelope_limit";
+    case CF_REASON_ENVELOPE_EMERGENCY:
+        return "envelope_emergency";
+    case CF_REASON_ENVELOPE_RELEASE:
+        return "envelope_release";
     default:
         return "";
     }
@@ -237,8 +360,16 @@ const char *cf_fault_name(int32_t fault)
         return "counter";
     case CF_FAULT_RANGE:
         return "range";
+    case CF_FAULT_STALE_AGE:
+        return "stale_age";
+    case CF_FAULT_REPLAYED:
+        return "replayed";
+    case CF_FAULT_IMPOSSIBLE_LOSS:
+        return "impossible_loss";
     case CF_FAULT_BUS:
         return "bus";
+    case CF_FAULT_RX_OVERLOAD:
+        return "rx_overload";
     case CF_FAULT_SOURCE_ERROR:
         return "source_error";
     case CF_FAULT_OTHER:
@@ -248,7 +379,7 @@ const char *cf_fault_name(int32_t fault)
     }
 }
 
-/* ---- the supervisor: runtime/supervisor.py, rule for rule ---------------------------- */
+/* ---- the supervisor: runtime/supervisor.py, rule for rule, in its float32 arithmetic ---- */
 
 /* What check_input concluded this period (runtime InputVerdict). */
 typedef struct {
@@ -262,6 +393,18 @@ typedef struct {
 static uint32_t cf_inc(uint32_t n)
 {
     return n == 0xFFFFFFFFu ? n : n + 1u; /* saturating: a counter never wraps to zero */
+}
+
+/* The envelope's memory at the start of a drive (Envelope.reset): the pipeline is taken to
+ * hold the most the follower can do, no plan is known, the envelope has not acted. */
+static void cf_envelope_reset(cf_state *s)
+{
+    int32_t i;
+    for (i = 0; i < CF_ENVELOPE_HISTORY_SLOTS; ++i) {
+        s->envelope_history_mps2[i] = CF_ENV_FOLLOWER_ACCEL_MPS2;
+    }
+    s->envelope_slack_m = cf_float_of_bits(CF_INF_BITS);
+    s->envelope_engaged = 0;
 }
 
 uint32_t cf_state_size(void)
@@ -282,7 +425,7 @@ cf_status cf_controller_reset(cf_state *s)
     s->has_last_valid = 0;
     s->periods_without_valid = 0u;
     s->valid_streak = 0u;
-
+    cf_envelope_reset(s);
     return CF_OK;
 }
 
@@ -310,10 +453,19 @@ cf_status cf_controller_init(cf_state *s)
     s->interventions[14] = 0u;
     s->interventions[15] = 0u;
     s->interventions[16] = 0u;
+    s->interventions[17] = 0u;
+    s->interventions[18] = 0u;
+    s->interventions[19] = 0u;
+    s->interventions[20] = 0u;
+    s->interventions[21] = 0u;
+    s->interventions[22] = 0u;
+    s->interventions[23] = 0u;
     s->fallback_entries = 0u;
     s->fallback_steps = 0u;
     s->override_steps = 0u;
+    s->envelope_steps = 0u;
     s->collision_override = CF_COLLISION_OVERRIDE_DEFAULT;
+    s->envelope = CF_ENVELOPE_DEFAULT;
     return cf_controller_reset(s);
 }
 
@@ -324,6 +476,11 @@ cf_status cf_controller_set_option(cf_state *s, int32_t option, int32_t value)
     }
     if (option == CF_OPTION_COLLISION_OVERRIDE) {
         s->collision_override = value != 0;
+        return CF_OK;
+    }
+    if (option == CF_OPTION_ENVELOPE) {
+        s->envelope = value != 0;
+        cf_envelope_reset(s); /* its memory starts afresh, as a new Supervisor's */
         return CF_OK;
     }
     return CF_ERROR_OPTION;
@@ -386,17 +543,16 @@ static cf_verdict cf_check_input(cf_state *s, const cf_reading *in)
 }
 
 /* True when the follower could not stop behind the leader if both braked now
- * (Supervisor.stopping_distance_violated). */
+ * (Supervisor.stopping_distance_violated, operation for operation). */
 static int cf_stopping_distance_violated(const cf_verdict *v)
 {
     const float v_f = v->follower_speed_mps;
     float v_l = v_f + v->relative_speed_mps;
-    const float b = CF_OVERRIDE_BRAKE_MPS2;
+    const float two_b = CF_OVERRIDE_BRAKE_MPS2 + CF_OVERRIDE_BRAKE_MPS2;
     if (v_l < 0.0f) {
         v_l = 0.0f;
     }
-    return v->spacing_m + v_l * v_l / (2.0f * b)
-           < v_f * CF_OVERRIDE_REACTION_S + v_f * v_f / (2.0f * b) + CF_OVERRIDE_MIN_GAP_M;
+    return v->spacing_m + v_l * v_l / two_b < v_f * CF_OVERRIDE_REACTION_S + v_f * v_f / two_b + CF_OVERRIDE_MIN_GAP_M;
 }
 
 /* The fallback: toward CF_FALLBACK_ACCEL_MPS2 by at most jerk * dt per period; a command
@@ -411,11 +567,179 @@ static float cf_ramp(const cf_state *s)
     return next > CF_FALLBACK_ACCEL_MPS2 ? next : CF_FALLBACK_ACCEL_MPS2;
 }
 
-/* Bad command, clamp, override, the fallback ramp and the final bound (Supervisor.decide). */
+/* ---- the safety envelope: runtime/envelope.py, steps E1-E7, operation for operation ---- */
+
+typedef struct {
+    float distance_m;
+    float speed_mps;
+} cf_motion;
+
+/* T: a car at speed v accelerating at a for t_s (stopping at 0): distance and end speed (_travel). */
+static cf_motion cf_travel(float v, float a, float t_s, float half_t_s)
+{
+    cf_motion m;
+    const float w = v + a * t_s;
+    if (w >= 0.0f) {
+        m.distance_m = (v + w) * half_t_s;
+        m.speed_mps = w;
+    } else {
+        m.distance_m = v * v / -(a + a);
+        m.speed_mps = 0.0f;
+    }
+    return m;
+}
+
+/* F: the largest a such that "a during t_s, then CF_ENV_TWO_FOLLOWER_BRAKE_MPS2 / 2 to a
+ * stop" travels at most budget_m; -inf where none does (_max_accel_then_brake). */
+static float cf_max_accel_then_brake(float v, float budget_m, float t_s, float half_t_s, float half_bt,
+                                     float half_bt_sq)
+{
+    const float q = budget_m - v * half_t_s;
+    if (q >= 0.0f) {
+        const float w = cf_sqrtf(half_bt_sq + CF_ENV_TWO_FOLLOWER_BRAKE_MPS2 * q) - half_bt;
+        return (w - v) / t_s;
+    }
+    if (budget_m > 0.0f) {
+        return -(v * v) / (budget_m + budget_m); /* the follower must stop within t_s */
+    }
+    return cf_float_of_bits(CF_NEG_INF_BITS);
+}
+
+/* Step 1: how far the follower may still travel (_budget_m). */
+static float cf_budget_m(float gap_m, float leader_mps, float extra_gap_m)
+{
+    return (gap_m - (CF_ENV_MIN_GAP_M + extra_gap_m)) + leader_mps * leader_mps / CF_ENV_TWO_LEADER_BRAKE_MPS2;
+}
+
+/* M: steps 1-3, the largest safe command keeping extra_gap_m more (_max_safe_accel). */
+static float cf_max_safe_accel(float gap_m, float v, float v_l, float recent_mps2, float extra_gap_m)
+{
+    const float budget = cf_budget_m(gap_m, v_l, extra_gap_m);
+    const float a1 = cf_max_accel_then_brake(v, budget, CF_ENV_RESPONSE_TIME_S, CF_ENV_HALF_RESPONSE_TIME_S,
+                                             CF_ENV_BRAKE_HALF_RHO, CF_ENV_BRAKE_HALF_RHO_SQ);
+#if CF_ENV_HAS_DELAY
+    const cf_motion m1 = cf_travel(v, recent_mps2, CF_ENV_DELAY_S, CF_ENV_HALF_DELAY_S);
+    const float a2 = cf_minf(cf_max_accel_then_brake(m1.speed_mps, budget - m1.distance_m, CF_ENV_DT_S,
+                                                     CF_ENV_HALF_DT_S, CF_ENV_BRAKE_HALF_DT,
+                                                     CF_ENV_BRAKE_HALF_DT_SQ), recent_mps2);
+    return a1 >= recent_mps2 ? a1 : a2;
+#else
+    (void)recent_mps2;
+    return a1;
+#endif
+}
+
+/* P: the follower's travel along the plan accel_mps2 certifies (_plan_travel). */
+static float cf_plan_travel_m(float v, float accel_mps2, float recent_mps2)
+{
+#if CF_ENV_HAS_DELAY
+    const cf_motion m1 = cf_travel(v, cf_maxf(recent_mps2, accel_mps2), CF_ENV_DELAY_S, CF_ENV_HALF_DELAY_S);
+    const cf_motion m2 = cf_travel(m1.speed_mps, accel_mps2, CF_ENV_DT_S, CF_ENV_HALF_DT_S);
+    const float x = m1.distance_m + m2.distance_m;
+#else
+    const cf_motion m2 = cf_travel(v, accel_mps2, CF_ENV_DT_S, CF_ENV_HALF_DT_S);
+    const float x = m2.distance_m;
+    (void)recent_mps2;
+#endif
+    return x + m2.speed_mps * m2.speed_mps / CF_ENV_TWO_FOLLOWER_BRAKE_MPS2;
+}
+
+/* R: the largest command sent in the last k periods (-inf without a delay). */
+static float cf_recent_max_mps2(const cf_state *s)
+{
+#if CF_ENV_HISTORY_PERIODS > 0
+    float r = s->envelope_history_mps2[0];
+    int32_t i;
+    for (i = 1; i < CF_ENV_HISTORY_PERIODS; ++i) {
+        r = cf_maxf(r, s->envelope_history_mps2[i]);
+    }
+    return r;
+#else
+    (void)s;
+    return cf_float_of_bits(CF_NEG_INF_BITS);
+#endif
+}
+
+/* What the envelope concluded this period (envelope_step's results). */
+typedef struct {
+    float accel_mps2;  /* the command, where reason is not CF_REASON_NONE */
+    int32_t reason;    /* CF_REASON_NONE, _ENVELOPE_LIMIT, _ENVELOPE_EMERGENCY or _ENVELOPE_RELEASE */
+    int32_t engaged;   /* it lowered the command */
+    float budget_m;    /* B0, for the slack of step E7 */
+    float speed_mps;   /* v */
+    float recent_mps2; /* R */
+} cf_envelope_verdict;
+
+/* Steps E1-E6 on the verdict's observation and the command u (envelope_step). */
+static cf_envelope_verdict cf_envelope_limit(const cf_state *s, const cf_verdict *in, float u)
+{
+    cf_envelope_verdict e;
+    const float gap = in->spacing_m - CF_ENV_GAP_ERROR_M; /* E1 */
+    const float v = cf_maxf(in->follower_speed_mps, 0.0f);
+    const float v_l = cf_maxf((in->follower_speed_mps + in->relative_speed_mps) - CF_ENV_RELATIVE_SPEED_ERROR_MPS,
+                              0.0f);
+    const float slack = s->envelope_slack_m;
+    const float keep = slack < cf_float_of_bits(CF_INF_BITS) ? CF_ENV_KEEP_SHARE * cf_maxf(slack, 0.0f) : 0.0f;
+    const float recent = cf_recent_max_mps2(s);
+    const float c_rate = cf_max_safe_accel(gap, v, v_l, recent, keep); /* E3 */
+    const float c_hold = cf_max_safe_accel(gap, v, v_l, recent, CF_ENV_RELEASE_MARGIN_M);
+    float c_star = cf_max_safe_accel(gap, v, v_l, recent, 0.0f);
+    float bound;
+    float out;
+    float cap;
+    c_star = cf_maxf(c_rate, cf_minf(c_star, CF_ENV_POLICY_MIN_ACCEL_MPS2)); /* E4: barrier rate */
+    if (s->envelope_engaged) {
+        c_star = cf_minf(c_star, cf_maxf(c_hold, 0.0f)); /* E4: hysteresis */
+    }
+    bound = cf_maxf(c_star, CF_ENV_EMERGENCY_ACCEL_MPS2); /* E5 */
+    out = cf_minf(u, bound);
+    e.reason = CF_REASON_NONE;
+    if (out < u) {
+        e.reason = bound < CF_ENV_POLICY_MIN_ACCEL_MPS2 ? CF_REASON_ENVELOPE_EMERGENCY : CF_REASON_ENVELOPE_LIMIT;
+    }
+    cap = s->last_command_mps2 + CF_ENV_RELEASE_STEP_MPS2; /* E6: rate-limited release */
+    if (s->envelope_engaged && out > cap) {
+        out = cap;
+        e.reason = CF_REASON_ENVELOPE_RELEASE;
+    }
+    e.accel_mps2 = out;
+    e.engaged = out < u;
+    e.budget_m = cf_budget_m(gap, v_l, 0.0f);
+    e.speed_mps = v;
+    e.recent_mps2 = recent;
+    return e;
+}
+
+/* Step E7 (Envelope.sent): the command finally sent enters the pipeline; the slack of the plan
+ * it certifies when the envelope judged this period (judged != 0), else none is known. */
+static void cf_envelope_sent(cf_state *s, const cf_envelope_verdict *judged, float sent_mps2)
+{
+    float slack = cf_float_of_bits(CF_INF_BITS);
+    if (judged != 0) {
+        const float x = judged->budget_m - cf_plan_travel_m(judged->speed_mps, sent_mps2, judged->recent_mps2);
+        if (cf_isfinite(x)) {
+            slack = x;
+        }
+    }
+    s->envelope_slack_m = slack;
+#if CF_ENV_HISTORY_PERIODS > 0
+    {
+        int32_t i;
+        for (i = 0; i + 1 < CF_ENV_HISTORY_PERIODS; ++i) {
+            s->envelope_history_mps2[i] = s->envelope_history_mps2[i + 1];
+        }
+        s->envelope_history_mps2[CF_ENV_HISTORY_PERIODS - 1] = sent_mps2;
+    }
+#endif
+}
+
+/* Bad command, clamp, override, the envelope, the fallback ramp and the final bound (Supervisor.decide). */
 static void cf_decide(cf_state *s, const cf_verdict *v, int32_t policy_ran, float raw_mps2, cf_decision *out)
 {
     int32_t reason = v->reason;
     float accel;
+    cf_envelope_verdict env = {0.0f, CF_REASON_NONE, 0, 0.0f, 0.0f, 0.0f};
+    int32_t judged = 0;
     if (reason == CF_REASON_NONE && policy_ran && !cf_isfinite(raw_mps2)) {
         reason = CF_REASON_POLICY_NONFINITE;
     }
@@ -439,14 +763,28 @@ static void cf_decide(cf_state *s, const cf_verdict *v, int32_t policy_ran, floa
             s->mode = CF_MODE_OVERRIDE;
             s->override_steps = cf_inc(s->override_steps);
         }
+        if (s->envelope) {
+            env = cf_envelope_limit(s, v, accel);
+            judged = 1;
+            s->envelope_engaged = env.engaged;
+            if (env.reason != CF_REASON_NONE) {
+                reason = env.reason;
+                accel = env.accel_mps2;
+                s->mode = CF_MODE_OVERRIDE;
+                s->envelope_steps = cf_inc(s->envelope_steps);
+            }
+        }
     }
     /* belt and braces: whatever happened above, the actuator gets a bounded finite number */
     if (!cf_isfinite(accel)) {
         accel = CF_FALLBACK_ACCEL_MPS2;
     }
-    accel = cf_clampf(accel, CF_ACCEL_MIN_MPS2, CF_ACCEL_MAX_MPS2);
+    accel = cf_clampf(accel, s->envelope ? CF_ENV_EMERGENCY_ACCEL_MPS2 : CF_ACCEL_MIN_MPS2, CF_ACCEL_MAX_MPS2);
     if (reason != CF_REASON_NONE) {
         s->interventions[reason] = cf_inc(s->interventions[reason]);
+    }
+    if (s->envelope) {
+        cf_envelope_sent(s, judged ? &env : 0, accel);
     }
     s->last_command_mps2 = accel;
     out->accel_mps2 = accel;

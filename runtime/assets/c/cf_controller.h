@@ -7,8 +7,9 @@
  *   preset           fast (seed 1; personality none)
  *   policy           (state - offset) / scale -> 30 ReLU -> tanh * 3 m/s^2
  *   control period   0.1 s: call cf_controller_step once per period
- *   command bounds   [-3, 3] m/s^2 (the paper's; the supervisor never exceeds them)
- *   supervisor       runtime.supervisor.SupervisorConfig defaults:
+ *   command bounds   [-3, 3] m/s^2 (the paper's, the policy's); only the safety envelope
+ *                    brakes harder, down to -8 m/s^2 (CF_ENVELOPE_ACCEL_MIN_MPS2)
+ *   supervisor       runtime.supervisor.SupervisorConfig:
  *     stale_periods = 3
  *     recovery_frames = 3
  *     fallback_accel_mps2 = -2.0
@@ -20,9 +21,23 @@
  *     override_brake_mps2 = 3.0
  *     override_reaction_s = 0.1
  *     override_min_gap_m = 2.0
+ *   safety envelope  runtime.envelope.EnvelopeConfig (on by default: CF_OPTION_ENVELOPE):
+ *     enabled = True
+ *     actuator_delay_s = 0.15
+ *     sensor_delay_s = 0.0
+ *     leader_brake_mps2 = 8.0
+ *     follower_brake_mps2 = 8.0
+ *     follower_accel_mps2 = 3.0
+ *     emergency_accel_mps2 = -8.0
+ *     gap_error_m = 0.0
+ *     relative_speed_error_mps = 0.0
+ *     min_gap_m = 1.0
+ *     slack_rate = 0.3
+ *     release_margin_m = 0.5
+ *     release_jerk_mps3 = 10.0
  *
- * No malloc, no mutable globals, no recursion, no VLAs, no I/O and no libm (tanh is in
- * cf_controller.c): all state lives in a cf_state that the caller owns, so one cf_state
+ * No malloc, no mutable globals, no recursion, no VLAs, no I/O and no libm (tanh and sqrt
+ * are in cf_controller.c): all state lives in a cf_state that the caller owns, so one cf_state
  * per vehicle, and the functions are reentrant across states.
  */
 #ifndef CF_CONTROLLER_H
@@ -38,6 +53,8 @@ extern "C" {
 #define CF_DT_S 1e-01f
 #define CF_ACCEL_MIN_MPS2 (-3e+00f)
 #define CF_ACCEL_MAX_MPS2 3e+00f
+#define CF_ENVELOPE_ACCEL_MIN_MPS2 (-8e+00f) /* the envelope's emergency braking: the actuator must take it */
+#define CF_ENVELOPE_HISTORY_SLOTS 2 /* commands the envelope remembers (k, at least 1) */
 
 /* Sent with every command (runtime ControllerState; the DBC's CONTROLLER_STATE). */
 enum cf_mode {
@@ -53,7 +70,11 @@ enum cf_fault {
     CF_FAULT_DLC,
     CF_FAULT_COUNTER,
     CF_FAULT_RANGE,
+    CF_FAULT_STALE_AGE,
+    CF_FAULT_REPLAYED,
+    CF_FAULT_IMPOSSIBLE_LOSS,
     CF_FAULT_BUS,
+    CF_FAULT_RX_OVERLOAD,
     CF_FAULT_SOURCE_ERROR,
     CF_FAULT_OTHER,
     CF_FAULT_COUNT
@@ -66,7 +87,11 @@ enum cf_reason {
     CF_REASON_FAULT_DLC,
     CF_REASON_FAULT_COUNTER,
     CF_REASON_FAULT_RANGE,
+    CF_REASON_FAULT_STALE_AGE,
+    CF_REASON_FAULT_REPLAYED,
+    CF_REASON_FAULT_IMPOSSIBLE_LOSS,
     CF_REASON_FAULT_BUS,
+    CF_REASON_FAULT_RX_OVERLOAD,
     CF_REASON_FAULT_SOURCE_ERROR,
     CF_REASON_FAULT_OTHER,
     CF_REASON_NONFINITE,
@@ -78,11 +103,15 @@ enum cf_reason {
     CF_REASON_POLICY_NONFINITE,
     CF_REASON_CLAMP,
     CF_REASON_COLLISION_OVERRIDE,
+    CF_REASON_ENVELOPE_LIMIT,
+    CF_REASON_ENVELOPE_EMERGENCY,
+    CF_REASON_ENVELOPE_RELEASE,
     CF_REASON_COUNT
 };
 
 /* Options of cf_controller_set_option. */
 #define CF_OPTION_COLLISION_OVERRIDE 0 /* the stopping-distance override: 0 off (default), 1 on */
+#define CF_OPTION_ENVELOPE 1           /* the safety envelope: 1 on (default on), 0 off; its memory restarts */
 
 typedef enum {
     CF_OK = 0,
@@ -102,7 +131,8 @@ typedef struct {
 
 /* What to send this period, and why. */
 typedef struct {
-    float accel_mps2;        /* the command: always finite, within [CF_ACCEL_MIN_MPS2, CF_ACCEL_MAX_MPS2] */
+    float accel_mps2;        /* the command: always finite, within [CF_ACCEL_MIN_MPS2, CF_ACCEL_MAX_MPS2], or down
+                              * to CF_ENVELOPE_ACCEL_MIN_MPS2 when the envelope brakes (CF_REASON_ENVELOPE_EMERGENCY) */
     float policy_accel_mps2; /* the policy's raw output (0 when it did not run) */
     int32_t policy_ran;      /* nonzero: the input was usable and the policy ran */
     int32_t mode;            /* enum cf_mode */
@@ -121,12 +151,16 @@ typedef struct {
     int32_t has_last_valid;
     uint32_t periods_without_valid; /* consecutive periods without a valid fresh frame */
     uint32_t valid_streak;          /* consecutive valid fresh frames */
-
     int32_t collision_override;     /* CF_OPTION_COLLISION_OVERRIDE */
+    int32_t envelope;               /* CF_OPTION_ENVELOPE */
+    int32_t envelope_engaged;       /* the envelope lowered the last command (its release is then ramped) */
+    float envelope_slack_m;         /* slack of the plan the last command certified, m (+inf: none known) */
+    float envelope_history_mps2[CF_ENVELOPE_HISTORY_SLOTS]; /* the commands sent in the last k periods, oldest first */
     uint32_t interventions[CF_REASON_COUNT]; /* periods in which each rule fired, over all drives */
     uint32_t fallback_entries;      /* entries into CF_MODE_FALLBACK */
     uint32_t fallback_steps;        /* periods spent in it */
-    uint32_t override_steps;        /* periods in CF_MODE_OVERRIDE */
+    uint32_t override_steps;        /* periods of the stopping-distance override */
+    uint32_t envelope_steps;        /* periods in which the envelope changed the command */
 } cf_state;
 
 /* Zero the counters, set the options to their defaults and start a drive. */
