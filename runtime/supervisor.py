@@ -91,6 +91,15 @@ STALE_PERIODS = 3
 home of the stale rule (the CAN receiver's counters use it too)."""
 
 
+_FLOAT32_OVERFLOW = 2.0 ** 128 - 2.0 ** 103
+"""The smallest magnitude that rounds to infinity in float32 (halfway above the largest float32)."""
+
+
+def _float32(x: float):
+    """``x`` rounded to float32, as the C's cast does (beyond float32's range: +-inf, no warning)."""
+    return F32(x) if not abs(x) >= _FLOAT32_OVERFLOW else F32(math.copysign(math.inf, x))
+
+
 @dataclass(frozen=True)
 class SupervisorConfig:
     """Thresholds of the supervisor; the defaults are the documented behaviour."""
@@ -156,8 +165,7 @@ class Supervisor:
     # -- input ---------------------------------------------------------------------
     def _bad_input(self, r: SensorReading) -> str | None:
         try:
-            with np.errstate(over="ignore"):  # beyond float32's range: inf, nonfinite
-                gap, v, rel = (F32(float(x)) for x in (r.spacing_m, r.follower_speed_mps, r.relative_speed_mps))
+            gap, v, rel = (_float32(float(x)) for x in (r.spacing_m, r.follower_speed_mps, r.relative_speed_mps))
         except (TypeError, ValueError):
             return "nonfinite"
         if not (math.isfinite(gap) and math.isfinite(v) and math.isfinite(rel)):

@@ -13,6 +13,7 @@ import math
 import re
 import shutil
 import subprocess
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +60,11 @@ def run_main(exe: Path, readings: Path, runner: tuple[str, ...] = ()) -> str:
     res = subprocess.run([*runner, str(exe), str(readings)], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and res.stderr == "", res.stderr[:2000]
     return res.stdout
+
+
+def figure(name: str, value) -> None:
+    """Print a measured figure (docs/embedded.md quotes them: pytest tests/test_c_controller.py -s | grep figure)."""
+    print(f"\nfigure: {name} = {value}")
 
 
 def command_lines(output: str) -> list[list[str]]:
@@ -282,6 +288,7 @@ def test_c_policy_matches_onnxruntime_on_the_parity_states(ngsim_events):
     states = parity.parity_states(ngsim_events)
     c, ort = CPolicy().act(states), OnnxPolicy().act(states)
     assert parity.max_abs_diff(c, ort) <= parity.PARITY_TOL_MPS2
+    figure(f"C policy vs onnxruntime, {len(states)} states, max |diff| m/s^2", f"{parity.max_abs_diff(c, ort):.3g}")
     one = CPolicy()
     assert [one.act_one(*map(float, s)) for s in states[:500]] == c[:500].astype(np.float64).tolist()
     assert make_controller("ddpg-c").name == "ddpg-c" and make_controller("ddpg-c").dt_s == pytest.approx(0.1)
@@ -336,7 +343,8 @@ def test_every_supervisor_rule_matches_the_python_supervisor(override, envelope)
     sup = Supervisor(config)
     py = [python_step(sup, OnnxPolicy(), r) for r in readings]
     c = [ctl.step(r) for r in readings]
-    assert_equivalent(py, c)
+    figure(f"rule by rule, override {override}, envelope {envelope}, max |diff| m/s^2",
+           f"{assert_equivalent(py, c):.3g}")
     reasons = {d.reason for d in py}
     expected = ({None, *codegen_c.FAULT_NAMES, "weird_fault", "nonfinite", "negative_gap", "negative_speed",
                  "out_of_range", "no_lead", "stale"} | ({"collision_override"} if override else set())
@@ -391,6 +399,8 @@ def test_worked_main_c_and_the_sanitizers_agree_with_the_binding(tmp_path, main_
         assert int(mode) == int(d.state)
         assert (reason or None) == (d.reason if d.reason != "weird_fault" else "fault")
     assert "# fallback_entries" in plain
+    assert {line[4] for line in lines} >= ENVELOPE_REASONS  # the sanitizers saw the envelope act
+    assert f"envelope_steps {sum(line[4] in ENVELOPE_REASONS for line in lines)}" in plain
 
 
 # --- closed loop on the shared events ---------------------------------------------------------------
@@ -399,6 +409,8 @@ def test_closed_loop_on_every_shared_event_matches_the_python_runtime(shared_run
     worst = max(assert_equivalent(p, q) for p, q in zip(py, c))
     assert 0.0 < worst  # float32 arithmetic in two engines: close, not identical
     assert sum(map(len, c)) > 100_000
+    figure(f"closed loop, {len(c)} shared events, {sum(map(len, c))} steps, max |diff| m/s^2", f"{worst:.3g}")
+    figure("envelope periods in it (by reason)", dict(Counter(d.reason for r in py for d in r if d.reason)))
     acted = {d.reason for run in py for d in run} & ENVELOPE_REASONS
     assert acted >= {"envelope_emergency", "envelope_release"}  # the envelope acted, and the same in both
     # the Python supervisor on the C policy, on the C run's readings: the very same decisions
@@ -466,14 +478,18 @@ def test_ddpg_c_in_the_runtime_loop_and_cf_runtime(tmp_path):
     # there its barrier answers a 1e-5 m difference of gap with ~200 (m/s^2)/m, and the two policies'
     # 1e-5 m/s^2 difference has moved the trajectories by 1e-5 m. See docs/embedded.md.)
     on = {name: loop_runs(name, PY_REFERENCE) for name in ("ddpg", "ddpg-c")}
-    acted = set()
+    acted, worst = set(), [0.0, 0.0, 0.0]
     for a, b in zip(on["ddpg"], on["ddpg-c"]):
         sup, policy = Supervisor(PY_REFERENCE), make_controller("ddpg-c")
-        assert_equivalent(a.decisions, [python_step(sup, policy, r) for r in a.readings])
+        same = assert_equivalent(a.decisions, [python_step(sup, policy, r) for r in a.readings])
         assert [(d.state, d.reason) for d in a.decisions] == [(d.state, d.reason) for d in b.decisions]
         gap = np.array([[r.spacing_m for r in x.readings] for x in (a, b)])
         assert np.abs(gap[0] - gap[1]).max() <= 0.005
         acted |= {d.reason for d in a.decisions} & ENVELOPE_REASONS
+        own = max(abs(x.accel_mps2 - y.accel_mps2) for x, y in zip(a.decisions, b.decisions))
+        worst = [max(worst[0], same), max(worst[1], own), max(worst[2], float(np.abs(gap[0] - gap[1]).max()))]
+    figure("bundled scenarios, envelope on, ddpg vs ddpg-c: same readings / closed loop max |diff| m/s^2, "
+           "closed loop max gap |diff| m", " / ".join(f"{x:.3g}" for x in worst))
     assert "envelope_limit" in acted and sum(len(x.decisions) for x in on["ddpg"]) > 1000
     out = tmp_path / "s.json"
     assert main(["--source", "replay", "--controller", "ddpg-c", "--event", "0", "--no-rerun", "--no-progress",
@@ -485,12 +501,15 @@ def test_ddpg_c_in_the_runtime_loop_and_cf_runtime(tmp_path):
 def test_cf_eval_metrics_of_ddpg_c_equal_ddpg(ngsim_events):
     from train.evaluate import evaluate
 
-    m = evaluate(ngsim_events, ["ddpg", "ddpg-c"], progress=False).metrics
+    m = evaluate(ngsim_events, ["ddpg", "ddpg-c"], progress=False, envelope=EnvelopeConfig()).metrics
+    assert m["ddpg"]["envelope_intervention_share"] > 0  # the envelope on, and acting
     for key, value in m["ddpg"].items():
         if isinstance(value, float) and math.isfinite(value):
             assert m["ddpg-c"][key] == pytest.approx(value, abs=1e-3), key
         else:
             assert m["ddpg-c"][key] == value, key
+    figure(f"cf-eval ddpg vs ddpg-c, {len(ngsim_events)} events, envelope on, max metric |diff|",
+           f"{max(abs(m['ddpg'][k] - m['ddpg-c'][k]) for k in m['ddpg'] if isinstance(m['ddpg'][k], float)):.3g}")
 
 
 # --- under CAN fault injection -------------------------------------------------------------------------
@@ -554,8 +573,10 @@ def test_can_fault_injection_matches_the_python_runtime(case):
     assert len(py.decisions) == spec["steps"]
     assert {d.reason for d in py.decisions} - {None}, "the faults reached the supervisor"
     ctl = CController()
-    assert_equivalent(py.decisions, [ctl.step(r) for r in py.readings])
-    assert_equivalent(py.decisions, run(True), tol=CAN_CLOSED_LOOP_TOL_MPS2)
+    same = assert_equivalent(py.decisions, [ctl.step(r) for r in py.readings])
+    own = assert_equivalent(py.decisions, run(True), tol=CAN_CLOSED_LOOP_TOL_MPS2)
+    figure(f"CAN {case}: same readings / C closed loop, max |diff| m/s^2; reasons",
+           f"{same:.3g} / {own:.3g}; {dict(Counter(d.reason for d in py.decisions if d.reason))}")
 
 
 # --- other ISAs -------------------------------------------------------------------------------------------
@@ -575,6 +596,7 @@ def test_arm32_under_qemu_gives_bit_identical_commands(tmp_path, main_c, shared_
     lines = command_lines(native)
     assert [int(line[2], 16) for line in lines] == \
         np.array([d.accel_mps2 for r in c for d in r], dtype=np.float32).view(np.uint32).tolist()
+    figure("arm32 under qemu-arm: commands bit-identical to x86-64", len(lines))
     elf = (tmp_path / "arm").read_bytes()[:20]
     assert elf[:4] == b"\x7fELF" and elf[4] == 1 and int.from_bytes(elf[18:20], "little") == 40  # ELF32, EM_ARM
 
@@ -601,6 +623,7 @@ def test_cf_bench_c_reports_its_figures(tmp_path):
     import json
 
     r = json.loads(out.read_text())
-    for key in ("c_step_p50_us", "c_step_p99_us", "c_policy_p99_us", "onnx_p99_us", "onnx_over_c_step_p99"):
+    for key in ("c_step_p50_us", "c_step_p99_us", "c_step_no_envelope_p99_us", "c_policy_p99_us", "onnx_p99_us",
+                "onnx_over_c_step_p99"):
         assert r[key] > 0, key
     assert ("m4_flash_bytes" in r) != ("m4_skipped" in r)

@@ -24,6 +24,7 @@ from runtime.envelope import (
     EnvelopeConfig,
     in_safe_set,
     max_safe_accel_mps2,
+    plan_travel_m,
     rss_safe_distance_m,
 )
 from runtime.plant import PlantConfig
@@ -156,6 +157,28 @@ def test_max_safe_accel_is_the_follower_accel_exactly_on_the_boundary_and_grows_
     assert max_safe_accel_mps2(edge, 20.0, 15.0, -np.inf, nodelay) > CFG.follower_accel_mps2
     # no room at all: nothing fits
     assert max_safe_accel_mps2(0.5, 10.0, 0.0, 0.0, CFG) == -np.inf
+
+
+@pytest.mark.parametrize("cfg", [CFG, EnvelopeConfig(actuator_delay_s=0.0)], ids=["delay", "no-delay"])
+def test_the_float32_rule_is_within_a_few_1e5_of_exact_arithmetic(cfg):
+    """The rule computes in float32 (as the generated C); the same formulas in float64 on the same
+    (float32) inputs: c* within 2e-4 m/s^2 wherever it matters (above -10; lower is the emergency bound
+    anyway), the plan's travel within 1e-4 m (measured: 7.2e-5 and 2.5e-5), against a kept gap of 1 m."""
+    rng = np.random.default_rng(0)
+    n = 200_000
+    v, vl, r = (rng.uniform(lo, hi, n).astype(np.float32).astype(np.float64) for lo, hi in ((0, 40), (0, 40),
+                                                                                            (-8, 3)))
+    gap = np.maximum(rss_safe_distance_m(v, vl, cfg) + cfg.min_gap_m + rng.normal(0, 5, n), 0.0)
+    gap = gap.astype(np.float32).astype(np.float64)
+    c32 = max_safe_accel_mps2(gap, v, vl, r, cfg).astype(np.float64)
+    c64 = max_safe_accel_mps2(gap, v, vl, r, cfg, dtype=np.float64)
+    assert np.array_equal(np.isfinite(c32), np.isfinite(c64)) and c32.dtype == np.float64
+    near = np.isfinite(c64) & (c64 > -10.0)
+    assert near.mean() > 0.5 and np.abs(c32[near] - c64[near]).max() <= 2e-4
+    a = rng.uniform(-8, 3, n).astype(np.float32).astype(np.float64)
+    travel32 = plan_travel_m(v, a, r, cfg)
+    assert travel32.dtype == np.float32
+    assert np.abs(travel32 - plan_travel_m(v, a, r, cfg, dtype=np.float64)).max() <= 1e-4
 
 
 def test_config_refuses_what_the_argument_cannot_cover():

@@ -5,7 +5,8 @@
 Timing: the one-state step (``cf_controller_step``: supervisor and policy), timed inside C
 by a harness (``HARNESS_C``) built with the system compiler: ``--calls`` calls in batches of
 ``--batch``, each batch timed with ``clock_gettime(CLOCK_MONOTONIC)``, p50 and p99 of the
-per-call time over the batches. The policy alone (``cf_policy_accel_mps2``) is timed the
+per-call time over the batches. The step with the safety envelope off
+(``CF_OPTION_ENVELOPE`` 0) and the policy alone (``cf_policy_accel_mps2``) are timed the
 same way, and so is onnxruntime's ``OnnxPolicy.act_one`` (``time.perf_counter_ns`` around
 each batch), in the same run, in alternating rounds (medians of the rounds), so the ratio
 compares like with like.
@@ -58,7 +59,8 @@ static double now_ns(void)
     return (double)t.tv_sec * 1e9 + (double)t.tv_nsec;
 }
 
-/* argv: readings file (spacing_m follower_speed_mps relative_speed_mps per line), calls, batch, what */
+/* argv: readings file (spacing_m follower_speed_mps relative_speed_mps per line), calls, batch,
+ * what: policy, step, or off (the step with the envelope off) */
 int main(int argc, char **argv)
 {
     static cf_reading r[4096];
@@ -86,6 +88,9 @@ int main(int argc, char **argv)
         return 2;
     }
     cf_controller_init(&s);
+    if (argv[4][0] == 'o') { /* the step without the safety envelope */
+        cf_controller_set_option(&s, CF_OPTION_ENVELOPE, 0);
+    }
     for (b = 0; b < calls / batch; ++b) {
         double t0 = now_ns();
         for (i = 0; i < batch; ++i, k = (k + 1) % n) {
@@ -263,9 +268,11 @@ def run_benchmark(c_dir: Path, calls: int, batch: int, onnx_calls: int, rounds: 
         exe = t / "harness"
         run([compiler(), "-O2", *STRICT_FLAGS, "-I", str(header.parent), str(t / "harness.c"), str(source),
              "-o", str(exe)])
-        res: dict[str, list[tuple[float, float]]] = {"c_step": [], "c_policy": [], "onnx": []}
-        for _ in range(rounds):  # alternating, so load from other work falls on all three alike
+        res: dict[str, list[tuple[float, float]]] = {"c_step": [], "c_step_no_envelope": [], "c_policy": [],
+                                                     "onnx": []}
+        for _ in range(rounds):  # alternating, so load from other work falls on all of them alike
             res["c_step"].append(time_c(exe, readings, calls, batch, "step"))
+            res["c_step_no_envelope"].append(time_c(exe, readings, calls, batch, "off"))
             res["c_policy"].append(time_c(exe, readings, calls, batch, "policy"))
             res["onnx"].append(time_onnx_act_one(policy, states, onnx_calls, max(1, batch // 10)))
         for key, vals in res.items():
@@ -308,6 +315,7 @@ def main(argv: list[str] | None = None) -> int:
           f"batches of {r['batch']}, {r['rounds']} rounds (medians)")
     print(f"{'one-state call':<52}{'p50 us':>9}{'p99 us':>9}")
     for key, label in (("c_step", "C cf_controller_step (supervisor + policy)"),
+                       ("c_step_no_envelope", "  the same, safety envelope off"),
                        ("c_policy", "C cf_policy_accel_mps2 (policy alone)"),
                        ("onnx", "onnxruntime OnnxPolicy.act_one (policy alone)")):
         print(f"{label:<52}{r[key + '_p50_us']:>9.3f}{r[key + '_p99_us']:>9.3f}")
