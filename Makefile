@@ -40,7 +40,7 @@ data: $(BASE_STAMP)
 # Train the shipped models' recipe: the default preset, 5 seeds x (the paper's reward + 3 personalities),
 # one population in lockstep (see docs/training.md for its wall time on 2 cores).
 train: $(DEV_STAMP)
-	$(BIN)/cf-train --preset default --out runs/pop --seed 1 2 3 4 5 --personality paper relaxed standard aggressive
+	$(BIN)/cf-train --preset default --out runs/final --seed 1 2 3 4 5 --personality paper relaxed standard aggressive
 
 # The paper's comparison on the test split: DDPG, classical controllers, humans.
 eval: $(DEV_STAMP)

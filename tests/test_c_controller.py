@@ -161,7 +161,7 @@ def test_committed_c_is_a_fresh_generation_of_the_shipped_model():
     header = files["cf_controller.h"]
     sha = hashlib.sha256(default_model_path().read_bytes()).hexdigest()
     assert f'#define CF_MODEL_SHA256 "{sha}"' in header and OnnxPolicy().model_sha256 == sha
-    assert "preset           fast (seed 1" in header and "#define CF_DT_S 1e-01f" in header
+    assert "preset           default (seed 3; personality paper)" in header and "#define CF_DT_S 1e-01f" in header
     assert "#define CF_ACCEL_MIN_MPS2 (-3e+00f)" in header and "[-3, 3] m/s^2" in header
     assert codegen_c.generate(default_model_path()) == files  # deterministic: same model, same bytes
 

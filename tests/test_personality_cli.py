@@ -56,6 +56,7 @@ def test_cf_runtime_drives_the_personality_model(events_file, tmp_path, capsys):
                              "aggressive", "--no-rerun", "--no-progress", "--json", str(out)]) == 0
     model = json.dumps(json.loads(out.read_text())["model"])
     assert OnnxPolicy(personality_model_path("aggressive")).model_sha256 in model
+    capsys.readouterr()
     rc = runtime_cli.main(["--source", "replay", "--events", str(events_file), "--personality", "relaxed",
                            "--controller", "idm", "--no-rerun"])
     err = capsys.readouterr().err.strip().splitlines()
