@@ -30,7 +30,7 @@ PINNED: dict[str, tuple[str, str]] = {
     ),
     # issue 12's default model: the population trainer's agent paper-seed3 of `cf-train --preset default
     # --out runs/final --seed 1 2 3 4 5 --personality paper relaxed standard aggressive` (MODEL_CARD.md)
-    "5dcb145e7cc1dd7d5f76da1af7578f6e4278e22d40c937acd926aa0c467ba8f3": (
+    "6a797ffad4566abc492db39c48f155557cdc89c0dc5897e23bae6e5cfd06d0a2": (
         "142bb1e1b5779f13181e88e716b3a62fe4e8b671fba146dbdd1098240a1c9a2e",
         "e6c50cc61969318ed90640e6939cb60a15f991f25b4a5d85861bf93d62c4d94a",
     ),
