@@ -99,6 +99,7 @@ class PopulationDDPG:
         self._critic_fixed = self._fixed_critic() if len(self.critic.groups) == 1 else None
         # ... and the actor as the environment sees it (no gradient): views of its live weights
         self._actor_live = self.actor.weights(self.actor.flat().detach()) if len(self.actor.groups) == 1 else None
+        self._train_views()
         self.actor_opt = torch.optim.Adam([{"params": [g], "lr": lr} for g, lr in zip(self.actor.groups, a_lrs)],
                                           fused=True)
         self.critic_opt = torch.optim.Adam([{"params": [g], "lr": lr} for g, lr in zip(self.critic.groups, c_lrs)],
@@ -143,6 +144,13 @@ class PopulationDDPG:
         self._accel_max, self._accel_min = const(C.ACCEL_MAX_MPS2 / self.accel_scale), \
             const(C.ACCEL_MIN_MPS2 / self.accel_scale)
         self.updates = 0
+
+    def _train_views(self) -> None:
+        """Actor and critic as the losses train them: views of the leaves, built once (a view's
+        backward saves no tensor, so one view serves every update; agents in several groups are
+        concatenated per update). Rebuilt after the leaves are overwritten (``load_state_dict``)."""
+        self._actor_w = self.actor.weights() if len(self.actor.groups) == 1 else None
+        self._critic_w = self.critic.weights() if len(self.critic.groups) == 1 else None
 
     # --- the networks as functions of the scaled state ---------------------------------------
     def inputs(self, obs: np.ndarray, accel_mps2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -202,7 +210,7 @@ class PopulationDDPG:
                 y = torch.cat([y, y])
         # Update the critic by minimising L = 1/N sum_i (y_i - Q(s_i, a_i | theta^Q))^2
         xa = batch[..., : self.critic_in]
-        q = self.critic.forward(torch.cat([xa, xa]) if self.twin else xa, self.critic.weights())
+        q = self.critic.forward(torch.cat([xa, xa]) if self.twin else xa, self._critic_w or self.critic.weights())
         _zero_grad(self.critic)
         (F.mse_loss(q, y, reduction="sum") * self._inv_batch).backward()  # the sum of each agent's mean
         if self.use_clip:
@@ -212,8 +220,9 @@ class PopulationDDPG:
         if self.updates % self.cfg.policy_delay:
             return
         # Update the actor policy using the sampled policy gradient: maximise Q(s_i, mu(s_i))
-        both = self._mu(torch.cat([x, next_x], 1), torch.cat([prev, next_prev], 1)) if self.use_smooth \
-            else self._mu(x, prev)
+        actor_w = self._actor_w or self.actor.weights()
+        both = self._mu(torch.cat([x, next_x], 1), torch.cat([prev, next_prev], 1), actor_w) if self.use_smooth \
+            else self._mu(x, prev, actor_w)
         mu = both[:, :n]
         critic = self._critic_fixed if self._critic_fixed is not None else self._fixed_critic()
         q_mu = self._q(x, mu, prev, critic).sum()
@@ -272,6 +281,7 @@ class PopulationDDPG:
     def load_state_dict(self, state: dict) -> None:
         self.actor.load_(state["actor"].to(self.device))
         self.critic.load_(state["critic"].to(self.device))
+        self._train_views()
         with torch.no_grad():
             self.actor_target.copy_(state["actor_target"])
             self.critic_target.copy_(state["critic_target"])
