@@ -28,6 +28,7 @@ from runtime.command import fail, run_command
 from runtime.contracts import Run, RunContext, SourceOpenError, SourcePlugin
 from runtime.loop import CONTROLLER_BUDGET_S
 from runtime.outputs import OutputPathError, check_outputs, describe_error
+from runtime.reward import PERSONALITY_TARGET_GAP_S
 from runtime.signals import exit_status, signal_name
 
 PROG = "cf-runtime"
@@ -87,6 +88,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, list[argparse.Act
     ctl.add_argument("--model", metavar="FILE",
                      help="the controller's model or parameter file: an ONNX model for ddpg (default: the shipped "
                           "runtime/assets/ddpg_default.onnx), a JSON of parameters for idm, acc, mpc")
+    ctl.add_argument("--personality", choices=PERSONALITY_TARGET_GAP_S,
+                     help="drive the shipped model of a driving personality (target time gaps: "
+                          + ", ".join(f"{k} {v:g} s" for k, v in PERSONALITY_TARGET_GAP_S.items())
+                          + "; runtime/assets/ddpg_<personality>.onnx) instead of the default model (the paper's "
+                            "reward); with --controller ddpg")
     ctl.add_argument("--controller-budget-ms", type=float, metavar="MS",
                      help="deadline of one controller call: a call that takes longer makes that period fall back "
                           "(counted as 'controller_deadline' in interventions); 'inf': none (default: "
@@ -143,8 +149,16 @@ def make_controller(args: argparse.Namespace):
 
     if args.model and not Path(args.model).is_file():
         raise CliError(f"--model: {args.model}: no such file")
+    model = args.model
+    if args.personality:
+        if args.controller != "ddpg" or args.model:
+            raise CliError("--personality chooses the ddpg controller's model: use it with --controller ddpg and "
+                           "without --model")
+        from runtime.controllers.onnx_policy import personality_model_path
+
+        model = str(personality_model_path(args.personality))
     try:
-        return make(args.controller, model_path=args.model)
+        return make(args.controller, model_path=model)
     except (ValueError, OSError) as exc:  # PolicyLoadError is a ValueError
         raise CliError(f"--model: {exc}") from None
 

@@ -15,6 +15,7 @@ from train.evaluate import evaluate
 from train.report import comparison_lines
 
 EXPECTED_KEYS = {"events", "steps", "collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "headway_p1_s",
+                 "headway_median_s",
                  "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio", "spacing_rmse_m",
                  "envelope_intervention_share"}
 ALL = "ddpg,idm,idm-calibrated,acc,mpc,human"
@@ -75,7 +76,7 @@ def test_metrics_are_the_metric_module_s_on_the_same_rollout(few_events_file, tm
 def test_default_events_use_the_test_split(ngsim_files, tmp_path):
     out = tmp_path / "t.json"
     assert eval_cli.main(["--controllers", "acc,human", "--json", str(out), "--no-progress"]) == 0
-    assert json.loads(out.read_text())["events"] == 167
+    assert json.loads(out.read_text())["events"] == 139  # the shipped 60/15/25 split
     assert eval_cli.main(["--controllers", "human", "--split", "all", "--json", str(out), "--no-progress"]) == 0
     assert json.loads(out.read_text())["events"] == 557
 

@@ -22,8 +22,9 @@ import numpy as np
 from runtime.contracts import Controller, ControllerBase
 from runtime.data.events import EventSet
 from runtime.envelope import EnvelopeConfig, envelope_summary
-from runtime.metrics import score
+from runtime.metrics import TARGET_GAP_KEYS, score
 from runtime.plant import PlantConfig
+from runtime.reward import RewardConfig, personality_reward, target_gap_s
 from runtime.simulation import Trajectories, rollout
 
 PROG = "cf-eval"
@@ -32,12 +33,13 @@ DEFAULT_CONTROLLERS = ("ddpg", "idm", "idm-calibrated", "acc", "mpc", HUMAN)
 CLASSICAL = ("idm", "idm-calibrated", "acc", "mpc")
 EVAL_KEYS: tuple[str, ...] = (
     "events", "steps", "collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "headway_p1_s",
-    "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio", "spacing_rmse_m",
-    "envelope_intervention_share",
+    "headway_median_s", "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio",
+    "spacing_rmse_m", "envelope_intervention_share",
 )
 """The metric keys of the JSON, per controller (scripts read them; runtime.metrics defines them, but
 ``envelope_intervention_share``: the share of steps in which the safety envelope changed the command;
-null for the humans and with the envelope off)."""
+null for the humans and with the envelope off); with a personality, ``runtime.metrics.TARGET_GAP_KEYS``
+follow."""
 
 
 class CliError(Exception):
@@ -71,10 +73,15 @@ class Evaluation:
     wall_s: dict[str, float] = field(default_factory=dict)
     mpc_solve_s: list[float] = field(default_factory=list)
 
+    personality: str | None = None
+    """The driving personality every controller was scored for (None: the paper's reward)."""
+
     def as_json(self) -> dict:
-        return {"events": len(self.events), "envelope": envelope_summary(self.envelope),
+        keys = EVAL_KEYS + (TARGET_GAP_KEYS if self.personality else ())
+        body = {"events": len(self.events), "envelope": envelope_summary(self.envelope),
                 "plant": asdict(self.plant),
-                "controllers": {k: {key: _finite(m[key]) for key in EVAL_KEYS} for k, m in self.metrics.items()}}
+                "controllers": {k: {key: _finite(m[key]) for key in keys} for k, m in self.metrics.items()}}
+        return {**body, "personality": self.personality} if self.personality else body
 
 
 def _finite(x):
@@ -122,14 +129,17 @@ def intervention_share(traj: Trajectories) -> float | None:
 
 def evaluate(events: EventSet, controllers: Sequence[str], model_path: Path | None = None,
              progress: bool = True, envelope: EnvelopeConfig = EnvelopeConfig(),
-             plant: PlantConfig = PlantConfig()) -> Evaluation:
+             plant: PlantConfig = PlantConfig(), personality: str | None = None) -> Evaluation:
     """Roll out and score every controller (and the humans) on ``events``, under ``envelope``
-    (on by default) in the simulated car ``plant``."""
+    (on by default) in the simulated car ``plant``; with a driving ``personality``, with its
+    reward (the headway mode at its target gap) and target gap."""
     from tqdm import tqdm
 
     ev = list(events)
     human = Trajectories.human(ev)
-    out = Evaluation(events, envelope, plant)
+    out = Evaluation(events, envelope, plant, personality=personality)
+    reward = personality_reward(personality) if personality else RewardConfig()
+    gap = target_gap_s(personality) if personality else None
     steps_each = int(max(e.steps for e in ev)) - 1
     built = {name: make(name, model_path) for name in controllers if name != HUMAN}  # fail before any work
     with tqdm(total=steps_each * len(built), desc=PROG, unit="step", disable=not progress, leave=False) as bar:
@@ -147,7 +157,8 @@ def evaluate(events: EventSet, controllers: Sequence[str], model_path: Path | No
                 out.mpc_solve_s = list(getattr(ctrl, "solve_times_s", [])) or out.mpc_solve_s
                 bar.update(steps_each * (list(built).index(name) + 1) - bar.n)
             out.trajectories[name] = traj
-            out.metrics[name] = score(traj, human) | {"envelope_intervention_share": intervention_share(traj)}
+            out.metrics[name] = (score(traj, human, reward=reward, target_gap_s=gap)
+                                 | {"envelope_intervention_share": intervention_share(traj)})
             out.wall_s[name] = time.perf_counter() - t0
     return out
 
