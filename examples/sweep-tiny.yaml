@@ -3,7 +3,7 @@
 #   cf-sweep --config examples/sweep-tiny.yaml --out runs/sweep-tiny
 name: sweep-tiny
 preset: fast
-max_events: 24            # the first 24 distinct events: 11 train / 3 validation / 10 test
+max_events: 24            # the first 24 distinct events: 13 train / 2 validation / 9 test
 search:
   algorithm: grid         # grid | random | optuna
   num_samples: 1          # grid: repeats of the grid
