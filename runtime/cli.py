@@ -28,7 +28,7 @@ from runtime.command import fail, run_command
 from runtime.contracts import Run, RunContext, SourceOpenError, SourcePlugin
 from runtime.loop import CONTROLLER_BUDGET_S
 from runtime.outputs import OutputPathError, check_outputs, describe_error
-from runtime.reward import PERSONALITY_TARGET_GAP_S
+from runtime.reward import PERSONALITY_TARGET_GAP_S, personality_gaps_text
 from runtime.signals import exit_status, signal_name
 
 PROG = "cf-runtime"
@@ -89,10 +89,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, list[argparse.Act
                      help="the controller's model or parameter file: an ONNX model for ddpg (default: the shipped "
                           "runtime/assets/ddpg_default.onnx), a JSON of parameters for idm, acc, mpc")
     ctl.add_argument("--personality", choices=PERSONALITY_TARGET_GAP_S,
-                     help="drive the shipped model of a driving personality (target time gaps: "
-                          + ", ".join(f"{k} {v:g} s" for k, v in PERSONALITY_TARGET_GAP_S.items())
-                          + "; runtime/assets/ddpg_<personality>.onnx) instead of the default model (the paper's "
-                            "reward); with --controller ddpg")
+                     help=f"drive the shipped model of a driving personality (target time gaps: "
+                          f"{personality_gaps_text()}; runtime/assets/ddpg_<personality>.onnx) instead of the "
+                          "default model (the paper's reward); with --controller ddpg")
     ctl.add_argument("--controller-budget-ms", type=float, metavar="MS",
                      help="deadline of one controller call: a call that takes longer makes that period fall back "
                           "(counted as 'controller_deadline' in interventions); 'inf': none (default: "

@@ -160,6 +160,11 @@ PAPER_PERSONALITY = "paper"
 PERSONALITIES: tuple[str, ...] = (PAPER_PERSONALITY, *PERSONALITY_TARGET_GAP_S)
 
 
+def personality_gaps_text() -> str:
+    """"relaxed 1.75 s, standard 1.45 s, aggressive 1.25 s": what the commands' --help says."""
+    return ", ".join(f"{name} {gap:g} s" for name, gap in PERSONALITY_TARGET_GAP_S.items())
+
+
 def headway_mode_s(mu: float = C.HEADWAY_LOGNORM_MU, sigma: float = C.HEADWAY_LOGNORM_SIGMA) -> float:
     """Mode of the lognormal headway feature, exp(mu - sigma^2): the headway F_headway rewards most."""
     return math.exp(mu - sigma**2)

@@ -33,7 +33,7 @@ from runtime.outputs import check_outputs
 from runtime.data.split import load_split, split_for
 from runtime.envelope import add_envelope_arguments, envelope_from_args
 from runtime.plant import add_plant_arguments, plant_from_args
-from runtime.reward import PERSONALITY_TARGET_GAP_S
+from runtime.reward import PERSONALITY_TARGET_GAP_S, personality_gaps_text
 from train.evaluate import DEFAULT_CONTROLLERS, PROG, CliError, evaluate, mpc_single_event_times_s, parse_controllers
 from train.report import num, pct, best_classical, write_report
 
@@ -52,9 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the ONNX model run as 'ddpg' (default: the shipped runtime/assets/ddpg_default.onnx, or "
                         "with --personality that personality's shipped model)")
     p.add_argument("--personality", choices=PERSONALITY_TARGET_GAP_S,
-                   help="a driving personality (target gaps: "
-                        + ", ".join(f"{k} {v:g} s" for k, v in PERSONALITY_TARGET_GAP_S.items())
-                        + "): 'ddpg' runs its shipped model, and every controller is scored with its reward (the "
+                   help=f"a driving personality (target gaps: {personality_gaps_text()}): "
+                        "'ddpg' runs its shipped model, and every controller is scored with its reward (the "
                         "headway mode at the target gap) and gains target_gap_s and "
                         "headway_within_0_5s_of_target_share in the JSON")
     p.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS), metavar="LIST",
