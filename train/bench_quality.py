@@ -31,9 +31,9 @@ def _candidates(args) -> dict[str, tuple[object, str]]:
 
     out = {}
     for path in args.checkpoints or []:
-        cfg = load_checkpoint(path).get("config", {})
-        name = str(load_checkpoint(path).get("agent") or Path(path).parent.name)
-        out[name] = (actor_controller(load_actor(path)), str(cfg.get("personality", "paper")))
+        ckpt = load_checkpoint(path)
+        name = str(ckpt.get("agent") or Path(path).parent.name)
+        out[name] = (actor_controller(load_actor(path, ckpt)), str(ckpt.get("config", {}).get("personality", "paper")))
     if not out:
         for personality, file in shipped_models().items():
             out[file.stem] = (make_controller("ddpg", model_path=str(file)), personality)

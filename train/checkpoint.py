@@ -51,13 +51,14 @@ def load_checkpoint(path: str | Path) -> dict:
     return ckpt
 
 
-def load_actor(path: str | Path):
+def load_actor(path: str | Path, ckpt: dict | None = None):
     """The ``train.networks.Actor`` (eval mode) of a checkpoint ``{"actor": state_dict, ...}``
-    or of a bare actor state_dict; the hidden width is read from the weights."""
+    or of a bare actor state_dict; the hidden width is read from the weights. ``ckpt``: the
+    file's dict when the caller has loaded it already (``load_checkpoint``), so it is read once."""
     from train.networks import Actor
 
     path = Path(path)
-    ckpt = load_checkpoint(path)
+    ckpt = load_checkpoint(path) if ckpt is None else ckpt
     state = ckpt.get("actor", ckpt)
     if not isinstance(state, dict) or "body.0.weight" not in state:
         raise CheckpointError(f"{path}: no actor state_dict (expected key 'actor' holding train.networks.Actor "

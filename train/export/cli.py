@@ -113,8 +113,8 @@ def _source(args: argparse.Namespace):
 
     if args.checkpoint is not None:
         try:
-            actor = load_actor(args.checkpoint)
             ckpt = load_checkpoint(args.checkpoint)
+            actor = load_actor(args.checkpoint, ckpt)
         except CheckpointError as exc:
             raise ExportError(str(exc)) from None
         run_dir = args.run_dir or args.checkpoint.parent
