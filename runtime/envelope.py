@@ -131,12 +131,13 @@ Unbounded (Gaussian) sensor noise and first-order actuator lags are outside the 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 
 from runtime import constants as C
+from runtime.config_checks import check_numbers
 
 EMERGENCY_ACCEL_MPS2: float = -8.0
 """The envelope's emergency braking bound (dry asphalt: about 0.8 g); the actuator takes it."""
@@ -183,17 +184,10 @@ class EnvelopeConfig:
     own jerk range (the paper's Fig. "jerkres"); -8 to 0 m/s^2 in 0.8 s."""
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if f.name != "enabled" and not (isinstance(v, (int, float)) and math.isfinite(v)):
-                raise ValueError(f"EnvelopeConfig.{f.name} must be a finite number, got {v!r}")
-        for name in ("leader_brake_mps2", "follower_brake_mps2", "follower_accel_mps2", "release_jerk_mps3"):
-            if getattr(self, name) <= 0.0:
-                raise ValueError(f"EnvelopeConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("actuator_delay_s", "sensor_delay_s", "gap_error_m", "relative_speed_error_mps", "min_gap_m",
-                     "release_margin_m"):
-            if getattr(self, name) < 0.0:
-                raise ValueError(f"EnvelopeConfig.{name} must be >= 0, got {getattr(self, name)}")
+        check_numbers(self, not_numbers=("enabled",),
+                      positive=("leader_brake_mps2", "follower_brake_mps2", "follower_accel_mps2", "release_jerk_mps3"),
+                      non_negative=("actuator_delay_s", "sensor_delay_s", "gap_error_m", "relative_speed_error_mps",
+                                    "min_gap_m", "release_margin_m"))
         if not 0.0 < self.slack_rate <= 1.0:
             raise ValueError(f"EnvelopeConfig.slack_rate must lie in (0, 1], got {self.slack_rate}")
         if self.follower_brake_mps2 > self.leader_brake_mps2:

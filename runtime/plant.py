@@ -31,12 +31,13 @@ from __future__ import annotations
 
 import math
 import zlib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from runtime import constants as C
+from runtime.config_checks import check_numbers
 from runtime.envelope import EMERGENCY_ACCEL_MPS2
 
 
@@ -63,17 +64,11 @@ class PlantConfig:
     """Seed of the sensor noise (with each event's content)."""
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v)):
-                raise ValueError(f"PlantConfig.{f.name} must be a finite number, got {v!r}")
+        check_numbers(self, non_negative=("actuator_delay_s", "actuator_lag_s", "sensor_delay_s", "gap_noise_m",
+                                          "relative_speed_noise_mps"))
         if not self.accel_min_mps2 < 0.0 < self.accel_max_mps2:
             raise ValueError(f"PlantConfig: need accel_min_mps2 < 0 < accel_max_mps2, got "
                              f"[{self.accel_min_mps2}, {self.accel_max_mps2}]")
-        for name in ("actuator_delay_s", "actuator_lag_s", "sensor_delay_s", "gap_noise_m",
-                     "relative_speed_noise_mps"):
-            if getattr(self, name) < 0.0:
-                raise ValueError(f"PlantConfig.{name} must be >= 0, got {getattr(self, name)}")
 
     def sensor_delay_periods(self, dt_s: float) -> int:
         """The sensor delay in periods; ValueError unless it is a whole number of them."""
