@@ -63,6 +63,12 @@ def load_actor(path: str | Path, ckpt: dict | None = None):
     if not isinstance(state, dict) or "body.0.weight" not in state:
         raise CheckpointError(f"{path}: no actor state_dict (expected key 'actor' holding train.networks.Actor "
                               "weights; an actor of another shape, e.g. action 'delta', is not exportable)")
+    import torch
+
+    not_tensors = [str(k) for k, v in state.items() if not isinstance(v, torch.Tensor)]
+    if not_tensors or state["body.0.weight"].ndim != 2:
+        raise CheckpointError(f"{path}: actor weights {', '.join(not_tensors[:3]) or 'body.0.weight'} are not "
+                              "train.networks.Actor tensors (a list, a number or a tensor of another shape)")
     actor = Actor(hidden=int(state["body.0.weight"].shape[0]))
     try:
         actor.load_state_dict(state)  # obs_offset / obs_scale are buffers: they come with the weights

@@ -9,6 +9,17 @@ version and the flags, in ``$CF_C_CACHE_DIR`` (default
 to a temporary name and renamed, so concurrent first uses never load a half-written
 library.
 
+What it loads, it checks first (docs/embedded.md, "What ddpg-c trusts"):
+
+* the sources: ``cf_controller.sha256``, the manifest the generator writes beside them, must
+  name both files with their sha256, and both must match it; else nothing is compiled. The
+  bytes that matched are the bytes compiled (copied to a private build folder), so a file
+  changed after the check is never built;
+* the period: the header's ``CF_DT_S`` passes ``runtime.control_period.parse_dt_s``;
+* the cache: each library has its sha256 beside it (``.sha256``), written when it was built;
+  a cached library is loaded only when its folder and file belong to this user, are not
+  writable by others, are not links, and the file matches that hash; else it is built again.
+
 Two things use it:
 
 * ``CPolicy``, registered as the controller ``ddpg-c``: the C policy alone
@@ -22,10 +33,13 @@ Two things use it:
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import math
 import os
+import re
 import shutil
+import stat
 import subprocess
 import tempfile
 from collections.abc import Callable, Sequence
@@ -36,11 +50,17 @@ from typing import Any
 import numpy as np
 
 from runtime.assets_path import asset_path
+from runtime.control_period import PeriodError, parse_dt_s
 from runtime.contracts import (SOURCE_ERROR_FAULT, Command, ControllerBase, ControllerState, Decision, Peer,
                                SensorReading, Source)
 
 HEADER = "cf_controller.h"
 SOURCE = "cf_controller.c"
+MANIFEST = "cf_controller.sha256"
+"""Written by the generator beside the two files: one ``<sha256 hex>  <name>`` line for each."""
+MANIFEST_LINE = re.compile(r"([0-9a-f]{64})  (cf_controller\.[ch])")
+MAX_SOURCE_BYTES = 16 * 2**20
+"""Largest generated file read (the shipped model's source is ~50 kB; 1024 hidden units ~100 kB)."""
 LIBRARY_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fPIC",
                  "-shared")
 """-ffp-contract=off: no fused multiply-add, so the library computes what every other target does."""
@@ -82,32 +102,176 @@ def source_files(where: str | Path | None = None) -> tuple[Path, Path]:
     return header, source
 
 
-def build_library(where: str | Path | None = None, flags: tuple[str, ...] = LIBRARY_FLAGS) -> Path:
-    """The shared library built from the generated C in ``where`` (cached; built on first use)."""
+def _read_limited(path: Path, limit: int) -> bytes:
+    try:
+        with open(path, "rb") as f:
+            data = f.read(limit + 1)
+    except OSError as exc:
+        raise CBuildError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if len(data) > limit:
+        raise CBuildError(f"{path}: larger than {limit} bytes: not a generated C controller")
+    return data
+
+
+def _regenerate_hint(folder: Path) -> str:
+    return f"regenerate it with cf-export --target c --from-onnx MODEL.onnx --out {folder}"
+
+
+@dataclass(frozen=True)
+class VerifiedSources:
+    """The two generated files as read once and checked against their manifest."""
+
+    header: Path
+    source: Path
+    header_bytes: bytes
+    source_bytes: bytes
+
+    @property
+    def sha256(self) -> str:
+        return hashlib.sha256(b"\0".join([self.header_bytes, self.source_bytes])).hexdigest()
+
+
+def verified_sources(where: str | Path | None = None) -> VerifiedSources:
+    """The generated C in ``where`` when both files match the generator's manifest beside them;
+    else CBuildError (one line naming the file)."""
     header, source = source_files(where)
+    folder = header.parent
+    manifest = folder / MANIFEST
+    if not manifest.is_file():
+        raise CBuildError(f"{manifest}: no manifest beside the generated C, so its source cannot be trusted; "
+                          + _regenerate_hint(folder))
+    try:
+        lines = _read_limited(manifest, 4096).decode("ascii").splitlines()
+    except UnicodeDecodeError:
+        lines = []
+    matched = [MANIFEST_LINE.fullmatch(line) for line in lines]
+    hashes = {m.group(2): m.group(1) for m in matched if m}
+    if len(lines) != 2 or not all(matched) or sorted(hashes) != sorted([HEADER, SOURCE]):
+        raise CBuildError(f"{manifest}: not a manifest of the generator (two lines '<sha256>  {HEADER}' and "
+                          f"'<sha256>  {SOURCE}'); " + _regenerate_hint(folder))
+    data = {}
+    for path in (header, source):
+        data[path.name] = _read_limited(path, MAX_SOURCE_BYTES)
+        if hashlib.sha256(data[path.name]).hexdigest() != hashes[path.name]:
+            raise CBuildError(f"{path}: does not match its manifest {manifest} (changed after it was generated); "
+                              "refusing to compile it: " + _regenerate_hint(folder))
+    v = VerifiedSources(header, source, data[HEADER], data[SOURCE])
+    _check_shape(v)
+    return v
+
+
+def data_shape(text: str) -> list[str]:
+    """What a generated file must share with the shipped one: every token outside comments and literals,
+    numbers included, but for the tables of weights and the values of its #defines (its data)."""
+    from runtime.c_tokens import shape, without_defined_numbers, without_tables
+
+    return without_tables(without_defined_numbers(shape(text, numbers=True)))
+
+
+@functools.lru_cache(maxsize=1)
+def _reference_shapes() -> dict[str, list[str]]:
+    d = default_source_dir()
+    return {name: data_shape((d / name).read_text(encoding="utf-8")) for name in (HEADER, SOURCE)}
+
+
+def _define(text: str, name: str) -> str | None:
+    m = re.search(rf"^#define {name} (\S+)", text, re.M)
+    return m.group(1) if m else None
+
+
+def _check_shape(v: VerifiedSources) -> None:
+    """CBuildError unless the two files are the generator's code with other data: the shipped C's tokens
+    (numbers included) but for the tables of weights and the #defines' values, and an envelope history
+    that fits its buffer (the one pair of #defines whose values could make the C write out of bounds)."""
+    texts = {}
+    for path, data in ((v.header, v.header_bytes), (v.source, v.source_bytes)):
+        try:
+            texts[path.name] = data.decode("utf-8")
+        except UnicodeDecodeError:
+            raise CBuildError(f"{path}: not UTF-8 text: not a generated C controller") from None
+        if data_shape(texts[path.name]) != _reference_shapes()[path.name]:
+            raise CBuildError(f"{path}: its code differs from the generator's (beyond the model's numbers); "
+                              "refusing to compile it: " + _regenerate_hint(path.parent))
+    slots, periods = _define(texts[HEADER], "CF_ENVELOPE_HISTORY_SLOTS"), _define(texts[SOURCE], "CF_ENV_HISTORY_PERIODS")
+    if not (slots and periods and slots.isdigit() and periods.isdigit() and 1 <= int(slots)
+            and int(periods) <= int(slots) <= 1_000_000):
+        raise CBuildError(f"{v.header}: CF_ENVELOPE_HISTORY_SLOTS {slots} does not hold CF_ENV_HISTORY_PERIODS "
+                          f"{periods} of {v.source.name}: " + _regenerate_hint(v.header.parent))
+
+
+def _private(path: Path) -> str | None:
+    """Why ``path`` may not be trusted as this user's own (a link, another owner, writable by
+    others), or None."""
+    try:
+        st = os.lstat(path)
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    if stat.S_ISLNK(st.st_mode):
+        return "is a symbolic link"
+    if hasattr(os, "getuid") and st.st_uid != os.getuid():
+        return f"belongs to user {st.st_uid}, not to this user ({os.getuid()})"
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        return "is writable by other users"
+    return None
+
+
+def _cached_library_ok(lib: Path) -> bool:
+    """True when the cached ``lib`` is this user's, private, and matches the hash recorded at its build."""
+    record = lib.with_name(lib.name + ".sha256")
+    if _private(lib) is not None or _private(record) is not None:
+        return False
+    try:
+        recorded = record.read_text(encoding="ascii").strip()
+        return hashlib.sha256(lib.read_bytes()).hexdigest() == recorded
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
+def build_library(where: str | Path | None = None, flags: tuple[str, ...] = LIBRARY_FLAGS,
+                  sources: VerifiedSources | None = None) -> Path:
+    """The shared library built from the generated C in ``where`` (cached; built on first use),
+    from the bytes that matched the manifest."""
+    v = sources or verified_sources(where)
     cc = compiler()
     try:
         version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
     except (OSError, subprocess.SubprocessError) as exc:
         raise CBuildError(f"C compiler {cc!r} does not run: {exc}") from None
-    key = hashlib.sha256(b"\0".join([header.read_bytes(), source.read_bytes(), version.encode(),
+    key = hashlib.sha256(b"\0".join([v.header_bytes, v.source_bytes, version.encode(),
                                      " ".join(flags).encode()])).hexdigest()[:32]
-    lib = cache_dir() / key / "libcf_controller.so"
-    if lib.is_file():
-        return lib
-    lib.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=lib.parent)
-    os.close(fd)
+    root = cache_dir()
+    lib = root / key / "libcf_controller.so"
     try:
-        out = subprocess.run([cc, *flags, "-I", str(header.parent), str(source), "-o", tmp],
-                             capture_output=True, text=True, timeout=120)
+        lib.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+    except OSError as exc:
+        raise CBuildError(f"{lib.parent}: cannot create the build cache: {exc.strerror or exc} (set CF_C_CACHE_DIR)") \
+            from None
+    for folder in (root, lib.parent):
+        why = _private(folder)
+        if why is not None:
+            raise CBuildError(f"{folder}: the C build cache {why}; a library there could be replaced: "
+                              "fix its permissions or set CF_C_CACHE_DIR to a folder of your own")
+    if _cached_library_ok(lib):
+        return lib
+    with tempfile.TemporaryDirectory(prefix=".build-", dir=lib.parent) as build:
+        b = Path(build)
+        (b / HEADER).write_bytes(v.header_bytes)
+        (b / SOURCE).write_bytes(v.source_bytes)
+        tmp = b / "libcf_controller.so"
+        try:
+            out = subprocess.run([cc, *flags, "-I", str(b), str(b / SOURCE), "-o", str(tmp)],
+                                 capture_output=True, text=True, timeout=120)
+        except (OSError, subprocess.SubprocessError) as exc:
+            raise CBuildError(f"{v.source}: the C compiler {cc!r} did not finish: {exc}") from None
         if out.returncode != 0:
             first = (out.stderr.strip().splitlines() or ["(no message)"])[0]
-            raise CBuildError(f"{source}: the C controller does not compile with {cc}: {first}")
-        os.replace(tmp, lib)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+            raise CBuildError(f"{v.source}: the C controller does not compile with {cc}: {first}")
+        os.chmod(tmp, 0o700)
+        record = b / "libcf_controller.so.sha256"
+        record.write_text(hashlib.sha256(tmp.read_bytes()).hexdigest() + "\n", encoding="ascii")
+        os.chmod(record, 0o600)
+        os.replace(tmp, lib)  # the library first: until its record follows, it is not trusted
+        os.replace(record, lib.with_name(lib.name + ".sha256"))
     return lib
 
 
@@ -126,9 +290,12 @@ class CDecision(ctypes.Structure):
 class CLibrary:
     """The loaded library: its functions with their C signatures, and its enums' names."""
 
-    def __init__(self, where: str | Path | None = None) -> None:
-        self.header, self.source = source_files(where)
-        self.path = build_library(where)
+    def __init__(self, where: str | Path | None = None, sources: VerifiedSources | None = None) -> None:
+        v = sources or verified_sources(where)
+        self.header, self.source = v.header, v.source
+        self._header_text = v.header_bytes.decode("utf-8", errors="replace")
+        self._dt_s = self._read_dt_s()  # before anything is compiled
+        self.path = build_library(where, sources=v)
         lib = ctypes.CDLL(str(self.path))
         self._lib = lib
         lib.cf_policy_accel_mps2.argtypes = [ctypes.c_float] * 3
@@ -168,13 +335,21 @@ class CLibrary:
         return names
 
     def _header_define(self, name: str) -> str:
-        for line in self.header.read_text(encoding="utf-8").splitlines():
+        for line in self._header_text.splitlines():
             if line.startswith(f"#define {name} "):
                 return line.split(None, 2)[2].split("/*")[0].strip()
         raise CBuildError(f"{self.header}: no #define {name}")
 
+    def _read_dt_s(self) -> float:
+        """The header's CF_DT_S (a float literal, the period's plain decimal and ``f``) by the one period rule."""
+        text = self._header_define("CF_DT_S")
+        try:
+            return parse_dt_s(text[:-1] if text.endswith("f") else text, f"{self.header}: CF_DT_S")
+        except PeriodError as exc:
+            raise CBuildError(str(exc)) from None
+
     def dt_s(self) -> float:
-        return float(self._header_define("CF_DT_S").strip("()").rstrip("f"))
+        return self._dt_s
 
 
 _LIBRARIES: dict[str, CLibrary] = {}
@@ -183,10 +358,10 @@ _LIBRARIES: dict[str, CLibrary] = {}
 def load_library(where: str | Path | None = None) -> CLibrary:
     """The library of the generated C in ``where`` (the shipped model's by default), loaded once per
     process for each content of the two files."""
-    key = hashlib.sha256(b"\0".join(f.read_bytes() for f in source_files(where))).hexdigest()
-    if key not in _LIBRARIES:
-        _LIBRARIES[key] = CLibrary(where)
-    return _LIBRARIES[key]
+    v = verified_sources(where)
+    if v.sha256 not in _LIBRARIES:
+        _LIBRARIES[v.sha256] = CLibrary(where, v)
+    return _LIBRARIES[v.sha256]
 
 
 # --- the policy alone: the ddpg-c controller ---------------------------------------------------

@@ -32,6 +32,7 @@ import numpy as np
 from runtime import constants as C
 from runtime.assets_path import asset_path
 from runtime.contracts import ControllerBase
+from runtime.control_period import DT_MAX_S, DT_MIN_S, PeriodError, parse_dt_s  # noqa: F401 (DT_*: the range)
 
 INPUT_NAME = "state"
 OUTPUT_NAME = "accel_mps2"
@@ -56,10 +57,6 @@ REQUIRED_METADATA: tuple[str, ...] = (
 
 DEFAULT_MODEL = "ddpg_default.onnx"
 
-DT_MIN_S = 0.001
-DT_MAX_S = 1.0
-"""Control periods a model may declare (``dt_s``): 1 kHz to 1 Hz. Outside, the loop's pacing and
-the supervisor's ramps (per-period steps) stop meaning what they say."""
 PROBE_TIMEOUT_S = 5.0
 """Longest the load-time probe may run; the shipped model needs well under a millisecond."""
 PROBE_STOP_GRACE_S = 2.0
@@ -138,7 +135,7 @@ class OnnxPolicy(ControllerBase):
         self._check_signature()
         self.metadata: dict[str, str] = dict(self._session.get_modelmeta().custom_metadata_map)
         self._check_metadata()
-        self.dt_s = float(self.metadata["dt_s"])
+        self.dt_s = parse_dt_s(self.metadata["dt_s"])
         self.accel_min_mps2 = float(self.metadata["accel_min_mps2"])
         self.accel_max_mps2 = float(self.metadata["accel_max_mps2"])
         # The per-tick path: the input row and the output cell are preallocated and bound
@@ -192,12 +189,13 @@ class OnnxPolicy(ControllerBase):
             raise PolicyLoadError(f"{self.path}: model units {md['input_units']!r} -> {md['output_units']!r}, "
                                   f"expected {','.join(STATE_UNITS)!r} -> {OUTPUT_UNITS!r}")
         try:
-            dt, lo, hi = (float(md[k]) for k in ("dt_s", "accel_min_mps2", "accel_max_mps2"))
+            parse_dt_s(md["dt_s"], f"{self.path}: model metadata dt_s")
+        except PeriodError as exc:
+            raise PolicyLoadError(str(exc)) from None
+        try:
+            lo, hi = (float(md[k]) for k in ("accel_min_mps2", "accel_max_mps2"))
         except ValueError as exc:
             raise PolicyLoadError(f"{self.path}: bad numeric model metadata: {exc}") from None
-        if not DT_MIN_S <= dt <= DT_MAX_S:
-            raise PolicyLoadError(f"{self.path}: model metadata out of range: dt_s={dt} (must lie within "
-                                  f"[{DT_MIN_S}, {DT_MAX_S}] s)")
         if not C.ACCEL_MIN_MPS2 <= lo < hi <= C.ACCEL_MAX_MPS2:
             raise PolicyLoadError(f"{self.path}: model metadata out of range: accel bounds [{lo}, {hi}] "
                                   f"(must lie within [{C.ACCEL_MIN_MPS2}, {C.ACCEL_MAX_MPS2}])")

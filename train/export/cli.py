@@ -135,7 +135,13 @@ def _source(args: argparse.Namespace):
         weights = ActorWeights.from_onnx(old, f"--from-onnx {args.from_onnx}")
     except WeightsError as exc:
         raise ExportError(str(exc)) from None
-    old_meta = {p.key: p.value for p in old.metadata_props}
+    from train.export.codegen_c import CodegenError, check_c_metadata, model_metadata
+
+    try:  # a re-export never carries what the C generator would refuse
+        old_meta = model_metadata(old, f"--from-onnx {args.from_onnx}")
+        check_c_metadata(old_meta, f"--from-onnx {args.from_onnx}")
+    except CodegenError as exc:
+        raise ExportError(str(exc)) from None
     meta = {k: old_meta[k] for k in PROVENANCE_KEYS if k in old_meta}
     meta["reexported_from_sha256"] = sha256_file(args.from_onnx)
     prov = run_provenance(args.run_dir) if args.run_dir is not None else {}
@@ -149,8 +155,8 @@ def _read_model(path: Path, option: str):
 
     if not path.is_file():
         raise ExportError(f"{option} {path}: model file not found")
-    try:
-        return onnx.load(str(path))
+    try:  # external data is never followed: the weights must be inside the file (ActorWeights.from_onnx)
+        return onnx.load(str(path), load_external_data=False)
     except Exception as exc:  # onnx raises DecodeError and others for a file that is not a model
         raise ExportError(f"{option} {path}: not an ONNX model: {exc}") from None
 
@@ -243,11 +249,15 @@ def _test_metrics(args: argparse.Namespace, policy: OnnxPolicy, events, prov: di
             meta["human_test_metrics"] = json.dumps(given["human"], sort_keys=True)
         source = f"--metrics-json {args.metrics_json.name}"
     elif events is not None and not args.no_eval:
+        from runtime.data import EventDataError
         from train.export.scoring import score_test_split
 
         split_file = args.split or (Path(prov["split_file"]) if "split_file" in prov else None)
         personality = str((prov.get("training_config") or {}).get("personality", "paper"))
-        result = score_test_split(policy, events, split_file, personality)
+        try:
+            result = score_test_split(policy, events, split_file, personality)
+        except EventDataError as exc:  # e.g. one event: no split into train and test
+            raise ExportError(f"--events: {exc} (give --no-eval to export without test-split metrics)") from None
         meta["test_metrics"] = json.dumps(result["model"], sort_keys=True)
         meta["human_test_metrics"] = json.dumps(result["human"], sort_keys=True)
         meta["split_sha256"] = result["split_sha256"]
@@ -293,9 +303,14 @@ def check_before_work(args: argparse.Namespace) -> None:
     if args.run_dir is not None and not args.run_dir.is_dir():
         raise ExportError(f"--run-dir {args.run_dir}: not a folder")
     run_dir = args.run_dir or (args.checkpoint.parent if args.checkpoint is not None else None)
+    from train.export.codegen_c import HEADER, MANIFEST, SOURCE
+
     onnx_out = args.target == "onnx"
-    check_outputs({"--out": args.out if onnx_out else None, "--model-card": args.model_card},
-                  folders={"--c-out": args.c_out, "--out": None if onnx_out else args.out},
+    c_dirs = {"--c-out": args.c_out, "--out": None if onnx_out else args.out}
+    c_files = {f"{option} ({name})": folder / name for option, folder in c_dirs.items() if folder is not None
+               for name in (HEADER, SOURCE, MANIFEST)}  # the files written there, each checked as an output
+    check_outputs({"--out": args.out if onnx_out else None, "--model-card": args.model_card, **c_files},
+                  folders=c_dirs,
                   inputs={"--checkpoint": args.checkpoint, "--from-onnx": args.from_onnx, "--events": args.events,
                           "--split": args.split, "--metrics-json": args.metrics_json,
                           "--run-dir": [run_dir / name for name in RUN_FILES] if run_dir is not None else None})

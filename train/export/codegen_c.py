@@ -15,11 +15,23 @@ the header states the model's sha256.
 
 Floats are written as the shortest decimal that reads back as the same float32
 (``c_float``), so the C holds exactly the model's numbers.
+
+Generated code holds data, never text from outside: a model file is hostile input, and
+anything copied from it into C would be compiled and run by ``ddpg-c`` and by firmware.
+So every number is formatted here from a parsed float (the period by the one rule of
+``runtime.control_period``, the bounds by a plain-decimal grammar), every piece of text
+that reaches a comment is checked against a strict grammar (``C_METADATA``, ``comment_text``:
+no ``*``, ``/``, ``?``, ``\\`` or control characters, so it can neither close the comment
+nor form a trigraph or a line splice), and the model's file name is left out when it is
+outside ``[A-Za-z0-9._+-]``. Metadata that breaks its grammar is a ``CodegenError``; every other
+metadata key never enters the C. Beside the two files, ``cf_controller.sha256`` (in
+``sha256sum -c`` format) records their hashes: ``ddpg-c`` builds only sources that match it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import re
 from importlib import resources
@@ -32,6 +44,7 @@ from interfaces.can_codec import FAULT_OF_STATUS
 from interfaces.can_endpoint import BUS_FAULT, OVERLOAD_FAULT
 from runtime import constants as C
 from runtime.atomic import write_text_atomic
+from runtime.control_period import PeriodError, dt_text, parse_dt_s
 from runtime.contracts import SOURCE_ERROR_FAULT
 from runtime.envelope import REASONS as ENVELOPE_REASONS
 from runtime.envelope import EnvelopeConfig, EnvelopeParams, envelope_params
@@ -40,6 +53,28 @@ from train.export.weights import ActorWeights, WeightsError
 
 HEADER = "cf_controller.h"
 SOURCE = "cf_controller.c"
+MANIFEST = "cf_controller.sha256"
+"""The sha256 of the two generated files, ``sha256sum`` format (runtime.controllers.c_policy reads it)."""
+
+COMMENT_TEXT = re.compile(r"[A-Za-z0-9_.,:;()\[\]{}<>=+' -]*")
+"""What may stand inside a generated ``/* */`` comment: printable ASCII without ``*`` and ``/`` (which
+could close it), ``?`` (trigraphs: ``??/`` is a backslash in C99), ``\\`` (a line splice), ``"``,
+``#``, ``%``, ``&`` and control characters."""
+
+C_METADATA: dict[str, tuple[re.Pattern[str], str]] = {
+    "training_preset": (re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.,:()+ -]{0,199}"),
+                        "a preset name (letters, digits, space and _ . , : ( ) + -, at most 200)"),
+    "training_seed": (re.compile(r"-?[0-9]{1,20}"), "an integer"),
+    "personality": (re.compile(r"[a-z][a-z0-9_]{0,31}"), "a lower-case identifier"),
+}
+"""The model metadata that the C states (in the header's comment), each with its grammar
+(``re.fullmatch``) and the words for it. ``cf-export --from-onnx`` checks them too, so a re-export
+never carries a value that the C generator would refuse."""
+SIGNED_DECIMAL = re.compile(r"-?[0-9]+(\.[0-9]+)?")
+"""The accel bounds' metadata: a plain ASCII decimal, maybe negative."""
+FILE_NAME = re.compile(r"[A-Za-z0-9_.+-]{1,128}")
+"""A model file name written into the C's comments; another name is left out."""
+C_IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,62}")
 
 FAULT_NAMES: tuple[str, ...] = tuple(dict.fromkeys([*FAULT_OF_STATUS.values(), BUS_FAULT, OVERLOAD_FAULT,
                                                     SOURCE_ERROR_FAULT]))
@@ -98,6 +133,44 @@ class CodegenError(ValueError):
     """The model cannot be turned into C; the message names the file and why."""
 
 
+def _shown(text: str) -> str:
+    """``text`` for a one-line message: its repr, cut at 60 characters."""
+    r = repr(text)
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
+def comment_text(text: str, what: str) -> str:
+    """``text`` unchanged when it may stand inside a generated comment (``COMMENT_TEXT``); else CodegenError."""
+    if COMMENT_TEXT.fullmatch(text) is None:
+        raise CodegenError(f"{what} {_shown(text)} holds characters that may not enter a C comment")
+    return text
+
+
+def check_c_metadata(meta: dict[str, str], where: str) -> None:
+    """CodegenError unless each key of ``C_METADATA`` that ``meta`` has matches its grammar."""
+    for key, (grammar, words) in C_METADATA.items():
+        if key in meta and grammar.fullmatch(meta[key]) is None:
+            raise CodegenError(f"{where}: model metadata {key} {_shown(meta[key])} is not {words}; "
+                               "refusing to write it into C")
+
+
+def model_metadata(model, where: str) -> dict[str, str]:
+    """The model's metadata_props as a dict; CodegenError for a key given twice (engines differ on
+    which one wins)."""
+    meta: dict[str, str] = {}
+    for p in model.metadata_props:
+        if p.key in meta:
+            raise CodegenError(f"{where}: model metadata key {_shown(p.key)} appears twice")
+        meta[p.key] = p.value
+    return meta
+
+
+def _identifier(name: str) -> str:
+    if C_IDENTIFIER.fullmatch(name) is None:
+        raise CodegenError(f"{_shown(name)} is not a C identifier")
+    return name
+
+
 def c_float(x: float) -> str:
     """``x`` as a C float literal: the shortest decimal that reads back as the same float32."""
     f = np.float32(x)
@@ -114,6 +187,7 @@ def c_macro_float(x: float) -> str:
     return f"({text})" if text.startswith("-") else text
 
 
+@functools.lru_cache(maxsize=None)
 def _template(name: str) -> Template:
     return Template(resources.files("train.export").joinpath("templates", name).read_text(encoding="utf-8"))
 
@@ -150,11 +224,11 @@ def envelope_constants(config: EnvelopeConfig, dt_s: float) -> list[tuple[str, s
         raise CodegenError(f"runtime.envelope.REASONS {ENVELOPE_REASONS[1:]} differ from the C template's "
                            f"{ENVELOPE_C_REASONS}")
     params = envelope_params(config, dt_s)
-    template = _template("cf_supervisor.c.in").template
+    used = set(re.findall(r"\bCF_ENV_[A-Z0-9_]+\b", _template("cf_supervisor.c.in").template))
     out = [("CF_ENVELOPE_DEFAULT", "1" if config.enabled else "0", f"enabled = {config.enabled!r}")]
     for f in dataclasses.fields(EnvelopeParams):
         macro, value = f"CF_ENV_{f.name.upper()}", getattr(params, f.name)
-        if not re.search(rf"\b{macro}\b", template):
+        if macro not in used:
             raise CodegenError(f"runtime.envelope.EnvelopeParams.{f.name} is not used by the C template "
                                f"(train/export/templates/cf_supervisor.c.in has no {macro})")
         if isinstance(value, (bool, np.bool_)):
@@ -168,45 +242,72 @@ def envelope_constants(config: EnvelopeConfig, dt_s: float) -> list[tuple[str, s
 
 
 def _enum(prefix: str, names: list[str], count: str) -> str:
-    lines = [f"    {prefix}{n.upper()}," for n in names] + [f"    {count}"]
+    lines = [f"    {_identifier(prefix + n.upper())}," for n in names] + [f"    {count}"]
     return "\n".join(lines)
 
 
 def _cases(prefix: str, names: list[str]) -> str:
-    return "\n".join(f'    case {prefix}{n.upper()}:\n        return "{text}";' for n, text in names)
+    return "\n".join(f'    case {_identifier(prefix + n.upper())}:\n        return "{_identifier(text)}";'
+                     for n, text in names)
+
+
+def _model_numbers(meta: dict[str, str], where: str) -> tuple[float, float, float]:
+    """(dt_s, accel_min_mps2, accel_max_mps2) of the metadata: dt by the one period rule, the
+    bounds plain decimals equal to the supervisor's."""
+    missing = [k for k in ("dt_s", "accel_min_mps2", "accel_max_mps2") if k not in meta]
+    if missing:
+        raise CodegenError(f"{where}: model metadata lacks {', '.join(missing)}")
+    try:
+        dt_s = parse_dt_s(meta["dt_s"], f"{where}: model metadata dt_s")
+    except PeriodError as exc:
+        raise CodegenError(str(exc)) from None
+    bounds = []
+    for key in ("accel_min_mps2", "accel_max_mps2"):
+        if SIGNED_DECIMAL.fullmatch(meta[key]) is None:
+            raise CodegenError(f"{where}: model metadata {key} {_shown(meta[key])} is not a plain decimal")
+        bounds.append(float(meta[key]))
+    lo, hi = bounds
+    if (lo, hi) != (C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2):
+        raise CodegenError(f"{where}: bounds [{lo}, {hi}] differ from the supervisor's "
+                           f"[{C.ACCEL_MIN_MPS2}, {C.ACCEL_MAX_MPS2}]")
+    return dt_s, lo, hi
 
 
 def generate(model_path: str | Path, config: SupervisorConfig = SupervisorConfig()) -> dict[str, str]:
-    """{file name: text} of the C controller for the model file ``model_path``."""
-    import onnx
-
+    """{file name: text} of the C controller for the model file ``model_path``: the header, the
+    source and their manifest (``MANIFEST``)."""
     path = Path(model_path)
     try:
         blob = path.read_bytes()
-        model = onnx.load_from_string(blob)
     except OSError as exc:
         raise CodegenError(f"{path}: cannot read the model: {exc}") from None
-    except Exception as exc:  # onnx's DecodeError and friends
-        raise CodegenError(f"{path}: not an ONNX model: {exc}") from None
+    return generate_from_bytes(blob, path.name, str(path), config)
+
+
+def generate_from_bytes(blob: bytes, file_name: str, where: str,
+                        config: SupervisorConfig = SupervisorConfig()) -> dict[str, str]:
+    """``generate`` of a model held in memory: ``file_name`` is the name the C states (left out
+    outside ``FILE_NAME``), ``where`` names it in messages."""
+    import onnx
+
     try:
-        w = ActorWeights.from_onnx(model, str(path))
+        model = onnx.load_from_string(blob)
+    except Exception as exc:  # onnx's DecodeError and friends
+        raise CodegenError(f"{where}: not an ONNX model: {exc}") from None
+    try:
+        w = ActorWeights.from_onnx(model, where)
     except WeightsError as exc:
         raise CodegenError(str(exc)) from None
-    meta = {p.key: p.value for p in model.metadata_props}
-    try:
-        dt_s, lo, hi = (float(meta[k]) for k in ("dt_s", "accel_min_mps2", "accel_max_mps2"))
-    except (KeyError, ValueError) as exc:
-        raise CodegenError(f"{path}: model metadata lacks a readable dt_s / accel bounds ({exc})") from None
-    if (lo, hi) != (C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2):
-        raise CodegenError(f"{path}: bounds [{lo}, {hi}] differ from the supervisor's "
-                           f"[{C.ACCEL_MIN_MPS2}, {C.ACCEL_MAX_MPS2}]")
+    meta = model_metadata(model, where)
+    check_c_metadata(meta, where)
+    dt_s, lo, hi = _model_numbers(meta, where)
     consts = supervisor_constants(config)
     env_consts = envelope_constants(config.envelope, dt_s)
     params = envelope_params(config.envelope, dt_s)
     faults = list(FAULT_NAMES) + ["other"]
     reasons = [f"fault_{n}" for n in faults] + list(SUPERVISOR_REASONS) + list(ENVELOPE_C_REASONS)
     common = {
-        "model_file": path.name,
+        "model_file": file_name if FILE_NAME.fullmatch(file_name) else "a file whose name is not shown here",
         "model_sha256": hashlib.sha256(blob).hexdigest(),
     }
     header = _template(HEADER + ".in").substitute(
@@ -216,15 +317,16 @@ def generate(model_path: str | Path, config: SupervisorConfig = SupervisorConfig
         personality=meta.get("personality", "none"),
         hidden_units=w.hidden_units,
         accel_bound=f"{w.accel_bound_mps2:g}",
-        dt_s=f"{dt_s:g}", dt_s_c=c_macro_float(dt_s),
+        dt_s=f"{dt_s:g}", dt_s_c=dt_text(dt_s) + "f",
         accel_min=f"{lo:g}", accel_max=f"{hi:g}", accel_min_c=c_macro_float(lo), accel_max_c=c_macro_float(hi),
-        supervisor_comment="\n".join(f" *     {doc}" for _, _, doc in consts),
-        envelope_comment="\n".join(f" *     {f.name} = {getattr(config.envelope, f.name)!r}"
-                                    for f in dataclasses.fields(config.envelope)),
+        supervisor_comment="\n".join(f" *     {comment_text(doc, 'SupervisorConfig')}" for _, _, doc in consts),
+        envelope_comment="\n".join(
+            f" *     {comment_text(f'{f.name} = {getattr(config.envelope, f.name)!r}', 'EnvelopeConfig')}"
+            for f in dataclasses.fields(config.envelope)),
         envelope_min=f"{config.envelope.emergency_accel_mps2:g}",
         envelope_min_c=c_macro_float(config.envelope.emergency_accel_mps2),
         envelope_default="on" if config.envelope.enabled else "off",
-        history_slots=max(params.history_periods, 1),
+        history_slots=max(int(params.history_periods), 1),
         fault_enum=_enum("CF_FAULT_", faults, "CF_FAULT_COUNT"),
         reason_enum=_enum("CF_REASON_", reasons, "CF_REASON_COUNT"),
     )
@@ -240,19 +342,28 @@ def generate(model_path: str | Path, config: SupervisorConfig = SupervisorConfig
         out_weight=_rows(w.out_weight),
         out_bias=c_float(w.out_bias[0]),
         accel_bound_c=c_float(w.accel_bound_mps2),
-        supervisor_constants="\n".join(f"#define {m} {v} /* {doc} */" for m, v, doc in consts),
-        envelope_constants="\n".join(f"#define {m} {v} /* {doc} */" for m, v, doc in env_consts),
+        supervisor_constants="\n".join(f"#define {_identifier(m)} {v} /* {comment_text(doc, m)} */"
+                                       for m, v, doc in consts),
+        envelope_constants="\n".join(f"#define {_identifier(m)} {v} /* {comment_text(doc, m)} */"
+                                     for m, v, doc in env_consts),
         reason_cases=_cases("CF_REASON_", list(zip(reasons, list(FAULT_NAMES) + [FAULT_OTHER]
                                                        + list(SUPERVISOR_REASONS) + list(ENVELOPE_C_REASONS)))),
         fault_cases=_cases("CF_FAULT_", list(zip(faults, list(FAULT_NAMES) + [FAULT_OTHER]))),
         supervisor_code=supervisor.rstrip("\n"),
     )
-    return {HEADER: header, SOURCE: source}
+    return {HEADER: header, SOURCE: source, MANIFEST: manifest_text({HEADER: header, SOURCE: source})}
+
+
+def manifest_text(files: dict[str, str]) -> str:
+    """``sha256sum`` lines ("<hex>  <name>") of the generated files, in name order."""
+    return "".join(f"{hashlib.sha256(text.encode('utf-8')).hexdigest()}  {name}\n"
+                   for name, text in sorted(files.items()))
 
 
 def write_sources(model_path: str | Path, out_dir: str | Path,
                   config: SupervisorConfig = SupervisorConfig()) -> list[Path]:
-    """Generate and write (atomically) cf_controller.h and cf_controller.c into ``out_dir``."""
+    """Generate and write (atomically) cf_controller.h, cf_controller.c and their manifest into
+    ``out_dir`` (the manifest last: a folder whose write stopped half-way does not match it)."""
     out = Path(out_dir)
     files = generate(model_path, config)
     try:

@@ -74,13 +74,31 @@ class ActorWeights:
     @classmethod
     def from_onnx(cls, model, where: str = "model") -> ActorWeights:
         """The weights held by an exported model's initializers (an ``onnx.ModelProto``)."""
-        from onnx import numpy_helper
+        from onnx import TensorProto, numpy_helper
 
-        found = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
+        names = [t.name for t in model.graph.initializer]
         missing = [k for k in (OBS_OFFSET, OBS_SCALE, HIDDEN_WEIGHT, HIDDEN_BIAS, OUT_WEIGHT, OUT_BIAS, ACCEL_BOUND)
-                   if k not in found]
+                   if k not in names]
         if missing:
             raise WeightsError(f"{where}: not a cf-export actor graph (no initializer {', '.join(missing)})")
+        if len(set(names)) != len(names):
+            raise WeightsError(f"{where}: an initializer name appears twice")
+        found = {}
+        for t in model.graph.initializer:
+            # numpy_helper.to_array resolves an external location against the working folder: a
+            # model could name any file there and have its bytes copied into the C. The models
+            # cf-export writes keep every weight inside the file.
+            if t.data_location == TensorProto.EXTERNAL or len(t.external_data):
+                raise WeightsError(f"{where}: initializer {t.name!r} keeps its data in an external file; only "
+                                   "models that hold their weights inside the file are read")
+            if t.data_type not in (TensorProto.FLOAT, TensorProto.DOUBLE):
+                raise WeightsError(f"{where}: initializer {t.name!r} is not a float tensor (ONNX data type "
+                                   f"{t.data_type})")
+            try:
+                found[t.name] = numpy_helper.to_array(t)
+            except Exception as exc:  # a tensor whose bytes do not match its shape, and friends
+                raise WeightsError(f"{where}: initializer {t.name!r} cannot be read: "
+                                   f"{(str(exc).splitlines() or [type(exc).__name__])[0]}") from None
         arrays = {}
         for name, value in found.items():
             as32 = np.asarray(value, dtype=np.float32)
@@ -88,9 +106,13 @@ class ActorWeights:
                 raise WeightsError(f"{where}: initializer {name!r} holds values that are not float32 numbers")
             arrays[name] = as32
         hw = arrays[HIDDEN_WEIGHT]
-        if hw.ndim != 2 or hw.shape[1] != 3 or arrays[OUT_WEIGHT].shape != (1, hw.shape[0]):
+        if hw.ndim != 2 or hw.shape[1] != 3 or hw.shape[0] < 1 or arrays[OUT_WEIGHT].shape != (1, hw.shape[0]):
             raise WeightsError(f"{where}: hidden_weight {hw.shape} / out_weight {arrays[OUT_WEIGHT].shape} are not "
                                "an actor's (H, 3) / (1, H)")
+        sizes = {OBS_OFFSET: 3, OBS_SCALE: 3, HIDDEN_BIAS: hw.shape[0], OUT_BIAS: 1, ACCEL_BOUND: 1}
+        wrong = [f"{k} {arrays[k].shape}" for k, n in sizes.items() if arrays[k].size != n]
+        if wrong:
+            raise WeightsError(f"{where}: initializers {', '.join(wrong)} are not an actor's (sizes 3, 3, H, 1, 1)")
         return cls(arrays[OBS_OFFSET].reshape(3), arrays[OBS_SCALE].reshape(3), hw, arrays[HIDDEN_BIAS].reshape(-1),
                    arrays[OUT_WEIGHT], arrays[OUT_BIAS].reshape(1), float(arrays[ACCEL_BOUND]))
 

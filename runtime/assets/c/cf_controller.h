@@ -50,7 +50,7 @@ extern "C" {
 #endif
 
 #define CF_MODEL_SHA256 "6a797ffad4566abc492db39c48f155557cdc89c0dc5897e23bae6e5cfd06d0a2"
-#define CF_DT_S 1e-01f
+#define CF_DT_S 0.1f
 #define CF_ACCEL_MIN_MPS2 (-3e+00f)
 #define CF_ACCEL_MAX_MPS2 3e+00f
 #define CF_ENVELOPE_ACCEL_MIN_MPS2 (-8e+00f) /* the envelope's emergency braking: the actuator must take it */
