@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from runtime import constants as C
+from runtime.control_period import check_same_period
 from runtime.contracts import (
     Command,
     Run,
@@ -102,6 +104,9 @@ class ReplayPlugin(SourcePlugin):
 
     def runs(self, name: str, args: Any, context: RunContext) -> Iterator[Run]:
         try:
+            # an event is one data row per C.DT_S: a controller of another period would be stepped
+            # against the leader's rows at the wrong times (refused, not resampled: docs/runtime.md)
+            check_same_period(context.dt_s, C.DT_S, "--source replay")
             plant = plant_from_args(args, context.dt_s)
         except ValueError as exc:
             raise SourceOpenError(str(exc)) from None

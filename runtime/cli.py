@@ -284,7 +284,10 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
     controller = make_controller(args)
     dt_s = controller.dt_s
     events = _Events(args.events, args.event)
-    context = RunContext(dt_s=dt_s, events=events)
+    try:
+        context = RunContext(dt_s=dt_s, events=events)
+    except ValueError as exc:  # a controller plugin whose period breaks runtime.control_period's rule
+        raise CliError(f"--controller {args.controller}: {exc}") from None
     if plugin.uses_events(args):
         events()  # errors in --events / --event before any recording starts
     max_steps = int(round(args.seconds / dt_s)) if args.seconds is not None else None

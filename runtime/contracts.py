@@ -185,10 +185,15 @@ class RunContext:
     """What a source plugin gets from the command line beside its own options."""
 
     dt_s: float
-    """The control period (the controller's)."""
+    """The control period (the controller's), by the one rule (``runtime.control_period``)."""
     events: Callable[[], Sequence[Any]]
     """The events chosen by ``--events`` / ``--event`` (``runtime.data.selection``), loaded on
     first call; only sources that replay or simulate events call it."""
+
+    def __post_init__(self) -> None:
+        from runtime.control_period import check_dt_s
+
+        check_dt_s(self.dt_s, "the control period")
 
 
 class SourcePlugin(ABC):

@@ -1,8 +1,10 @@
 """Safety supervisor: between the controller and the actuator, whatever either does.
 
 Guarantees: the command it returns is always finite and within [-8, 3] m/s^2, and below
-the policy's -3 m/s^2 only when the safety envelope brakes (reason ``envelope_emergency``;
-with the envelope off, within [ACCEL_MIN_MPS2, ACCEL_MAX_MPS2] = [-3, 3]). With the envelope
+the policy's -3 m/s^2 only from an emergency braking of the safety envelope: the period it
+brakes (reason ``envelope_emergency``), the periods its release ramps back up from it
+(``envelope_release``), and FALLBACK periods that hold it (the ramp never releases a brake);
+with the envelope off, within [ACCEL_MIN_MPS2, ACCEL_MAX_MPS2] = [-3, 3]. With the envelope
 on (the default) and its assumptions met, the follower never reaches the leader (below).
 
 Each period the loop calls :meth:`Supervisor.check_input` with the source's reading, runs

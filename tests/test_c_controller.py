@@ -161,7 +161,7 @@ def test_committed_c_is_a_fresh_generation_of_the_shipped_model():
     header = files["cf_controller.h"]
     sha = hashlib.sha256(default_model_path().read_bytes()).hexdigest()
     assert f'#define CF_MODEL_SHA256 "{sha}"' in header and OnnxPolicy().model_sha256 == sha
-    assert "preset           default (seed 3; personality paper)" in header and "#define CF_DT_S 1e-01f" in header
+    assert "preset           default (seed 3; personality paper)" in header and "#define CF_DT_S 0.1f" in header
     assert "#define CF_ACCEL_MIN_MPS2 (-3e+00f)" in header and "[-3, 3] m/s^2" in header
     assert codegen_c.generate(default_model_path()) == files  # deterministic: same model, same bytes
 
@@ -203,7 +203,8 @@ def test_cf_export_target_c_writes_the_two_files(tmp_path, capsys):
     from train.export import main
 
     assert main(["--target", "c", "--from-onnx", str(default_model_path()), "--out", str(tmp_path / "c")]) == 0
-    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["cf_controller.c", "cf_controller.h"]
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["cf_controller.c", "cf_controller.h",
+                                                                  "cf_controller.sha256"]
     assert (tmp_path / "c" / "cf_controller.c").read_bytes() == (default_source_dir() / "cf_controller.c").read_bytes()
     assert main(["--target", "c", "--checkpoint", "x.pt", "--out", str(tmp_path / "d")]) == 2
     assert "--from-onnx" in capsys.readouterr().err

@@ -144,13 +144,13 @@ def test_no_metadata_at_all(tmp_path):
     ({"input_columns": "follower_speed_mps,spacing_m,relative_speed_mps"}, "input columns"),
     ({"input_units": "ft,mph,mph"}, "units"),
     ({"cf_format_version": "2"}, "format version"),
-    ({"dt_s": "fast"}, "bad numeric"),
+    ({"dt_s": "fast"}, "control period 'fast' is not a plain decimal"),
     ({"accel_max_mps2": "5.0"}, "out of range"),
-    ({"dt_s": "0"}, "out of range"),
-    ({"dt_s": "inf"}, "dt_s=inf"),
-    ({"dt_s": "nan"}, "dt_s=nan"),
-    ({"dt_s": "1e-6"}, r"dt_s=1e-06 \(must lie within \[0.001, 1.0\] s\)"),
-    ({"dt_s": "3600"}, "dt_s=3600"),
+    ({"dt_s": "0"}, "control period 0.0 s is out of range"),
+    ({"dt_s": "inf"}, "control period 'inf' is not"),
+    ({"dt_s": "nan"}, "control period 'nan' is not"),
+    ({"dt_s": "1e-6"}, r"control period '1e-6' is not a plain decimal number of seconds within \[0.001, 1.0\]"),
+    ({"dt_s": "3600"}, "control period 3600.0 s is out of range"),
 ])
 def test_bad_metadata_values(tmp_path, change, match):
     path = save(linear_model(metadata=good_metadata() | change), tmp_path / "mdv.onnx")

@@ -8,7 +8,8 @@
  *   policy           (state - offset) / scale -> 30 ReLU -> tanh * 3 m/s^2
  *   control period   0.1 s: call cf_controller_step once per period
  *   command bounds   [-3, 3] m/s^2 (the paper's, the policy's); only the safety envelope
- *                    brakes harder, down to -8 m/s^2 (CF_ENVELOPE_ACCEL_MIN_MPS2)
+ *                    brakes harder, down to -8 m/s^2 (CF_ENVELOPE_ACCEL_MIN_MPS2), and its release
+ *                    and the fallback ramp start from there (cf_decision.accel_mps2)
  *   supervisor       runtime.supervisor.SupervisorConfig:
  *     stale_periods = 3
  *     recovery_frames = 3
@@ -132,7 +133,10 @@ typedef struct {
 /* What to send this period, and why. */
 typedef struct {
     float accel_mps2;        /* the command: always finite, within [CF_ACCEL_MIN_MPS2, CF_ACCEL_MAX_MPS2], or down
-                              * to CF_ENVELOPE_ACCEL_MIN_MPS2 when the envelope brakes (CF_REASON_ENVELOPE_EMERGENCY) */
+                              * to CF_ENVELOPE_ACCEL_MIN_MPS2 after an emergency braking of the envelope: the period
+                              * it brakes (CF_REASON_ENVELOPE_EMERGENCY), the periods its release ramps back up
+                              * (CF_REASON_ENVELOPE_RELEASE), and CF_MODE_FALLBACK periods that hold it (the
+                              * fallback ramp never releases a brake) */
     float policy_accel_mps2; /* the policy's raw output (0 when it did not run) */
     int32_t policy_ran;      /* nonzero: the input was usable and the policy ran */
     int32_t mode;            /* enum cf_mode */
