@@ -105,7 +105,7 @@ class ReplayPlugin(SourcePlugin):
     def runs(self, name: str, args: Any, context: RunContext) -> Iterator[Run]:
         try:
             # an event is one data row per C.DT_S: a controller of another period would be stepped
-            # against the leader's rows at the wrong times (refused, not resampled: docs/runtime.md)
+            # against the leader's rows at the wrong times (refused, not resampled: docs/embedded.md)
             check_same_period(context.dt_s, C.DT_S, "--source replay")
             plant = plant_from_args(args, context.dt_s)
         except ValueError as exc:

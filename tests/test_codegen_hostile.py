@@ -247,3 +247,60 @@ def test_events_with_one_event_is_one_line(scratch, capsys):
 def test_the_shipped_c_is_trusted_as_it_is():
     v = verified_sources()
     assert hashlib.sha256(v.header_bytes).hexdigest() in (default_source_dir() / codegen_c.MANIFEST).read_text()
+
+
+# --- the C contract: when a command goes below -3 m/s^2 ---------------------------------------------
+def braking_readings(n: int, seed: int):
+    """Drives that make the envelope brake hard (a close, closing leader), interrupted by lost frames
+    and faults, then released: every way a command can end up below -3 m/s^2."""
+    from runtime.contracts import SensorReading
+
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < n:
+        gap, v, rel = float(rng.uniform(2, 10)), float(rng.uniform(15, 30)), float(rng.uniform(-10, -3))
+        out += [SensorReading(gap, v, rel, lead_valid=True, fresh=True)] * int(rng.integers(1, 3))
+        kind = rng.choice(["lost", "fault", "clean"])
+        if kind == "lost":
+            out += [SensorReading(gap, v, rel, lead_valid=True, fresh=False)] * int(rng.integers(1, 6))
+        elif kind == "fault":
+            out += [SensorReading(gap, v, rel, lead_valid=True, fresh=False, fault="crc")] * int(rng.integers(1, 4))
+        out += [SensorReading(60.0 + i, 10.0, 2.0, lead_valid=True, fresh=True)
+                for i in range(int(rng.integers(1, 12)))]
+    return out[:n]
+
+
+@pytest.mark.parametrize("engine", ["python", "c"])
+def test_commands_below_minus_3_come_only_from_an_envelope_emergency(engine):
+    """The header and the supervisor's docstring: below -3 only in the period the envelope brakes
+    (envelope_emergency), its release ramp (envelope_release), and FALLBACK periods holding it."""
+    from runtime.contracts import ControllerState
+    from runtime.supervisor import Supervisor
+
+    readings = braking_readings(4000, seed=2)
+    if engine == "c":
+        if CC is None:
+            pytest.skip("no C compiler")
+        from runtime.controllers.c_policy import CController
+
+        ctl = CController()
+        decisions = [ctl.step(r) for r in readings]
+    else:
+        from runtime.controllers.onnx_policy import OnnxPolicy
+
+        sup, policy = Supervisor(), OnnxPolicy()
+        decisions = []
+        for r in readings:
+            verdict = sup.check_input(r)
+            raw = policy.act_one(*verdict.observation) if verdict.observation is not None else None
+            decisions.append(sup.decide(raw, verdict))
+    kinds, prev = set(), 0.0
+    for d in decisions:
+        if d.accel_mps2 < -3.0:
+            if d.reason in ("envelope_emergency", "envelope_release"):
+                kinds.add(d.reason)
+            else:
+                assert d.state == ControllerState.FALLBACK and d.accel_mps2 == prev, d  # a held brake, nothing else
+                kinds.add("fallback_hold")
+        prev = d.accel_mps2
+    assert kinds == {"envelope_emergency", "envelope_release", "fallback_hold"}

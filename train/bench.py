@@ -8,6 +8,7 @@
     cf-bench c          the generated C controller's step time beside onnxruntime, and its Cortex-M4 sizes
     cf-bench can-attacks  hostile CAN input against the CAN source, before/after any change
     cf-bench soak       hours of simulated driving over the CAN path, missed steps and memory
+    cf-bench codegen-fuzz  hostile model metadata against the C generator (hypothesis, 10^4 examples)
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ SUBCOMMANDS = {
     "c": ("train.bench_c", "generated C controller: step time inside C vs onnxruntime act_one, Cortex-M4 sizes"),
     "can-attacks": ("train.bench_can_attacks", "hostile CAN input: queued, flooded, replayed frames, impossible losses"),
     "soak": ("train.bench_soak", "24 h of simulated driving over the CAN path: missed steps, memory growth"),
+    "codegen-fuzz": ("train.bench_codegen_fuzz", "C generator vs hostile model metadata: refused or same C tokens"),
 }
 
 
