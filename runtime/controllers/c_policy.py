@@ -192,7 +192,8 @@ def _check_shape(v: VerifiedSources) -> None:
         if data_shape(texts[path.name]) != _reference_shapes()[path.name]:
             raise CBuildError(f"{path}: its code differs from the generator's (beyond the model's numbers); "
                               "refusing to compile it: " + _regenerate_hint(path.parent))
-    slots, periods = _define(texts[HEADER], "CF_ENVELOPE_HISTORY_SLOTS"), _define(texts[SOURCE], "CF_ENV_HISTORY_PERIODS")
+    slots = _define(texts[HEADER], "CF_ENVELOPE_HISTORY_SLOTS")
+    periods = _define(texts[SOURCE], "CF_ENV_HISTORY_PERIODS")
     if not (slots and periods and slots.isdigit() and periods.isdigit() and 1 <= int(slots)
             and int(periods) <= int(slots) <= 1_000_000):
         raise CBuildError(f"{v.header}: CF_ENVELOPE_HISTORY_SLOTS {slots} does not hold CF_ENV_HISTORY_PERIODS "

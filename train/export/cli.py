@@ -3,7 +3,7 @@
     cf-export --checkpoint runs/NAME/best.pt --out runtime/assets/ddpg_default.onnx \\
               --model-card runtime/assets/MODEL_CARD.md --c-out runtime/assets/c
     cf-export --from-onnx old.onnx --out new.onnx       # re-export a model whose checkpoint is gone
-    cf-export --target c --from-onnx model.onnx --out DIR   # only the C (cf_controller.h / .c)
+    cf-export --target c --from-onnx model.onnx --out DIR   # only the C (cf_controller.h / .c / .sha256)
 
 The procedure, on a candidate file beside ``--out`` (so a failed export never replaces
 the previous model): the weights (``train.export.weights``) -> the graph
@@ -60,11 +60,14 @@ def _parser() -> argparse.ArgumentParser:
                      help="an exported model: its initializers are the weights and its provenance metadata is kept "
                           "(re-export without the checkpoint); with --target c, the model to generate C from")
     p.add_argument("--target", choices=("onnx", "c"), default="onnx",
-                   help="onnx (default): write the ONNX model to --out; c: write cf_controller.h and cf_controller.c "
-                        "generated from --from-onnx into the folder --out")
+                   help="onnx (default): write the ONNX model to --out; c: write cf_controller.h, cf_controller.c and "
+                        "their manifest cf_controller.sha256 (which ddpg-c requires) generated from --from-onnx into the "
+                        "folder --out; a model whose metadata breaks the generator's grammars, or whose weights are in "
+                        "an external file, is refused")
     p.add_argument("--out", required=True, type=Path, help="ONNX file to write (atomically), or the C folder")
     p.add_argument("--c-out", type=Path, default=None, metavar="DIR",
-                   help="also write the C controller generated from the exported model into DIR")
+                   help="also write the C controller generated from the exported model into DIR (cf_controller.h, "
+                        "cf_controller.c, cf_controller.sha256; none of them may be an input)")
     p.add_argument("--run-dir", type=Path, default=None,
                    help="training run folder with config.json, split.json, metrics CSV (default: the checkpoint's "
                         "folder)")
