@@ -134,9 +134,10 @@ def test_duplicate_metadata_keys_are_refused(scratch, capsys):
 
 # --- external data: the generator reads only the model file -----------------------------------------
 def external_model(folder: Path) -> Path:
-    """The shipped model whose hidden_weight names secret.txt (in the working folder) as its data."""
+    """The shipped model (30 hidden units) whose hidden_weight names secret.txt, 90 float32 in the working
+    folder, as its data."""
     m = onnx.load(str(default_model_path()))
-    (folder / "secret.txt").write_bytes(np.arange(192, dtype=np.float32).tobytes())
+    (folder / "secret.txt").write_bytes(np.arange(90, dtype=np.float32).tobytes())
     for t in m.graph.initializer:
         if t.name == "hidden_weight":
             t.ClearField("raw_data")
