@@ -3,7 +3,7 @@
     cf-export --checkpoint runs/NAME/best.pt --out runtime/assets/ddpg_default.onnx \\
               --model-card runtime/assets/MODEL_CARD.md --c-out runtime/assets/c
     cf-export --from-onnx old.onnx --out new.onnx       # re-export a model whose checkpoint is gone
-    cf-export --target c --from-onnx model.onnx --out DIR   # only the C (cf_controller.h / .c)
+    cf-export --target c --from-onnx model.onnx --out DIR   # only the C (cf_controller.h / .c / .sha256)
 
 The procedure, on a candidate file beside ``--out`` (so a failed export never replaces
 the previous model): the weights (``train.export.weights``) -> the graph
@@ -60,11 +60,14 @@ def _parser() -> argparse.ArgumentParser:
                      help="an exported model: its initializers are the weights and its provenance metadata is kept "
                           "(re-export without the checkpoint); with --target c, the model to generate C from")
     p.add_argument("--target", choices=("onnx", "c"), default="onnx",
-                   help="onnx (default): write the ONNX model to --out; c: write cf_controller.h and cf_controller.c "
-                        "generated from --from-onnx into the folder --out")
+                   help="onnx (default): write the ONNX model to --out; c: write cf_controller.h, cf_controller.c and "
+                        "their manifest cf_controller.sha256 (which ddpg-c requires) generated from --from-onnx into the "
+                        "folder --out; a model whose metadata breaks the generator's grammars, or whose weights are in "
+                        "an external file, is refused")
     p.add_argument("--out", required=True, type=Path, help="ONNX file to write (atomically), or the C folder")
     p.add_argument("--c-out", type=Path, default=None, metavar="DIR",
-                   help="also write the C controller generated from the exported model into DIR")
+                   help="also write the C controller generated from the exported model into DIR (cf_controller.h, "
+                        "cf_controller.c, cf_controller.sha256; none of them may be an input)")
     p.add_argument("--run-dir", type=Path, default=None,
                    help="training run folder with config.json, split.json, metrics CSV (default: the checkpoint's "
                         "folder)")
@@ -135,7 +138,13 @@ def _source(args: argparse.Namespace):
         weights = ActorWeights.from_onnx(old, f"--from-onnx {args.from_onnx}")
     except WeightsError as exc:
         raise ExportError(str(exc)) from None
-    old_meta = {p.key: p.value for p in old.metadata_props}
+    from train.export.codegen_c import CodegenError, check_c_metadata, model_metadata
+
+    try:  # a re-export never carries what the C generator would refuse
+        old_meta = model_metadata(old, f"--from-onnx {args.from_onnx}")
+        check_c_metadata(old_meta, f"--from-onnx {args.from_onnx}")
+    except CodegenError as exc:
+        raise ExportError(str(exc)) from None
     meta = {k: old_meta[k] for k in PROVENANCE_KEYS if k in old_meta}
     meta["reexported_from_sha256"] = sha256_file(args.from_onnx)
     prov = run_provenance(args.run_dir) if args.run_dir is not None else {}
@@ -149,8 +158,8 @@ def _read_model(path: Path, option: str):
 
     if not path.is_file():
         raise ExportError(f"{option} {path}: model file not found")
-    try:
-        return onnx.load(str(path))
+    try:  # external data is never followed: the weights must be inside the file (ActorWeights.from_onnx)
+        return onnx.load(str(path), load_external_data=False)
     except Exception as exc:  # onnx raises DecodeError and others for a file that is not a model
         raise ExportError(f"{option} {path}: not an ONNX model: {exc}") from None
 
@@ -243,11 +252,15 @@ def _test_metrics(args: argparse.Namespace, policy: OnnxPolicy, events, prov: di
             meta["human_test_metrics"] = json.dumps(given["human"], sort_keys=True)
         source = f"--metrics-json {args.metrics_json.name}"
     elif events is not None and not args.no_eval:
+        from runtime.data import EventDataError
         from train.export.scoring import score_test_split
 
         split_file = args.split or (Path(prov["split_file"]) if "split_file" in prov else None)
         personality = str((prov.get("training_config") or {}).get("personality", "paper"))
-        result = score_test_split(policy, events, split_file, personality)
+        try:
+            result = score_test_split(policy, events, split_file, personality)
+        except EventDataError as exc:  # e.g. one event: no split into train and test
+            raise ExportError(f"--events: {exc} (give --no-eval to export without test-split metrics)") from None
         meta["test_metrics"] = json.dumps(result["model"], sort_keys=True)
         meta["human_test_metrics"] = json.dumps(result["human"], sort_keys=True)
         meta["split_sha256"] = result["split_sha256"]
@@ -293,9 +306,14 @@ def check_before_work(args: argparse.Namespace) -> None:
     if args.run_dir is not None and not args.run_dir.is_dir():
         raise ExportError(f"--run-dir {args.run_dir}: not a folder")
     run_dir = args.run_dir or (args.checkpoint.parent if args.checkpoint is not None else None)
+    from train.export.codegen_c import HEADER, MANIFEST, SOURCE
+
     onnx_out = args.target == "onnx"
-    check_outputs({"--out": args.out if onnx_out else None, "--model-card": args.model_card},
-                  folders={"--c-out": args.c_out, "--out": None if onnx_out else args.out},
+    c_dirs = {"--c-out": args.c_out, "--out": None if onnx_out else args.out}
+    c_files = {f"{option} ({name})": folder / name for option, folder in c_dirs.items() if folder is not None
+               for name in (HEADER, SOURCE, MANIFEST)}  # the files written there, each checked as an output
+    check_outputs({"--out": args.out if onnx_out else None, "--model-card": args.model_card, **c_files},
+                  folders=c_dirs,
                   inputs={"--checkpoint": args.checkpoint, "--from-onnx": args.from_onnx, "--events": args.events,
                           "--split": args.split, "--metrics-json": args.metrics_json,
                           "--run-dir": [run_dir / name for name in RUN_FILES] if run_dir is not None else None})
