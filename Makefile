@@ -17,10 +17,10 @@ $(BASE_STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e .
 	touch $@
 
-# Everything the suite needs: training (torch CPU), tests, and Ray Tune for cf-sweep's tests
+# Everything the suite needs: training (torch CPU), tests, Ray Tune for cf-sweep's tests and SUMO for cf-ring's
 # (the base install stays free of Ray and torch).
 $(DEV_STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e '.[train,test,sweep]'
+	$(BIN)/python -m pip install --quiet -e '.[train,test,sweep,sumo]'
 	touch $@ $(BASE_STAMP)
 
 # The main job, on the base install (no torch): fetch the NGSIM events (skipped when
