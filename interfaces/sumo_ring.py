@@ -17,7 +17,9 @@ checks off for them, so the controller alone keeps them off the car ahead.
 
 Measured over the last ``measure_s`` of the run, against the all-human ring with the same seed:
 the standard deviation of every car's speed (pooled over cars and steps), the mean speed, the fuel
-of SUMO's emission model (its default class, HBEFA) per car-kilometre, collisions.
+of SUMO's emission model (its default class, HBEFA) per car-kilometre, collisions (the pairs of cars
+SUMO found touching or overlapping, ``--collision.mingap-factor 0``: by default SUMO counts a gap
+below the follower's minGap of 2 m as a collision, and how many of them a controlled car ran into).
 
 Needs the ``sumo`` extra (``pip install -e '.[sumo]'``: eclipse-sumo, traci).
 """
@@ -168,7 +170,7 @@ def run_ring(cfg: RingConfig, controller: Controller | None = None, plant: Plant
     speed = np.zeros((steps, cfg.vehicles))
     odo = np.zeros((steps, cfg.vehicles))
     fuel_mg = np.zeros(cfg.vehicles)
-    collisions = 0
+    crashes: set[tuple[str, str]] = set()
     n = len(ours)
     actuator = Actuator(plant, max(n, 1), cfg.dt_s)
     guard = Envelope(envelope, max(n, 1), cfg.dt_s) if (envelope is not None and envelope.enabled and n) else None
@@ -177,6 +179,7 @@ def run_ring(cfg: RingConfig, controller: Controller | None = None, plant: Plant
         net, routes = write_network(folder, cfg.length_m), write_routes(folder, cfg)
         traci.start([sumo_binary("sumo"), "-n", str(net), "-r", str(routes), "--step-length", f"{cfg.dt_s}",
                      "--seed", str(cfg.seed), "--no-step-log", "--no-warnings", "--collision.action", "warn",
+                     "--collision.mingap-factor", "0",
                      "--device.emissions.probability", "1"], label=f"cf-ring-{os.getpid()}-{id(cfg)}")
         try:
             for t in range(steps):
@@ -191,7 +194,6 @@ def run_ring(cfg: RingConfig, controller: Controller | None = None, plant: Plant
                         lead, gap = traci.vehicle.getLeader(vid, LOOKAHEAD_M) or ("", LOOKAHEAD_M)
                         v = traci.vehicle.getSpeed(vid)
                         obs[j] = (gap + MIN_GAP_M, v, traci.vehicle.getSpeed(lead) - v if lead else 0.0)
-                    collisions += int((obs[:, 0] <= 0.0).sum())
                     accel = np.clip(np.nan_to_num(np.asarray(controller.act(obs), dtype=np.float64).reshape(n)),
                                     C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2)
                     if guard is not None:
@@ -207,16 +209,18 @@ def run_ring(cfg: RingConfig, controller: Controller | None = None, plant: Plant
                     odo[t, k] = traci.vehicle.getDistance(vid)
                     if t >= warm:
                         fuel_mg[k] += traci.vehicle.getFuelConsumption(vid) * cfg.dt_s
-                collisions += traci.simulation.getCollidingVehiclesNumber()
+                crashes.update((c.collider, c.victim) for c in traci.simulation.getCollisions())
         finally:
             traci.close()
     result = RingResult(speed, odo, rows)
-    result.summary = measure(result, warm, fuel_mg, collisions, cfg)
+    result.summary = measure(result, warm, fuel_mg, crashes, set(ours), cfg)
     return result
 
 
-def measure(result: RingResult, warm: int, fuel_mg: np.ndarray, collisions: int, cfg: RingConfig) -> dict[str, Any]:
-    """The ring's measures over the steps from ``warm`` on."""
+def measure(result: RingResult, warm: int, fuel_mg: np.ndarray, crashes: set[tuple[str, str]], ours: set[str],
+            cfg: RingConfig) -> dict[str, Any]:
+    """The ring's measures over the steps from ``warm`` on; ``crashes``: the (follower, car hit) pairs SUMO
+    reported colliding (a pair that stays overlapped counts once)."""
     v = result.speed_mps[warm:]
     km = (result.position_m[-1] - result.position_m[warm - 1 if warm else 0]) / 1000.0
     humans = [k for k in range(cfg.vehicles) if k not in result.controlled]
@@ -227,5 +231,6 @@ def measure(result: RingResult, warm: int, fuel_mg: np.ndarray, collisions: int,
         "speed_std_humans_mps": round(float(v[:, humans].std()), 4) if humans else None,
         "mean_speed_mps": round(float(v.mean()), 4),
         "fuel_g_per_km": round(float(fuel_mg.sum() / MG_PER_G / km.sum()), 3) if km.sum() > 0 else None,
-        "collisions": int(collisions),
+        "collisions": len(crashes),
+        "collisions_by_controlled": sum(1 for collider, _ in crashes if collider in ours),
     }

@@ -158,3 +158,15 @@ def test_bad_input_is_one_line_and_exit_2(argv, message, capsys):
     assert platoon_cli.main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("cf-platoon: error:") and message in err and "\n" not in err
+
+
+def test_replayed_leaders_of_different_lengths():
+    """Recorded leaders (here two of different lengths) each lead a platoon; the stable law damps
+    their speed fluctuations, the unstable one amplifies them."""
+    t = np.arange(0, 60.0, 0.1)
+    leaders = [15.0 + 1.5 * np.sin(0.3 * t), 20.0 + 1.0 * np.sin(0.2 * t[:400])]
+    stable = X.replay(ctg(1.5), 5, PLANT, None, leaders).summary
+    unstable = X.replay(ctg(0.5), 5, PLANT, None, leaders).summary
+    assert stable["events"] == unstable["events"] == 2
+    assert stable["l2_ratio_head_to_tail_max"] < 1.0 < unstable["l2_ratio_head_to_tail_median"]
+    assert stable["collisions"] == 0

@@ -101,11 +101,12 @@ def _main(args, command: str) -> int:
         s = dict(r.summary, ring=name)
         s["speed_std_change"] = round(s["speed_std_mps"] / human_std - 1.0, 4) if human_std > 0 else None
         rows.append(s)
-    lines = ["| ring | speed std (m/s) | change | mean speed (m/s) | fuel (g/km) | collisions |", "|---|---|---|---|---|---|"]
+    lines = ["| ring | speed std (m/s) | change | mean speed (m/s) | fuel (g/km) | collisions (by ours) |",
+             "|---|---|---|---|---|---|"]
     for s in rows:
         change = "" if s["speed_std_change"] is None or s["ring"] == "all human" else f"{100 * s['speed_std_change']:+.0f} %"
         lines.append(f"| {s['ring']} | {s['speed_std_mps']:.2f} | {change} | {s['mean_speed_mps']:.2f} | "
-                     f"{s['fuel_g_per_km']} | {s['collisions']} |")
+                     f"{s['fuel_g_per_km']} | {s['collisions']} ({s['collisions_by_controlled']}) |")
     print("\n".join(lines))
     if args.json:
         write_json_atomic(args.json, {"rings": rows, "command": command}, indent=1)

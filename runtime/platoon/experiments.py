@@ -17,6 +17,9 @@ from runtime.platoon import disturbances as D
 from runtime.platoon import measures as M
 from runtime.platoon.simulator import PlatoonRun, equilibrium_gap_m, simulate_platoon
 
+WAVE_BAND_RADPS: float = 1.0
+"""The frequencies of traffic waves lie below this (periods above 6 s; stop-and-go waves have periods of
+tens of seconds to minutes): ``max_vehicle_gain_wave_band`` is the peak gain there."""
 GAIN_MIN_AMPLITUDE_MPS: float = 0.01
 """A car-to-car gain counts only where the predecessor's speed oscillates by at least this much:
 deep in a damping platoon the amplitude falls to the simulator's rounding, where a ratio says nothing."""
@@ -110,6 +113,8 @@ def sweep(controller: Controller, n_vehicles: int, plant: PlantConfig, envelope:
         "max_vehicle_gain_at": None if at is None else {"equilibrium_mps": eqs[at[0]],
                                                         "omega_radps": _round(frequencies_radps[at[1]]),
                                                         "vehicle": int(at[2]) + 1},
+        "max_vehicle_gain_wave_band": _round(np.nanmax(gains[:, np.asarray(frequencies_radps) <= WAVE_BAND_RADPS])
+                                             if (np.asarray(frequencies_radps) <= WAVE_BAND_RADPS).any() else None),
         "peak_gain_per_equilibrium": _round(per_eq),
         "gain_per_frequency": {f"{v:g}": _round(np.nanmax(gains[k], axis=1)) for k, v in enumerate(eqs)},
     }, None, {"gains": gains, "equilibria_mps": eqs, "frequencies_radps": frequencies_radps})
