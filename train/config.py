@@ -133,6 +133,11 @@ class TrainConfig:
     shuffle_events: bool = True
     """Drive the training events in a fresh seeded random order each episode (the paper says
     "sequentially" and does not give the order)."""
+    train_actuator_delay_s: float = 0.0
+    """The training car's actuator delay in seconds (runtime.plant; the policy acts on its
+    readings, the command acts this much later). Paper: 0, the ideal plant."""
+    train_actuator_lag_s: float = 0.0
+    """The training car's first-order actuator lag in seconds, after the delay. Paper: 0."""
     seed: int = 1
     """Seeds the agent's network initialisation (torch) and its own random streams (numpy):
     noise, replay sampling, event order."""
@@ -157,6 +162,8 @@ class TrainConfig:
             (self.accel_scale_mps2 > 0 and all(s > 0 for s in self.obs_scale) and self.delta_accel_max_mps2 > 0,
              "accel_scale_mps2, obs_scale and delta_accel_max_mps2 must be > 0"),
             (self.seed >= 0, "seed must be >= 0"),
+            (min(self.train_actuator_delay_s, self.train_actuator_lag_s) >= 0,
+             "train_actuator_delay_s and train_actuator_lag_s must be >= 0"),
         )
         for ok, message in checks:
             if not ok:
@@ -176,7 +183,7 @@ class TrainConfig:
 STRUCTURAL: tuple[str, ...] = (
     "batch_size", "replay_size", "hidden_units", "episodes", "updates_per_step", "n_envs", "evals_per_episode",
     "select_on", "obs_offset", "obs_scale", "accel_scale_mps2", "warmup_steps", "critic_prev_accel", "action",
-    "twin_critics", "policy_delay", "shuffle_events",
+    "twin_critics", "policy_delay", "shuffle_events", "train_actuator_delay_s", "train_actuator_lag_s",
 )
 """Fields every agent of a population shares: they fix tensor shapes and the common schedule."""
 

@@ -36,6 +36,7 @@ from gymnasium.vector.utils import batch_space
 from runtime import constants as C
 from runtime.data.events import Event
 from runtime.reward import RewardConfig, RewardTerms, SlotRewardConfig
+from runtime.plant import PlantConfig
 from runtime.simulation import BatchSimulator
 
 ENV_ID = "CarFollowing-v0"
@@ -149,10 +150,11 @@ class CarFollowingVectorEnv(VectorEnv):
 
     def __init__(self, events: Sequence[Event | np.ndarray] | None = None, num_envs: int = 1,
                  reward_config: RewardConfig | Sequence[RewardConfig] = RewardConfig(), shuffle: bool = True,
-                 orders: Callable[[int, int], np.ndarray] | None = None) -> None:
+                 orders: Callable[[int, int], np.ndarray] | None = None, plant: PlantConfig = PlantConfig()) -> None:
         """``reward_config``: one config, or one per group (``num_envs`` must be a multiple of
         their number). ``orders(group, n_events)``: a group's next event order (default: a
-        permutation from the env's ``np_random``, or in file order without ``shuffle``)."""
+        permutation from the env's ``np_random``, or in file order without ``shuffle``).
+        ``plant``: the simulated car (default: the paper's ideal plant)."""
         configs = [reward_config] if isinstance(reward_config, RewardConfig) else list(reward_config)
         if num_envs < 1 or num_envs % len(configs):
             raise ValueError(f"num_envs {num_envs} must be >= 1 and a multiple of the {len(configs)} reward configs")
@@ -160,7 +162,7 @@ class CarFollowingVectorEnv(VectorEnv):
         self.slots_per_group = num_envs // len(configs)
         rewards = configs[0] if len(configs) == 1 else SlotRewardConfig(configs, self.slots_per_group)
         self.sim = BatchSimulator(default_training_events() if events is None else events, n_slots=num_envs,
-                                  reward=rewards)
+                                  reward=rewards, plant=plant)
         self.n_events = self.sim.n_events
         self.single_observation_space, self.single_action_space = observation_space(), action_space()
         self.observation_space = batch_space(self.single_observation_space, num_envs)

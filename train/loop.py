@@ -30,6 +30,7 @@ from runtime import constants as C
 from runtime.data.events import event_hash
 from runtime.data.split import Split
 from runtime.metrics import score
+from runtime.plant import PlantConfig
 from runtime.quality import bar_for
 from train import replay as R
 from train.ddpg import PopulationDDPG
@@ -101,7 +102,9 @@ def train(population: Population, events: SplitEvents, run_dir: str | Path, *, d
     noise = OUNoise(n, [c.ou_theta for c in population.configs], [c.ou_sigma_mps2 for c in population.configs],
                     cfg.ou_dt)
     envs = CarFollowingVectorEnv(events.train, k * n, [c.reward_config() for c in population.configs],
-                                 orders=streams.permutation if cfg.shuffle_events else (lambda g, m: np.arange(m)))
+                                 orders=streams.permutation if cfg.shuffle_events else (lambda g, m: np.arange(m)),
+                                 plant=PlantConfig(actuator_delay_s=cfg.train_actuator_delay_s,
+                                                   actuator_lag_s=cfg.train_actuator_lag_s))
     selector, stats = Selector(population, learner, events.validation, events.test), ExploreStats(k)
     clock = {"start": 0, "loop_wall_s": 0.0, "eval_wall_s": 0.0, "timings": []}
     if resume:
