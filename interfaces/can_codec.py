@@ -87,6 +87,12 @@ CRC_SIGNAL = "CRC"
 
 MAX_LATE_FRAMES = 2
 """How far behind the newest frame an old frame may be to be recognised as late."""
+FUTURE_TOLERANCE_S = 0.01
+"""How far a frame's bus timestamp may lie ahead of the receiver's own clock before the frame
+is a fault (``future``). Stamp and receiver read the same machine's ``time.time()`` (the kernel
+for socketcan, the sending bus for ``virtual``, the bus server for ``remote``), so an honest
+stamp is never ahead; a tenth of a 10 Hz period covers a coarse clock (Windows: 15.6 ms ticks
+are rounded down, not up)."""
 
 # Receiver statuses. The ones that reject a frame of the checked message map to the
 # ``SensorReading.fault`` names below.
@@ -99,13 +105,16 @@ RANGE = "range"
 AGED = "aged"
 REPLAYED = "replayed"
 IMPOSSIBLE_LOSS = "impossible_loss"
+TWO_SENDERS = "two_senders"
+FUTURE = "future"
 UNKNOWN_ID = "unknown_id"
 IGNORED = "ignored"
 FAULT_OF_STATUS: Mapping[str, str] = {
     CRC: "crc", DLC: "dlc", REPEATED: "counter", LATE: "counter", RANGE: "range", AGED: "stale_age",
-    REPLAYED: "replayed", IMPOSSIBLE_LOSS: "impossible_loss",
+    REPLAYED: "replayed", IMPOSSIBLE_LOSS: "impossible_loss", TWO_SENDERS: "two_senders", FUTURE: "future_stamp",
 }
-INTRUSION_FAULTS = frozenset({FAULT_OF_STATUS[REPLAYED], FAULT_OF_STATUS[IMPOSSIBLE_LOSS]})
+INTRUSION_FAULTS = frozenset({FAULT_OF_STATUS[REPLAYED], FAULT_OF_STATUS[IMPOSSIBLE_LOSS],
+                              FAULT_OF_STATUS[TWO_SENDERS]})
 """Faults that mark the whole period, even when a valid frame came too: someone else is
 sending this message, so no frame of the period can be trusted."""
 
@@ -360,8 +369,9 @@ CommandFrame = default_codec().message(COMMAND_MESSAGE).frame_type
 @dataclass
 class RxCounts:
     """What a receiver saw; each frame of the checked message sent is counted in exactly
-    one of accepted, crc, dlc, repeated, late, range, aged, impossible_loss and frames_lost
-    (see the module doc); frames someone else sent are counted as replayed."""
+    one of accepted, crc, dlc, repeated, late, range, aged, impossible_loss, future_stamp and
+    frames_lost (see the module doc); frames someone else sent are counted as replayed or
+    two_senders."""
 
     frames: int = 0
     """Frames received, any id."""
@@ -380,6 +390,11 @@ class RxCounts:
     """A second, different frame for one counter in one period."""
     impossible_loss: int = 0
     """Counter jumps claiming more lost frames than the elapsed time allows."""
+    two_senders: int = 0
+    """A frame ahead of one already taken in the same period: one sender sends one frame per
+    period, a second sender (or a sender catching up after a stall, which is no fresher) two."""
+    future_stamp: int = 0
+    """Bus timestamp ahead of the receiver's clock (by more than ``FUTURE_TOLERANCE_S``)."""
     frames_lost: int = 0
     """Frames that never arrived, from the counter."""
     counter_jumps: int = 0
@@ -395,7 +410,7 @@ class RxCounts:
     @property
     def rejected(self) -> int:
         return (self.crc + self.dlc + self.repeated + self.late + self.range + self.aged + self.replayed
-                + self.impossible_loss)
+                + self.impossible_loss + self.two_senders + self.future_stamp)
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -452,9 +467,11 @@ class RxChecker:
         self._last_trusted_period = 0
         self._last_trusted_time_s: float | None = None
         self._last_bytes = b""
+        self._ahead = 0  # frames refused as two senders' since the last trusted one
         self._between = 0  # frames of this id since the last trusted one that the sender did send (crc, dlc, aged, ...)
         self._missing: set[int] = set()  # counters counted lost that a late frame may still bring
         self._accepted_this_period = False
+        self._period_counter: int | None = None  # counter of this period's frame in sequence (accepted or repeated)
         self._periods_without_valid: int | None = None  # None: nothing accepted yet
         self.last_frame: Any = None
 
@@ -471,6 +488,7 @@ class RxChecker:
         elif self._periods_without_valid is not None:
             self._periods_without_valid += 1
         self._accepted_this_period = False
+        self._period_counter = None
         self._period += 1
 
     @property
@@ -481,8 +499,11 @@ class RxChecker:
     # -- per frame -------------------------------------------------------------------------
     def check(self, frame_id: int, data: bytes | bytearray, is_extended_id: bool = False,
               is_remote_frame: bool = False, is_error_frame: bool = False,
-              rx_time_s: float | None = None) -> RxResult:
-        """The verdict on one frame received at ``rx_time_s`` (the bus's clock; None: unknown)."""
+              rx_time_s: float | None = None, stamp_age_s: float | None = None) -> RxResult:
+        """The verdict on one frame received at ``rx_time_s`` (on the clock of the deadlines;
+        None: unknown). ``stamp_age_s``: how old the frame's bus timestamp is by the receiver's
+        own clock (None: no stamp); a stamp more than ``FUTURE_TOLERANCE_S`` in the future is
+        the fault ``future``."""
         c = self.counts
         c.frames += 1
         if is_error_frame or is_remote_frame:
@@ -494,6 +515,10 @@ class RxChecker:
         if frame_id != self.frame_id:
             c.ignored += 1
             return RxResult(IGNORED, detail=f"id 0x{frame_id:X} is not checked here")
+        if stamp_age_s is not None and stamp_age_s < -FUTURE_TOLERANCE_S:
+            c.future_stamp += 1
+            self._between += 1
+            return RxResult(FUTURE, detail=f"stamped {-stamp_age_s:.3f} s ahead of the receiver's clock")
         if (rx_time_s is not None and self._deadline_s is not None and self.max_age_s is not None
                 and self._deadline_s - rx_time_s > self.max_age_s):
             c.aged += 1
@@ -523,14 +548,20 @@ class RxChecker:
 
     def _possible_loss(self, rx_time_s: float | None) -> int:
         """Frames the sender can have sent since the last trusted one, less one: the periods
-        passed, or the periods of receive time passed, whichever is more."""
-        periods = self._period - self._last_trusted_period
+        passed (plus the frames refused as two senders', which a sender catching up after a
+        stall did send), or the periods of receive time passed, whichever is more."""
+        periods = self._period - self._last_trusted_period + self._ahead
         if rx_time_s is not None and self._last_trusted_time_s is not None and self.period_s:
             periods = max(periods, round((rx_time_s - self._last_trusted_time_s) / self.period_s))
         return periods
 
     def _check_counter(self, counter: int, key: bytes, rx_time_s: float | None) -> tuple[str, int]:
         c = self.counts
+        if self._period_counter is not None and 1 <= (counter - self._period_counter) % self.modulo <= MAX_COUNTER_JUMP:
+            c.two_senders += 1  # one sender, one frame per period: a frame ahead of this period's is someone else's
+            self._between += 1
+            self._ahead += 1
+            return TWO_SENDERS, 0
         since = self._period - self._last_trusted_period
         if self._last_counter is None or since > MAX_COUNTER_JUMP:
             if self._last_counter is not None:
@@ -544,6 +575,7 @@ class RxChecker:
                 return REPLAYED, 0
             c.repeated += 1
             self._last_trusted_period = self._period  # a frozen counter keeps arriving: no resync
+            self._period_counter = counter
             return REPEATED, 0
         if d <= MAX_COUNTER_JUMP:
             if d - 1 > self._possible_loss(rx_time_s):
@@ -558,6 +590,11 @@ class RxChecker:
                 self._missing.update((self._last_counter + k) % self.modulo for k in range(1, d))
             self._trust(counter, key, rx_time_s)
             return OK, lost
+        if counter not in self._missing and self._period_counter is not None:
+            # behind a frame of this period and never missed: its counter was taken already
+            # (a frame ran ahead of the real one): a counter seen again after a frame ahead of it
+            c.two_senders += 1
+            return TWO_SENDERS, 0
         c.late += 1
         if counter in self._missing:  # it was counted lost; it did arrive, only late
             self._missing.discard(counter)
@@ -566,10 +603,12 @@ class RxChecker:
 
     def _trust(self, counter: int, key: bytes, rx_time_s: float | None) -> None:
         self._last_counter = counter
+        self._period_counter = counter
         self._last_trusted_period = self._period
         self._last_trusted_time_s = rx_time_s
         self._last_bytes = key
         self._between = 0
+        self._ahead = 0
         # keep only the counters a late frame may still carry (at most MAX_LATE_FRAMES behind)
         self._missing = {m for m in self._missing if 0 < (counter - m) % self.modulo <= MAX_LATE_FRAMES}
 

@@ -122,14 +122,17 @@ class CanEndpoint:
         max_frames: int = MAX_FRAMES_PER_PERIOD,
         max_age_s: float | None = None,
         send_timeout_s: float = SEND_TIMEOUT_S,
-        clock: Callable[[], float] = time.time,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
         timer: Callable[[], float] = time.thread_time,
         **bus_kwargs: object,
     ) -> None:
-        """``clock`` is the receive timestamps' clock (``time.time``); ``timer`` measures the
-        receive budget: this thread's CPU time (``time.thread_time``), so a drain that the
-        scheduler or another thread holding the GIL interrupts is not taken for a flood;
-        both injectable for tests."""
+        """``clock`` is this node's own monotonic clock (``time.monotonic``): the period grid and
+        the arrival of every frame; ``wall_clock`` (``time.time``) is the clock of python-can's
+        ``Message.timestamp``, only used to say how old a frame's bus stamp is; ``timer``
+        measures the receive budget: this thread's CPU time (``time.thread_time``), so a drain
+        that the scheduler or another thread holding the GIL interrupts is not taken for a
+        flood; all injectable for tests."""
         if not period_s > 0:
             raise ValueError(f"period_s must be positive, got {period_s}")
         if max_frames < 1:
@@ -142,6 +145,7 @@ class CanEndpoint:
         self.max_frames = max_frames
         self.send_timeout_s = send_timeout_s
         self._clock = clock
+        self._wall_clock = wall_clock
         self._timer = timer
         self.checker = RxChecker(self.rx_message, self.codec, period_s=period_s, max_age_s=max_age_s)
         self._tx = self.codec.message(self.tx_message)
@@ -158,7 +162,7 @@ class CanEndpoint:
         self.max_accepted_age_s = 0.0
         """Oldest frame accepted as fresh, against its period's deadline."""
         self.last_accepted_rx_s: float | None = None
-        """Receive time of the newest frame accepted as fresh (``clock``'s time)."""
+        """Receive time of the newest frame accepted as fresh (on ``clock``)."""
         self.bus = bus if bus is not None else open_bus(channel, interface, **bus_kwargs)
         self._own_bus = own_bus
         self._closed = False
@@ -188,9 +192,13 @@ class CanEndpoint:
             wall_end = time.perf_counter() + WALL_BUDGET_FACTOR * self.rx_budget_s
             n = 0
             while msg is not None:
-                rx_time = msg.timestamp if msg.timestamp else self._clock()
+                arrival = self._clock()
+                stamp_age = self._wall_clock() - msg.timestamp if msg.timestamp else None
+                # as old as the bus stamp says, never younger than its arrival here (a stamp
+                # can only age a frame; one from the future is a fault)
+                rx_time = arrival - max(0.0, stamp_age or 0.0)
                 res = checker.check(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
-                                    msg.is_error_frame, rx_time_s=rx_time)
+                                    msg.is_error_frame, rx_time_s=rx_time, stamp_age_s=stamp_age)
                 if res.ok:
                     accepted, accepted_time, fault = res.frame, rx_time, None
                 elif res.fault in INTRUSION_FAULTS:

@@ -41,6 +41,10 @@ Faults (each counted in :class:`InjectedCounts`; receiver's count in brackets):
                      too far ahead
 ``counter_jump(by)`` the frame's counter is ``by`` ahead (a forged counter, a        [impossible_loss]
                      sender that reset), its values new; the next frame is normal
+``piggyback(gap)``   an attacker's forged frame right after the real one: its copy    [two_senders]
+                     with the counter one ahead and ``GAP_M`` = ``gap`` (200 m), CRC
+                     recomputed (the attack that takes over while the sender still
+                     transmits; the real frame is sent too)
 ``close_bus(at)``    the wrapped bus is shut down at that frame; every later send or  (stale; the
                      recv raises ``CanOperationError`` like a closed python-can bus   sender's errors)
 ===================  ==============================================================  ===============
@@ -65,7 +69,7 @@ import can
 from interfaces.can_codec import COUNTER_SIGNAL, CRC_SIGNAL, SENSOR_FRAME_ID, CanCodec, default_codec
 
 FAULT_KINDS = ("drop", "outage", "delay", "duplicate", "corrupt_crc", "freeze_counter", "nan_payload", "wrong_dlc",
-               "unknown_id", "replay", "counter_jump", "close_bus")
+               "unknown_id", "replay", "counter_jump", "piggyback", "close_bus")
 UNKNOWN_ID_DEFAULT = 0x7FF
 CRC_FLIP = 0x5A
 """XORed into the CRC byte: changes it, and a CRC never equals itself XOR a non-zero byte."""
@@ -94,6 +98,8 @@ class Fault:
     """``wrong_dlc``: the length sent (None: one byte short)."""
     arbitration_id: int = UNKNOWN_ID_DEFAULT
     """``unknown_id``: the id of the extra frame."""
+    gap_m: float = 200.0
+    """``piggyback``: the gap the forged frame claims."""
 
     def __post_init__(self) -> None:
         if self.kind not in FAULT_KINDS:
@@ -159,6 +165,10 @@ class Fault:
         return cls("counter_jump", start, frames, by=by)
 
     @classmethod
+    def piggyback(cls, start: int, frames: int | None = 1, gap_m: float = 200.0) -> Fault:
+        return cls("piggyback", start, frames, gap_m=gap_m)
+
+    @classmethod
     def close_bus(cls, at: int) -> Fault:
         return cls("close_bus", at, 1)
 
@@ -191,6 +201,8 @@ class InjectedCounts:
     replayed_ahead: int = 0
     """Of ``replayed``, the copies whose counter is 3 or more ahead (impossible losses)."""
     counter_jumps: int = 0
+    piggybacked: int = 0
+    """Forged frames sent right after the real one (counter one ahead)."""
     closed: int = 0
     """1 once a ``close_bus`` fault fired."""
     after_close: int = 0
@@ -301,6 +313,13 @@ class FaultyBus(can.BusABC):
             if kind == "duplicate":
                 n.duplicated += 1
                 self.inner.send(self._copy(msg), timeout)
+            elif kind == "piggyback":
+                n.piggybacked += 1
+                gap = self.codec.spec(self.target_id, "GAP_M")
+                forged = self._with_raw(msg.data, **{COUNTER_SIGNAL: counter + 1,
+                                                     "GAP_M": self.codec.to_raw(gap, fault.gap_m)})
+                self.inner.send(can.Message(arbitration_id=self.target_id, is_extended_id=False, data=forged),
+                                timeout)
             elif kind == "unknown_id":
                 n.unknown_id += 1
                 self.inner.send(can.Message(arbitration_id=fault.arbitration_id, is_extended_id=False,
@@ -332,6 +351,7 @@ class FaultyBus(can.BusABC):
             "range": n.nan_payload,
             "replayed": n.replayed - n.replayed_ahead,
             "impossible_loss": n.counter_jumps + n.replayed_ahead,
+            "two_senders": n.piggybacked,
             "frames_lost": lost,
             "unknown_id": n.unknown_id,
         }

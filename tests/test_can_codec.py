@@ -282,11 +282,33 @@ def test_a_replayed_frame_is_detected():
     assert feed(chk, frames[21])[0].ok
     real, copy = feed(chk, frames[22], frames[6])  # frames[6] has counter 6 == 22 % 16
     assert real.ok and copy.status == cc.REPLAYED
-    # a sender catching up after a stall sends frames close together: no replay
+    # a sender catching up after a stall sends frames close together: no replay, but the frames
+    # after the first are two senders' (they cannot be told from a second sender's)
     chk.begin_period(None)
-    assert all(chk.check(cc.SENSOR_FRAME_ID, frames[k], rx_time_s=103.0 + 0.001 * k).ok for k in (23, 24, 25))
+    assert [chk.check(cc.SENSOR_FRAME_ID, frames[k], rx_time_s=103.0 + 0.001 * k).status
+            for k in (23, 24, 25)] == [cc.OK, cc.TWO_SENDERS, cc.TWO_SENDERS]
     chk.end_period()
-    assert (chk.counts.replayed, chk.counts.frames_lost) == (2, 0)
+    assert feed(chk, frames[26])[0].ok  # the sender goes on: no loss claimed for 24 and 25
+    assert (chk.counts.replayed, chk.counts.two_senders, chk.counts.frames_lost) == (2, 2, 0)
+
+
+def test_a_second_sender_beside_the_real_one_is_a_fault_never_a_fresh_reading():
+    """The piggyback attack: after each real frame, a copy with the counter one ahead and a
+    200 m gap. The copy is the second frame of the period, ahead of the first: two senders."""
+    chk = cc.RxChecker(period_s=0.1)
+    for k in range(6):
+        real, forged = feed(chk, sensor(k, gap=30.0), sensor(k + 1, gap=200.0))
+        assert real.ok and real.frame.gap_m == 30.0
+        assert forged.status == cc.TWO_SENDERS and forged.fault == "two_senders" and forged.frame is None
+    assert "two_senders" in cc.INTRUSION_FAULTS  # the whole period is a fault
+    # the copy first, then the real frame: one counter, two frames
+    copy, real = feed(chk, sensor(7, gap=200.0), sensor(6, gap=30.0))
+    assert copy.ok and real.status == cc.TWO_SENDERS  # a counter seen again after a frame ahead of it
+    # a frame that ran ahead alone, then the real one with its counter beside the next copy
+    ahead = feed(chk, sensor(9, gap=200.0))[0]
+    assert ahead.ok  # alone in its period, with a possible loss: no check can tell
+    real, copy = feed(chk, sensor(9, gap=30.0), sensor(10, gap=200.0))
+    assert real.status == cc.REPEATED and copy.status == cc.TWO_SENDERS
 
 
 def test_repeating_frames_are_no_replay():

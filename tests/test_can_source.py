@@ -66,7 +66,7 @@ def run(faults: list[Fault], steps: int = 300, seed: int = 0, rows: int = 400):
 def counts_of(src: CanSource) -> dict[str, int]:
     c = src.counts.as_dict()
     return {k: c[k] for k in ("accepted", "crc", "dlc", "repeated", "late", "range", "replayed", "impossible_loss",
-                              "frames_lost", "unknown_id")}
+                              "two_senders", "frames_lost", "unknown_id")}
 
 
 def sensor_msg(gap_m: float, speed_mps: float = 10.0, rel_mps: float = 0.0, lead: bool = True, counter: int = 0,
@@ -80,7 +80,7 @@ def test_clean_run_accepts_every_frame():
     src, faulty, readings = run([])
     assert counts_of(src) == faulty.expected_rx_counts() == {
         "accepted": 300, "crc": 0, "dlc": 0, "repeated": 0, "late": 0, "range": 0, "replayed": 0, "impossible_loss": 0,
-        "frames_lost": 0, "unknown_id": 0}
+        "two_senders": 0, "frames_lost": 0, "unknown_id": 0}
     assert all(r.fresh and r.fault is None for r in readings)
     assert readings[0].spacing_m == pytest.approx(25.0, abs=0.005)
     assert readings[10].leader_speed_mps == pytest.approx(readings[10].follower_speed_mps
@@ -172,7 +172,7 @@ def test_all_faults_in_one_run_match_the_injected_counts():
     faults = [Fault.drop(0.10, start=0, frames=40), Fault.outage(start=50, frames=10), Fault.delay(start=70),
               Fault.duplicate(start=80), Fault.corrupt_crc(start=90), Fault.freeze_counter(start=100, frames=4),
               Fault.nan_payload(start=110), Fault.wrong_dlc(start=120), Fault.unknown_id(start=130),
-              Fault.replay(start=135, age=16), Fault.counter_jump(start=138, by=6),
+              Fault.replay(start=135, age=16), Fault.counter_jump(start=138, by=6), Fault.piggyback(start=132),
               Fault.drop(0.10, start=140, frames=100)]
     src, faulty, _ = run(faults, steps=260, seed=11)
     expected = faulty.expected_rx_counts()
@@ -200,15 +200,21 @@ def test_an_impossible_counter_jump_is_a_fault_and_no_loss():
 
 
 class PeriodClock:
-    """time.time() plus one period per read: reads as a 10 Hz loop would make them, at once."""
+    """The receiver's clocks (monotonic, and wall for the bus stamps) plus one period per read
+    (``advance``): reads as a 10 Hz loop would make them, at once."""
 
     def __init__(self, period_s: float = 0.1) -> None:
         self.period_s = period_s
-        self.reads = 0
+        self.offset_s = 0.0
+
+    def advance(self) -> None:
+        self.offset_s += self.period_s
 
     def __call__(self) -> float:
-        self.reads += 1
-        return time.time() + (self.reads - 1) * self.period_s
+        return time.monotonic() + self.offset_s
+
+    def wall(self) -> float:
+        return time.time() + self.offset_s
 
 
 def garbage(n: int) -> list[can.Message]:
@@ -234,13 +240,16 @@ def test_a_flood_above_the_drain_limit_never_yields_old_data_as_fresh():
     """5,000 garbage frames, then one valid frame: the drain limit (1,000 frames per read, and
     the one that shows more are waiting) holds it back for four periods; when it comes out it
     is 0.4 s old."""
-    ch = channel()
+    ch, clk = channel(), PeriodClock()
     with can.Bus(channel=ch, interface="virtual") as attacker, \
-            CanSource(ch, "virtual", max_frames=1000, rx_budget_s=10.0, clock=PeriodClock()) as src:
+            CanSource(ch, "virtual", max_frames=1000, rx_budget_s=10.0, clock=clk, wall_clock=clk.wall) as src:
         for msg in garbage(5000):
             attacker.send(msg)
         attacker.send(sensor_msg(30.0))
-        readings = [src.read() for _ in range(7)]
+        readings = []
+        for _ in range(7):
+            readings.append(src.read())
+            clk.advance()
     faults = [r.fault for r in readings]
     assert faults[:5] == ["rx_overload"] * 4 + ["stale_age"] and faults[5:] == [None, None]
     assert not any(r.fresh for r in readings) and math.isnan(readings[-1].spacing_m)  # never taken
@@ -258,7 +267,8 @@ def test_the_receive_is_bounded_in_time_not_only_in_frames():
             attacker.send(msg)
         r = src.read()
         assert r.fault == "rx_overload" and not r.fresh
-        assert src.counts.frames <= 12 and src.counts.crc == src.counts.frames
+        # each frame checked was refused (aged, when sending the flood took more than a period)
+        assert src.counts.frames <= 12 and src.counts.crc + src.counts.aged == src.counts.frames
 
 
 def test_sim_bus_closed_mid_run():
@@ -373,3 +383,15 @@ def test_fault_specs_are_validated():
         Fault.wrong_dlc(start=0, dlc=9)
     with can.Bus(channel=channel(), interface="virtual") as bus, pytest.raises(ValueError, match="not in"):
         FaultyBus(bus, target_id=0x7FF)
+
+
+def test_forged_frames_beside_the_real_sender_are_a_fault_in_every_period_they_come():
+    """The piggyback attack: after each real frame a copy with the counter one ahead and a 200 m
+    gap. Every attacked period is the fault two_senders (the supervisor falls back at once);
+    no reading ever carries the forged gap; the sender's own frames are never counted lost."""
+    src, faulty, readings = run([Fault.piggyback(start=100, frames=50)])
+    assert faulty.injected.piggybacked == 50 and src.counts.two_senders == 50
+    assert [(r.fresh, r.fault) for r in readings[100:150]] == [(False, "two_senders")] * 50
+    assert readings[99].fresh and readings[150].fresh
+    assert all(r.spacing_m < 200.0 for r in readings)
+    assert counts_of(src) == faulty.expected_rx_counts()

@@ -221,7 +221,7 @@ def test_a_20k_frames_per_second_flood_from_a_thread_never_silently_slows_the_lo
 
     def read_and_note():
         r = read()
-        seen.append((time.time(), src.last_accepted_rx_s))
+        seen.append((time.monotonic(), src.last_accepted_rx_s))
         return r
 
     src.read = read_and_note
