@@ -75,7 +75,7 @@ def bus_hint(channel: str, interface: str) -> str:
         return (f"create it with: sudo ip link add dev {channel} type vcan && sudo ip link set up {channel}, "
                 f"or use --can-interface virtual (one process) or remote (two processes, no vcan)")
     if interface == "remote":
-        return ("start the bus server first: python -m can_remote -i virtual -c vcan0 -H 127.0.0.1 -p PORT, "
+        return ("start the bus server first: cf-bus-server --port PORT, "
                 "then use --channel / --source ws://127.0.0.1:PORT/")
     return "check --can-interface and the channel name"
 

@@ -40,6 +40,7 @@ class ReplaySource(Source):
     """One NGSIM (or scenario) event, replayed closed loop."""
 
     name = "replay"
+    collisions_from = "vehicle"
 
     def __init__(self, event: Event | np.ndarray, label: str | None = None, plant: PlantConfig = PlantConfig(),
                  dt_s: float | None = None) -> None:

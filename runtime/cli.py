@@ -199,7 +199,9 @@ def print_summary(s: dict[str, Any]) -> None:
 
     print(f"steps {s['steps']} ({s['sim_time_s']:.1f} s simulated, {s['runs']} run(s), pacing {s['pacing']}, "
           f"wall {s['wall_s']:.2f} s, {f(s['steps_per_s'])} steps/s)")
-    print(f"collisions {s['collisions']}, min TTC {f(s['min_ttc_s'], ' s')}, "
+    truth = f"; the vehicle's own: {s['vehicle_sim']['collisions']}" if "vehicle_sim" in s else ""
+    print(f"collisions {s['collisions']} (from the {s['collisions_from'] or 'sensors'}{truth}), "
+          f"min TTC {f(s['min_ttc_s'], ' s')}, "
           f"interventions {s['interventions'] or 'none'}, fallback steps {s['fallback_steps']}")
     if "envelope" in s:
         e = s["envelope"]

@@ -112,6 +112,10 @@ class Source(ABC):
 
     name: str = "source"
     """Short name of the kind of source ('replay', 'can:vcan0')."""
+    collisions_from: str = "sensors"
+    """Where the run's collision count comes from: ``"sensors"`` (the readings the loop sees,
+    which a forged or faulty sensor frame can hide) or ``"vehicle"`` (the source moves the
+    vehicle itself and knows its true gap, as a replay does)."""
 
     @abstractmethod
     def read(self) -> SensorReading:

@@ -129,6 +129,8 @@ class Loop:
         self.steps = 0
         self.runs = 0
         self.collisions = 0
+        self.collision_basis: set[str] = set()
+        """``Source.collisions_from`` of every run: what the collision count rests on."""
         self.min_ttc_s = math.inf
         self.source_errors: Counter[str] = Counter()
         self.controller_errors = 0
@@ -251,6 +253,7 @@ class Loop:
             self.overruns += rk.overruns
         collided = collided or source.collided
         self.collisions += int(collided)
+        self.collision_basis.add(source.collisions_from)
         self.wall_s += clock() - t_run0
         return n
 
@@ -266,6 +269,7 @@ class Loop:
             "steps": self.steps,
             "runs": self.runs,
             "collisions": self.collisions,
+            "collisions_from": " and ".join(sorted(self.collision_basis)) or None,
             "min_ttc_s": None if math.isinf(self.min_ttc_s) else round(self.min_ttc_s, 6),
             "command_sha256": self.command_sha256,
             "pacing": "realtime" if self.realtime else "fast",

@@ -1,5 +1,5 @@
-"""A real two-process CAN bus without a kernel vcan (issue 13, item 7): python-can-remote's bus
-server on a free loopback port, ``cf-vehicle-sim`` in one OS process and ``cf-runtime`` in
+"""A real two-process CAN bus without a kernel vcan: the project's bus server (``cf-bus-server``,
+python-can-remote's websocket protocol, frames only) on a free loopback port, ``cf-vehicle-sim`` in one OS process and ``cf-runtime`` in
 another, both with ``--can-interface remote`` and the server's URL as the channel — the
 commands of the README's demo, run as they are typed."""
 
@@ -42,11 +42,10 @@ def wait_for_port(port: int, proc: subprocess.Popen, timeout_s: float = 20.0) ->
 
 @pytest.fixture
 def bus_server(tmp_path):
-    """``python -m can_remote -i virtual -c vcan0 -H 127.0.0.1 -p PORT``; yields the channel URL."""
+    """``cf-bus-server --port PORT``; yields the channel URL."""
     port = free_port()
     log = (tmp_path / "server.log").open("w")
-    proc = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-c", "vcan0", "-H", "127.0.0.1",
-                             "-p", str(port)], stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen([str(BIN / "cf-bus-server"), "--port", str(port)], stdout=log, stderr=subprocess.STDOUT)
     try:
         wait_for_port(port, proc)
         yield f"ws://127.0.0.1:{port}/"

@@ -149,6 +149,8 @@ def test_one_process_cli_over_the_virtual_bus(tmp_path):
     s = json.loads(out.read_text())
     assert s["steps"] == 50 and s["can"]["rx_accepted"] == 50 and s["vehicle_sim"]["steps"] == 50
     assert s["interventions"] == {} and s["pacing"] == "fast"
+    # the collision count rests on the sensor frames; the vehicle's own count is beside it
+    assert s["collisions_from"] == "sensors" and s["vehicle_sim"]["collisions"] == 0
 
 
 def test_no_missed_step_over_the_can_path(tmp_path):

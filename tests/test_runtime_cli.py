@@ -35,6 +35,7 @@ def test_replay_of_a_file_writes_summary_and_recording(tmp_path, events_csv, cap
         assert k in s
     assert s["steps"] == (len(hard_braking()) - 1) + (len(pulling_away()) - 1)
     assert s["runs"] == 2 and s["pacing"] == "fast" and s["collisions"] == 0
+    assert s["collisions_from"] == "vehicle"  # the replay moves the vehicle: its count is the truth
     assert s["rrd"] == str(rrd)
     _, cmd = read_series(rrd, "accel/command_mps2")
     assert len(cmd) == s["steps"]
