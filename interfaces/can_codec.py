@@ -76,6 +76,15 @@ from typing import Any
 
 import cantools
 
+from interfaces.can_secoc import (
+    AUTHENTICATOR_SIGNAL,
+    FRESHNESS_PER_S,
+    FRESHNESS_SIGNAL,
+    SECURED_SUFFIX,
+    SecOC,
+    secoc_specifics,
+)
+
 DBC_PATH = Path(__file__).with_name("car_following.dbc")
 
 SENSOR_MESSAGE = "CF_SENSOR"
@@ -107,11 +116,14 @@ REPLAYED = "replayed"
 IMPOSSIBLE_LOSS = "impossible_loss"
 TWO_SENDERS = "two_senders"
 FUTURE = "future"
+AUTH = "auth"
+FRESHNESS = "freshness"
 UNKNOWN_ID = "unknown_id"
 IGNORED = "ignored"
 FAULT_OF_STATUS: Mapping[str, str] = {
     CRC: "crc", DLC: "dlc", REPEATED: "counter", LATE: "counter", RANGE: "range", AGED: "stale_age",
     REPLAYED: "replayed", IMPOSSIBLE_LOSS: "impossible_loss", TWO_SENDERS: "two_senders", FUTURE: "future_stamp",
+    AUTH: "auth", FRESHNESS: "freshness",
 }
 INTRUSION_FAULTS = frozenset({FAULT_OF_STATUS[REPLAYED], FAULT_OF_STATUS[IMPOSSIBLE_LOSS],
                               FAULT_OF_STATUS[TWO_SENDERS]})
@@ -203,6 +215,12 @@ class MessageSpec:
     """The frozen dataclass of a decoded frame: one field per signal, then ``counter``."""
     comment: str
     by_name: Mapping[str, SignalSpec] = field(repr=False)
+    pdu_length: int = 0
+    """Bytes of the authentic PDU: the signals, COUNTER and CRC (the whole frame unless secured)."""
+    plain: str = ""
+    """The plain message a secured one carries (``CF_SENSOR`` for ``CF_SENSOR_SECURED``); its own name if plain."""
+    secured: bool = False
+    """A SecOC secured frame: the plain frame's PDU, then FRESHNESS and AUTHENTICATOR (``interfaces.can_secoc``)."""
 
 
 def _field_name(signal: str) -> str:
@@ -223,6 +241,12 @@ def _signal_spec(s: Any) -> SignalSpec:
                       float(s.maximum), s.unit or "", min(lo, hi), max(lo, hi), sna, choices, s.comment or "")
 
 
+def _layout(msg: Any, leave_out: tuple[str, ...]) -> list[tuple]:
+    """Where and how each signal of ``msg`` sits in the frame (all but ``leave_out``)."""
+    return [(s.name, s.start, s.length, s.byte_order, s.is_signed, s.scale, s.offset, s.minimum, s.maximum)
+            for s in msg.signals if s.name not in leave_out]
+
+
 class CanCodec:
     """Packs and checks the frames of one DBC (default: ``car_following.dbc``)."""
 
@@ -231,26 +255,48 @@ class CanCodec:
         self.db = cantools.database.load_file(str(self.path), database_format="dbc", strict=True)
         self.messages: dict[str, MessageSpec] = {}
         self._by_id: dict[int, MessageSpec] = {}
-        for msg in self.db.messages:
-            names = [s.name for s in msg.signals]
-            if names[-1] != CRC_SIGNAL or COUNTER_SIGNAL not in names:
-                raise ValueError(f"{self.path}: {msg.name} must end with a {CRC_SIGNAL} byte and have a "
-                                 f"{COUNTER_SIGNAL}")
-            crc = msg.get_signal_by_name(CRC_SIGNAL)
-            if crc.start != 8 * (msg.length - 1) or crc.length != 8:
-                raise ValueError(f"{self.path}: {msg.name}.{CRC_SIGNAL} must be the last byte")
-            signals = tuple(_signal_spec(s) for s in msg.signals if s.name not in (COUNTER_SIGNAL, CRC_SIGNAL))
+        # plain messages first: a secured one shares its plain message's signals and frame type
+        for msg in sorted(self.db.messages, key=lambda m: m.name.endswith(SECURED_SUFFIX)):
+            spec = self._message_spec(msg)
+            self.messages[msg.name] = spec
+            self._by_id[spec.frame_id] = spec
+        self.frame_ids = frozenset(self._by_id)
+
+    def _message_spec(self, msg: Any) -> MessageSpec:
+        names = [s.name for s in msg.signals]
+        secured = msg.name.endswith(SECURED_SUFFIX)
+        trailer = (FRESHNESS_SIGNAL, AUTHENTICATOR_SIGNAL) if secured else ()
+        if names[len(names) - len(trailer):] != list(trailer) or COUNTER_SIGNAL not in names or \
+                names[len(names) - len(trailer) - 1] != CRC_SIGNAL:
+            raise ValueError(f"{self.path}: {msg.name} must have a {COUNTER_SIGNAL} and end with a {CRC_SIGNAL} "
+                             f"byte{' then ' + ' and '.join(trailer) if trailer else ''}")
+        crc = msg.get_signal_by_name(CRC_SIGNAL)
+        pdu_length = crc.start // 8 + 1
+        if crc.start % 8 or crc.length != 8 or (not secured and pdu_length != msg.length):
+            raise ValueError(f"{self.path}: {msg.name}.{CRC_SIGNAL} must be the last byte of the "
+                             f"{'authentic PDU' if secured else 'frame'}")
+        signals = tuple(_signal_spec(s) for s in msg.signals if s.name not in (COUNTER_SIGNAL, CRC_SIGNAL, *trailer))
+        plain = msg.name[:-len(SECURED_SUFFIX)] if secured else msg.name
+        if secured:
+            base = self.messages.get(plain)
+            fresh, auth = (msg.get_signal_by_name(n) for n in trailer)
+            # SecOC's trailer, as cantools packs it: big-endian, right after the PDU, to the end
+            if base is None or _layout(msg, trailer) != _layout(self.db.get_message_by_name(plain), ()) or \
+                    fresh.byte_order != "big_endian" or auth.byte_order != "big_endian" or \
+                    fresh.start != 8 * pdu_length + 7 or 8 * pdu_length + fresh.length + auth.length != 8 * msg.length:
+                raise ValueError(f"{self.path}: {msg.name} must be {plain}'s bytes, then {FRESHNESS_SIGNAL} and "
+                                 f"{AUTHENTICATOR_SIGNAL} (big-endian) to the end of the frame")
+            msg.autosar = secoc_specifics(pdu_length, int(msg.frame_id), fresh.length, auth.length)
+            frame_type, signals = base.frame_type, base.signals  # the plain message's names, choices, comments
+        else:
             frame_type = make_dataclass(
                 _class_name(msg.name), [(s.field, s.kind) for s in signals] + [("counter", int)], frozen=True,
                 namespace={"__doc__": f"A decoded, checked {msg.name} frame (fields from {self.path.name}): "
                                       f"{msg.comment or ''}",
                            "__module__": __name__})
-            spec = MessageSpec(msg.name, int(msg.frame_id), int(msg.length), tuple(msg.senders), signals,
-                               1 << msg.get_signal_by_name(COUNTER_SIGNAL).length, frame_type, msg.comment or "",
-                               {s.name: s for s in signals})
-            self.messages[msg.name] = spec
-            self._by_id[spec.frame_id] = spec
-        self.frame_ids = frozenset(self._by_id)
+        return MessageSpec(msg.name, int(msg.frame_id), int(msg.length), tuple(msg.senders), signals,
+                           1 << msg.get_signal_by_name(COUNTER_SIGNAL).length, frame_type, msg.comment or "",
+                           {s.name: s for s in signals}, pdu_length, plain, secured)
 
     # -- lookup ------------------------------------------------------------------------------
     def message(self, key: str | int) -> MessageSpec:
@@ -259,6 +305,13 @@ class CanCodec:
 
     def frame_id(self, message: str) -> int:
         return self.messages[message].frame_id
+
+    def secured_form(self, message: str) -> str:
+        """The name of ``message``'s SecOC secured form (KeyError: the DBC has none)."""
+        name = message + SECURED_SUFFIX
+        if name not in self.messages:
+            raise KeyError(f"{self.path} has no {name}")
+        return name
 
     def spec(self, message: str | int, signal: str) -> SignalSpec:
         """A payload signal by its DBC name."""
@@ -283,8 +336,12 @@ class CanCodec:
         msg = self.db.get_message_by_frame_id(frame_id)
         values = {name: int(v) for name, v in raw.items()}
         values[CRC_SIGNAL] = 0
+        if self._by_id[frame_id].secured:
+            values.setdefault(FRESHNESS_SIGNAL, 0)  # filled by interfaces.can_secoc
+            values.setdefault(AUTHENTICATOR_SIGNAL, 0)
         data = bytearray(msg.encode(values, scaling=False, strict=False))
-        data[-1] = frame_crc(frame_id, data[:-1])
+        end = self._by_id[frame_id].pdu_length - 1
+        data[end] = frame_crc(frame_id, data[:end])
         return bytes(data)
 
     def decode_raw(self, frame_id: int, data: bytes | bytearray) -> dict[str, int]:
@@ -295,9 +352,10 @@ class CanCodec:
         data = bytes(data)
         if len(data) != spec.length:
             raise FrameError(DLC, f"{spec.name}: {len(data)} data bytes, expected {spec.length}")
-        crc = frame_crc(frame_id, data[:-1])
-        if data[-1] != crc:
-            raise FrameError(CRC, f"{spec.name}: CRC 0x{data[-1]:02X}, expected 0x{crc:02X}")
+        end = spec.pdu_length - 1
+        crc = frame_crc(frame_id, data[:end])
+        if data[end] != crc:
+            raise FrameError(CRC, f"{spec.name}: CRC 0x{data[end]:02X}, expected 0x{crc:02X}")
         msg = self.db.get_message_by_frame_id(frame_id)
         return {k: int(v) for k, v in msg.decode(data, decode_choices=False, scaling=False).items()}
 
@@ -345,7 +403,15 @@ class CanCodec:
                 first = " |  |  | "
             bits = self.db.get_message_by_frame_id(spec.frame_id).get_signal_by_name(COUNTER_SIGNAL).length
             lines.append(f"| {first} | `{COUNTER_SIGNAL}` | 1 | 0 .. {spec.counter_modulo - 1} ({bits} bit) | |")
-            lines.append(f"|  |  |  |  | `{CRC_SIGNAL}` | 1 | CRC8H2F, last byte | |")
+            where = f"byte {spec.pdu_length - 1}" if spec.secured else "last byte"
+            lines.append(f"|  |  |  |  | `{CRC_SIGNAL}` | 1 | CRC8H2F, {where} | |")
+            if spec.secured:
+                msg = self.db.get_message_by_frame_id(spec.frame_id)
+                fresh, auth = (msg.get_signal_by_name(n) for n in (FRESHNESS_SIGNAL, AUTHENTICATOR_SIGNAL))
+                lines.append(f"|  |  |  |  | `{FRESHNESS_SIGNAL}` | 1 | low {fresh.length} bits of the freshness "
+                             f"value | us |")
+                lines.append(f"|  |  |  |  | `{AUTHENTICATOR_SIGNAL}` | 1 | leading {auth.length} bits of the "
+                             f"AES-128 CMAC | |")
         return "\n".join(lines)
 
 
@@ -394,7 +460,13 @@ class RxCounts:
     """A frame ahead of one already taken in the same period: one sender sends one frame per
     period, a second sender (or a sender catching up after a stall, which is no fresher) two."""
     future_stamp: int = 0
-    """Bus timestamp ahead of the receiver's clock (by more than ``FUTURE_TOLERANCE_S``)."""
+    """Bus timestamp (or authenticated freshness value) ahead of the receiver's clock by more
+    than ``FUTURE_TOLERANCE_S``."""
+    auth: int = 0
+    """Secured frames whose MAC is wrong: forged, or corrupted past the CRC (with a key only)."""
+    freshness: int = 0
+    """Authentic secured frames whose freshness value is not newer than the last one taken: a
+    replay of a genuine frame, a duplicate (with a key only)."""
     frames_lost: int = 0
     """Frames that never arrived, from the counter."""
     counter_jumps: int = 0
@@ -410,7 +482,7 @@ class RxCounts:
     @property
     def rejected(self) -> int:
         return (self.crc + self.dlc + self.repeated + self.late + self.range + self.aged + self.replayed
-                + self.impossible_loss + self.two_senders + self.future_stamp)
+                + self.impossible_loss + self.two_senders + self.future_stamp + self.auth + self.freshness)
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -449,13 +521,18 @@ class RxChecker:
     """
 
     def __init__(self, message: str | int = SENSOR_MESSAGE, codec: CanCodec | None = None, *,
-                 period_s: float | None = None, max_age_s: float | None = None) -> None:
+                 period_s: float | None = None, max_age_s: float | None = None, secoc: SecOC | None = None) -> None:
         self.codec = codec or default_codec()
         try:
             spec = self.codec.message(message)
         except KeyError:
             what = message if isinstance(message, str) else f"frame id 0x{message:X}"
             raise ValueError(f"{what} is not in {self.codec.path}") from None
+        if spec.secured and secoc is None:
+            raise ValueError(f"{spec.name} is a secured message: checking it needs the key (secoc=)")
+        self.secoc = secoc if spec.secured else None
+        self._dbmsg = self.codec.db.get_message_by_frame_id(spec.frame_id)
+        self._last_freshness: int | None = None
         self.frame_id = spec.frame_id
         self.modulo = spec.counter_modulo
         self.period_s = period_s
@@ -533,7 +610,12 @@ class RxChecker:
             else:
                 c.crc += 1
             return RxResult(exc.reason, detail=str(exc))
-        status, lost = self._check_counter(raw[COUNTER_SIGNAL], bytes(data), rx_time_s)
+        if self.secoc is not None:
+            refused = self._check_authentic(bytes(data), raw[FRESHNESS_SIGNAL], rx_time_s, stamp_age_s)
+            if refused is not None:
+                return refused
+        status, lost = self._check_counter(raw[COUNTER_SIGNAL], bytes(data)[:self.codec.message(frame_id).pdu_length],
+                                           rx_time_s)
         if status != OK:
             return RxResult(status, lost=lost)
         try:
@@ -545,6 +627,33 @@ class RxChecker:
         self._accepted_this_period = True
         self.last_frame = frame
         return RxResult(OK, frame, lost)
+
+    def _check_authentic(self, data: bytes, truncated: int, rx_time_s: float | None,
+                         stamp_age_s: float | None) -> RxResult | None:
+        """SecOC: the MAC, then the freshness value (newer than the last taken, not in the
+        future, and as old as it says for the age rule); None when the frame passes."""
+        c = self.counts
+        now_s = self.secoc.wall_clock()
+        fv = self.secoc.verify(self._dbmsg, data, truncated, now_s)
+        if fv is None:
+            c.auth += 1
+            return RxResult(AUTH, detail="the MAC does not match")
+        sent_age_s = now_s - fv / FRESHNESS_PER_S
+        if sent_age_s < -FUTURE_TOLERANCE_S:
+            c.future_stamp += 1
+            self._between += 1
+            return RxResult(FUTURE, detail=f"freshness value {-sent_age_s:.3f} s ahead of the receiver's clock")
+        if self._last_freshness is not None and fv <= self._last_freshness:
+            c.freshness += 1
+            return RxResult(FRESHNESS, detail="freshness value not newer than the last one taken")
+        self._last_freshness = fv
+        if rx_time_s is not None and self._deadline_s is not None and self.max_age_s is not None:
+            sent_s = rx_time_s - max(0.0, sent_age_s - max(0.0, stamp_age_s or 0.0))
+            if self._deadline_s - sent_s > self.max_age_s:
+                c.aged += 1
+                self._between += 1
+                return RxResult(AGED, detail=f"sent {self._deadline_s - sent_s:.3f} s before the deadline")
+        return None
 
     def _possible_loss(self, rx_time_s: float | None) -> int:
         """Frames the sender can have sent since the last trusted one, less one: the periods

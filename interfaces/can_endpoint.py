@@ -49,6 +49,7 @@ from typing import Any
 import can
 
 from interfaces.can_codec import INTRUSION_FAULTS, CanCodec, RxChecker, RxCounts, default_codec
+from interfaces.can_secoc import SecOC
 
 DEFAULT_PERIOD_S = 0.1
 RX_BUDGET_FRACTION = 0.1
@@ -122,6 +123,7 @@ class CanEndpoint:
         max_frames: int = MAX_FRAMES_PER_PERIOD,
         max_age_s: float | None = None,
         send_timeout_s: float = SEND_TIMEOUT_S,
+        secoc: SecOC | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
         timer: Callable[[], float] = time.thread_time,
@@ -132,7 +134,8 @@ class CanEndpoint:
         ``Message.timestamp``, only used to say how old a frame's bus stamp is; ``timer``
         measures the receive budget: this thread's CPU time (``time.thread_time``), so a drain
         that the scheduler or another thread holding the GIL interrupts is not taken for a
-        flood; all injectable for tests."""
+        flood; all injectable for tests. ``secoc``: authenticate both directions
+        (``interfaces.can_secoc``): send and receive the messages' secured forms only."""
         if not period_s > 0:
             raise ValueError(f"period_s must be positive, got {period_s}")
         if max_frames < 1:
@@ -147,8 +150,15 @@ class CanEndpoint:
         self._clock = clock
         self._wall_clock = wall_clock
         self._timer = timer
-        self.checker = RxChecker(self.rx_message, self.codec, period_s=period_s, max_age_s=max_age_s)
-        self._tx = self.codec.message(self.tx_message)
+        self.secoc = secoc
+        rx_name, tx_name = self.rx_message, self.tx_message
+        if secoc is not None:
+            rx_name, tx_name = self.codec.secured_form(rx_name), self.codec.secured_form(tx_name)
+            if interface == "socketcan":
+                bus_kwargs.setdefault("fd", True)  # secured frames are CAN FD
+        self.checker = RxChecker(rx_name, self.codec, period_s=period_s, max_age_s=max_age_s, secoc=secoc)
+        self._tx = self.codec.message(tx_name)
+        self._tx_dbmsg = self.codec.db.get_message_by_frame_id(self._tx.frame_id)
         self._tx_counter = 0
         self._deadline_s = clock()  # the grid starts at construction, as if a period ended then
         self.frames_sent = 0
@@ -234,8 +244,10 @@ class CanEndpoint:
     def transmit(self, **fields: Any) -> bool:
         """Send one ``tx_message`` frame with this node's next counter; False when the send failed."""
         data = self.codec.encode(self._tx.name, self._tx_counter, **fields)
+        if self.secoc is not None:
+            data = self.secoc.protect(self._tx_dbmsg, data)
         self._tx_counter = (self._tx_counter + 1) % self._tx.counter_modulo
-        msg = can.Message(arbitration_id=self._tx.frame_id, data=data, is_extended_id=False)
+        msg = can.Message(arbitration_id=self._tx.frame_id, data=data, is_extended_id=False, is_fd=len(data) > 8)
         try:
             self.bus.send(msg, timeout=self.send_timeout_s)
         except BUS_ERRORS:

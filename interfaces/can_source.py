@@ -38,6 +38,7 @@ from typing import Any
 
 from interfaces.can_codec import COMMAND_MESSAGE, SENSOR_MESSAGE
 from interfaces.can_endpoint import DEFAULT_PERIOD_S, BusUnavailableError, CanEndpoint, open_bus
+from interfaces.can_secoc import KeyFileError, SecOC, load_key
 from runtime.contracts import (
     Command,
     Run,
@@ -109,6 +110,11 @@ class CanPlugin(SourcePlugin):
                                  "(python-can-remote's bus server, two processes without a kernel vcan: --source "
                                  "ws://127.0.0.1:PORT/), or any other python-can interface; giving it makes any "
                                  "--source name a CAN channel")
+        parser.add_argument("--can-key", default=None, metavar="FILE",
+                            help="authenticate the CAN frames (AUTOSAR SecOC: AES-128 CMAC and a freshness value, "
+                                 "CAN FD) with the key in FILE (32 hex digits, readable by its owner only; make one "
+                                 "with python -m interfaces.can_secoc FILE); the vehicle needs the same key "
+                                 "(cf-vehicle-sim --can-key FILE). Unauthenticated frames are then ignored")
         parser.add_argument("--with-vehicle-sim", action="store_true",
                             help="run the vehicle simulator (the other end of the bus) inside this process, "
                                  "stepped once per period by the loop, over --events / --event; use with "
@@ -124,17 +130,23 @@ class CanPlugin(SourcePlugin):
         channel = "vcan0" if name == self.name else name
         interface = args.can_interface or DEFAULT_INTERFACE
         peers: dict[str, Any] = {}
+        secoc = None
+        if args.can_key is not None:
+            try:
+                secoc = SecOC(load_key(args.can_key))
+            except KeyFileError as exc:
+                raise SourceOpenError(f"--can-key: {exc}") from None
         if args.with_vehicle_sim:
             from interfaces.vehicle_sim import VehicleSim
 
             try:
                 peers["vehicle_sim"] = VehicleSim(channel, interface, list(context.events()), None,
-                                                  period_s=context.dt_s)
+                                                  period_s=context.dt_s, secoc=secoc)
             except Exception as exc:  # python-can raises OSError / CanError subclasses per backend
                 raise SourceOpenError(f"--with-vehicle-sim: cannot start the vehicle simulator on {channel}: "
                                       f"{exc}") from None
         try:
-            source = CanSource(channel, interface, period_s=context.dt_s)
+            source = CanSource(channel, interface, period_s=context.dt_s, secoc=secoc)
         except Exception as exc:
             for peer in peers.values():
                 peer.close()

@@ -351,7 +351,9 @@ class FaultyBus(can.BusABC):
             "range": n.nan_payload,
             "replayed": n.replayed - n.replayed_ahead,
             "impossible_loss": n.counter_jumps + n.replayed_ahead,
-            "two_senders": n.piggybacked,
+            # a forged frame: two senders without a key; with one, its MAC is wrong
+            "two_senders": 0 if self.codec.message(self.target_id).secured else n.piggybacked,
+            "auth": n.piggybacked if self.codec.message(self.target_id).secured else 0,
             "frames_lost": lost,
             "unknown_id": n.unknown_id,
         }

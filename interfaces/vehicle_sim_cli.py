@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from interfaces.can_endpoint import BusUnavailableError
+from interfaces.can_secoc import KeyFileError, SecOC, load_key
 from interfaces.vehicle_sim import COMMAND_TIMEOUT_S, TIMEOUT_DECEL_MPS2, VehicleSim
 from interfaces.vehicle_sim_run import run_realtime
 from runtime.atomic import write_json_atomic
@@ -50,6 +51,10 @@ def build_parser() -> argparse.ArgumentParser:
                         f"(default {COMMAND_TIMEOUT_S})")
     p.add_argument("--no-wait", action="store_true",
                    help="start the event at once instead of waiting for the first command (0 m/s^2 until then)")
+    p.add_argument("--can-key", type=Path, default=None, metavar="FILE",
+                   help="authenticate the CAN frames (AUTOSAR SecOC, CAN FD) with the key in FILE (32 hex digits, "
+                        "readable by its owner only; python -m interfaces.can_secoc FILE makes one); cf-runtime needs "
+                        "the same key (--can-key FILE). Unauthenticated commands are then ignored")
     p.add_argument("--json", type=Path, default=None, help="write the run summary to this JSON file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -72,11 +77,17 @@ def _open(args: argparse.Namespace) -> VehicleSim:
         picked = None if args.event == "all" else select_events(choice.events, args.event)[0]
     except ValueError as exc:
         raise _UsageError(f"--event: {exc}") from None
+    secoc = None
+    if args.can_key is not None:
+        try:
+            secoc = SecOC(load_key(args.can_key))
+        except KeyFileError as exc:
+            raise _UsageError(f"--can-key: {exc}") from None
     if choice.note:
         print(f"{PROG}: {choice.note}", file=sys.stderr)
     try:
         return VehicleSim(args.channel, args.can_interface, choice.events, picked,
-                          wait_for_command=not args.no_wait, command_timeout_s=args.command_timeout)
+                          wait_for_command=not args.no_wait, command_timeout_s=args.command_timeout, secoc=secoc)
     except BusUnavailableError as exc:
         raise _UsageError(str(exc)) from None
 
@@ -88,7 +99,8 @@ def print_summary(summary: dict) -> None:
           f"{summary['rows_driven']}, collisions {summary['collisions']}, min gap "
           f"{'-' if min_gap is None else f'{min_gap:.2f} m'}, "
           f"commands accepted {c['accepted']} (crc {c['crc']}, counter {c['repeated'] + c['late']}, "
-          f"aged {c['aged']}, replayed {c['replayed']}, lost {c['frames_lost']}), timeout periods "
+          f"aged {c['aged']}, replayed {c['replayed']}, two senders {c['two_senders']}, auth {c['auth']}, lost "
+          f"{c['frames_lost']}), timeout periods "
           f"{summary['command_timeout_periods']}, overruns {summary['overruns']}")
 
 
@@ -101,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(args: argparse.Namespace) -> int:
-    check_outputs({"--json": args.json}, inputs={"--events": args.events or []})
+    check_outputs({"--json": args.json}, inputs={"--events": args.events or [], "--can-key": args.can_key})
     sim = _open(args)
     with sim:
         what = (f"event {sim.event.source}#{sim.event.index} ({sim.event.steps} rows)" if len(sim.events) == 1

@@ -66,7 +66,7 @@ def run(faults: list[Fault], steps: int = 300, seed: int = 0, rows: int = 400):
 def counts_of(src: CanSource) -> dict[str, int]:
     c = src.counts.as_dict()
     return {k: c[k] for k in ("accepted", "crc", "dlc", "repeated", "late", "range", "replayed", "impossible_loss",
-                              "two_senders", "frames_lost", "unknown_id")}
+                              "two_senders", "auth", "frames_lost", "unknown_id")}
 
 
 def sensor_msg(gap_m: float, speed_mps: float = 10.0, rel_mps: float = 0.0, lead: bool = True, counter: int = 0,
@@ -80,7 +80,7 @@ def test_clean_run_accepts_every_frame():
     src, faulty, readings = run([])
     assert counts_of(src) == faulty.expected_rx_counts() == {
         "accepted": 300, "crc": 0, "dlc": 0, "repeated": 0, "late": 0, "range": 0, "replayed": 0, "impossible_loss": 0,
-        "two_senders": 0, "frames_lost": 0, "unknown_id": 0}
+        "two_senders": 0, "auth": 0, "frames_lost": 0, "unknown_id": 0}
     assert all(r.fresh and r.fault is None for r in readings)
     assert readings[0].spacing_m == pytest.approx(25.0, abs=0.005)
     assert readings[10].leader_speed_mps == pytest.approx(readings[10].follower_speed_mps
