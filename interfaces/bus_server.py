@@ -120,6 +120,7 @@ class FrameOnlyHandler(ClientRequestHandler):
             logger.info("refused %s: %s", self.address_string(), exc)
             return
         self.server.clients.append(protocol)
+        logger.info("client %s connected", self.address_string())
         try:
             protocol.run()
         finally:

@@ -41,6 +41,8 @@ arrived.
 
 from __future__ import annotations
 
+import contextlib
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -62,8 +64,81 @@ MAX_FRAMES_PER_PERIOD = 4096
 SEND_TIMEOUT_S = 0.01
 OVERLOAD_FAULT = "rx_overload"
 BUS_FAULT = "bus"
-BUS_ERRORS = (can.CanError, OSError, ValueError)
-"""What python-can raises on a closed bus (CanOperationError), a downed interface (OSError)."""
+BUS_ERRORS = (Exception,)
+"""What a bus may raise: python-can's CanOperationError on a closed bus, OSError on a downed
+interface, and whatever else a backend raises (python-can-remote's WebsocketClosed when its
+server goes away): any of them is a bus fault, never the end of the run."""
+RECONNECT_FIRST_S = 0.1
+"""First wait before reopening a bus that failed (one 10 Hz period)."""
+RECONNECT_MAX_S = 2.0
+"""The wait doubles after each failed attempt, up to this: a server that comes back is found
+within two seconds, and a dead one costs one attempt every two seconds."""
+
+
+def describe_bus_error(exc: BaseException) -> str:
+    """One line for an exception of a bus."""
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
+def shutdown_quietly(bus: can.BusABC) -> str | None:
+    """Shut ``bus`` down; the error, if that failed (the bus is then marked shut down anyway, so
+    python-can's ``BusABC.__del__`` does not try again and print a traceback at exit)."""
+    try:
+        bus.shutdown()
+        return None
+    except Exception as exc:
+        with contextlib.suppress(Exception):
+            can.BusABC.shutdown(bus)
+        return describe_bus_error(exc)
+
+
+class Reconnector:
+    """Reopens a failed bus in a background thread, waiting ``RECONNECT_FIRST_S`` and doubling
+    the wait after each failure up to ``RECONNECT_MAX_S``; the loop never waits for it (opening
+    a remote bus can take seconds). :meth:`take` hands the new bus over once."""
+
+    def __init__(self, open_bus_fn: Callable[[], can.BusABC], first_s: float = RECONNECT_FIRST_S,
+                 max_s: float = RECONNECT_MAX_S) -> None:
+        self._open = open_bus_fn
+        self._first_s, self._max_s = first_s, max_s
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._bus: can.BusABC | None = None
+        self.attempts = 0
+        self.last_error: str | None = None
+        self._thread = threading.Thread(target=self._run, name="can-reconnect", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        wait_s = self._first_s
+        while not self._stop.wait(wait_s):
+            self.attempts += 1
+            try:
+                bus = self._open()
+            except Exception as exc:
+                self.last_error = describe_bus_error(exc)
+                wait_s = min(2.0 * wait_s, self._max_s)
+                continue
+            with self._lock:
+                if self._stop.is_set():
+                    shutdown_quietly(bus)
+                else:
+                    self._bus = bus
+            return
+
+    def take(self) -> can.BusABC | None:
+        """The reopened bus (once), or None while it is not open yet."""
+        with self._lock:
+            bus, self._bus = self._bus, None
+            return bus
+
+    def stop(self) -> None:
+        with self._lock:
+            self._stop.set()
+            bus, self._bus = self._bus, None
+        if bus is not None:
+            shutdown_quietly(bus)
 
 
 class BusUnavailableError(OSError):
@@ -176,6 +251,17 @@ class CanEndpoint:
         self.bus = bus if bus is not None else open_bus(channel, interface, **bus_kwargs)
         self._own_bus = own_bus
         self._closed = False
+        # a bus this endpoint opened by name is reopened when it fails; a bus handed in is not
+        self._reopen: Callable[[], can.BusABC] | None = (
+            (lambda: open_bus(channel, interface, **bus_kwargs)) if bus is None and own_bus else None)
+        self._reconnector: Reconnector | None = None
+        self.bus_error: str | None = None
+        """The last error of the bus (None: none), for the summary."""
+        self.bus_down_periods = 0
+        """Periods spent waiting for a failed bus to be reopened."""
+        self.reconnects = 0
+        self.close_error: str | None = None
+        """Why shutting the bus down at the end failed (None: it did not)."""
 
     # -- receive: the template method -------------------------------------------------------
     def _period_deadline(self, now_s: float) -> float:
@@ -187,11 +273,34 @@ class CanEndpoint:
             self._deadline_s = now_s
         return self._deadline_s
 
+    def _bus_failed(self, exc: BaseException) -> None:
+        """Note a bus error; a bus this endpoint opened is dropped and reopened in the background."""
+        self.bus_error = describe_bus_error(exc)
+        if self._reopen is not None and self._reconnector is None and not self._closed:
+            shutdown_quietly(self.bus)
+            self._reconnector = Reconnector(self._reopen)
+
+    def _bus_ready(self) -> bool:
+        """False while a failed bus is being reopened; adopts the new bus once it is open."""
+        if self._reconnector is None:
+            return True
+        bus = self._reconnector.take()
+        if bus is None:
+            return False
+        self.bus, self._reconnector = bus, None
+        self.reconnects += 1
+        return True
+
     def receive(self, wait_s: float = 0.0) -> Received:
         """Drain and check this period's frames (see the module doc); never raises."""
         checker = self.checker
         deadline = self._period_deadline(self._clock())
         checker.begin_period(deadline)
+        if not self._bus_ready():
+            self.rx_errors += 1
+            self.bus_down_periods += 1
+            checker.end_period()
+            return Received(None, BUS_FAULT)
         accepted = accepted_time = None
         fault: str | None = None
         intrusion: str | None = None
@@ -224,9 +333,10 @@ class CanEndpoint:
                     # uncounted), the rest wait for the next period, where they may be aged
                     overloaded = n >= self.max_frames or self._timer() >= cpu_end
                     stop = overloaded or time.perf_counter() >= wall_end
-        except BUS_ERRORS:
+        except BUS_ERRORS as exc:
             self.rx_errors += 1
             fault = BUS_FAULT
+            self._bus_failed(exc)
         checker.end_period()
         if fault != BUS_FAULT:
             if overloaded:
@@ -248,10 +358,14 @@ class CanEndpoint:
             data = self.secoc.protect(self._tx_dbmsg, data)
         self._tx_counter = (self._tx_counter + 1) % self._tx.counter_modulo
         msg = can.Message(arbitration_id=self._tx.frame_id, data=data, is_extended_id=False, is_fd=len(data) > 8)
+        if not self._bus_ready():
+            self.tx_errors += 1
+            return False
         try:
             self.bus.send(msg, timeout=self.send_timeout_s)
-        except BUS_ERRORS:
+        except BUS_ERRORS as exc:
             self.tx_errors += 1
+            self._bus_failed(exc)
             return False
         self.frames_sent += 1
         return True
@@ -266,7 +380,9 @@ class CanEndpoint:
         out: dict[str, Any] = {f"rx_{k}": v for k, v in self.counts.as_dict().items()}
         out.update(rx_errors=self.rx_errors, rx_overloaded_periods=self.overloaded_periods,
                    rx_late_reads=self.late_reads, rx_max_accepted_age_ms=round(self.max_accepted_age_s * 1e3, 3),
-                   tx_frames=self.frames_sent, tx_errors=self.tx_errors)
+                   tx_frames=self.frames_sent, tx_errors=self.tx_errors, bus_error=self.bus_error,
+                   bus_down_periods=self.bus_down_periods, bus_reconnects=self.reconnects,
+                   bus_close_error=self.close_error)
         return out
 
     def close(self) -> None:
@@ -274,8 +390,10 @@ class CanEndpoint:
         if self._closed:
             return
         self._closed = True
-        if self._own_bus:
-            self.bus.shutdown()
+        if self._reconnector is not None:
+            self._reconnector.stop()
+        elif self._own_bus:
+            self.close_error = shutdown_quietly(self.bus)
 
     def __enter__(self) -> CanEndpoint:
         return self

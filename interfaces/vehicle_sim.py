@@ -256,6 +256,8 @@ class VehicleSim(CanEndpoint):
             "rx_errors": self.rx_errors,
             "rx_overloaded_periods": self.overloaded_periods,
             "rx_late_reads": self.late_reads,
+            "bus_error": self.bus_error,
+            "bus_reconnects": self.reconnects,
             "commands": self.counts.as_dict(),
         }
 

@@ -212,6 +212,9 @@ def print_summary(s: dict[str, Any]) -> None:
     if s["pacing"] == "realtime":
         print(f"period jitter p50/p99/max {f(s['period_jitter_p50_ms'])}/{f(s['period_jitter_p99_ms'])}/"
               f"{f(s['period_jitter_max_ms'])} ms")
+    if (can := s.get("can")) and can.get("bus_error"):
+        print(f"CAN bus error: {can['bus_error']} ({can['bus_down_periods']} periods without the bus, "
+              f"{can['bus_reconnects']} reconnects)")
     print(f"command_sha256 {s['command_sha256']}")
 
 
