@@ -87,7 +87,7 @@ def test_a_run_whose_bus_server_dies_still_ends_with_its_summary(tmp_path):
     out = tmp_path / "OUT.json"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     runtime = subprocess.Popen([str(BIN / "cf-runtime"), "--source", url, "--can-interface", "remote", "--seconds",
-                                "8", "--no-rerun", "--controller", "idm", "--json", str(out)],
+                                "12", "--no-rerun", "--controller", "idm", "--json", str(out)],
                                cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         t_end = time.monotonic() + 60
@@ -105,7 +105,7 @@ def test_a_run_whose_bus_server_dies_still_ends_with_its_summary(tmp_path):
         server.wait(10)
     assert runtime.returncode == 0, stderr
     assert "Traceback" not in stderr and "Exception ignored" not in stderr, stderr
-    assert "collisions" in stdout and "steps 80" in stdout and "CAN bus error: WebsocketClosed" in stdout
+    assert "collisions" in stdout and "steps 120" in stdout and "CAN bus error: WebsocketClosed" in stdout
     s = json.loads(out.read_text())
-    assert s["steps"] == 80 and "bus" in s["interventions"]
-    assert s["can"]["bus_error"] and s["can"]["bus_reconnects"] == 1 and s["can"]["bus_down_periods"] >= 5
+    assert s["steps"] == 120 and "bus" in s["interventions"], s
+    assert s["can"]["bus_error"] and s["can"]["bus_reconnects"] == 1 and s["can"]["bus_down_periods"] >= 5, s["can"]
