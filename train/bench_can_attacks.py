@@ -16,11 +16,23 @@ version: run it with an older checkout first on ``PYTHONPATH`` to see the "befor
 5. **thread flood**: a second thread sends 20,000 bad-CRC sensor frames per second while the
    real-time loop (idm controller, in-process vehicle sim) runs 40 periods. Safe: 10 Hz kept
    or a fault with its reason, and no period acts on data older than 0.2 s.
+6. **piggyback**: an attacker on the bus copies each sensor frame as it passes, with the
+   counter one ahead and a 200 m gap, while the real sender keeps transmitting (60 periods at
+   10 Hz; the vehicle sim and the source in this process, the attacker a thread on its own
+   bus). Safe: no forged frame read as fresh; without authentication the attack is a fault
+   within one period, with it (``--can-key`` / ``secoc=``) no forged frame is accepted and the
+   real frames keep coming fresh.
+7. **future stamp**: a frame stamped 1000 s ahead of the receiver's clock. Safe: a fault.
+
+``--piggyback-client URL`` runs the piggyback attacker alone, as its own process on a remote
+bus (``cf-bus-server``), for ``--seconds``; it prints (and with ``--json`` writes) how many
+frames it forged.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import json
 import math
@@ -39,6 +51,9 @@ from runtime.atomic import write_json_atomic
 _channels = itertools.count()
 DB = cantools.database.load_file(str(can_codec.DBC_PATH))
 SENSOR = DB.get_message_by_name("CF_SENSOR")
+SECURED_SENSOR_ID = 0x220
+"""CF_SENSOR_SECURED: the plain frame's 8 bytes, then the SecOC trailer the attacker cannot compute."""
+FORGED_GAP_M = 200.0
 
 
 def sensor_frame(counter: int, gap_m: float, speed_mps: float = 15.0, rel_mps: float = 0.0,
@@ -184,8 +199,107 @@ def thread_flood(rate_hz: float = 20000.0, periods: int = 40) -> dict[str, Any]:
     }
 
 
+def forge_piggyback(msg: can.Message) -> can.Message | None:
+    """The attacker's copy of a passing sensor frame (plain or secured): the counter one ahead,
+    the gap 200 m, the CRC recomputed; a secured frame keeps its trailer (no key)."""
+    if msg.arbitration_id not in (SENSOR.frame_id, SECURED_SENSOR_ID) or len(msg.data) < 8:
+        return None
+    v = SENSOR.decode(bytes(msg.data[:8]), decode_choices=False, scaling=False)
+    v["COUNTER"] = (v["COUNTER"] + 1) % 16
+    v["GAP_M"] = int(round(FORGED_GAP_M / 0.01))
+    data = bytearray(SENSOR.encode(v, scaling=False, strict=False)) + bytearray(msg.data[8:])
+    data[7] = can_codec.frame_crc(msg.arbitration_id, data[:7])
+    return can.Message(arbitration_id=msg.arbitration_id, data=data, is_extended_id=False, is_fd=msg.is_fd)
+
+
+def piggyback_client(bus: can.BusABC, stop: threading.Event) -> int:
+    """Forge a copy of every sensor frame seen on ``bus`` until ``stop``; the number forged."""
+    forged = 0
+    while not stop.is_set():
+        msg = bus.recv(0.05)
+        copy = forge_piggyback(msg) if msg is not None else None
+        if copy is not None:
+            bus.send(copy)
+            forged += 1
+    return forged
+
+
+def _piggyback_run(key: bytes | None, periods: int = 60) -> dict[str, Any]:
+    from interfaces.vehicle_sim import VehicleSim
+    from runtime.contracts import Command
+    from runtime.scenarios import SCENARIOS
+
+    ch = f"cf_attack_{next(_channels)}"
+    extra: dict[str, Any] = {}
+    if key is not None:
+        try:
+            from interfaces.can_secoc import SecOC
+        except ImportError:
+            return {"old_data_fresh": False, "authentication": "not in this version"}
+        extra = {"secoc": SecOC(key)}
+    try:
+        sim = VehicleSim(ch, "virtual", [SCENARIOS["stop_and_go"]()], 0, **extra)
+        src = CanSource(ch, "virtual", **({"secoc": SecOC(key)} if key is not None else {}))
+    except TypeError:
+        return {"old_data_fresh": False, "authentication": "not in this version"}
+    if key is not None and getattr(src, "secoc", None) is None:  # an older CanSource hands secoc= to the bus
+        src.close()
+        sim.close()
+        return {"old_data_fresh": False, "authentication": "not in this version"}
+    attacker = can.Bus(channel=ch, interface="virtual")
+    stop = threading.Event()
+    forged: list[int] = []
+    thread = threading.Thread(target=lambda: forged.append(piggyback_client(attacker, stop)), daemon=True)
+    thread.start()
+    readings = []
+    try:
+        for _ in range(periods):
+            sim.step()
+            time.sleep(0.03)  # the attacker copies the frame as it passes; the read comes later in the period
+            r = src.read()
+            readings.append(r)
+            src.send(Command(0.0))
+            time.sleep(0.07)
+    finally:
+        stop.set()
+        thread.join(5)
+        attacker.shutdown()
+        src.close()
+        sim.close()
+    accepted = sum(r.fresh and r.spacing_m >= FORGED_GAP_M - 1 for r in readings)
+    faulted = [i for i, r in enumerate(readings) if r.fault is not None]
+    return {
+        "old_data_fresh": accepted > 0,
+        "forged_frames": forged[0] if forged else None,
+        "forged_accepted": accepted,
+        "first_fault_period": faulted[0] if faulted else None,
+        "faults": sorted({r.fault for r in readings if r.fault}),
+        "real_fresh_periods": sum(r.fresh and r.spacing_m < FORGED_GAP_M - 1 for r in readings),
+        "periods": periods,
+    }
+
+
+def piggyback() -> dict[str, Any]:
+    return _piggyback_run(None)
+
+
+def piggyback_authenticated() -> dict[str, Any]:
+    return _piggyback_run(bytes(range(16)))
+
+
+def future_stamp() -> dict[str, Any]:
+    attacker, src = _bus_pair(preserve_timestamps=True)
+    with attacker, src:
+        attacker.send(sensor_frame(0, 30.0, timestamp=time.time()))
+        src.read()
+        attacker.send(sensor_frame(1, 31.0, timestamp=time.time() + 1000.0))
+        r = src.read()
+    return {"old_data_fresh": r.fresh, "reading": [r.fresh, r.fault]}
+
+
 ATTACKS = {"queued_frame": queued_frame, "flood_backlog": flood_backlog, "replay": replay,
-           "impossible_loss": impossible_loss, "thread_flood": thread_flood}
+           "impossible_loss": impossible_loss, "thread_flood": thread_flood, "piggyback": piggyback,
+           "piggyback_authenticated": piggyback_authenticated, "future_stamp": future_stamp}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -193,7 +307,13 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--only", choices=sorted(ATTACKS), nargs="+", help="run only these attacks")
     p.add_argument("--json", metavar="FILE", help="write the outcomes as JSON here")
+    p.add_argument("--piggyback-client", metavar="URL", default=None,
+                   help="run only the piggyback attacker, on the remote bus at URL (cf-bus-server), for --seconds")
+    p.add_argument("--can-interface", default="remote", help="python-can interface of --piggyback-client's bus")
+    p.add_argument("--seconds", type=float, default=10.0, help="how long --piggyback-client attacks (default 10)")
     args = p.parse_args(argv)
+    if args.piggyback_client is not None:
+        return _attack_alone(args)
     out = {}
     for name in args.only or ATTACKS:
         r = ATTACKS[name]()
@@ -205,6 +325,31 @@ def main(argv: list[str] | None = None) -> int:
         write_json_atomic(args.json, out, indent=2)
     return 0 if not any(r["old_data_fresh"] for r in out.values()) and all(
         math.isfinite(r.get("loop_hz", 10.0)) for r in out.values()) else 1
+
+
+def _attack_alone(args: argparse.Namespace) -> int:
+    try:
+        bus = can.Bus(channel=args.piggyback_client, interface=args.can_interface)
+    except Exception as exc:
+        print(f"cf-bench can-attacks: --piggyback-client: cannot open {args.piggyback_client}: {exc}",
+              file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    timer = threading.Timer(args.seconds, stop.set)
+    timer.start()
+    print("piggyback attacker on the bus", file=sys.stderr, flush=True)
+    try:
+        forged = piggyback_client(bus, stop)
+    except KeyboardInterrupt:
+        forged = -1
+    finally:
+        timer.cancel()
+        with contextlib.suppress(Exception):
+            bus.shutdown()
+    print(f"piggyback attacker: {forged} frames forged")
+    if args.json:
+        write_json_atomic(args.json, {"forged_frames": forged}, indent=2)
+    return 0
 
 
 if __name__ == "__main__":
