@@ -77,7 +77,7 @@ def test_vehicle_sim_and_runtime_in_two_processes_over_the_remote_bus(bus_server
     assert s["steps"] == steps and s["pacing"] == "realtime" and s["collisions"] == 0
     can_counts = s["can"]
     # the vehicle's frames reached the runtime across the two processes, fresh, none lost
-    assert can_counts["rx_accepted"] >= steps - 3 and can_counts["rx_frames_lost"] == 0
+    assert can_counts["rx_accepted"] >= steps - 3 and can_counts["rx_frames_lost"] == 0, {k: v for k, v in can_counts.items() if v}
     assert can_counts["rx_crc"] == can_counts["rx_replayed"] == can_counts["rx_impossible_loss"] == 0
     assert can_counts["rx_max_accepted_age_ms"] < 100.0 and can_counts["tx_frames"] == steps
     # at most the first read before the first frame; a loaded machine may add a late controller call
@@ -87,3 +87,53 @@ def test_vehicle_sim_and_runtime_in_two_processes_over_the_remote_bus(bus_server
     assert v["interrupted"] and v["commands"]["accepted"] >= steps - 3 and v["commands"]["crc"] == 0
     assert v["moved_steps"] >= steps - 5 and v["collisions"] == 0
     assert "on remote:ws://127.0.0.1:" in sim_err
+
+
+@pytest.mark.parametrize("authenticated", [False, True], ids=["plain", "authenticated"])
+def test_the_piggyback_attack_across_processes(bus_server, tmp_path, authenticated):
+    """A fourth process copies every sensor frame as it passes, counter one ahead and gap 200 m.
+    Authenticated (--can-key on both ends): every forged frame refused, the real ones taken, no
+    collision. Plain: every forged frame a two-senders fault in the period it came, and the
+    vehicle, braked by the fallback, does not collide either."""
+    from interfaces.can_secoc import write_new_key
+
+    url = bus_server
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    key = ["--can-key", str(write_new_key(tmp_path / "can.key"))] if authenticated else []
+    sim_json, out_json, attack_json = tmp_path / "sim.json", tmp_path / "OUT.json", tmp_path / "attack.json"
+    sim = subprocess.Popen([str(BIN / "cf-vehicle-sim"), "--can-interface", "remote", "--channel", url, "--event", "3",
+                            "--quiet", "--json", str(sim_json), *key], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True, preexec_fn=sigint_as_at_a_terminal)
+    attacker = subprocess.Popen([str(BIN / "cf-bench"), "can-attacks", "--piggyback-client", url, "--seconds", "600",
+                                 "--json", str(attack_json)], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, preexec_fn=sigint_as_at_a_terminal)
+    try:
+        t_end = time.monotonic() + 60
+        while "on the bus" not in (attacker.stderr.readline() or "") and time.monotonic() < t_end:
+            assert attacker.poll() is None, attacker.stderr.read()
+        runtime = subprocess.run([str(BIN / "cf-runtime"), "--source", url, "--can-interface", "remote", "--seconds",
+                                  str(RUNTIME_SECONDS), "--json", str(out_json), "--no-rerun", *key],
+                                 cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    finally:
+        for proc in (attacker, sim):
+            proc.send_signal(signal.SIGINT)
+        attacker.communicate(timeout=30)
+        _, sim_err = sim.communicate(timeout=30)
+    assert runtime.returncode == 0, runtime.stderr
+    s, v = json.loads(out_json.read_text()), json.loads(sim_json.read_text())
+    forged = json.loads(attack_json.read_text())["forged_frames"]
+    steps = RUNTIME_SECONDS * 10
+    can_counts = s["can"]
+    assert forged >= steps - 10, forged  # the attacker copied every sensor frame (from before the runtime started)
+    assert v["collisions"] == 0 and v["min_gap_m"] > 0 and s["collisions"] == 0
+    if authenticated:
+        # every forged frame was checked and refused; every accepted frame carried the key's MAC
+        assert can_counts["rx_auth"] >= steps - 10 and can_counts["rx_two_senders"] == 0, can_counts
+        assert can_counts["rx_accepted"] >= steps - 10, can_counts
+        assert "two_senders" not in s["interventions"], s["interventions"]
+    else:
+        # each forged frame was caught in its own period, as a second sender's frame
+        caught = can_counts["rx_two_senders"] + can_counts["rx_replayed"]
+        assert caught >= steps - 10, can_counts
+        assert s["interventions"].get("two_senders", 0) + s["interventions"].get("replayed", 0) >= 1
+        assert s["fallback_steps"] >= steps - 20

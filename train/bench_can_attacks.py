@@ -212,16 +212,17 @@ def forge_piggyback(msg: can.Message) -> can.Message | None:
     return can.Message(arbitration_id=msg.arbitration_id, data=data, is_extended_id=False, is_fd=msg.is_fd)
 
 
-def piggyback_client(bus: can.BusABC, stop: threading.Event) -> int:
-    """Forge a copy of every sensor frame seen on ``bus`` until ``stop``; the number forged."""
-    forged = 0
+def piggyback_client(bus: can.BusABC, stop: threading.Event, forged: list[int] | None = None) -> int:
+    """Forge a copy of every sensor frame seen on ``bus`` until ``stop``; the number forged
+    (also kept in ``forged[0]``, which survives a Ctrl-C)."""
+    forged = forged if forged is not None else [0]
     while not stop.is_set():
         msg = bus.recv(0.05)
         copy = forge_piggyback(msg) if msg is not None else None
         if copy is not None:
             bus.send(copy)
-            forged += 1
-    return forged
+            forged[0] += 1
+    return forged[0]
 
 
 def _piggyback_run(key: bytes | None, periods: int = 60) -> dict[str, Any]:
@@ -338,17 +339,18 @@ def _attack_alone(args: argparse.Namespace) -> int:
     timer = threading.Timer(args.seconds, stop.set)
     timer.start()
     print("piggyback attacker on the bus", file=sys.stderr, flush=True)
+    count = [0]
     try:
-        forged = piggyback_client(bus, stop)
+        piggyback_client(bus, stop, count)
     except KeyboardInterrupt:
-        forged = -1
+        pass
     finally:
         timer.cancel()
         with contextlib.suppress(Exception):
             bus.shutdown()
-    print(f"piggyback attacker: {forged} frames forged")
+    print(f"piggyback attacker: {count[0]} frames forged")
     if args.json:
-        write_json_atomic(args.json, {"forged_frames": forged}, indent=2)
+        write_json_atomic(args.json, {"forged_frames": count[0]}, indent=2)
     return 0
 
 
