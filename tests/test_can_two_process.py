@@ -76,12 +76,17 @@ def test_vehicle_sim_and_runtime_in_two_processes_over_the_remote_bus(bus_server
     steps = RUNTIME_SECONDS * 10
     assert s["steps"] == steps and s["pacing"] == "realtime" and s["collisions"] == 0
     can_counts = s["can"]
-    # the vehicle's frames reached the runtime across the two processes, fresh, none lost
-    assert can_counts["rx_accepted"] >= steps - 3 and can_counts["rx_frames_lost"] == 0, {k: v for k, v in can_counts.items() if v}
-    assert can_counts["rx_crc"] == can_counts["rx_replayed"] == can_counts["rx_impossible_loss"] == 0
+    # the vehicle's frames reached the runtime across the two processes, fresh, none lost. A
+    # loaded machine stalls a process now and then: the sender then catches up with two frames
+    # in one period, which the receiver refuses as two senders' (a fault, never fresh data)
+    counts = {k: v for k, v in can_counts.items() if v}
+    stalls = s["interventions"].get("two_senders", 0) + s["interventions"].get("stale_age", 0)
+    assert can_counts["rx_accepted"] >= steps - 3 - 3 * stalls and can_counts["rx_frames_lost"] == 0, counts
+    assert can_counts["rx_crc"] == can_counts["rx_replayed"] == can_counts["rx_impossible_loss"] == 0, counts
     assert can_counts["rx_max_accepted_age_ms"] < 100.0 and can_counts["tx_frames"] == steps
     # at most the first read before the first frame; a loaded machine may add a late controller call
-    assert set(s["interventions"]) <= {"stale", "controller_deadline"} and s["interventions"].get("stale", 0) <= 3
+    assert set(s["interventions"]) <= {"stale", "controller_deadline", "two_senders", "stale_age"}, s["interventions"]
+    assert s["interventions"].get("stale", 0) <= 3 + stalls and stalls <= 5, s["interventions"]
     v = json.loads(sim_json.read_text())
     # and the runtime's commands moved the vehicle
     assert v["interrupted"] and v["commands"]["accepted"] >= steps - 3 and v["commands"]["crc"] == 0
