@@ -17,17 +17,30 @@ the valid range (status ``range``): a NaN never comes out of :meth:`CanCodec.dec
 **CRC.** AUTOSAR CRC8H2F (polynomial 0x2F, initial value 0xFF, final XOR 0xFF, not
 reflected; check value 0xDF for ``b"123456789"``), computed over the frame id as two
 bytes (low, high), so a frame cannot pass for another id, then over every payload byte
-before the CRC byte (the CRC is the last byte of each frame).
+before the CRC byte (the CRC is the last byte of each frame, or of a secured frame's
+authentic PDU). Bit-identical to cantools' AUTOSAR E2E profile-2 CRC (a test says so); the
+table below stays because that one runs through ``crccheck`` byte by byte in Python, about
+15 times slower, and a flood's receive budget checks one CRC per frame.
 
 **Receiver checks** (:class:`RxChecker`, one per received message, fed every frame from
 the bus with its receive time, and told when each period begins and ends), in order:
 
 1. unknown id (counted, ignored); frames of the other message (ignored);
-2. **age**: a frame received more than ``max_age_s`` (one period) before the period's
+2. **future**: a bus stamp more than ``FUTURE_TOLERANCE_S`` ahead of the receiver's clock;
+3. **age**: a frame received more than ``max_age_s`` (one period) before the period's
    deadline is ``aged``: it is never used as fresh, whatever it carries (a frame that sat
    in a queue behind a flood);
-3. wrong DLC, CRC;
-4. the rolling counter, with ``d = (counter - last) mod 16``:
+4. wrong DLC, CRC; for a secured message (``*_SECURED``, ``interfaces.can_secoc``) the MAC
+   (``auth``) and the freshness value (``freshness``: not newer than the last one taken;
+   ``future``; ``aged`` by the sender's authenticated send time);
+5. **two senders**: one sender sends one frame per period, so a frame whose counter is
+   ahead of a frame already taken in this period (accepted or repeated), or one behind it
+   whose counter was never missed (a counter seen again after a frame ahead of it), is
+   ``two_senders``, and the whole period is a fault. The piggyback attack (a copy of each
+   real frame with the counter one ahead) shows this way in its first period. A sender
+   catching up after a stall looks the same and is refused too; the frames refused count
+   towards the loss allowance, so its next frame is no impossible loss;
+6. the rolling counter, with ``d = (counter - last) mod 16``:
 
    * ``d == 0``: the same counter again, a duplicated frame or a frozen counter ->
      ``repeated``; but a *different* frame with the counter just accepted, in the same
@@ -48,17 +61,15 @@ the bus with its receive time, and told when each period begins and ends), in or
    * After more than ``MAX_COUNTER_JUMP`` periods without a trusted frame (a long outage),
      the counter cannot tell how many frames were lost (it wraps at 16): the next frame is
      accepted as a resynchronisation (``resyncs``) and no loss is inferred.
-5. range.
+7. range.
 
-What the checks cannot do: without message authentication (a MAC and freshness value
-per frame, as AUTOSAR SecOC adds), a forged frame that carries a valid counter, a valid
-CRC and new values, sent in place of the real one, cannot be told apart from it. The
-counter and CRC guard against faults, not against an attacker on the bus; the checks
-above only catch the attacks that leave a trace (two frames for one counter, a jump the
-clock rules out). Frame spacing is no evidence: a sender that catches up after a stall
-(the in-process vehicle sim behind a lagging loop) sends frames closer than a period. A copy of an earlier
-frame is not recognised by its bytes: frames repeat legitimately (a command saturated at
-3 m/s^2, a car standing still, with the counter where it was 16 frames before).
+What the checks cannot do without a key: a forged frame that carries a valid counter, a
+valid CRC and new values, sent in place of the real one, cannot be told apart from it. The
+counter and CRC guard against faults, not against an attacker on the bus; the checks above
+only catch the attacks that leave a trace (two frames in one period or for one counter, a
+jump the clock rules out). Authenticated frames (``--can-key``) close that gap. A copy of an
+earlier frame is not recognised by its bytes: frames repeat legitimately (a command
+saturated at 3 m/s^2, a car standing still, with the counter where it was 16 frames before).
 
 Staleness over several periods (no fresh frame for ``runtime.supervisor.STALE_PERIODS``)
 is the supervisor's rule, applied to the readings; the receiver only says whether a

@@ -20,23 +20,35 @@ once, here; a subclass says which message it receives and which it sends).
   of any size therefore costs each period at most its budget and leads to fallback, never
   to stale data used as fresh.
 
-**Fresh means recent.** Each frame is judged by its receive time (python-can's
-``Message.timestamp``: the kernel's for socketcan, the sending bus's for ``virtual``, the
-server's for ``remote``; all on the ``time.time()`` clock) against the deadline of the
-period that reads it. A frame received more than one period before that deadline is
-``aged`` and never used as fresh. The deadline is this node's own estimate of its grid:
-the grid starts when the endpoint is made; a read within one period after the last
-deadline plus one period is on the grid (that deadline); an earlier read (a loop run as
-fast as possible) or a later one (a loop that missed a whole period, counted in
-``late_reads``) starts the grid anew at the read. So a frame is aged only when it was
-received more than one period before the grid's deadline: a reader that pauses for less
-than two periods between a frame's arrival and its read still finds it fresh.
+**Fresh means recent, by this node's own clock.** The grid of deadlines and the arrival of
+every frame are on this node's monotonic clock (``time.monotonic``). python-can's
+``Message.timestamp`` (the kernel's for socketcan, the sending bus's for ``virtual``,
+``cf-bus-server``'s for ``remote``; the ``time.time()`` clock) only says how long a frame
+waited before it reached this process: it counts as received that much before its arrival
+here, never after, and a stamp more than ``FUTURE_TOLERANCE_S`` in the future is the fault
+``future`` (``interfaces.can_codec``). A frame received more than one period before its
+period's deadline is ``aged`` and never used as fresh. The deadline is this node's own
+estimate of its grid: the grid starts when the endpoint is made; a read within one period
+after the last deadline plus one period is on the grid (that deadline); an earlier read (a
+loop run as fast as possible) or a later one (a loop that missed a whole period, counted in
+``late_reads``) starts the grid anew at the read. So a reader that pauses for less than two
+periods between a frame's arrival and its read still finds it fresh.
+
+**A bus that fails** (any exception of ``recv`` or ``send``) is the fault ``bus`` for the
+period, never an exception. A bus the endpoint opened by name is shut down and reopened by a
+:class:`Reconnector` thread with backoff (``RECONNECT_FIRST_S`` doubling to
+``RECONNECT_MAX_S``); receives meanwhile return ``bus`` at once. Shutting a bus down never
+raises (``shutdown_quietly``: the error is kept for the summary, and the bus is marked shut
+so python-can's ``BusABC.__del__`` stays quiet).
+
+**Authentication**: with ``secoc=`` the endpoint sends and receives its messages' secured
+forms only (``interfaces.can_secoc``).
 
 The period's verdict, in order: ``bus`` (receiving failed), ``rx_overload``, an intrusion
-(``replayed``, ``impossible_loss``: someone else sends this message, so nothing of the
-period is trusted), else fresh when a frame was accepted, else the reason of the newest
-rejected frame (``crc``, ``dlc``, ``counter``, ``range``, ``stale_age``), else nothing
-arrived.
+(``replayed``, ``impossible_loss``, ``two_senders``: someone else sends this message, so
+nothing of the period is trusted), else fresh when a frame was accepted, else the reason of the newest
+rejected frame (``crc``, ``dlc``, ``counter``, ``range``, ``stale_age``, ``future_stamp``,
+``auth``, ``freshness``), else nothing arrived.
 """
 
 from __future__ import annotations

@@ -8,8 +8,9 @@ counters, the CRC and rolling counter; its keywords ``bus``, ``own_bus``, ``rx_b
 ``interface`` is any python-can interface name: ``socketcan`` on Linux (``vcan0`` or a real
 ``can0``), ``virtual`` for python-can's in-process bus (two buses on the same channel name
 see each other's frames; what the tests and ``--with-vehicle-sim`` use), ``remote`` for
-python-can-remote's bus server (two processes on one machine without a kernel vcan; the
-channel is ``ws://127.0.0.1:PORT/``).
+the websocket bus of ``cf-bus-server`` (two processes on one machine without a kernel vcan;
+the channel is ``ws://127.0.0.1:PORT/``). ``--can-key FILE`` authenticates the frames
+(``interfaces.can_secoc``).
 
 Each period the runtime calls :meth:`CanSource.read` once: one receive of the endpoint
 (bounded in time and frames; with ``rx_wait_s > 0`` it first waits up to that long for a
@@ -19,8 +20,10 @@ frame), which returns the newest accepted frame of the period:
   deadline (frames rejected in the same period are only counted).
 * ``fresh=False, fault=<name>``: the period cannot be trusted: ``crc``, ``dlc``, ``counter``
   (repeated or late), ``range`` (out of range / SNA), ``stale_age`` (only frames older than
-  one period), ``replayed``, ``impossible_loss``, ``rx_overload`` (the drain hit its bound),
-  ``bus`` (the bus failed). The supervisor falls back at once on any of them.
+  one period), ``replayed``, ``impossible_loss``, ``two_senders`` (a second sender beside the
+  real one), ``future_stamp``, ``auth`` / ``freshness`` (with a key: forged or replayed
+  frames only), ``rx_overload`` (the drain hit its bound), ``bus`` (the bus failed; it is
+  reopened in the background). The supervisor falls back at once on any of them.
 * ``fresh=False, fault=None``: nothing arrived. The values are those of the last valid
   frame (NaN before the first one); the supervisor's stale rule applies.
 
@@ -107,7 +110,7 @@ class CanPlugin(SourcePlugin):
         parser.add_argument("--can-interface", default=None, metavar="NAME",
                             help=f"python-can interface of the channel: {DEFAULT_INTERFACE} (Linux, the default), "
                                  "virtual (a bus inside this process, for tests and the one-process demo), remote "
-                                 "(python-can-remote's bus server, two processes without a kernel vcan: --source "
+                                 "(the bus of cf-bus-server, two processes without a kernel vcan: --source "
                                  "ws://127.0.0.1:PORT/), or any other python-can interface; giving it makes any "
                                  "--source name a CAN channel")
         parser.add_argument("--can-key", default=None, metavar="FILE",

@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="CAN channel to use (default vcan0; with --can-interface remote the server's URL, "
                         "ws://127.0.0.1:PORT/)")
     p.add_argument("--can-interface", default="socketcan", metavar="NAME",
-                   help="python-can interface (default socketcan; 'remote' for python-can-remote's bus server, two "
+                   help="python-can interface (default socketcan; 'remote' for the bus of cf-bus-server, two "
                         "processes without a kernel vcan; 'virtual' only reaches buses in this process)")
     p.add_argument("--events", nargs="+", metavar="FILE", default=None,
                    help="event files (.mat/.npy/.csv/.parquet); default: the downloaded NGSIM data, else the "
