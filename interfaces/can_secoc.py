@@ -83,6 +83,11 @@ def load_key(path: str | Path) -> bytes:
     return key
 
 
+def secoc_from_key_file(path: str | Path | None) -> SecOC | None:
+    """A :class:`SecOC` with the key of ``path`` (None: no authentication); KeyFileError."""
+    return None if path is None else SecOC(load_key(path))
+
+
 def write_new_key(path: str | Path) -> Path:
     """A new random key in a new file (mode 0600; an existing file is never overwritten)."""
     p = Path(path)

@@ -41,7 +41,7 @@ from typing import Any
 
 from interfaces.can_codec import COMMAND_MESSAGE, SENSOR_MESSAGE
 from interfaces.can_endpoint import DEFAULT_PERIOD_S, BusUnavailableError, CanEndpoint, open_bus
-from interfaces.can_secoc import KeyFileError, SecOC, load_key
+from interfaces.can_secoc import KeyFileError, secoc_from_key_file
 from runtime.contracts import (
     Command,
     Run,
@@ -133,12 +133,10 @@ class CanPlugin(SourcePlugin):
         channel = "vcan0" if name == self.name else name
         interface = args.can_interface or DEFAULT_INTERFACE
         peers: dict[str, Any] = {}
-        secoc = None
-        if args.can_key is not None:
-            try:
-                secoc = SecOC(load_key(args.can_key))
-            except KeyFileError as exc:
-                raise SourceOpenError(f"--can-key: {exc}") from None
+        try:
+            secoc = secoc_from_key_file(args.can_key)
+        except KeyFileError as exc:
+            raise SourceOpenError(f"--can-key: {exc}") from None
         if args.with_vehicle_sim:
             from interfaces.vehicle_sim import VehicleSim
 

@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from interfaces.can_endpoint import BusUnavailableError
-from interfaces.can_secoc import KeyFileError, SecOC, load_key
+from interfaces.can_secoc import KeyFileError, secoc_from_key_file
 from interfaces.vehicle_sim import COMMAND_TIMEOUT_S, TIMEOUT_DECEL_MPS2, VehicleSim
 from interfaces.vehicle_sim_run import run_realtime
 from runtime.atomic import write_json_atomic
@@ -77,12 +77,10 @@ def _open(args: argparse.Namespace) -> VehicleSim:
         picked = None if args.event == "all" else select_events(choice.events, args.event)[0]
     except ValueError as exc:
         raise _UsageError(f"--event: {exc}") from None
-    secoc = None
-    if args.can_key is not None:
-        try:
-            secoc = SecOC(load_key(args.can_key))
-        except KeyFileError as exc:
-            raise _UsageError(f"--can-key: {exc}") from None
+    try:
+        secoc = secoc_from_key_file(args.can_key)
+    except KeyFileError as exc:
+        raise _UsageError(f"--can-key: {exc}") from None
     if choice.note:
         print(f"{PROG}: {choice.note}", file=sys.stderr)
     try:

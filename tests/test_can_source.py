@@ -177,7 +177,7 @@ def test_all_faults_in_one_run_match_the_injected_counts():
     src, faulty, _ = run(faults, steps=260, seed=11)
     expected = faulty.expected_rx_counts()
     assert counts_of(src) == expected
-    assert expected["frames_lost"] > 10 and all(expected[k] >= 1 for k in expected)
+    assert expected["frames_lost"] > 10 and all(expected[k] >= 1 for k in expected if k != "auth")  # no key here
 
 
 def test_a_replayed_frame_on_the_bus_is_a_fault():
@@ -395,3 +395,33 @@ def test_forged_frames_beside_the_real_sender_are_a_fault_in_every_period_they_c
     assert readings[99].fresh and readings[150].fresh
     assert all(r.spacing_m < 200.0 for r in readings)
     assert counts_of(src) == faulty.expected_rx_counts()
+
+
+def test_bus_stamps_only_age_a_frame_and_one_from_the_future_is_a_fault():
+    """A sender that picks its own stamps (python-can's virtual bus with preserve_timestamps):
+    +1000 s is the fault future_stamp, 5 s old is aged, and the receiver's own clock decides
+    the rest."""
+    ch = channel()
+    with can.Bus(channel=ch, interface="virtual", preserve_timestamps=True) as sender, CanSource(ch, "virtual") as src:
+        sender.send(sensor_msg(30.0, counter=0, timestamp=time.time()))
+        assert src.read().fresh
+        sender.send(sensor_msg(31.0, counter=1, timestamp=time.time() + 1000.0))
+        r = src.read()
+        assert (r.fresh, r.fault, src.counts.future_stamp) == (False, "future_stamp", 1)
+        sender.send(sensor_msg(32.0, counter=2, timestamp=time.time() - 5.0))
+        r = src.read()
+        assert (r.fresh, r.fault, src.counts.aged) == (False, "stale_age", 1)
+        sender.send(sensor_msg(33.0, counter=3, timestamp=time.time()))
+        r = src.read()
+        assert r.fresh and r.spacing_m == 33.0
+
+
+def test_the_period_grid_is_on_the_receivers_monotonic_clock():
+    """The wall clock only ages bus stamps: a wall clock an hour off makes every stamp look
+    an hour old (aged) or an hour ahead (future), never fresh by accident."""
+    ch = channel()
+    with can.Bus(channel=ch, interface="virtual") as sender, \
+            CanSource(ch, "virtual", wall_clock=lambda: time.time() - 3600.0) as behind, \
+            CanSource(ch, "virtual", wall_clock=lambda: time.time() + 3600.0) as ahead:
+        sender.send(sensor_msg(30.0))
+        assert behind.read().fault == "future_stamp" and ahead.read().fault == "stale_age"

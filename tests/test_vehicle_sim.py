@@ -255,7 +255,7 @@ def test_cli_help_and_bad_input(tmp_path, capsys):
         url = f"ws://127.0.0.1:{s.getsockname()[1]}/"
     assert main(["--events", str(path), "--can-interface", "remote", "--channel", url]) == 2
     err = capsys.readouterr().err
-    assert "start the bus server first: python -m can_remote" in err and err.count("\n") == 1
+    assert "start the bus server first: cf-bus-server" in err and err.count("\n") == 1
     assert main(["--events", str(path), "--seconds", "0"]) == 2
     assert main(["--events", str(path), "--event", "first"]) == 2
     capsys.readouterr()
