@@ -312,6 +312,14 @@ const char *cf_reason_name(int32_t reason)
         return "replayed";
     case CF_REASON_FAULT_IMPOSSIBLE_LOSS:
         return "impossible_loss";
+    case CF_REASON_FAULT_TWO_SENDERS:
+        return "two_senders";
+    case CF_REASON_FAULT_FUTURE_STAMP:
+        return "future_stamp";
+    case CF_REASON_FAULT_AUTH:
+        return "auth";
+    case CF_REASON_FAULT_FRESHNESS:
+        return "freshness";
     case CF_REASON_FAULT_BUS:
         return "bus";
     case CF_REASON_FAULT_RX_OVERLOAD:
@@ -366,6 +374,14 @@ const char *cf_fault_name(int32_t fault)
         return "replayed";
     case CF_FAULT_IMPOSSIBLE_LOSS:
         return "impossible_loss";
+    case CF_FAULT_TWO_SENDERS:
+        return "two_senders";
+    case CF_FAULT_FUTURE_STAMP:
+        return "future_stamp";
+    case CF_FAULT_AUTH:
+        return "auth";
+    case CF_FAULT_FRESHNESS:
+        return "freshness";
     case CF_FAULT_BUS:
         return "bus";
     case CF_FAULT_RX_OVERLOAD:
@@ -460,6 +476,10 @@ cf_status cf_controller_init(cf_state *s)
     s->interventions[21] = 0u;
     s->interventions[22] = 0u;
     s->interventions[23] = 0u;
+    s->interventions[24] = 0u;
+    s->interventions[25] = 0u;
+    s->interventions[26] = 0u;
+    s->interventions[27] = 0u;
     s->fallback_entries = 0u;
     s->fallback_steps = 0u;
     s->override_steps = 0u;
