@@ -88,8 +88,11 @@ def test_vehicle_sim_and_runtime_in_two_processes_over_the_remote_bus(bus_server
     assert set(s["interventions"]) <= {"stale", "controller_deadline", "two_senders", "stale_age"}, s["interventions"]
     assert s["interventions"].get("stale", 0) <= 3 + stalls and stalls <= 5, s["interventions"]
     v = json.loads(sim_json.read_text())
-    # and the runtime's commands moved the vehicle
-    assert v["interrupted"] and v["commands"]["accepted"] >= steps - 3 and v["commands"]["crc"] == 0
+    # and the runtime's commands moved the vehicle (a stalled runtime catches up with commands
+    # close together, which the vehicle refuses the same way)
+    late = v["commands"]["two_senders"] + v["commands"]["aged"]
+    assert v["interrupted"] and v["commands"]["accepted"] >= steps - 3 - late and v["commands"]["crc"] == 0, v
+    assert late <= 25, v["commands"]
     assert v["moved_steps"] >= steps - 5 and v["collisions"] == 0
     assert "on remote:ws://127.0.0.1:" in sim_err
 
