@@ -50,7 +50,8 @@ def test_the_command_serves_no_file_and_listens_on_loopback(tmp_path):
     try:
         wait_for_port(port, proc)
         secret = Path("/etc/hostname").read_bytes().strip() or b"localhost"
-        for path in ("/../../../../../../../../etc/hostname", "/", "/index.html", "/%2e%2e/%2e%2e/etc/hostname"):
+        deep = "/.." * 16 + "/etc/hostname"  # enough to climb out of any site-packages (python -m can_remote serves it)
+        for path in ("/../../../../../../../../etc/hostname", deep, "/", "/index.html", "/%2e%2e/%2e%2e/etc/hostname"):
             status, body = get(port, path)
             assert status == 404 and secret not in body, (path, status)
     finally:

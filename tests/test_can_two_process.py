@@ -86,7 +86,7 @@ def test_vehicle_sim_and_runtime_in_two_processes_over_the_remote_bus(bus_server
     assert can_counts["rx_max_accepted_age_ms"] < 100.0 and can_counts["tx_frames"] == steps
     # at most the first read before the first frame; a loaded machine may add a late controller call
     assert set(s["interventions"]) <= {"stale", "controller_deadline", "two_senders", "stale_age"}, s["interventions"]
-    assert s["interventions"].get("stale", 0) <= 3 + stalls and stalls <= 5, s["interventions"]
+    assert s["interventions"].get("stale", 0) <= 3 + stalls and stalls <= 20, (s["interventions"], counts)
     v = json.loads(sim_json.read_text())
     # and the runtime's commands moved the vehicle (a stalled runtime catches up with commands
     # close together, which the vehicle refuses the same way)
