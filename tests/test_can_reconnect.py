@@ -78,7 +78,7 @@ def test_the_source_falls_back_then_reconnects_when_the_server_returns(tmp_path,
 
 
 def test_a_run_whose_bus_server_dies_still_ends_with_its_summary(tmp_path):
-    """The issue's run: the server killed while cf-runtime runs, then started again. Exit 0, the
+    """The bus server killed while cf-runtime runs, then started again. Exit 0, the
     summary printed and written, the bus error in it, a reconnect, no traceback."""
     port = free_port()
     url = f"ws://127.0.0.1:{port}/"
