@@ -161,7 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default=DEFAULT_HOST,
                    help=f"address to listen on (default {DEFAULT_HOST}: this machine only; 0.0.0.0 exposes the bus "
                         "to the network, unauthenticated)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"TCP port (default {DEFAULT_PORT}; 0: any free port)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT,
+                   help=f"TCP port (default {DEFAULT_PORT}; 0: any free port)")
     p.add_argument("--interface", default=DEFAULT_INTERFACE,
                    help=f"python-can interface of the server's bus (default {DEFAULT_INTERFACE}: a bus inside the "
                         "server; socketcan to bridge a kernel CAN device)")

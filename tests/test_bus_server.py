@@ -43,7 +43,8 @@ def get(port: int, path: str) -> tuple[int, bytes]:
 
 
 def test_the_command_serves_no_file_and_listens_on_loopback(tmp_path):
-    """A GET whose path climbs out of the web folder (python-can-remote's server returns the file) gets 404 and no byte of it."""
+    """A GET whose path climbs out of the web folder (python-can-remote's server returns the
+    file) gets 404 and no byte of it."""
     port = free_port()
     proc = subprocess.Popen([str(BIN / "cf-bus-server"), "--port", str(port), "--quiet"], stderr=subprocess.PIPE,
                             text=True)

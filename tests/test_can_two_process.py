@@ -1,7 +1,7 @@
 """A real two-process CAN bus without a kernel vcan: the project's bus server (``cf-bus-server``,
-python-can-remote's websocket protocol, frames only) on a free loopback port, ``cf-vehicle-sim`` in one OS process and ``cf-runtime`` in
-another, both with ``--can-interface remote`` and the server's URL as the channel — the
-commands of the README's demo, run as they are typed."""
+python-can-remote's websocket protocol, frames only) on a free loopback port, ``cf-vehicle-sim``
+in one OS process and ``cf-runtime`` in another, both with ``--can-interface remote`` and the
+server's URL as the channel — the commands of the README's demo, run as they are typed."""
 
 from __future__ import annotations
 
