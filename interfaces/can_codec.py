@@ -17,17 +17,30 @@ the valid range (status ``range``): a NaN never comes out of :meth:`CanCodec.dec
 **CRC.** AUTOSAR CRC8H2F (polynomial 0x2F, initial value 0xFF, final XOR 0xFF, not
 reflected; check value 0xDF for ``b"123456789"``), computed over the frame id as two
 bytes (low, high), so a frame cannot pass for another id, then over every payload byte
-before the CRC byte (the CRC is the last byte of each frame).
+before the CRC byte (the CRC is the last byte of each frame, or of a secured frame's
+authentic PDU). Bit-identical to cantools' AUTOSAR E2E profile-2 CRC (a test says so); the
+table below stays because that one runs through ``crccheck`` byte by byte in Python, about
+15 times slower, and a flood's receive budget checks one CRC per frame.
 
 **Receiver checks** (:class:`RxChecker`, one per received message, fed every frame from
 the bus with its receive time, and told when each period begins and ends), in order:
 
 1. unknown id (counted, ignored); frames of the other message (ignored);
-2. **age**: a frame received more than ``max_age_s`` (one period) before the period's
+2. **future**: a bus stamp more than ``FUTURE_TOLERANCE_S`` ahead of the receiver's clock;
+3. **age**: a frame received more than ``max_age_s`` (one period) before the period's
    deadline is ``aged``: it is never used as fresh, whatever it carries (a frame that sat
    in a queue behind a flood);
-3. wrong DLC, CRC;
-4. the rolling counter, with ``d = (counter - last) mod 16``:
+4. wrong DLC, CRC; for a secured message (``*_SECURED``, ``interfaces.can_secoc``) the MAC
+   (``auth``) and the freshness value (``freshness``: not newer than the last one taken;
+   ``future``; ``aged`` by the sender's authenticated send time);
+5. **two senders**: one sender sends one frame per period, so a frame whose counter is
+   ahead of a frame already taken in this period (accepted or repeated), or one behind it
+   whose counter was never missed (a counter seen again after a frame ahead of it), is
+   ``two_senders``, and the whole period is a fault. The piggyback attack (a copy of each
+   real frame with the counter one ahead) shows this way in its first period. A sender
+   catching up after a stall looks the same and is refused too; the frames refused count
+   towards the loss allowance, so its next frame is no impossible loss;
+6. the rolling counter, with ``d = (counter - last) mod 16``:
 
    * ``d == 0``: the same counter again, a duplicated frame or a frozen counter ->
      ``repeated``; but a *different* frame with the counter just accepted, in the same
@@ -48,17 +61,15 @@ the bus with its receive time, and told when each period begins and ends), in or
    * After more than ``MAX_COUNTER_JUMP`` periods without a trusted frame (a long outage),
      the counter cannot tell how many frames were lost (it wraps at 16): the next frame is
      accepted as a resynchronisation (``resyncs``) and no loss is inferred.
-5. range.
+7. range.
 
-What the checks cannot do: without message authentication (a MAC and freshness value
-per frame, as AUTOSAR SecOC adds), a forged frame that carries a valid counter, a valid
-CRC and new values, sent in place of the real one, cannot be told apart from it. The
-counter and CRC guard against faults, not against an attacker on the bus; the checks
-above only catch the attacks that leave a trace (two frames for one counter, a jump the
-clock rules out). Frame spacing is no evidence: a sender that catches up after a stall
-(the in-process vehicle sim behind a lagging loop) sends frames closer than a period. A copy of an earlier
-frame is not recognised by its bytes: frames repeat legitimately (a command saturated at
-3 m/s^2, a car standing still, with the counter where it was 16 frames before).
+What the checks cannot do without a key: a forged frame that carries a valid counter, a
+valid CRC and new values, sent in place of the real one, cannot be told apart from it. The
+counter and CRC guard against faults, not against an attacker on the bus; the checks above
+only catch the attacks that leave a trace (two frames in one period or for one counter, a
+jump the clock rules out). Authenticated frames (``--can-key``) close that gap. A copy of an
+earlier frame is not recognised by its bytes: frames repeat legitimately (a command
+saturated at 3 m/s^2, a car standing still, with the counter where it was 16 frames before).
 
 Staleness over several periods (no fresh frame for ``runtime.supervisor.STALE_PERIODS``)
 is the supervisor's rule, applied to the readings; the receiver only says whether a
@@ -76,6 +87,15 @@ from typing import Any
 
 import cantools
 
+from interfaces.can_secoc import (
+    AUTHENTICATOR_SIGNAL,
+    FRESHNESS_PER_S,
+    FRESHNESS_SIGNAL,
+    SECURED_SUFFIX,
+    SecOC,
+    secoc_specifics,
+)
+
 DBC_PATH = Path(__file__).with_name("car_following.dbc")
 
 SENSOR_MESSAGE = "CF_SENSOR"
@@ -87,6 +107,12 @@ CRC_SIGNAL = "CRC"
 
 MAX_LATE_FRAMES = 2
 """How far behind the newest frame an old frame may be to be recognised as late."""
+FUTURE_TOLERANCE_S = 0.01
+"""How far a frame's bus timestamp may lie ahead of the receiver's own clock before the frame
+is a fault (``future``). Stamp and receiver read the same machine's ``time.time()`` (the kernel
+for socketcan, the sending bus for ``virtual``, the bus server for ``remote``), so an honest
+stamp is never ahead; a tenth of a 10 Hz period covers a coarse clock (Windows: 15.6 ms ticks
+are rounded down, not up)."""
 
 # Receiver statuses. The ones that reject a frame of the checked message map to the
 # ``SensorReading.fault`` names below.
@@ -99,13 +125,19 @@ RANGE = "range"
 AGED = "aged"
 REPLAYED = "replayed"
 IMPOSSIBLE_LOSS = "impossible_loss"
+TWO_SENDERS = "two_senders"
+FUTURE = "future"
+AUTH = "auth"
+FRESHNESS = "freshness"
 UNKNOWN_ID = "unknown_id"
 IGNORED = "ignored"
 FAULT_OF_STATUS: Mapping[str, str] = {
     CRC: "crc", DLC: "dlc", REPEATED: "counter", LATE: "counter", RANGE: "range", AGED: "stale_age",
-    REPLAYED: "replayed", IMPOSSIBLE_LOSS: "impossible_loss",
+    REPLAYED: "replayed", IMPOSSIBLE_LOSS: "impossible_loss", TWO_SENDERS: "two_senders", FUTURE: "future_stamp",
+    AUTH: "auth", FRESHNESS: "freshness",
 }
-INTRUSION_FAULTS = frozenset({FAULT_OF_STATUS[REPLAYED], FAULT_OF_STATUS[IMPOSSIBLE_LOSS]})
+INTRUSION_FAULTS = frozenset({FAULT_OF_STATUS[REPLAYED], FAULT_OF_STATUS[IMPOSSIBLE_LOSS],
+                              FAULT_OF_STATUS[TWO_SENDERS]})
 """Faults that mark the whole period, even when a valid frame came too: someone else is
 sending this message, so no frame of the period can be trusted."""
 
@@ -194,6 +226,12 @@ class MessageSpec:
     """The frozen dataclass of a decoded frame: one field per signal, then ``counter``."""
     comment: str
     by_name: Mapping[str, SignalSpec] = field(repr=False)
+    pdu_length: int = 0
+    """Bytes of the authentic PDU: the signals, COUNTER and CRC (the whole frame unless secured)."""
+    plain: str = ""
+    """The plain message a secured one carries (``CF_SENSOR`` for ``CF_SENSOR_SECURED``); its own name if plain."""
+    secured: bool = False
+    """A SecOC secured frame: the plain frame's PDU, then FRESHNESS and AUTHENTICATOR (``interfaces.can_secoc``)."""
 
 
 def _field_name(signal: str) -> str:
@@ -214,6 +252,12 @@ def _signal_spec(s: Any) -> SignalSpec:
                       float(s.maximum), s.unit or "", min(lo, hi), max(lo, hi), sna, choices, s.comment or "")
 
 
+def _layout(msg: Any, leave_out: tuple[str, ...]) -> list[tuple]:
+    """Where and how each signal of ``msg`` sits in the frame (all but ``leave_out``)."""
+    return [(s.name, s.start, s.length, s.byte_order, s.is_signed, s.scale, s.offset, s.minimum, s.maximum)
+            for s in msg.signals if s.name not in leave_out]
+
+
 class CanCodec:
     """Packs and checks the frames of one DBC (default: ``car_following.dbc``)."""
 
@@ -222,26 +266,48 @@ class CanCodec:
         self.db = cantools.database.load_file(str(self.path), database_format="dbc", strict=True)
         self.messages: dict[str, MessageSpec] = {}
         self._by_id: dict[int, MessageSpec] = {}
-        for msg in self.db.messages:
-            names = [s.name for s in msg.signals]
-            if names[-1] != CRC_SIGNAL or COUNTER_SIGNAL not in names:
-                raise ValueError(f"{self.path}: {msg.name} must end with a {CRC_SIGNAL} byte and have a "
-                                 f"{COUNTER_SIGNAL}")
-            crc = msg.get_signal_by_name(CRC_SIGNAL)
-            if crc.start != 8 * (msg.length - 1) or crc.length != 8:
-                raise ValueError(f"{self.path}: {msg.name}.{CRC_SIGNAL} must be the last byte")
-            signals = tuple(_signal_spec(s) for s in msg.signals if s.name not in (COUNTER_SIGNAL, CRC_SIGNAL))
+        # plain messages first: a secured one shares its plain message's signals and frame type
+        for msg in sorted(self.db.messages, key=lambda m: m.name.endswith(SECURED_SUFFIX)):
+            spec = self._message_spec(msg)
+            self.messages[msg.name] = spec
+            self._by_id[spec.frame_id] = spec
+        self.frame_ids = frozenset(self._by_id)
+
+    def _message_spec(self, msg: Any) -> MessageSpec:
+        names = [s.name for s in msg.signals]
+        secured = msg.name.endswith(SECURED_SUFFIX)
+        trailer = (FRESHNESS_SIGNAL, AUTHENTICATOR_SIGNAL) if secured else ()
+        if names[len(names) - len(trailer):] != list(trailer) or COUNTER_SIGNAL not in names or \
+                names[len(names) - len(trailer) - 1] != CRC_SIGNAL:
+            raise ValueError(f"{self.path}: {msg.name} must have a {COUNTER_SIGNAL} and end with a {CRC_SIGNAL} "
+                             f"byte{' then ' + ' and '.join(trailer) if trailer else ''}")
+        crc = msg.get_signal_by_name(CRC_SIGNAL)
+        pdu_length = crc.start // 8 + 1
+        if crc.start % 8 or crc.length != 8 or (not secured and pdu_length != msg.length):
+            raise ValueError(f"{self.path}: {msg.name}.{CRC_SIGNAL} must be the last byte of the "
+                             f"{'authentic PDU' if secured else 'frame'}")
+        signals = tuple(_signal_spec(s) for s in msg.signals if s.name not in (COUNTER_SIGNAL, CRC_SIGNAL, *trailer))
+        plain = msg.name[:-len(SECURED_SUFFIX)] if secured else msg.name
+        if secured:
+            base = self.messages.get(plain)
+            fresh, auth = (msg.get_signal_by_name(n) for n in trailer)
+            # SecOC's trailer, as cantools packs it: big-endian, right after the PDU, to the end
+            if base is None or _layout(msg, trailer) != _layout(self.db.get_message_by_name(plain), ()) or \
+                    fresh.byte_order != "big_endian" or auth.byte_order != "big_endian" or \
+                    fresh.start != 8 * pdu_length + 7 or 8 * pdu_length + fresh.length + auth.length != 8 * msg.length:
+                raise ValueError(f"{self.path}: {msg.name} must be {plain}'s bytes, then {FRESHNESS_SIGNAL} and "
+                                 f"{AUTHENTICATOR_SIGNAL} (big-endian) to the end of the frame")
+            msg.autosar = secoc_specifics(pdu_length, int(msg.frame_id), fresh.length, auth.length)
+            frame_type, signals = base.frame_type, base.signals  # the plain message's names, choices, comments
+        else:
             frame_type = make_dataclass(
                 _class_name(msg.name), [(s.field, s.kind) for s in signals] + [("counter", int)], frozen=True,
                 namespace={"__doc__": f"A decoded, checked {msg.name} frame (fields from {self.path.name}): "
                                       f"{msg.comment or ''}",
                            "__module__": __name__})
-            spec = MessageSpec(msg.name, int(msg.frame_id), int(msg.length), tuple(msg.senders), signals,
-                               1 << msg.get_signal_by_name(COUNTER_SIGNAL).length, frame_type, msg.comment or "",
-                               {s.name: s for s in signals})
-            self.messages[msg.name] = spec
-            self._by_id[spec.frame_id] = spec
-        self.frame_ids = frozenset(self._by_id)
+        return MessageSpec(msg.name, int(msg.frame_id), int(msg.length), tuple(msg.senders), signals,
+                           1 << msg.get_signal_by_name(COUNTER_SIGNAL).length, frame_type, msg.comment or "",
+                           {s.name: s for s in signals}, pdu_length, plain, secured)
 
     # -- lookup ------------------------------------------------------------------------------
     def message(self, key: str | int) -> MessageSpec:
@@ -250,6 +316,13 @@ class CanCodec:
 
     def frame_id(self, message: str) -> int:
         return self.messages[message].frame_id
+
+    def secured_form(self, message: str) -> str:
+        """The name of ``message``'s SecOC secured form (KeyError: the DBC has none)."""
+        name = message + SECURED_SUFFIX
+        if name not in self.messages:
+            raise KeyError(f"{self.path} has no {name}")
+        return name
 
     def spec(self, message: str | int, signal: str) -> SignalSpec:
         """A payload signal by its DBC name."""
@@ -274,8 +347,12 @@ class CanCodec:
         msg = self.db.get_message_by_frame_id(frame_id)
         values = {name: int(v) for name, v in raw.items()}
         values[CRC_SIGNAL] = 0
+        if self._by_id[frame_id].secured:
+            values.setdefault(FRESHNESS_SIGNAL, 0)  # filled by interfaces.can_secoc
+            values.setdefault(AUTHENTICATOR_SIGNAL, 0)
         data = bytearray(msg.encode(values, scaling=False, strict=False))
-        data[-1] = frame_crc(frame_id, data[:-1])
+        end = self._by_id[frame_id].pdu_length - 1
+        data[end] = frame_crc(frame_id, data[:end])
         return bytes(data)
 
     def decode_raw(self, frame_id: int, data: bytes | bytearray) -> dict[str, int]:
@@ -286,9 +363,10 @@ class CanCodec:
         data = bytes(data)
         if len(data) != spec.length:
             raise FrameError(DLC, f"{spec.name}: {len(data)} data bytes, expected {spec.length}")
-        crc = frame_crc(frame_id, data[:-1])
-        if data[-1] != crc:
-            raise FrameError(CRC, f"{spec.name}: CRC 0x{data[-1]:02X}, expected 0x{crc:02X}")
+        end = spec.pdu_length - 1
+        crc = frame_crc(frame_id, data[:end])
+        if data[end] != crc:
+            raise FrameError(CRC, f"{spec.name}: CRC 0x{data[end]:02X}, expected 0x{crc:02X}")
         msg = self.db.get_message_by_frame_id(frame_id)
         return {k: int(v) for k, v in msg.decode(data, decode_choices=False, scaling=False).items()}
 
@@ -336,7 +414,15 @@ class CanCodec:
                 first = " |  |  | "
             bits = self.db.get_message_by_frame_id(spec.frame_id).get_signal_by_name(COUNTER_SIGNAL).length
             lines.append(f"| {first} | `{COUNTER_SIGNAL}` | 1 | 0 .. {spec.counter_modulo - 1} ({bits} bit) | |")
-            lines.append(f"|  |  |  |  | `{CRC_SIGNAL}` | 1 | CRC8H2F, last byte | |")
+            where = f"byte {spec.pdu_length - 1}" if spec.secured else "last byte"
+            lines.append(f"|  |  |  |  | `{CRC_SIGNAL}` | 1 | CRC8H2F, {where} | |")
+            if spec.secured:
+                msg = self.db.get_message_by_frame_id(spec.frame_id)
+                fresh, auth = (msg.get_signal_by_name(n) for n in (FRESHNESS_SIGNAL, AUTHENTICATOR_SIGNAL))
+                lines.append(f"|  |  |  |  | `{FRESHNESS_SIGNAL}` | 1 | low {fresh.length} bits of the freshness "
+                             f"value | us |")
+                lines.append(f"|  |  |  |  | `{AUTHENTICATOR_SIGNAL}` | 1 | leading {auth.length} bits of the "
+                             f"AES-128 CMAC | |")
         return "\n".join(lines)
 
 
@@ -360,8 +446,9 @@ CommandFrame = default_codec().message(COMMAND_MESSAGE).frame_type
 @dataclass
 class RxCounts:
     """What a receiver saw; each frame of the checked message sent is counted in exactly
-    one of accepted, crc, dlc, repeated, late, range, aged, impossible_loss and frames_lost
-    (see the module doc); frames someone else sent are counted as replayed."""
+    one of accepted, crc, dlc, repeated, late, range, aged, impossible_loss, future_stamp and
+    frames_lost (see the module doc); frames someone else sent are counted as replayed or
+    two_senders."""
 
     frames: int = 0
     """Frames received, any id."""
@@ -380,6 +467,17 @@ class RxCounts:
     """A second, different frame for one counter in one period."""
     impossible_loss: int = 0
     """Counter jumps claiming more lost frames than the elapsed time allows."""
+    two_senders: int = 0
+    """A frame ahead of one already taken in the same period: one sender sends one frame per
+    period, a second sender (or a sender catching up after a stall, which is no fresher) two."""
+    future_stamp: int = 0
+    """Bus timestamp (or authenticated freshness value) ahead of the receiver's clock by more
+    than ``FUTURE_TOLERANCE_S``."""
+    auth: int = 0
+    """Secured frames whose MAC is wrong: forged, or corrupted past the CRC (with a key only)."""
+    freshness: int = 0
+    """Authentic secured frames whose freshness value is not newer than the last one taken: a
+    replay of a genuine frame, a duplicate (with a key only)."""
     frames_lost: int = 0
     """Frames that never arrived, from the counter."""
     counter_jumps: int = 0
@@ -395,7 +493,7 @@ class RxCounts:
     @property
     def rejected(self) -> int:
         return (self.crc + self.dlc + self.repeated + self.late + self.range + self.aged + self.replayed
-                + self.impossible_loss)
+                + self.impossible_loss + self.two_senders + self.future_stamp + self.auth + self.freshness)
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -434,13 +532,18 @@ class RxChecker:
     """
 
     def __init__(self, message: str | int = SENSOR_MESSAGE, codec: CanCodec | None = None, *,
-                 period_s: float | None = None, max_age_s: float | None = None) -> None:
+                 period_s: float | None = None, max_age_s: float | None = None, secoc: SecOC | None = None) -> None:
         self.codec = codec or default_codec()
         try:
             spec = self.codec.message(message)
         except KeyError:
             what = message if isinstance(message, str) else f"frame id 0x{message:X}"
             raise ValueError(f"{what} is not in {self.codec.path}") from None
+        if spec.secured and secoc is None:
+            raise ValueError(f"{spec.name} is a secured message: checking it needs the key (secoc=)")
+        self.secoc = secoc if spec.secured else None
+        self._dbmsg = self.codec.db.get_message_by_frame_id(spec.frame_id)
+        self._last_freshness: int | None = None
         self.frame_id = spec.frame_id
         self.modulo = spec.counter_modulo
         self.period_s = period_s
@@ -452,9 +555,11 @@ class RxChecker:
         self._last_trusted_period = 0
         self._last_trusted_time_s: float | None = None
         self._last_bytes = b""
+        self._ahead = 0  # frames refused as two senders' since the last trusted one
         self._between = 0  # frames of this id since the last trusted one that the sender did send (crc, dlc, aged, ...)
         self._missing: set[int] = set()  # counters counted lost that a late frame may still bring
         self._accepted_this_period = False
+        self._period_counter: int | None = None  # counter of this period's frame in sequence (accepted or repeated)
         self._periods_without_valid: int | None = None  # None: nothing accepted yet
         self.last_frame: Any = None
 
@@ -471,6 +576,7 @@ class RxChecker:
         elif self._periods_without_valid is not None:
             self._periods_without_valid += 1
         self._accepted_this_period = False
+        self._period_counter = None
         self._period += 1
 
     @property
@@ -481,8 +587,11 @@ class RxChecker:
     # -- per frame -------------------------------------------------------------------------
     def check(self, frame_id: int, data: bytes | bytearray, is_extended_id: bool = False,
               is_remote_frame: bool = False, is_error_frame: bool = False,
-              rx_time_s: float | None = None) -> RxResult:
-        """The verdict on one frame received at ``rx_time_s`` (the bus's clock; None: unknown)."""
+              rx_time_s: float | None = None, stamp_age_s: float | None = None) -> RxResult:
+        """The verdict on one frame received at ``rx_time_s`` (on the clock of the deadlines;
+        None: unknown). ``stamp_age_s``: how old the frame's bus timestamp is by the receiver's
+        own clock (None: no stamp); a stamp more than ``FUTURE_TOLERANCE_S`` in the future is
+        the fault ``future``."""
         c = self.counts
         c.frames += 1
         if is_error_frame or is_remote_frame:
@@ -494,6 +603,10 @@ class RxChecker:
         if frame_id != self.frame_id:
             c.ignored += 1
             return RxResult(IGNORED, detail=f"id 0x{frame_id:X} is not checked here")
+        if stamp_age_s is not None and stamp_age_s < -FUTURE_TOLERANCE_S:
+            c.future_stamp += 1
+            self._between += 1
+            return RxResult(FUTURE, detail=f"stamped {-stamp_age_s:.3f} s ahead of the receiver's clock")
         if (rx_time_s is not None and self._deadline_s is not None and self.max_age_s is not None
                 and self._deadline_s - rx_time_s > self.max_age_s):
             c.aged += 1
@@ -508,7 +621,12 @@ class RxChecker:
             else:
                 c.crc += 1
             return RxResult(exc.reason, detail=str(exc))
-        status, lost = self._check_counter(raw[COUNTER_SIGNAL], bytes(data), rx_time_s)
+        if self.secoc is not None:
+            refused = self._check_authentic(bytes(data), raw[FRESHNESS_SIGNAL], rx_time_s, stamp_age_s)
+            if refused is not None:
+                return refused
+        status, lost = self._check_counter(raw[COUNTER_SIGNAL], bytes(data)[:self.codec.message(frame_id).pdu_length],
+                                           rx_time_s)
         if status != OK:
             return RxResult(status, lost=lost)
         try:
@@ -521,16 +639,49 @@ class RxChecker:
         self.last_frame = frame
         return RxResult(OK, frame, lost)
 
+    def _check_authentic(self, data: bytes, truncated: int, rx_time_s: float | None,
+                         stamp_age_s: float | None) -> RxResult | None:
+        """SecOC: the MAC, then the freshness value (newer than the last taken, not in the
+        future, and as old as it says for the age rule); None when the frame passes."""
+        c = self.counts
+        now_s = self.secoc.wall_clock()
+        fv = self.secoc.verify(self._dbmsg, data, truncated, now_s)
+        if fv is None:
+            c.auth += 1
+            return RxResult(AUTH, detail="the MAC does not match")
+        sent_age_s = now_s - fv / FRESHNESS_PER_S
+        if sent_age_s < -FUTURE_TOLERANCE_S:
+            c.future_stamp += 1
+            self._between += 1
+            return RxResult(FUTURE, detail=f"freshness value {-sent_age_s:.3f} s ahead of the receiver's clock")
+        if self._last_freshness is not None and fv <= self._last_freshness:
+            c.freshness += 1
+            return RxResult(FRESHNESS, detail="freshness value not newer than the last one taken")
+        self._last_freshness = fv
+        if rx_time_s is not None and self._deadline_s is not None and self.max_age_s is not None:
+            sent_s = rx_time_s - max(0.0, sent_age_s - max(0.0, stamp_age_s or 0.0))
+            if self._deadline_s - sent_s > self.max_age_s:
+                c.aged += 1
+                self._between += 1
+                return RxResult(AGED, detail=f"sent {self._deadline_s - sent_s:.3f} s before the deadline")
+        return None
+
     def _possible_loss(self, rx_time_s: float | None) -> int:
         """Frames the sender can have sent since the last trusted one, less one: the periods
-        passed, or the periods of receive time passed, whichever is more."""
-        periods = self._period - self._last_trusted_period
+        passed (plus the frames refused as two senders', which a sender catching up after a
+        stall did send), or the periods of receive time passed, whichever is more."""
+        periods = self._period - self._last_trusted_period + self._ahead
         if rx_time_s is not None and self._last_trusted_time_s is not None and self.period_s:
             periods = max(periods, round((rx_time_s - self._last_trusted_time_s) / self.period_s))
         return periods
 
     def _check_counter(self, counter: int, key: bytes, rx_time_s: float | None) -> tuple[str, int]:
         c = self.counts
+        if self._period_counter is not None and 1 <= (counter - self._period_counter) % self.modulo <= MAX_COUNTER_JUMP:
+            c.two_senders += 1  # one sender, one frame per period: a frame ahead of this period's is someone else's
+            self._between += 1
+            self._ahead += 1
+            return TWO_SENDERS, 0
         since = self._period - self._last_trusted_period
         if self._last_counter is None or since > MAX_COUNTER_JUMP:
             if self._last_counter is not None:
@@ -544,6 +695,7 @@ class RxChecker:
                 return REPLAYED, 0
             c.repeated += 1
             self._last_trusted_period = self._period  # a frozen counter keeps arriving: no resync
+            self._period_counter = counter
             return REPEATED, 0
         if d <= MAX_COUNTER_JUMP:
             if d - 1 > self._possible_loss(rx_time_s):
@@ -558,6 +710,11 @@ class RxChecker:
                 self._missing.update((self._last_counter + k) % self.modulo for k in range(1, d))
             self._trust(counter, key, rx_time_s)
             return OK, lost
+        if counter not in self._missing and self._period_counter is not None:
+            # behind a frame of this period and never missed: its counter was taken already
+            # (a frame ran ahead of the real one): a counter seen again after a frame ahead of it
+            c.two_senders += 1
+            return TWO_SENDERS, 0
         c.late += 1
         if counter in self._missing:  # it was counted lost; it did arrive, only late
             self._missing.discard(counter)
@@ -566,10 +723,12 @@ class RxChecker:
 
     def _trust(self, counter: int, key: bytes, rx_time_s: float | None) -> None:
         self._last_counter = counter
+        self._period_counter = counter
         self._last_trusted_period = self._period
         self._last_trusted_time_s = rx_time_s
         self._last_bytes = key
         self._between = 0
+        self._ahead = 0
         # keep only the counters a late frame may still carry (at most MAX_LATE_FRAMES behind)
         self._missing = {m for m in self._missing if 0 < (counter - m) % self.modulo <= MAX_LATE_FRAMES}
 

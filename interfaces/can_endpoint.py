@@ -20,27 +20,41 @@ once, here; a subclass says which message it receives and which it sends).
   of any size therefore costs each period at most its budget and leads to fallback, never
   to stale data used as fresh.
 
-**Fresh means recent.** Each frame is judged by its receive time (python-can's
-``Message.timestamp``: the kernel's for socketcan, the sending bus's for ``virtual``, the
-server's for ``remote``; all on the ``time.time()`` clock) against the deadline of the
-period that reads it. A frame received more than one period before that deadline is
-``aged`` and never used as fresh. The deadline is this node's own estimate of its grid:
-the grid starts when the endpoint is made; a read within one period after the last
-deadline plus one period is on the grid (that deadline); an earlier read (a loop run as
-fast as possible) or a later one (a loop that missed a whole period, counted in
-``late_reads``) starts the grid anew at the read. So a frame is aged only when it was
-received more than one period before the grid's deadline: a reader that pauses for less
-than two periods between a frame's arrival and its read still finds it fresh.
+**Fresh means recent, by this node's own clock.** The grid of deadlines and the arrival of
+every frame are on this node's monotonic clock (``time.monotonic``). python-can's
+``Message.timestamp`` (the kernel's for socketcan, the sending bus's for ``virtual``,
+``cf-bus-server``'s for ``remote``; the ``time.time()`` clock) only says how long a frame
+waited before it reached this process: it counts as received that much before its arrival
+here, never after, and a stamp more than ``FUTURE_TOLERANCE_S`` in the future is the fault
+``future`` (``interfaces.can_codec``). A frame received more than one period before its
+period's deadline is ``aged`` and never used as fresh. The deadline is this node's own
+estimate of its grid: the grid starts when the endpoint is made; a read within one period
+after the last deadline plus one period is on the grid (that deadline); an earlier read (a
+loop run as fast as possible) or a later one (a loop that missed a whole period, counted in
+``late_reads``) starts the grid anew at the read. So a reader that pauses for less than two
+periods between a frame's arrival and its read still finds it fresh.
+
+**A bus that fails** (any exception of ``recv`` or ``send``) is the fault ``bus`` for the
+period, never an exception. A bus the endpoint opened by name is shut down and reopened by a
+:class:`Reconnector` thread with backoff (``RECONNECT_FIRST_S`` doubling to
+``RECONNECT_MAX_S``); receives meanwhile return ``bus`` at once. Shutting a bus down never
+raises (``shutdown_quietly``: the error is kept for the summary, and the bus is marked shut
+so python-can's ``BusABC.__del__`` stays quiet).
+
+**Authentication**: with ``secoc=`` the endpoint sends and receives its messages' secured
+forms only (``interfaces.can_secoc``).
 
 The period's verdict, in order: ``bus`` (receiving failed), ``rx_overload``, an intrusion
-(``replayed``, ``impossible_loss``: someone else sends this message, so nothing of the
-period is trusted), else fresh when a frame was accepted, else the reason of the newest
-rejected frame (``crc``, ``dlc``, ``counter``, ``range``, ``stale_age``), else nothing
-arrived.
+(``replayed``, ``impossible_loss``, ``two_senders``: someone else sends this message, so
+nothing of the period is trusted), else fresh when a frame was accepted, else the reason of the newest
+rejected frame (``crc``, ``dlc``, ``counter``, ``range``, ``stale_age``, ``future_stamp``,
+``auth``, ``freshness``), else nothing arrived.
 """
 
 from __future__ import annotations
 
+import contextlib
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -49,6 +63,7 @@ from typing import Any
 import can
 
 from interfaces.can_codec import INTRUSION_FAULTS, CanCodec, RxChecker, RxCounts, default_codec
+from interfaces.can_secoc import SecOC
 
 DEFAULT_PERIOD_S = 0.1
 RX_BUDGET_FRACTION = 0.1
@@ -61,8 +76,81 @@ MAX_FRAMES_PER_PERIOD = 4096
 SEND_TIMEOUT_S = 0.01
 OVERLOAD_FAULT = "rx_overload"
 BUS_FAULT = "bus"
-BUS_ERRORS = (can.CanError, OSError, ValueError)
-"""What python-can raises on a closed bus (CanOperationError), a downed interface (OSError)."""
+BUS_ERRORS = (Exception,)
+"""What a bus may raise: python-can's CanOperationError on a closed bus, OSError on a downed
+interface, and whatever else a backend raises (python-can-remote's WebsocketClosed when its
+server goes away): any of them is a bus fault, never the end of the run."""
+RECONNECT_FIRST_S = 0.1
+"""First wait before reopening a bus that failed (one 10 Hz period)."""
+RECONNECT_MAX_S = 2.0
+"""The wait doubles after each failed attempt, up to this: a server that comes back is found
+within two seconds, and a dead one costs one attempt every two seconds."""
+
+
+def describe_bus_error(exc: BaseException) -> str:
+    """One line for an exception of a bus."""
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
+def shutdown_quietly(bus: can.BusABC) -> str | None:
+    """Shut ``bus`` down; the error, if that failed (the bus is then marked shut down anyway, so
+    python-can's ``BusABC.__del__`` does not try again and print a traceback at exit)."""
+    try:
+        bus.shutdown()
+        return None
+    except Exception as exc:
+        with contextlib.suppress(Exception):
+            can.BusABC.shutdown(bus)
+        return describe_bus_error(exc)
+
+
+class Reconnector:
+    """Reopens a failed bus in a background thread, waiting ``RECONNECT_FIRST_S`` and doubling
+    the wait after each failure up to ``RECONNECT_MAX_S``; the loop never waits for it (opening
+    a remote bus can take seconds). :meth:`take` hands the new bus over once."""
+
+    def __init__(self, open_bus_fn: Callable[[], can.BusABC], first_s: float = RECONNECT_FIRST_S,
+                 max_s: float = RECONNECT_MAX_S) -> None:
+        self._open = open_bus_fn
+        self._first_s, self._max_s = first_s, max_s
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._bus: can.BusABC | None = None
+        self.attempts = 0
+        self.last_error: str | None = None
+        self._thread = threading.Thread(target=self._run, name="can-reconnect", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        wait_s = self._first_s
+        while not self._stop.wait(wait_s):
+            self.attempts += 1
+            try:
+                bus = self._open()
+            except Exception as exc:
+                self.last_error = describe_bus_error(exc)
+                wait_s = min(2.0 * wait_s, self._max_s)
+                continue
+            with self._lock:
+                if self._stop.is_set():
+                    shutdown_quietly(bus)
+                else:
+                    self._bus = bus
+            return
+
+    def take(self) -> can.BusABC | None:
+        """The reopened bus (once), or None while it is not open yet."""
+        with self._lock:
+            bus, self._bus = self._bus, None
+            return bus
+
+    def stop(self) -> None:
+        with self._lock:
+            self._stop.set()
+            bus, self._bus = self._bus, None
+        if bus is not None:
+            shutdown_quietly(bus)
 
 
 class BusUnavailableError(OSError):
@@ -75,7 +163,7 @@ def bus_hint(channel: str, interface: str) -> str:
         return (f"create it with: sudo ip link add dev {channel} type vcan && sudo ip link set up {channel}, "
                 f"or use --can-interface virtual (one process) or remote (two processes, no vcan)")
     if interface == "remote":
-        return ("start the bus server first: python -m can_remote -i virtual -c vcan0 -H 127.0.0.1 -p PORT, "
+        return ("start the bus server first: cf-bus-server --port PORT, "
                 "then use --channel / --source ws://127.0.0.1:PORT/")
     return "check --can-interface and the channel name"
 
@@ -122,14 +210,19 @@ class CanEndpoint:
         max_frames: int = MAX_FRAMES_PER_PERIOD,
         max_age_s: float | None = None,
         send_timeout_s: float = SEND_TIMEOUT_S,
-        clock: Callable[[], float] = time.time,
+        secoc: SecOC | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
         timer: Callable[[], float] = time.thread_time,
         **bus_kwargs: object,
     ) -> None:
-        """``clock`` is the receive timestamps' clock (``time.time``); ``timer`` measures the
-        receive budget: this thread's CPU time (``time.thread_time``), so a drain that the
-        scheduler or another thread holding the GIL interrupts is not taken for a flood;
-        both injectable for tests."""
+        """``clock`` is this node's own monotonic clock (``time.monotonic``): the period grid and
+        the arrival of every frame; ``wall_clock`` (``time.time``) is the clock of python-can's
+        ``Message.timestamp``, only used to say how old a frame's bus stamp is; ``timer``
+        measures the receive budget: this thread's CPU time (``time.thread_time``), so a drain
+        that the scheduler or another thread holding the GIL interrupts is not taken for a
+        flood; all injectable for tests. ``secoc``: authenticate both directions
+        (``interfaces.can_secoc``): send and receive the messages' secured forms only."""
         if not period_s > 0:
             raise ValueError(f"period_s must be positive, got {period_s}")
         if max_frames < 1:
@@ -142,9 +235,17 @@ class CanEndpoint:
         self.max_frames = max_frames
         self.send_timeout_s = send_timeout_s
         self._clock = clock
+        self._wall_clock = wall_clock
         self._timer = timer
-        self.checker = RxChecker(self.rx_message, self.codec, period_s=period_s, max_age_s=max_age_s)
-        self._tx = self.codec.message(self.tx_message)
+        self.secoc = secoc
+        rx_name, tx_name = self.rx_message, self.tx_message
+        if secoc is not None:
+            rx_name, tx_name = self.codec.secured_form(rx_name), self.codec.secured_form(tx_name)
+            if interface == "socketcan":
+                bus_kwargs.setdefault("fd", True)  # secured frames are CAN FD
+        self.checker = RxChecker(rx_name, self.codec, period_s=period_s, max_age_s=max_age_s, secoc=secoc)
+        self._tx = self.codec.message(tx_name)
+        self._tx_dbmsg = self.codec.db.get_message_by_frame_id(self._tx.frame_id)
         self._tx_counter = 0
         self._deadline_s = clock()  # the grid starts at construction, as if a period ended then
         self.frames_sent = 0
@@ -158,10 +259,21 @@ class CanEndpoint:
         self.max_accepted_age_s = 0.0
         """Oldest frame accepted as fresh, against its period's deadline."""
         self.last_accepted_rx_s: float | None = None
-        """Receive time of the newest frame accepted as fresh (``clock``'s time)."""
+        """Receive time of the newest frame accepted as fresh (on ``clock``)."""
         self.bus = bus if bus is not None else open_bus(channel, interface, **bus_kwargs)
         self._own_bus = own_bus
         self._closed = False
+        # a bus this endpoint opened by name is reopened when it fails; a bus handed in is not
+        self._reopen: Callable[[], can.BusABC] | None = (
+            (lambda: open_bus(channel, interface, **bus_kwargs)) if bus is None and own_bus else None)
+        self._reconnector: Reconnector | None = None
+        self.bus_error: str | None = None
+        """The last error of the bus (None: none), for the summary."""
+        self.bus_down_periods = 0
+        """Periods spent waiting for a failed bus to be reopened."""
+        self.reconnects = 0
+        self.close_error: str | None = None
+        """Why shutting the bus down at the end failed (None: it did not)."""
 
     # -- receive: the template method -------------------------------------------------------
     def _period_deadline(self, now_s: float) -> float:
@@ -173,11 +285,34 @@ class CanEndpoint:
             self._deadline_s = now_s
         return self._deadline_s
 
+    def _bus_failed(self, exc: BaseException) -> None:
+        """Note a bus error; a bus this endpoint opened is dropped and reopened in the background."""
+        self.bus_error = describe_bus_error(exc)
+        if self._reopen is not None and self._reconnector is None and not self._closed:
+            shutdown_quietly(self.bus)
+            self._reconnector = Reconnector(self._reopen)
+
+    def _bus_ready(self) -> bool:
+        """False while a failed bus is being reopened; adopts the new bus once it is open."""
+        if self._reconnector is None:
+            return True
+        bus = self._reconnector.take()
+        if bus is None:
+            return False
+        self.bus, self._reconnector = bus, None
+        self.reconnects += 1
+        return True
+
     def receive(self, wait_s: float = 0.0) -> Received:
         """Drain and check this period's frames (see the module doc); never raises."""
         checker = self.checker
         deadline = self._period_deadline(self._clock())
         checker.begin_period(deadline)
+        if not self._bus_ready():
+            self.rx_errors += 1
+            self.bus_down_periods += 1
+            checker.end_period()
+            return Received(None, BUS_FAULT)
         accepted = accepted_time = None
         fault: str | None = None
         intrusion: str | None = None
@@ -188,9 +323,13 @@ class CanEndpoint:
             wall_end = time.perf_counter() + WALL_BUDGET_FACTOR * self.rx_budget_s
             n = 0
             while msg is not None:
-                rx_time = msg.timestamp if msg.timestamp else self._clock()
+                arrival = self._clock()
+                stamp_age = self._wall_clock() - msg.timestamp if msg.timestamp else None
+                # as old as the bus stamp says, never younger than its arrival here (a stamp
+                # can only age a frame; one from the future is a fault)
+                rx_time = arrival - max(0.0, stamp_age or 0.0)
                 res = checker.check(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
-                                    msg.is_error_frame, rx_time_s=rx_time)
+                                    msg.is_error_frame, rx_time_s=rx_time, stamp_age_s=stamp_age)
                 if res.ok:
                     accepted, accepted_time, fault = res.frame, rx_time, None
                 elif res.fault in INTRUSION_FAULTS:
@@ -206,9 +345,10 @@ class CanEndpoint:
                     # uncounted), the rest wait for the next period, where they may be aged
                     overloaded = n >= self.max_frames or self._timer() >= cpu_end
                     stop = overloaded or time.perf_counter() >= wall_end
-        except BUS_ERRORS:
+        except BUS_ERRORS as exc:
             self.rx_errors += 1
             fault = BUS_FAULT
+            self._bus_failed(exc)
         checker.end_period()
         if fault != BUS_FAULT:
             if overloaded:
@@ -226,12 +366,18 @@ class CanEndpoint:
     def transmit(self, **fields: Any) -> bool:
         """Send one ``tx_message`` frame with this node's next counter; False when the send failed."""
         data = self.codec.encode(self._tx.name, self._tx_counter, **fields)
+        if self.secoc is not None:
+            data = self.secoc.protect(self._tx_dbmsg, data)
         self._tx_counter = (self._tx_counter + 1) % self._tx.counter_modulo
-        msg = can.Message(arbitration_id=self._tx.frame_id, data=data, is_extended_id=False)
+        msg = can.Message(arbitration_id=self._tx.frame_id, data=data, is_extended_id=False, is_fd=len(data) > 8)
+        if not self._bus_ready():
+            self.tx_errors += 1
+            return False
         try:
             self.bus.send(msg, timeout=self.send_timeout_s)
-        except BUS_ERRORS:
+        except BUS_ERRORS as exc:
             self.tx_errors += 1
+            self._bus_failed(exc)
             return False
         self.frames_sent += 1
         return True
@@ -246,7 +392,9 @@ class CanEndpoint:
         out: dict[str, Any] = {f"rx_{k}": v for k, v in self.counts.as_dict().items()}
         out.update(rx_errors=self.rx_errors, rx_overloaded_periods=self.overloaded_periods,
                    rx_late_reads=self.late_reads, rx_max_accepted_age_ms=round(self.max_accepted_age_s * 1e3, 3),
-                   tx_frames=self.frames_sent, tx_errors=self.tx_errors)
+                   tx_frames=self.frames_sent, tx_errors=self.tx_errors, bus_error=self.bus_error,
+                   bus_down_periods=self.bus_down_periods, bus_reconnects=self.reconnects,
+                   bus_close_error=self.close_error)
         return out
 
     def close(self) -> None:
@@ -254,8 +402,10 @@ class CanEndpoint:
         if self._closed:
             return
         self._closed = True
-        if self._own_bus:
-            self.bus.shutdown()
+        if self._reconnector is not None:
+            self._reconnector.stop()
+        elif self._own_bus:
+            self.close_error = shutdown_quietly(self.bus)
 
     def __enter__(self) -> CanEndpoint:
         return self
