@@ -6,7 +6,10 @@ one slot), so a replay through the runtime drives exactly like ``rollout`` in tr
 and evaluation. Readings carry the simulator's float32 observation (what the policy was
 trained on) and the true leader speed for logging.
 
-One ``read()`` then one ``send()`` per period: ``send`` steps the simulator. The source
+One ``read()`` then one ``send()`` per period: ``send`` steps the simulator. The reading has no
+lead (``lead_valid`` false) beyond the radar's 250 m (``runtime.plant.RADAR_RANGE_M``), as the
+vehicle simulator's radar, and in the event rows marked without one
+(``runtime.data.events.no_lead_rows``). The source
 is ``finished`` after the event's last data row or a collision (``collided``).
 
 ``PLUGIN`` registers it as ``cf-runtime --source replay`` (entry point ``cf.sources``): one
@@ -74,6 +77,7 @@ class ReplaySource(Source):
             spacing_m=float(obs[0]),
             follower_speed_mps=float(obs[1]),
             relative_speed_mps=float(obs[2]),
+            lead_valid=bool(self._sim.lead_valid()[0]),
             leader_speed_mps=float(self._sim.leader_speed_mps()[0]),
         )
 

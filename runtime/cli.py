@@ -103,6 +103,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, list[argparse.Act
     from runtime.envelope import add_envelope_arguments
 
     add_envelope_arguments(ctl)
+    from runtime.cruise import add_cruise_arguments
+
+    add_cruise_arguments(p.add_argument_group("adaptive cruise control (runtime.cruise)"))
     run = p.add_argument_group("pacing")
     pace = run.add_mutually_exclusive_group()
     pace.add_argument("--realtime", dest="realtime", action="store_true", default=None,
@@ -261,12 +264,14 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
     from runtime.loop import Loop
     from runtime.supervisor import Supervisor, SupervisorConfig
 
+    from runtime.cruise import cruise_from_args
     from runtime.envelope import envelope_from_args, envelope_summary
 
     plugin = resolve_source(args.source, args)
     _check_options(args, plugin, own)
     try:
         envelope = envelope_from_args(args)
+        cruise = cruise_from_args(args)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     rrd_path = _rrd_path(args)
@@ -297,8 +302,8 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
         except Exception as exc:
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise CliError(f"--rrd/--spawn/--connect: cannot start the Rerun recording: {first}") from None
-    supervisor = Supervisor(SupervisorConfig(collision_override=args.collision_override, envelope=envelope),
-                            dt_s=dt_s)
+    supervisor = Supervisor(SupervisorConfig(collision_override=args.collision_override, envelope=envelope,
+                                             cruise=cruise), dt_s=dt_s)
     budget_s = args.controller_budget_ms / 1e3 if args.controller_budget_ms is not None else None
     loop = Loop(controller, supervisor, realtime=realtime, dt_s=dt_s, log=log, controller_budget_s=budget_s)
     interrupted: str | None = None
@@ -331,6 +336,7 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
         event=args.event if plugin.uses_events(args) else None,
         collision_override=args.collision_override,
         envelope=envelope_summary(envelope, dt_s) | {"steps": supervisor.envelope_steps},
+        cruise=supervisor.cruise_summary(),
         rrd=str(saved) if saved else None,
         interrupted=interrupted is not None,
         model=controller.describe(),

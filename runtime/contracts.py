@@ -87,6 +87,9 @@ class InputVerdict:
     """What the controller may act on this period (None: do not run it)."""
     reason: str | None
     """The input rule that fired (None: the input is usable or merely recovering)."""
+    lead_valid: bool = True
+    """The observation has a lead (False, with cruise control only: the radar sees none, and the
+    observation's gap is a stand-in at the radar's range)."""
 
 
 @dataclass(frozen=True)

@@ -479,6 +479,14 @@ class Envelope:
         self._pending = (budget, NUMPY_OPS.maximum(obs[:, 1], NUMPY_OPS.zero), recent)
         return np.where(code != REASON_NONE, out.astype(np.float64), given), code.astype(np.int8)
 
+    def lost_lead(self, cars: np.ndarray) -> None:
+        """The radar sees no lead for ``cars`` (bool mask) this period: nothing ahead to hold back for, so the
+        release hysteresis ends and no plan's slack is known (a lead seen again is judged afresh, not rate-
+        limited against a plan for a car that was not there). Call it after :meth:`sent`."""
+        cars = np.asarray(cars, dtype=bool).reshape(self.n)
+        self.engaged = np.where(cars, False, self.engaged)
+        self.slack_m = np.where(cars, F32(np.inf), self.slack_m).astype(F32)
+
     def sent(self, accel_mps2: np.ndarray) -> None:
         """Record the commands finally sent this period (the supervisor's fallback included), and the
         slack of the plan they certify (step E7; unknown in a period :meth:`limit` did not judge)."""

@@ -133,6 +133,9 @@ class Loop:
         self.source_errors: Counter[str] = Counter()
         self.controller_errors = 0
         self.not_fresh = 0
+        self.speed_min_mps = math.inf
+        self.speed_max_mps = -math.inf
+        """The follower's lowest and highest speed read over the run (valid fresh readings)."""
         self.compute = RingStats()
         self.controller_time = RingStats()
         self.period = RingStats()
@@ -204,6 +207,9 @@ class Loop:
                 self.fresh.append(bool(reading.fresh))
             if not reading.fresh:
                 self.not_fresh += 1
+            elif reading.fault is None and math.isfinite(reading.follower_speed_mps):
+                self.speed_min_mps = min(self.speed_min_mps, reading.follower_speed_mps)
+                self.speed_max_mps = max(self.speed_max_mps, reading.follower_speed_mps)
             gap, rel = reading.spacing_m, reading.relative_speed_mps
             if reading.fault is None and reading.fresh and math.isfinite(gap) and math.isfinite(rel):
                 if is_collision(gap):
@@ -292,6 +298,8 @@ class Loop:
             "fallback_steps": sup.fallback_steps,
             "override_steps": sup.override_steps,
             "not_fresh_steps": self.not_fresh,
+            "speed_min_mps": None if math.isinf(self.speed_min_mps) else round(self.speed_min_mps, 6),
+            "speed_max_mps": None if math.isinf(self.speed_max_mps) else round(self.speed_max_mps, 6),
             "source_errors": dict(sorted(self.source_errors.items())),
             "controller_errors": self.controller_errors,
             "controller": self.controller.name,

@@ -18,6 +18,12 @@ real car has, each off by default (so the default plant is the paper's):
   difference each period (the exact step response of a first-order lag sampled at dt).
 * **Sensor delay** ``sensor_delay_s`` (a whole number of periods): the reading at step t
   is the true state of step t - n.
+* **Radar range** ``radar_range_m`` = 250 m: beyond it the sensor reports no lead
+  (``lead_valid`` false), as the CAN radar does (the DBC's GAP_M range); so does an event row
+  marked without a lead (``runtime.data.events.no_lead_rows``).
+* **Road grade** ``grade`` (rise over run; +0.05: 5 % uphill): the car's acceleration is the
+  actuator's less ``G_MPS2 * sin(atan(grade))`` (0.49 m/s^2 at 5 %), a disturbance the
+  controller does not see (off by default).
 * **Sensor noise**: white Gaussian noise of standard deviation ``gap_noise_m`` on the gap
   and ``relative_speed_noise_mps`` on the relative speed (the speed is the car's own and
   stays exact). The noise of an event depends only on ``noise_seed`` and the event's
@@ -39,6 +45,13 @@ import numpy as np
 from runtime import constants as C
 from runtime.config_checks import check_numbers
 from runtime.envelope import EMERGENCY_ACCEL_MPS2
+
+RADAR_RANGE_M = 250.0
+"""The simulated radar's range: the DBC's GAP_M range and the supervisor's ``max_spacing_m``."""
+G_MPS2 = 9.80665
+"""Standard gravity (ISO 80000-3), for the road grade's disturbance."""
+MAX_GRADE = 0.3
+"""Steepest grade the option takes: 30 %, beyond the steepest public roads."""
 
 
 @dataclass(frozen=True)
@@ -62,10 +75,19 @@ class PlantConfig:
     """Standard deviation of white noise on the relative-speed reading."""
     noise_seed: int = 0
     """Seed of the sensor noise (with each event's content)."""
+    radar_range_m: float = RADAR_RANGE_M
+    """Beyond this gap the sensor reports no lead."""
+    grade: float = 0.0
+    """Road grade, rise over run (positive: uphill); its g sin(theta) acts on the car, unseen by the controller."""
+
+    @property
+    def grade_accel_mps2(self) -> float:
+        """The acceleration the grade adds to the car's (negative uphill)."""
+        return -G_MPS2 * math.sin(math.atan(self.grade))
 
     def __post_init__(self) -> None:
         check_numbers(self, non_negative=("actuator_delay_s", "actuator_lag_s", "sensor_delay_s", "gap_noise_m",
-                                          "relative_speed_noise_mps"))
+                                          "relative_speed_noise_mps"), positive=("radar_range_m",))
         if not self.accel_min_mps2 < 0.0 < self.accel_max_mps2:
             raise ValueError(f"PlantConfig: need accel_min_mps2 < 0 < accel_max_mps2, got "
                              f"[{self.accel_min_mps2}, {self.accel_max_mps2}]")
@@ -191,6 +213,9 @@ def add_plant_arguments(parser: Any, defaults: PlantConfig = PlantConfig()) -> N
         parser.add_argument(flag, dest=dest, type=float, default=value, metavar="X", help=help_text)
     parser.add_argument("--noise-seed", dest="noise_seed", type=int, default=0, metavar="N",
                         help="seed of the simulated sensor noise (default 0)")
+    parser.add_argument("--road-grade", dest="grade", type=float, default=defaults.grade, metavar="X",
+                        help="road grade of the simulated drive, rise over run (0.05: 5 %% uphill, -0.05 downhill): "
+                             "g sin(theta) acts on the car, unseen by the controller (default 0)")
 
 
 def plant_from_args(args: Any, dt_s: float = C.DT_S) -> PlantConfig:
@@ -200,7 +225,10 @@ def plant_from_args(args: Any, dt_s: float = C.DT_S) -> PlantConfig:
     for flag, dest, _ in _OPTIONS:
         if not (math.isfinite(values[dest]) and values[dest] >= 0.0):
             raise ValueError(f"{flag}: must be a number >= 0, got {values[dest]}")
-    plant = PlantConfig(**values, noise_seed=int(getattr(args, "noise_seed", 0)))
+    grade = float(getattr(args, "grade", 0.0))
+    if not (math.isfinite(grade) and abs(grade) <= MAX_GRADE):
+        raise ValueError(f"--road-grade: must be a number in [-{MAX_GRADE:g}, {MAX_GRADE:g}], got {grade}")
+    plant = PlantConfig(**values, noise_seed=int(getattr(args, "noise_seed", 0)), grade=grade)
     try:
         plant.sensor_delay_periods(dt_s)
     except ValueError as exc:
@@ -216,4 +244,6 @@ def plant_options(plant: PlantConfig) -> list[str]:
             out += [flag, repr(float(getattr(plant, dest)))]
     if plant.noisy and plant.noise_seed:
         out += ["--noise-seed", str(plant.noise_seed)]
+    if plant.grade:
+        out += ["--road-grade", repr(float(plant.grade))]
     return out

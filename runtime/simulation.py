@@ -24,7 +24,7 @@ index, so finished events can be replaced by new ones (training) or left idle
   paper's ideal plant. ``rollout`` can put the safety envelope (``runtime.envelope``)
   between the controller and the simulator, as the runtime's supervisor does.
 
-Memory grows with the data, not with events x longest event (issue 13, item 6). The
+Memory grows with the data, not with events x longest event. The
 events' rows are stored one after the other (``_EventRows``: a (sum T, 4) array and where
 each event starts), never padded to the longest event, so one 1e5-step event beside the
 557 shared events costs its own 1e5 rows, not 558 x 1e5. ``rollout`` records into and
@@ -50,7 +50,9 @@ from runtime.data.events import (
     RELATIVE_SPEED,
     SPACING,
     Event,
+    no_lead_rows,
 )
+from runtime.cruise import Cruise, CruiseConfig, no_lead_observation
 from runtime.envelope import Envelope, EnvelopeConfig
 from runtime.kinematics import is_collision, kinematic_step
 from runtime.plant import Actuator, PlantConfig, Sensor
@@ -95,6 +97,16 @@ class _EventRows:
         lengths = np.array([len(m) for m in mats], dtype=np.int64)
         return cls(np.concatenate(mats).astype(np.float64, copy=False), _starts(lengths), lengths)
 
+    @property
+    def lead_rows(self) -> np.ndarray:
+        """Per row: a lead is there (False: the row marks no lead, ``runtime.data.events.no_lead_rows``)."""
+        return ~no_lead_rows(self.rows)
+
+
+UNSEEN_GAP_M = 1.0e4
+"""The gap the simulator carries where an event starts without a lead: far beyond any radar, so no
+lead is seen and no collision counted until the file's next lead appears at its own gap."""
+
 
 def _starts(lengths: np.ndarray) -> np.ndarray:
     """Where each of consecutive segments of these lengths starts."""
@@ -138,6 +150,9 @@ class BatchSimulator:
         self.relative_speed_mps = np.zeros(n)
         self.accel_prev_mps2 = np.zeros(n)
         self.active = np.zeros(n, dtype=bool)
+        self._lead_rows = self._events.lead_rows
+        self._any_no_lead = not bool(self._lead_rows.all())
+        self._grade_accel_mps2 = plant.grade_accel_mps2
 
     def load(self, slots: np.ndarray | Sequence[int], event_ids: np.ndarray | Sequence[int]) -> None:
         """Start ``event_ids`` at their first data row in ``slots``."""
@@ -149,6 +164,12 @@ class BatchSimulator:
         self.spacing_m[slots] = first[:, SPACING]
         self.follower_speed_mps[slots] = first[:, FOLLOWER_SPEED]
         self.relative_speed_mps[slots] = first[:, RELATIVE_SPEED]
+        if self._any_no_lead:  # an event that starts without a lead: the car ahead is far out of sight
+            unseen = ~self._lead_rows[self._events.starts[ev]]
+            self.spacing_m[slots] = np.where(unseen, UNSEEN_GAP_M, self.spacing_m[slots])
+            self.relative_speed_mps[slots] = first[:, LEADER_SPEED] - first[:, FOLLOWER_SPEED]
+            first = first.copy()
+            first[:, SPACING], first[:, RELATIVE_SPEED] = self.spacing_m[slots], self.relative_speed_mps[slots]
         second_mps = self._row(ev, np.minimum(1, self.lengths[ev] - 1), FOLLOWER_SPEED)  # one row: that row
         self.accel_prev_mps2[slots] = (second_mps - first[:, FOLLOWER_SPEED]) / self.dt_s
         self.active[slots] = True
@@ -176,6 +197,11 @@ class BatchSimulator:
             return self.true_observation().astype(np.float32)
         return self.sensor.read(self.event_of_slot, self.t).astype(np.float32)
 
+    def lead_valid(self) -> np.ndarray:
+        """(n_slots,) bool: the radar sees a lead now (the event's row has one, within the plant's range)."""
+        ev = np.maximum(self.event_of_slot, 0)
+        return self._lead_rows[self._events.starts[ev] + self.t] & (self.spacing_m <= self.plant.radar_range_m)
+
     def leader_speed_mps(self) -> np.ndarray:
         """The leader's speed now, from the data, per slot."""
         ev = np.maximum(self.event_of_slot, 0)
@@ -186,11 +212,20 @@ class BatchSimulator:
         accel = self.bounded(accel_mps2)
         act = self.active
         accel = self.actuator.apply(accel, act)
+        if self._grade_accel_mps2:
+            accel = accel + self._grade_accel_mps2
         ev = np.maximum(self.event_of_slot, 0)
         t_next = np.minimum(self.t + 1, self.lengths[ev] - 1)
         leader_next = self._row(ev, t_next, LEADER_SPEED)
         nxt = kinematic_step(self.spacing_m, self.follower_speed_mps, self.relative_speed_mps, leader_next, accel,
                              self.dt_s)
+        lead_next = np.ones(self.n_slots, dtype=bool)
+        if self._any_no_lead:  # a lead that appears is first seen at the file's gap (a cut-in, a cut-out)
+            lead_now = self._lead_rows[self._events.starts[ev] + self.t]
+            lead_next = self._lead_rows[self._events.starts[ev] + t_next]
+            appears = lead_next & ~lead_now
+            spacing = np.where(appears, self._row(ev, t_next, SPACING), nxt.spacing_m)
+            nxt = nxt._replace(spacing_m=np.where(lead_now & ~lead_next, UNSEEN_GAP_M, spacing))  # the lead left
         jerk = (nxt.accel_realised_mps2 - self.accel_prev_mps2) / self.dt_s
         terms = reward_terms(nxt.spacing_m, nxt.follower_speed_mps, nxt.relative_speed_mps, jerk, self.reward_config)
         zero = np.zeros(self.n_slots)
@@ -202,7 +237,7 @@ class BatchSimulator:
         self.accel_prev_mps2 = np.where(act, nxt.accel_realised_mps2, self.accel_prev_mps2)
         self.t = np.where(act, t_next, self.t)
         self.sensor.push(self.true_observation(), act)
-        terminated = act & is_collision(self.spacing_m)
+        terminated = act & is_collision(self.spacing_m) & lead_next
         truncated = act & ~terminated & (self.t >= self.lengths[ev] - 1)
         self.active = act & ~(terminated | truncated)
         return StepResult(self.observation(), terms, terminated, truncated, act.copy(),
@@ -357,12 +392,17 @@ def segment_min(values: np.ndarray, lengths: np.ndarray) -> np.ndarray:
 
 
 def rollout(controller: Controller, events: Sequence[Event | np.ndarray], reward: RewardConfig = RewardConfig(),
-            envelope: EnvelopeConfig | None = None, plant: PlantConfig = PlantConfig()) -> Trajectories:
+            envelope: EnvelopeConfig | None = None, plant: PlantConfig = PlantConfig(),
+            cruise: CruiseConfig | None = None, set_speeds: Sequence[np.ndarray] | None = None) -> Trajectories:
     """Drive every event closed loop with ``controller``, all events at once (one batch).
 
     The controller's commands are clipped to the policy's [-3, 3] m/s^2 (as the supervisor
-    does); ``envelope`` (when given and enabled) then limits them as the runtime's supervisor
-    does; ``plant`` is the simulated car's actuator and sensors. Each event's steps are
+    does); ``cruise`` (when given: adaptive cruise control, ``runtime.cruise``) then takes the
+    lower of them and the cruise command, cruises where no lead is seen, stops and holds behind a
+    stopped leader and keeps the ISO 15622 profile (``set_speeds``: each event's set speed per row,
+    a driver's changes; else the config's); ``envelope`` (when given and enabled) then
+    limits them as the runtime's supervisor does, where a lead is seen; ``plant`` is the simulated
+    car's actuator and sensors. Each event's steps are
     recorded into its own stretch of flat arrays as long as its data, so the recording costs
     the data's size, whatever the longest event.
     """
@@ -380,14 +420,30 @@ def rollout(controller: Controller, events: Sequence[Event | np.ndarray], reward
     guard = Envelope(envelope, n, sim.dt_s) if envelope is not None and envelope.enabled else None
     reasons = np.zeros(total - n, dtype=np.int8) if guard is not None else None
     rows = np.arange(n)
+    acc = Cruise(cruise, n, sim.dt_s) if cruise is not None else None
+    schedule = np.concatenate([np.asarray(v, dtype=np.float64) for v in set_speeds]) if set_speeds else None
     while sim.active.any():
         obs = sim.observation()
+        if acc is not None and schedule is not None:
+            acc.set_speed_mps = schedule[starts + sim.t].astype(np.float32)
+        lead = sim.lead_valid() if acc is not None else None
+        if lead is not None:  # no lead: the follower sees one far ahead at its own speed (its command unused)
+            obs = np.where(lead[:, None], obs, no_lead_observation(obs[:, 1]))
         accel = np.clip(np.nan_to_num(np.asarray(controller.act(obs), dtype=np.float64).reshape(n), nan=0.0),
                         C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2)
+        if acc is not None:
+            accel, _ = acc.command(obs, lead, accel)
         code = None
         if guard is not None:
-            accel, code = guard.limit(obs, accel)
+            limited, code = guard.limit(obs, accel)
+            if lead is not None:
+                limited, code = np.where(lead, limited, accel), np.where(lead, code, 0).astype(np.int8)
+            accel = limited
             guard.sent(accel)
+            if lead is not None:
+                guard.lost_lead(~lead)
+        if acc is not None:
+            acc.sent(accel)
         t = sim.t.copy()
         res = sim.step(accel)
         idx = rows[res.stepped]

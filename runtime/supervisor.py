@@ -14,7 +14,12 @@ raw command to :meth:`Supervisor.decide`. The rules, in order:
 * **Bad input**: a non-finite value (``nonfinite``), a negative gap (``negative_gap``) or
   speed (``negative_speed``), a value outside the physical range of
   :class:`SupervisorConfig` (``out_of_range``), no leader in sight (``no_lead``)
-  -> FALLBACK at once.
+  -> FALLBACK at once. With adaptive cruise control (``SupervisorConfig.cruise``,
+  ``runtime.cruise``) no leader in sight is a mode instead: only the own speed is checked,
+  the controller sees a stand-in lead at the radar's range, and the command is the cruise's.
+* **Cruise** (``SupervisorConfig.cruise`` only): the controller's command (clipped) becomes
+  ``runtime.cruise.cruise_step``'s: the lower of it and the cruise command toward the set
+  speed, the standstill hold and launch, the ISO 15622 profile; then the rules below.
 * **Stale input**: no new valid frame this period (``fresh=False``). For fewer than
   ``stale_periods`` (3) consecutive periods the controller keeps running on the last
   valid observation (a single lost frame at 10 Hz is not a reason to brake); at the 3rd
@@ -84,6 +89,7 @@ from runtime.contracts import (
     Observation,
     SensorReading,
 )
+from runtime.cruise import MODES, Cruise, CruiseConfig, no_lead_observation
 from runtime.envelope import F32, REASONS, Envelope, EnvelopeConfig
 
 STALE_PERIODS = 3
@@ -128,6 +134,9 @@ class SupervisorConfig:
     """Gap that must remain when both cars have stopped."""
     envelope: EnvelopeConfig = field(default_factory=EnvelopeConfig)
     """The safety envelope (on by default; ``EnvelopeConfig(enabled=False)`` or ``--envelope off`` turns it off)."""
+    cruise: CruiseConfig | None = None
+    """Adaptive cruise control above the controller (``runtime.cruise``, ``--set-speed``): then no lead is a
+    mode (cruise to the set speed), not the fault ``no_lead``. None (the default): the paper's car follower."""
 
 
 class Supervisor:
@@ -141,7 +150,12 @@ class Supervisor:
         self.fallback_steps = 0
         self.override_steps = 0
         self.envelope_steps = 0
+        self.cruise_modes: Counter[str] = Counter()
+        """Periods per mode of the cruise layer (``runtime.cruise.MODES``), when it is on."""
+        self.no_lead_steps = 0
         self._envelope = Envelope(config.envelope, 1, dt_s) if config.envelope.enabled else None
+        self._cruise = Cruise(config.cruise, 1, dt_s) if config.cruise is not None else None
+        self._lead = np.ones(1, dtype=bool)
         # the thresholds as float32, which the rules compute in (as the generated C does)
         self._limits = tuple(F32(x) for x in (config.max_spacing_m, config.max_speed_mps,
                                                config.max_relative_speed_mps))
@@ -159,8 +173,23 @@ class Supervisor:
         self._last_valid: Observation | None = None
         self._periods_without_valid = 0
         self._valid_streak = 0
+        self._last_lead_valid = True
         if self._envelope is not None:
             self._envelope.reset(1)
+        if self._cruise is not None:
+            self._cruise.reset(1)
+
+    @property
+    def cruise(self) -> Cruise | None:
+        """The cruise layer's state (its ``set_speed_mps`` a driver may change), None when off."""
+        return self._cruise
+
+    def cruise_summary(self) -> dict | None:
+        """The cruise layer for a run summary: its settings and the periods per mode (None: off)."""
+        if self._cruise is None:
+            return None
+        return self._cruise.config.as_dict() | {"modes": dict(sorted(self.cruise_modes.items())),
+                                                "no_lead_steps": self.no_lead_steps}
 
     # -- input ---------------------------------------------------------------------
     def _bad_input(self, r: SensorReading) -> str | None:
@@ -168,6 +197,9 @@ class Supervisor:
             gap, v, rel = (_float32(float(x)) for x in (r.spacing_m, r.follower_speed_mps, r.relative_speed_mps))
         except (TypeError, ValueError):
             return "nonfinite"
+        if self._cruise is not None and not r.lead_valid:  # no lead: a mode; only the own speed is a measurement
+            return "nonfinite" if not math.isfinite(v) else "negative_speed" if v < 0.0 else \
+                "out_of_range" if v > self._limits[1] else None
         if not (math.isfinite(gap) and math.isfinite(v) and math.isfinite(rel)):
             return "nonfinite"
         if gap < 0.0:
@@ -192,7 +224,9 @@ class Supervisor:
         else:
             reason = None
         if reason is None and reading.fresh:
-            self._last_valid = reading.observation
+            self._last_lead_valid = bool(reading.lead_valid)
+            self._last_valid = reading.observation if reading.lead_valid else \
+                tuple(float(x) for x in no_lead_observation(reading.follower_speed_mps)[0])
             self._periods_without_valid = 0
             self._valid_streak += 1
         else:
@@ -205,7 +239,7 @@ class Supervisor:
             return InputVerdict(None, reason)
         if self.state == ControllerState.FALLBACK and self._valid_streak < self.config.recovery_frames:
             return InputVerdict(None, None)  # recovering: valid, but not yet trusted
-        return InputVerdict(self._last_valid, None)
+        return InputVerdict(self._last_valid, None, self._last_lead_valid)
 
     # -- command ---------------------------------------------------------------------
     def stopping_distance_violated(self, obs: Observation) -> bool:
@@ -255,6 +289,17 @@ class Supervisor:
                 reason = "clamp"
                 accel = min(max(accel, C.ACCEL_MIN_MPS2), C.ACCEL_MAX_MPS2)
             self.state = ControllerState.ACTIVE
+            lead = verdict.lead_valid
+            if self._cruise is not None and obs is not None:
+                self._obs[0] = obs
+                self._cmd[0] = accel
+                self._lead[0] = lead
+                out, mode = self._cruise.command(self._obs, self._lead, self._cmd)
+                accel = float(out[0])
+                self.cruise_modes[MODES[mode[0]]] += 1
+            if not lead:
+                self.no_lead_steps += 1
+                obs = None  # nothing ahead: the collision rules have nothing to judge
             if cfg.collision_override and obs is not None and self.stopping_distance_violated(obs):
                 reason = "collision_override"
                 accel = C.ACCEL_MIN_MPS2
@@ -277,7 +322,11 @@ class Supervisor:
         if reason is not None:
             self.interventions[reason] += 1
         self.last_command_mps2 = accel
+        self._cmd[0] = accel
         if self._envelope is not None:
-            self._cmd[0] = accel
             self._envelope.sent(self._cmd)
+            if not verdict.lead_valid:
+                self._envelope.lost_lead(~self._lead)
+        if self._cruise is not None:
+            self._cruise.sent(self._cmd)
         return Decision(accel, self.state, reason)

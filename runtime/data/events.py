@@ -2,7 +2,8 @@
 
 An event is a float64 matrix of shape (T, 4) at dt = 0.1 s with the columns of
 ``COLUMNS``: spacing (m), follower speed (m/s), relative speed = leader - follower
-(m/s, positive: gap opening) and leader speed (m/s).
+(m/s, positive: gap opening) and leader speed (m/s). A row whose spacing and relative speed
+are both NaN has no lead in sight (``no_lead_rows``); every other value must be finite.
 
 Readers: the authors' MATLAB ``.mat`` (a cell array; the variable is found, not named),
 ``.npy`` object arrays, and the project's tidy long table (``.csv``, ``.parquet``) with
@@ -123,6 +124,15 @@ class EventSet:
         return EventSet([e for e in self.events if e.hash in wanted], dict(self.per_file), self.duplicates_removed)
 
 
+def no_lead_rows(matrix: np.ndarray) -> np.ndarray:
+    """Rows that mark "no lead in sight" (a lane change, a leader out of range): spacing and relative
+    speed both NaN (one NaN alone is a broken row). The leader speed column of such a row is the
+    speed of the car that will be seen next; a closed-loop replay starts a new lead at the spacing of
+    the first row with one again (``runtime.simulation``)."""
+    m = np.asarray(matrix)
+    return np.isnan(m[:, SPACING]) & np.isnan(m[:, RELATIVE_SPEED])
+
+
 def validate_event(matrix: object, source: str, index: int) -> np.ndarray:
     """Return the event as a float64 (T, 4) array, or raise naming file and event."""
     where = f"{source}: event {index}"
@@ -134,14 +144,18 @@ def validate_event(matrix: object, source: str, index: int) -> np.ndarray:
         raise EventDataError(f"{where}: shape {m.shape}, expected (T, 4) with columns {', '.join(COLUMNS)}")
     if m.shape[0] < 2:
         raise EventDataError(f"{where}: {m.shape[0]} step(s), need at least 2")
-    if not np.isfinite(m).all():
-        row = int(np.argwhere(~np.isfinite(m))[0, 0])
+    no_lead = no_lead_rows(m)
+    bad = ~np.isfinite(m)
+    bad[no_lead, SPACING] = bad[no_lead, RELATIVE_SPEED] = False  # the NaN pair that marks no lead
+    if bad.any():
+        row = int(np.argwhere(bad)[0, 0])
         raise EventDataError(f"{where}: non-finite value at step {row}")
     for col in (FOLLOWER_SPEED, LEADER_SPEED):
         if (m[:, col] < 0).any():
             row = int(np.argmax(m[:, col] < 0))
             raise EventDataError(f"{where}: negative {COLUMNS[col]} {m[row, col]:.3f} at step {row}")
     err = np.abs(m[:, RELATIVE_SPEED] - (m[:, LEADER_SPEED] - m[:, FOLLOWER_SPEED]))
+    err[no_lead] = 0.0
     if (err > RELATIVE_SPEED_TOL_MPS).any():
         row = int(np.argmax(err))
         raise EventDataError(

@@ -42,6 +42,7 @@ import numpy as np
 from runtime import constants as C
 from runtime.atomic import atomic_path
 from runtime.data.events import FOLLOWER_SPEED, LEADER_SPEED, SPACING, Event, validate_event
+from runtime.cruise import CruiseConfig
 from runtime.envelope import REASON_EMERGENCY, EnvelopeConfig, in_safe_set
 from runtime.plant import PlantConfig
 from runtime.reward import time_to_collision_s
@@ -69,6 +70,10 @@ class Family:
     plant: PlantConfig = field(default_factory=PlantConfig)
     apart: bool = False
     """Report the runs that start inside the unsafe set apart (cut-in, queue end)."""
+    cruise: CruiseConfig | None = None
+    """Drive with adaptive cruise control (the maneuvers, ``runtime.scenarios.maneuvers``); None: the follower alone."""
+    set_speeds: list[np.ndarray] | None = None
+    """With ``cruise``: each run's set speed per row (a driver's changes)."""
 
 
 def _rows(seconds: float) -> int:
@@ -82,10 +87,11 @@ def _braking(v0_mps: float, decel_mps2: float, stand_s: float = STAND_S) -> np.n
 
 
 def _family(name: str, description: str, mats: Sequence[np.ndarray], labels: Sequence[str],
-            plant: PlantConfig = PlantConfig(), apart: bool = False) -> Family:
+            plant: PlantConfig = PlantConfig(), apart: bool = False, cruise: CruiseConfig | None = None,
+            set_speeds: list[np.ndarray] | None = None) -> Family:
     source = f"suite:{name}"
     return Family(name, description, [Event(validate_event(m, source, i), source, i) for i, m in enumerate(mats)],
-                  list(labels), plant, apart)
+                  list(labels), plant, apart, cruise, set_speeds)
 
 
 # -- Euro NCAP car-to-car rear -----------------------------------------------------------------------
@@ -249,7 +255,9 @@ SCORE_KEYS: tuple[str, ...] = (
 def started_unsafe(family: Family, envelope: EnvelopeConfig = EnvelopeConfig()) -> np.ndarray:
     """Per run: does it start inside the unsafe set (gap below the RSS distance + the envelope's min gap)?"""
     first = np.array([e.matrix[0] for e in family.events])
-    return ~in_safe_set(first[:, SPACING], first[:, FOLLOWER_SPEED], first[:, LEADER_SPEED], envelope)
+    seen = np.isfinite(first[:, SPACING])  # a run that starts without a lead starts safe
+    return seen & ~in_safe_set(np.where(seen, first[:, SPACING], 0.0), first[:, FOLLOWER_SPEED],
+                               first[:, LEADER_SPEED], envelope)
 
 
 def score_runs(traj: Trajectories, family: Family, envelope: EnvelopeConfig = EnvelopeConfig()) -> dict[str, Any]:
