@@ -150,8 +150,9 @@ class BatchSimulator:
         self.relative_speed_mps = np.zeros(n)
         self.accel_prev_mps2 = np.zeros(n)
         self.active = np.zeros(n, dtype=bool)
-        self._lead_rows = self._events.lead_rows
-        self._any_no_lead = not bool(self._lead_rows.all())
+        lead_rows = self._events.lead_rows
+        self._any_no_lead = not bool(lead_rows.all())
+        self._lead_rows = lead_rows if self._any_no_lead else None  # (memory: only for events that need it)
         self._grade_accel_mps2 = plant.grade_accel_mps2
 
     def load(self, slots: np.ndarray | Sequence[int], event_ids: np.ndarray | Sequence[int]) -> None:
@@ -199,8 +200,11 @@ class BatchSimulator:
 
     def lead_valid(self) -> np.ndarray:
         """(n_slots,) bool: the radar sees a lead now (the event's row has one, within the plant's range)."""
+        in_range = self.spacing_m <= self.plant.radar_range_m
+        if self._lead_rows is None:
+            return in_range
         ev = np.maximum(self.event_of_slot, 0)
-        return self._lead_rows[self._events.starts[ev] + self.t] & (self.spacing_m <= self.plant.radar_range_m)
+        return self._lead_rows[self._events.starts[ev] + self.t] & in_range
 
     def leader_speed_mps(self) -> np.ndarray:
         """The leader's speed now, from the data, per slot."""

@@ -156,3 +156,31 @@ def test_standstill_holds_and_starts_with_the_leader(controller):
     assert not traj.collided.any()
     assert s["standstill_speed_max_mps"] is not None and s["standstill_speed_max_mps"] <= 0.05
     assert s["start_delay_s"] is not None and s["start_delay_s"] <= 0.5
+
+
+# -- the maneuver suite in cf-scenarios -------------------------------------------------------------------------
+def test_cf_scenarios_scores_the_maneuvers(tmp_path, capsys):
+    from train import scenario_suite
+
+    out = tmp_path / "suite"
+    assert scenario_suite.main(["--out", str(out), "--families", "set_speed,cut_out", "--controllers",
+                                "acc,ddpg-relaxed", "--no-progress", "--no-figure"]) == 0
+    table = json.loads((out / "table.json").read_text())
+    for family in ("set_speed", "cut_out"):
+        for name in ("acc", "ddpg-relaxed"):
+            on, off = (table["families"][family]["controllers"][name][s] for s in ("on", "off"))
+            for key in ("speed_min_mps", "speed_max_mps", "standstill_speed_max_mps", "start_delay_s",
+                        "iso15622_ok"):
+                assert key in on
+            assert on["collisions_of_safe_starts"] == 0 and on["iso15622_ok"]
+    set_speed = table["families"]["set_speed"]["controllers"]["acc"]["on"]
+    assert set_speed["speed_min_mps"] == pytest.approx(15.0, abs=0.05)  # 20 -> 15 m/s
+    assert set_speed["speed_max_mps"] == pytest.approx(35.0, abs=0.05)  # 30 -> 35 m/s
+    assert set_speed["runs_needing_envelope"] == 0 and set_speed["iso15622_runs_judged"] == 4
+    cut_out = table["families"]["cut_out"]["controllers"]["acc"]
+    assert cut_out["on"]["runs_with_emergency"] == 2  # the revealed stopped cars: the envelope's, as AEB
+    assert cut_out["off"]["collisions"] == 2  # within ISO's limits alone they cannot be met
+    md = (out / "table.md").read_text()
+    assert "## Adaptive cruise control maneuvers" in md and "| cut_out | acc | 4 | 0 |" in md
+    manifest = json.loads((out / "scenarios.json").read_text())
+    assert manifest["cut_out"]["replay"].endswith("--set-speed 35") and manifest["cut_out"]["eval"] is None

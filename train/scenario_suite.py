@@ -44,6 +44,7 @@ from runtime.envelope import (
 )
 from runtime.outputs import check_outputs
 from runtime.plant import PlantConfig, add_plant_arguments, plant_from_args, plant_options
+from runtime.scenarios.maneuvers import MANEUVER_SCORE_KEYS, maneuver_scores
 from runtime.scenarios.suite import (
     BUILDERS,
     FAMILY_NAMES,
@@ -55,6 +56,7 @@ from runtime.scenarios.suite import (
     score_runs,
     write_events,
 )
+from runtime.reward import PERSONALITY_TARGET_GAP_S
 from runtime.simulation import rollout
 from train.evaluate import CliError, StepProgress, make
 
@@ -122,6 +124,19 @@ def _shared(args, families: list[str], explicit: bool) -> tuple[list | None, lis
     return events, families, None
 
 
+PERSONALITY_CONTROLLERS = tuple(f"ddpg-{p}" for p in PERSONALITY_TARGET_GAP_S)
+"""The shipped personality models as controllers of the suite (``ddpg-relaxed``: ``ddpg_relaxed.onnx``)."""
+
+
+def make_named(name: str, model: Path | None):
+    """A registered controller, or ``ddpg-<personality>``: the shipped model of that personality."""
+    if name in PERSONALITY_CONTROLLERS:
+        from runtime.controllers.onnx_policy import personality_model_path
+
+        return make("ddpg", personality_model_path(name[len("ddpg-"):]))
+    return make(name, model)
+
+
 def family_plant(family: Family, base: PlantConfig) -> PlantConfig:
     """The command line's car with the family's sensor faults on top."""
     own = {f.name: getattr(family.plant, f.name) for f in dataclasses.fields(PlantConfig)
@@ -136,7 +151,7 @@ def run_suite(families: Sequence[Family], controllers: Sequence[str], settings: 
     envelope knows each family's sensor (``envelope_for``)."""
     from tqdm import tqdm
 
-    built = {name: make(name, model) for name in controllers}  # fail before any work
+    built = {name: make_named(name, model) for name in controllers}  # fail before any work
     total = sum((max(e.steps for e in f.events) - 1) for f in families) * len(controllers) * len(settings)
     out: dict[str, dict[str, dict[str, dict[str, Any]]]] = {}
     with tqdm(total=total, desc=PROG, unit="step", disable=not progress, leave=False) as bar:
@@ -150,8 +165,12 @@ def run_suite(families: Sequence[Family], controllers: Sequence[str], settings: 
                     bar.set_description(f"{PROG} {fam.name} {name} {setting}")
                     done = bar.n
                     traj = rollout(StepProgress(built[name], bar), list(fam.events), envelope=guard
-                                   if setting == "on" else None, plant=car)
-                    out[fam.name][name][setting] = score_runs(traj, fam, guard)
+                                   if setting == "on" else None, plant=car, cruise=fam.cruise,
+                                   set_speeds=fam.set_speeds)
+                    scores = score_runs(traj, fam, guard)
+                    if fam.cruise is not None:
+                        scores |= maneuver_scores(traj)
+                    out[fam.name][name][setting] = scores
                     bar.update(done + max(e.steps for e in fam.events) - 1 - bar.n)
     return out
 
@@ -186,6 +205,29 @@ def table_lines(results: dict, families: Sequence[Family]) -> list[str]:
     return lines
 
 
+def maneuver_lines(results: dict, families: Sequence[Family]) -> list[str]:
+    """The ACC maneuvers' table: speeds, standstill, start delay, ISO 15622, and the envelope's
+    emergency braking apart (as a car's AEB), with the envelope on ('on' when run, else 'off')."""
+    acc = [f for f in families if f.cruise is not None]
+    if not acc:
+        return []
+    lines = ["| maneuver | controller | runs | collisions | speed min-max m/s | standing: top speed m/s | "
+             "start delay s | ISO 15622 held (runs judged; failed: accel/decel/jerk) | envelope acted in runs "
+             "(of them braking below -3: AEB) |", "|---|---|---|---|---|---|---|---|---|"]
+    for fam in acc:
+        for name, scores in results[fam.name].items():
+            sc = scores.get("on") or scores["off"]
+            failed = sc["iso15622_failed"]
+            env = "-" if sc["runs_needing_envelope"] is None else f"{sc['runs_needing_envelope']} " \
+                f"({sc['runs_with_emergency']})"
+            lines.append(f"| {fam.name} | {name} | {sc['runs']} | {sc['collisions']} | {sc['speed_min_mps']:.2f}-"
+                         f"{sc['speed_max_mps']:.2f} | {_f(sc['standstill_speed_max_mps'], 3)} | "
+                         f"{_f(sc['start_delay_s'], 1)} | {'yes' if sc['iso15622_ok'] else 'NO'} "
+                         f"({sc['iso15622_runs_judged']}; {failed['accel']}/{failed['decel']}/{failed['jerk']}) | "
+                         f"{env} |")
+    return lines
+
+
 def unsafe_start_lines(results: dict, families: Sequence[Family]) -> list[str]:
     """The runs that start inside the unsafe set, apart: how many, and how many of them collided."""
     lines = []
@@ -216,6 +258,16 @@ def write_markdown(path: Path, results: dict, families: Sequence[Family], comman
              "A collision is a gap <= 0 m. 'Safe starts' are the runs whose first state lies in the safe set (gap at "
              "least the RSS distance plus the envelope's min gap): the envelope promises those no collision.", ""]
     lines += table_lines(results, families)
+    acc = maneuver_lines(results, families)
+    if acc:
+        lines += ["", "## Adaptive cruise control maneuvers", "",
+                  "Driven with the cruise layer (`runtime.cruise`: set speed, no lead as a mode, standstill and go, "
+                  "the ISO 15622 profile) over each controller. ISO 15622 is judged on the commands of every run in "
+                  "which the envelope did not act (accel <= 2.0 m/s^2, 2 s average decel <= 3.5 m/s^2, jerk <= "
+                  "2.5-5 m/s^3 while moving); the envelope's runs are counted apart, those braking below -3 m/s^2 "
+                  "as AEB. 'Standing: top speed' is the follower's top speed from its stop behind a standing "
+                  "leader until the leader moves; 'start delay' the longest time from the leader moving off "
+                  "(> 0.05 m/s) to the follower moving off.", ""] + acc
     apart = unsafe_start_lines(results, families)
     if apart:
         lines += ["", "## Runs that start inside the unsafe set", "",
@@ -264,11 +316,15 @@ def manifest(families: Sequence[Family], files: dict[str, Path], plant: PlantCon
     for f in families:
         opts = " ".join(plant_options(family_plant(f, plant)) + (envelope_options(envelope_for(f, envelope))
                                                                  if told else []))
+        # a maneuver drives with the cruise layer: cf-runtime at its highest set speed (a set-speed change
+        # is the suite's own), and cf-eval, the paper's follower alone, does not apply
+        acc = f" --set-speed {f.cruise.set_speed_mps:g}" if f.cruise is not None else ""
         out[f.name] = {"file": str(files[f.name]), "runs": len(f.events), "description": f.description,
                        "plant_options": opts, "started_unsafe": unsafe[f.name],
-                       "replay": f"cf-runtime --source replay --events {files[f.name]} {opts}".rstrip(),
-                       "eval": f"cf-eval --events {files[f.name]} --split all --controllers ddpg,acc,idm,mpc "
-                               f"--json {f.name}.json {opts}".rstrip()}
+                       "replay": f"cf-runtime --source replay --events {files[f.name]} {opts}{acc}".rstrip(),
+                       "eval": None if f.cruise is not None else
+                       f"cf-eval --events {files[f.name]} --split all --controllers ddpg,acc,idm,mpc "
+                       f"--json {f.name}.json {opts}".rstrip()}
     return out
 
 
@@ -292,7 +348,7 @@ def _main(args, command: str) -> int:
     from runtime.controllers import available_controllers
 
     names = _names(args.families, FAMILY_NAMES, "--families")
-    controllers = _names(args.controllers, available_controllers(), "--controllers")
+    controllers = _names(args.controllers, [*available_controllers(), *PERSONALITY_CONTROLLERS], "--controllers")
     if args.model is not None and not args.model.is_file():
         raise CliError(f"--model: {args.model}: no such file")
     try:
@@ -314,7 +370,7 @@ def _main(args, command: str) -> int:
     unsafe = {f.name: next(iter(next(iter(results[f.name].values())).values()))["started_unsafe"] for f in families}
     write_json_atomic(out / "scenarios.json", manifest(families, files, plant, unsafe, envelope, told), indent=1)
     body = {"command": command, "envelope": envelope_summary(envelope), "plant": dataclasses.asdict(plant),
-            "score_keys": list(SCORE_KEYS),
+            "score_keys": list(SCORE_KEYS), "maneuver_score_keys": list(MANEUVER_SCORE_KEYS),
             "families": {f.name: {"runs": len(f.events), "description": f.description,
                                   "plant": dataclasses.asdict(family_plant(f, plant)),
                                   "envelope": envelope_summary(envelope_for(f, envelope) if told else envelope),
@@ -322,7 +378,7 @@ def _main(args, command: str) -> int:
     write_json_atomic(out / "table.json", body, indent=1, allow_nan=False)
     figure = None if args.no_figure else write_figure(out / "scenarios.png", results, families)
     write_markdown(out / "table.md", results, families, command, envelope, plant, figure, told)
-    for line in table_lines(results, families):
+    for line in table_lines(results, families) + maneuver_lines(results, families):
         print(line)
     for line in unsafe_start_lines(results, families):
         print(line)

@@ -11,7 +11,7 @@ cut-out reveals) the closed-loop replay takes the row's spacing as the gap it is
 =====================  ==========================================================================
 ``set_speed``          no lead; the set speed steps up or down by 5 m/s from 20 and from 30 m/s.
 ``lead_appears``       cruising at 20 / 30 m/s with no lead; a slower lead appears at 100 m.
-``cut_in``             following at 20 / 30 m/s at a 1.45 s gap; a car cuts in at half that gap,
+``cut_in_half``        following at 20 / 30 m/s at a 1.45 s gap; a car cuts in at half that gap,
                        at the same speed or 2 m/s slower (openpilot's cut-in).
 ``cut_out``            following at 20 / 30 m/s; the lead changes lane: nothing behind it (the car
                        cruises up to its set speed) or a stopped car first seen at 3 x the
@@ -206,7 +206,7 @@ MANEUVERS: dict[str, tuple[str, Callable[[], list[tuple[str, Run]]], float]] = {
     "set_speed": ("no lead; the set speed steps 5 m/s up or down from 20 and 30 m/s", set_speed_runs, 0.0),
     "lead_appears": ("no lead at 20 / 30 m/s, then a lead 5 or 10 m/s slower appears at 100 m", lead_appears_runs,
                      0.0),
-    "cut_in": ("following at 20 / 30 m/s at 1.45 s; a car cuts in at half that gap, same speed or 2 m/s slower",
+    "cut_in_half": ("following at 20 / 30 m/s at 1.45 s; a car cuts in at half that gap, same speed or 2 m/s slower",
                cut_in_runs, 0.0),
     "cut_out": ("following at 20 / 30 m/s; the lead leaves: nothing behind it, or a stopped car first seen at 3 x "
                 "the stopping distance at 8 m/s^2", cut_out_runs, 0.0),

@@ -20,6 +20,8 @@ they are no human recording, so scoring 'human' on these files means nothing). F
                        follower at 50-120 km/h, the stopped car at TTC 2-6 s.
 ``cut_in``             a slower car cuts in at 0.5, 0.75 or 1.0 s headway: follower at 60-120 km/h,
                        the new leader 10, 20 or 30 km/h slower, holding its speed.
+the ACC maneuvers      set speed, lead appearing and leaving, cut-in, stopped car, standstill and go,
+                       grade, driven with the cruise layer (``runtime.scenarios.maneuvers``).
 =====================  ==========================================================================
 
 Queue end and cut-in can start inside the unsafe set (a gap below the RSS distance), where
@@ -47,6 +49,7 @@ from runtime.envelope import REASON_EMERGENCY, EnvelopeConfig, in_safe_set
 from runtime.plant import PlantConfig
 from runtime.reward import time_to_collision_s
 from runtime.scenarios.bundled import event_from_leader
+from runtime.scenarios.maneuvers import MANEUVER_NAMES, maneuver_family
 from runtime.simulation import Trajectories
 
 KMH = 1.0 / 3.6
@@ -199,8 +202,10 @@ BUILDERS: dict[str, tuple[Callable[..., Family], bool]] = {
     "sensor_noise": (sensor_noise, True),
     "queue_end": (queue_end, False),
     "cut_in": (cut_in, False),
+    **{name: (lambda name=name: maneuver_family(name), False) for name in MANEUVER_NAMES},
 }
-"""family name -> (builder, whether it needs the shared events); adding a family is one line."""
+"""family name -> (builder, whether it needs the shared events); adding a family is one line (the ACC
+maneuvers: one line in ``runtime.scenarios.maneuvers.MANEUVERS``)."""
 FAMILY_NAMES: tuple[str, ...] = tuple(BUILDERS)
 
 
