@@ -35,6 +35,7 @@ from runtime.contracts import (
     SourcePlugin,
 )
 from runtime.data.events import Event
+from runtime.driver import DriverScript
 from runtime.plant import PlantConfig, add_plant_arguments, plant_from_args
 from runtime.simulation import BatchSimulator
 
@@ -45,7 +46,7 @@ class ReplaySource(Source):
     name = "replay"
 
     def __init__(self, event: Event | np.ndarray, label: str | None = None, plant: PlantConfig = PlantConfig(),
-                 dt_s: float | None = None) -> None:
+                 dt_s: float | None = None, driver: DriverScript | None = None) -> None:
         matrix = event.matrix if isinstance(event, Event) else np.asarray(event, dtype=np.float64)
         self._label = label or (f"{event.source}#{event.index}" if isinstance(event, Event) else "event")
         self._sim = BatchSimulator([matrix], n_slots=1, plant=plant, **({} if dt_s is None else {"dt_s": dt_s}))
@@ -54,6 +55,9 @@ class ReplaySource(Source):
         """Commands the event takes (one per data row but the last)."""
         self._collided = False
         self._closed = False
+        self._driver = driver
+        if driver is not None:
+            driver.reset()
 
     @property
     def label(self) -> str:
@@ -79,12 +83,14 @@ class ReplaySource(Source):
             relative_speed_mps=float(obs[2]),
             lead_valid=bool(self._sim.lead_valid()[0]),
             leader_speed_mps=float(self._sim.leader_speed_mps()[0]),
+            driver=None if self._driver is None else self._driver.input(self.step_index),
         )
 
     def send(self, command: Command) -> None:
         if self.finished:
             return
-        res = self._sim.step(np.array([command.accel_mps2], dtype=np.float64))
+        accel = command.accel_mps2 if self._driver is None else self._driver.pedal_accel_mps2(command.accel_mps2)
+        res = self._sim.step(np.array([accel], dtype=np.float64))
         self._collided = self._collided or bool(res.terminated[0])
 
     def close(self) -> None:
@@ -100,6 +106,10 @@ class ReplayPlugin(SourcePlugin):
 
     def add_arguments(self, parser: Any) -> None:
         add_plant_arguments(parser)
+        parser.add_argument("--driver-script", metavar="FILE.json",
+                            help="a scripted driver (runtime.driver.DriverScript): timed engage, cancel, resume, set "
+                                 "speed, gap setting, brake and gas; needs --set-speed (the speed a first resume "
+                                 "returns to); the car starts disengaged")
 
     def uses_events(self, args: Any) -> bool:
         return True
@@ -109,8 +119,16 @@ class ReplayPlugin(SourcePlugin):
             plant = plant_from_args(args, context.dt_s)
         except ValueError as exc:
             raise SourceOpenError(str(exc)) from None
+        driver = None
+        if getattr(args, "driver_script", None):
+            if getattr(args, "set_speed", None) is None:
+                raise SourceOpenError("--driver-script: needs --set-speed (the driver's controls drive the cruise)")
+            try:
+                driver = DriverScript.load(args.driver_script, context.dt_s)
+            except ValueError as exc:
+                raise SourceOpenError(f"--driver-script: {exc}") from None
         for event in context.events():
-            yield Run(ReplaySource(event, plant=plant), steps=event.steps - 1)
+            yield Run(ReplaySource(event, plant=plant, driver=driver), steps=event.steps - 1)
 
 
 PLUGIN = ReplayPlugin()

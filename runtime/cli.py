@@ -287,6 +287,12 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
         except (ValueError, OSError) as exc:
             raise CliError(f"--rt-priority: {exc}") from None
     controller = make_controller(args)
+    gap_switch = getattr(args, "driver_script", None) and args.controller == "ddpg" and not args.model \
+        and not args.personality
+    if gap_switch:  # the driver's gap button switches between the three personality models
+        from runtime.controllers.gap_switch import GapSwitch
+
+        controller = GapSwitch()
     dt_s = controller.dt_s
     events = _Events(args.events, args.event)
     context = RunContext(dt_s=dt_s, events=events)
@@ -304,6 +310,8 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
             raise CliError(f"--rrd/--spawn/--connect: cannot start the Rerun recording: {first}") from None
     supervisor = Supervisor(SupervisorConfig(collision_override=args.collision_override, envelope=envelope,
                                              cruise=cruise), dt_s=dt_s)
+    if gap_switch:
+        supervisor.on_gap = controller.select
     budget_s = args.controller_budget_ms / 1e3 if args.controller_budget_ms is not None else None
     loop = Loop(controller, supervisor, realtime=realtime, dt_s=dt_s, log=log, controller_budget_s=budget_s)
     interrupted: str | None = None

@@ -37,6 +37,9 @@ class ControllerState(enum.IntEnum):
     """Bad, stale or corrupt input: bounded deceleration ramp (runtime.supervisor)."""
     OVERRIDE = 2
     """Collision avoidance: the safety envelope (runtime.envelope), or the optional stopping-distance rule."""
+    DISENGAGED = 3
+    """The driver disengaged the cruise control (runtime.driver): no command of its own (0 m/s^2); the
+    driver drives. Only with the driver's controls, which the CAN frames do not carry yet."""
 
 
 @dataclass(frozen=True)
@@ -56,6 +59,8 @@ class SensorReading:
     names the sources give are listed in train.export.codegen_c.FAULT_NAMES."""
     leader_speed_mps: float | None = None
     """Ground truth for logging where the source knows it (replay, vehicle sim)."""
+    driver: Any = None
+    """The driver's controls this period (``runtime.driver.DriverInput``), where the source has a driver."""
 
     @property
     def observation(self) -> Observation:

@@ -143,6 +143,7 @@ class Loop:
         self.wake_lag = RingStats()
         self.overruns = 0
         self.wall_s = 0.0
+        self._driver_logged = 0
         self.transitions: list[tuple[int, str, str | None]] = []
         """(step, new state name, reason) of every state change (rare; bounded by faults)."""
 
@@ -233,6 +234,11 @@ class Loop:
                     log.text(self.steps, "supervisor/events",
                              f"{prev_state.name} -> {decision.state.name} ({decision.reason or 'recovered'})",
                              level="WARN" if decision.state != ControllerState.ACTIVE else "INFO")
+            driver = getattr(sup, "driver", None)
+            if log is not None and driver is not None:
+                for _, old, new, why in driver.transitions[self._driver_logged:]:
+                    log.text(self.steps, "driver/events", f"{old} -> {new} ({why})")
+                self._driver_logged = len(driver.transitions)
             if log is not None:
                 leader = reading.leader_speed_mps
                 if leader is None:

@@ -77,6 +77,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -90,6 +91,7 @@ from runtime.contracts import (
     SensorReading,
 )
 from runtime.cruise import MODES, Cruise, CruiseConfig, no_lead_observation
+from runtime.driver import AccState, DriverStateMachine
 from runtime.envelope import F32, REASONS, Envelope, EnvelopeConfig
 
 STALE_PERIODS = 3
@@ -156,6 +158,12 @@ class Supervisor:
         self._envelope = Envelope(config.envelope, 1, dt_s) if config.envelope.enabled else None
         self._cruise = Cruise(config.cruise, 1, dt_s) if config.cruise is not None else None
         self._lead = np.ones(1, dtype=bool)
+        self.driver: DriverStateMachine | None = None
+        """The driver's engagement, from the first reading that carries the driver's controls (None: no driver,
+        always engaged)."""
+        self.on_gap: Callable[[str], None] | None = None
+        """Called with the gap setting whenever the driver changes it (the personality switch)."""
+        self._period = 0
         # the thresholds as float32, which the rules compute in (as the generated C does)
         self._limits = tuple(F32(x) for x in (config.max_spacing_m, config.max_speed_mps,
                                                config.max_relative_speed_mps))
@@ -189,7 +197,8 @@ class Supervisor:
         if self._cruise is None:
             return None
         return self._cruise.config.as_dict() | {"modes": dict(sorted(self.cruise_modes.items())),
-                                                "no_lead_steps": self.no_lead_steps}
+                                                "no_lead_steps": self.no_lead_steps,
+                                                "driver": None if self.driver is None else self.driver.summary()}
 
     # -- input ---------------------------------------------------------------------
     def _bad_input(self, r: SensorReading) -> str | None:
@@ -213,9 +222,24 @@ class Supervisor:
             return "no_lead"
         return None
 
+    def _drive(self, reading: SensorReading) -> None:
+        """The driver's controls of this period, into the engagement state machine (cruise control only)."""
+        if reading.driver is None or self._cruise is None:
+            return
+        if self.driver is None:
+            self.driver = DriverStateMachine(set_speed_mps=float(self._cruise.set_speed_mps[0]))
+        gap = self.driver.gap
+        self.driver.step(self._period, reading.driver, float(reading.follower_speed_mps)
+                         if math.isfinite(reading.follower_speed_mps) else 0.0)
+        if self.driver.set_speed_mps is not None:
+            self._cruise.set_speed_mps[:] = self.driver.set_speed_mps
+        if self.driver.gap != gap and self.on_gap is not None:
+            self.on_gap(self.driver.gap)
+
     def check_input(self, reading: SensorReading) -> InputVerdict:
         """The verdict on this period's reading: the observation the controller may use (None:
         do not run it) and the input rule that fired, if any. Pass it to :meth:`decide`."""
+        self._drive(reading)
         reason: str | None
         if reading.fault is not None:
             reason = str(reading.fault)
@@ -314,6 +338,11 @@ class Supervisor:
                     accel = float(limited[0])
                     self.state = ControllerState.OVERRIDE
                     self.envelope_steps += 1
+        if self.driver is not None and self.driver.state == AccState.DISENGAGED:
+            accel, self.state, reason = 0.0, ControllerState.DISENGAGED, None  # the driver drives
+        elif self.driver is not None and self.driver.state == AccState.GAS_OVERRIDE and accel < 0.0:
+            accel = 0.0  # the driver's foot on the gas overrides any braking, the envelope's too
+        self._period += 1
         # belt and braces: whatever happened above, the actuator gets a bounded finite number
         if not math.isfinite(accel):
             accel = cfg.fallback_accel_mps2
