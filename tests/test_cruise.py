@@ -120,6 +120,15 @@ def test_lead_pulling_out_of_range_cruises_at_the_set_speed(tmp_path):
     assert paper["cruise"] is None and paper["speed_max_mps"] > 35.0  # the paper's follower follows it up
 
 
+def test_lead_leaving_the_radar_over_can_cruises_too(tmp_path):
+    """The vehicle simulator's radar sends LEAD_VALID = 0 beyond 250 m: the same cruise, no fallback."""
+    events = write_tidy([pulling_away_out_of_range()], tmp_path / "away.csv")
+    s = run_json(tmp_path, "--source", "vcan0", "--can-interface", "virtual", "--with-vehicle-sim", "--fast",
+                 "--events", str(events), "--set-speed", "30")
+    assert s["collisions"] == 0 and s["fallback_steps"] == 0 and s["speed_min_mps"] >= 29.5
+    assert s["cruise"]["no_lead_steps"] > 100
+
+
 def test_set_speed_errors_are_one_line(tmp_path, capsys):
     assert main(["--source", "replay", "--set-speed", "-3", "--no-rerun", "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
