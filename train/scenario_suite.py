@@ -5,7 +5,10 @@
 
 The families (``runtime.scenarios.suite``): Euro NCAP car-to-car rear (CCRs, CCRm, CCRb),
 the leader braking at 4, 6 and 8 m/s^2 to a standstill from several points of every shared
-event, sensor delay and noise, queue end, cut-in. Every controller drives every scenario
+event, sensor delay and noise, queue end, cut-in; and the adaptive cruise control maneuvers
+(``runtime.scenarios.maneuvers``: set speed, lead appearing and leaving, cut-in, stopped car,
+lead braking, stop-and-go, steady following, grade), driven with the cruise layer
+(``runtime.cruise``) and scored also for speed, standstill, start delay and ISO 15622. Every controller drives every scenario
 closed loop (``runtime.simulation.rollout``, the simulated car of ``runtime.plant``: by
 default with openpilot's 0.15 s actuator delay, the delay the envelope covers), once with
 the envelope and once without. Scores per family, controller and setting: collisions
@@ -74,7 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--families", default=",".join(FAMILY_NAMES), metavar="LIST",
                    help=f"comma-separated families, in table order (default: all: {','.join(FAMILY_NAMES)})")
     p.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS), metavar="LIST",
-                   help=f"comma-separated registered controllers (default {','.join(DEFAULT_CONTROLLERS)})")
+                   help=f"comma-separated registered controllers, or {', '.join(PERSONALITY_CONTROLLERS)} (the "
+                        f"shipped personality models) (default {','.join(DEFAULT_CONTROLLERS)})")
     p.add_argument("--model", type=Path, metavar="FILE.onnx", help="the ONNX model run as 'ddpg' (default: the shipped one)")
     p.add_argument("--events", nargs="+", type=Path, metavar="FILE",
                    help=f"the shared events the brake and sensor families start from (default: the NGSIM files in "

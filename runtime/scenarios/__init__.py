@@ -5,6 +5,8 @@
 * ``runtime.scenarios.suite``: the safety scenario suite (Euro NCAP car-to-car rear,
   hard braking from every shared event, sensor faults, queue end, cut-in) that
   ``cf-scenarios`` scores with and without the safety envelope.
+* ``runtime.scenarios.maneuvers``: the adaptive cruise control maneuvers (set speed, lead
+  appearing and leaving, cut-in, stopped car, standstill and go, grade), suite families too.
 """
 
 from runtime.scenarios.bundled import (
