@@ -80,10 +80,22 @@ def test_cf_runtime_drives_a_scripted_driver(tmp_path):
     events = write_tidy([event_from_leader(np.full(701, 22.0), 35.0, 22.0)], tmp_path / "lead.csv")
     script = tmp_path / "driver.json"
     script.write_text(json.dumps(SCRIPT))
-    out = tmp_path / "s.json"
+    out, rrd = tmp_path / "s.json", tmp_path / "run.rrd"
     assert main(["--source", "replay", "--events", str(events), "--set-speed", "30", "--driver-script", str(script),
-                 "--json", str(out), "--no-rerun", "--no-progress"]) == 0
+                 "--json", str(out), "--rrd", str(rrd), "--no-progress"]) == 0
     s = json.loads(out.read_text())
     assert s["model"]["controller"] == "ddpg-gap" and s["model"]["switches"] == 2
     assert s["cruise"]["driver"]["transitions"] == 5 and s["collisions"] == 0
+    from rerun.chunk import RrdReader
+
+    from runtime.rerun_log import read_series
+
+    texts = []
+    for chunk in RrdReader(str(rrd)).stream().to_chunks():
+        b = chunk.to_record_batch()
+        if (b.schema.metadata or {}).get(b"rerun:entity_path", b"").decode() == "/driver/events":
+            texts += [str(x) for x in b.column("TextLog:text").to_pylist()]
+    assert [t.split("(")[-1].rstrip(")']") for t in texts] == ["engage", "gas", "gas_released", "brake", "resume"]
+    _, state = read_series(rrd, "supervisor/state")
+    assert (state == ControllerState.DISENGAGED).sum() == 10 + 50  # before the engage, and brake to resume
     assert main(["--source", "replay", "--events", str(events), "--driver-script", str(script), "--no-rerun"]) == 2
