@@ -308,8 +308,8 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
         except Exception as exc:
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise CliError(f"--rrd/--spawn/--connect: cannot start the Rerun recording: {first}") from None
-    supervisor = Supervisor(SupervisorConfig(collision_override=args.collision_override, envelope=envelope,
-                                             cruise=cruise), dt_s=dt_s)
+    supervisor = Supervisor(SupervisorConfig(collision_override=args.collision_override, envelope=envelope),
+                            dt_s=dt_s, cruise=cruise)
     if gap_switch:
         supervisor.on_gap = controller.select
     budget_s = args.controller_budget_ms / 1e3 if args.controller_budget_ms is not None else None

@@ -39,7 +39,7 @@ class ControllerState(enum.IntEnum):
     """Collision avoidance: the safety envelope (runtime.envelope), or the optional stopping-distance rule."""
     DISENGAGED = 3
     """The driver disengaged the cruise control (runtime.driver): no command of its own (0 m/s^2); the
-    driver drives. Only with the driver's controls, which the CAN frames do not carry yet."""
+    driver drives. Only with the driver's controls."""
 
 
 @dataclass(frozen=True)

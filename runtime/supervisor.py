@@ -14,10 +14,10 @@ raw command to :meth:`Supervisor.decide`. The rules, in order:
 * **Bad input**: a non-finite value (``nonfinite``), a negative gap (``negative_gap``) or
   speed (``negative_speed``), a value outside the physical range of
   :class:`SupervisorConfig` (``out_of_range``), no leader in sight (``no_lead``)
-  -> FALLBACK at once. With adaptive cruise control (``SupervisorConfig.cruise``,
+  -> FALLBACK at once. With adaptive cruise control (``Supervisor(..., cruise=...)``,
   ``runtime.cruise``) no leader in sight is a mode instead: only the own speed is checked,
   the controller sees a stand-in lead at the radar's range, and the command is the cruise's.
-* **Cruise** (``SupervisorConfig.cruise`` only): the controller's command (clipped) becomes
+* **Cruise** (with ``cruise`` only): the controller's command (clipped) becomes
   ``runtime.cruise.cruise_step``'s: the lower of it and the cruise command toward the set
   speed, the standstill hold and launch, the ISO 15622 profile; then the rules below.
 * **Stale input**: no new valid frame this period (``fresh=False``). For fewer than
@@ -136,15 +136,17 @@ class SupervisorConfig:
     """Gap that must remain when both cars have stopped."""
     envelope: EnvelopeConfig = field(default_factory=EnvelopeConfig)
     """The safety envelope (on by default; ``EnvelopeConfig(enabled=False)`` or ``--envelope off`` turns it off)."""
-    cruise: CruiseConfig | None = None
-    """Adaptive cruise control above the controller (``runtime.cruise``, ``--set-speed``): then no lead is a
-    mode (cruise to the set speed), not the fault ``no_lead``. None (the default): the paper's car follower."""
 
 
 class Supervisor:
     """Stateful checker for one vehicle; :meth:`reset` between events."""
 
-    def __init__(self, config: SupervisorConfig = SupervisorConfig(), dt_s: float = C.DT_S) -> None:
+    def __init__(self, config: SupervisorConfig = SupervisorConfig(), dt_s: float = C.DT_S,
+                 cruise: CruiseConfig | None = None) -> None:
+        """``cruise``: adaptive cruise control above the controller (``runtime.cruise``, ``--set-speed``): then
+        no lead is a mode (cruise to the set speed), not the fault ``no_lead``. None (the default): the paper's
+        car follower. (Not a ``SupervisorConfig`` field: every one of those has its C counterpart, and the
+        generated C has no cruise layer yet.)"""
         self.config = config
         self.dt_s = dt_s
         self.interventions: Counter[str] = Counter()
@@ -156,7 +158,7 @@ class Supervisor:
         """Periods per mode of the cruise layer (``runtime.cruise.MODES``), when it is on."""
         self.no_lead_steps = 0
         self._envelope = Envelope(config.envelope, 1, dt_s) if config.envelope.enabled else None
-        self._cruise = Cruise(config.cruise, 1, dt_s) if config.cruise is not None else None
+        self._cruise = Cruise(cruise, 1, dt_s) if cruise is not None else None
         self._lead = np.ones(1, dtype=bool)
         self.driver: DriverStateMachine | None = None
         """The driver's engagement, from the first reading that carries the driver's controls (None: no driver,

@@ -132,9 +132,9 @@ def test_decoder_rejects_out_of_range_raw_values_wrong_length_and_bad_state():
     with pytest.raises(cc.FrameError, match="GAP_M") as e:
         decode_sensor(raw_gap)
     assert e.value.reason == cc.RANGE
-    state3 = codec.encode_raw(cc.COMMAND_FRAME_ID, {"ACCEL_CMD_MPS2": 0, "CONTROLLER_STATE": 3, "COUNTER": 0})
+    state4 = codec.encode_raw(cc.COMMAND_FRAME_ID, {"ACCEL_CMD_MPS2": 0, "CONTROLLER_STATE": 4, "COUNTER": 0})
     with pytest.raises(cc.FrameError, match="CONTROLLER_STATE"):
-        decode_command(state3)
+        decode_command(state4)
     good = encode_sensor(10, 10, 0)
     for data in (good[:7], good + b"\0", b""):
         with pytest.raises(cc.FrameError) as e:

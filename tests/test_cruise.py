@@ -75,7 +75,7 @@ def test_without_set_speed_no_lead_is_still_a_fault_and_with_it_a_mode():
     paper = Supervisor()
     d = paper.decide(0.5, paper.check_input(reading))
     assert d.state == ControllerState.FALLBACK and d.reason == "no_lead"
-    acc = Supervisor(SupervisorConfig(cruise=K.CruiseConfig(30.0)))
+    acc = Supervisor(cruise=K.CruiseConfig(30.0))
     verdict = acc.check_input(SensorReading(math.nan, 25.0, math.nan, lead_valid=False))  # CAN: no measurement
     assert verdict.reason is None and not verdict.lead_valid and verdict.observation == (RADAR_RANGE_M, 25.0, 0.0)
     d = acc.decide(-3.0, verdict)
@@ -143,7 +143,7 @@ def test_loop_and_rollout_give_the_same_commands(family):
     event = fam.events[run]
     cruise = K.CruiseConfig(float(fam.set_speeds[run][0]))
     ctl = make_controller("ddpg")
-    loop = Loop(ctl, Supervisor(SupervisorConfig(cruise=cruise)), keep_commands=True)
+    loop = Loop(ctl, Supervisor(cruise=cruise), keep_commands=True)
     loop.run(ReplaySource(event))
     traj = rollout(make_controller("ddpg"), [event], cruise=cruise, envelope=SupervisorConfig().envelope)
     assert np.array_equal(np.float32(loop.commands), np.float32(traj.command_steps))

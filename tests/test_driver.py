@@ -15,7 +15,7 @@ from runtime.cruise import CruiseConfig, iso_jerk_limit_mps3
 from runtime.driver import AccState, DriverInput, DriverScript, DriverStateMachine
 from runtime.loop import Loop
 from runtime.scenarios.bundled import event_from_leader
-from runtime.supervisor import Supervisor, SupervisorConfig
+from runtime.supervisor import Supervisor
 
 
 def test_state_machine_transitions():
@@ -52,7 +52,7 @@ SCRIPT = [
 def test_scripted_drive_engages_overrides_disengages_resumes_and_switches_gap_bumplessly():
     event = event_from_leader(np.full(701, 22.0), 35.0, 22.0)
     ctl = GapSwitch()
-    sup = Supervisor(SupervisorConfig(cruise=CruiseConfig(30.0)))
+    sup = Supervisor(cruise=CruiseConfig(30.0))
     sup.on_gap = ctl.select
     loop = Loop(ctl, sup, keep_commands=True)
     loop.run(ReplaySource(event, driver=DriverScript(SCRIPT, 0.1)))
