@@ -6,7 +6,10 @@ one slot), so a replay through the runtime drives exactly like ``rollout`` in tr
 and evaluation. Readings carry the simulator's float32 observation (what the policy was
 trained on) and the true leader speed for logging.
 
-One ``read()`` then one ``send()`` per period: ``send`` steps the simulator. The source
+One ``read()`` then one ``send()`` per period: ``send`` steps the simulator. The reading has no
+lead (``lead_valid`` false) beyond the radar's 250 m (``runtime.plant.RADAR_RANGE_M``), as the
+vehicle simulator's radar, and in the event rows marked without one
+(``runtime.data.events.no_lead_rows``). The source
 is ``finished`` after the event's last data row or a collision (``collided``).
 
 ``PLUGIN`` registers it as ``cf-runtime --source replay`` (entry point ``cf.sources``): one
@@ -34,6 +37,7 @@ from runtime.contracts import (
     SourcePlugin,
 )
 from runtime.data.events import Event
+from runtime.driver import DriverScript
 from runtime.plant import PlantConfig, add_plant_arguments, plant_from_args
 from runtime.simulation import BatchSimulator
 
@@ -45,7 +49,7 @@ class ReplaySource(Source):
     collisions_from = "vehicle"
 
     def __init__(self, event: Event | np.ndarray, label: str | None = None, plant: PlantConfig = PlantConfig(),
-                 dt_s: float | None = None) -> None:
+                 dt_s: float | None = None, driver: DriverScript | None = None) -> None:
         matrix = event.matrix if isinstance(event, Event) else np.asarray(event, dtype=np.float64)
         self._label = label or (f"{event.source}#{event.index}" if isinstance(event, Event) else "event")
         self._sim = BatchSimulator([matrix], n_slots=1, plant=plant, **({} if dt_s is None else {"dt_s": dt_s}))
@@ -54,6 +58,9 @@ class ReplaySource(Source):
         """Commands the event takes (one per data row but the last)."""
         self._collided = False
         self._closed = False
+        self._driver = driver
+        if driver is not None:
+            driver.reset()
 
     @property
     def label(self) -> str:
@@ -77,13 +84,16 @@ class ReplaySource(Source):
             spacing_m=float(obs[0]),
             follower_speed_mps=float(obs[1]),
             relative_speed_mps=float(obs[2]),
+            lead_valid=bool(self._sim.lead_valid()[0]),
             leader_speed_mps=float(self._sim.leader_speed_mps()[0]),
+            driver=None if self._driver is None else self._driver.input(self.step_index),
         )
 
     def send(self, command: Command) -> None:
         if self.finished:
             return
-        res = self._sim.step(np.array([command.accel_mps2], dtype=np.float64))
+        accel = command.accel_mps2 if self._driver is None else self._driver.pedal_accel_mps2(command.accel_mps2)
+        res = self._sim.step(np.array([accel], dtype=np.float64))
         self._collided = self._collided or bool(res.terminated[0])
 
     def close(self) -> None:
@@ -99,6 +109,10 @@ class ReplayPlugin(SourcePlugin):
 
     def add_arguments(self, parser: Any) -> None:
         add_plant_arguments(parser)
+        parser.add_argument("--driver-script", metavar="FILE.json",
+                            help="a scripted driver (runtime.driver.DriverScript): timed engage, cancel, resume, set "
+                                 "speed, gap setting, brake and gas; needs --set-speed (the speed a first resume "
+                                 "returns to); the car starts disengaged")
 
     def uses_events(self, args: Any) -> bool:
         return True
@@ -111,8 +125,16 @@ class ReplayPlugin(SourcePlugin):
             plant = plant_from_args(args, context.dt_s)
         except ValueError as exc:
             raise SourceOpenError(str(exc)) from None
+        driver = None
+        if getattr(args, "driver_script", None):
+            if getattr(args, "set_speed", None) is None:
+                raise SourceOpenError("--driver-script: needs --set-speed (the driver's controls drive the cruise)")
+            try:
+                driver = DriverScript.load(args.driver_script, context.dt_s)
+            except ValueError as exc:
+                raise SourceOpenError(f"--driver-script: {exc}") from None
         for event in context.events():
-            yield Run(ReplaySource(event, plant=plant), steps=event.steps - 1)
+            yield Run(ReplaySource(event, plant=plant, driver=driver), steps=event.steps - 1)
 
 
 PLUGIN = ReplayPlugin()

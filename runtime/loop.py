@@ -135,6 +135,9 @@ class Loop:
         self.source_errors: Counter[str] = Counter()
         self.controller_errors = 0
         self.not_fresh = 0
+        self.speed_min_mps = math.inf
+        self.speed_max_mps = -math.inf
+        """The follower's lowest and highest speed read over the run (valid fresh readings)."""
         self.compute = RingStats()
         self.controller_time = RingStats()
         self.period = RingStats()
@@ -142,6 +145,7 @@ class Loop:
         self.wake_lag = RingStats()
         self.overruns = 0
         self.wall_s = 0.0
+        self._driver_logged = 0
         self.transitions: list[tuple[int, str, str | None]] = []
         """(step, new state name, reason) of every state change (rare; bounded by faults)."""
 
@@ -206,6 +210,9 @@ class Loop:
                 self.fresh.append(bool(reading.fresh))
             if not reading.fresh:
                 self.not_fresh += 1
+            elif reading.fault is None and math.isfinite(reading.follower_speed_mps):
+                self.speed_min_mps = min(self.speed_min_mps, reading.follower_speed_mps)
+                self.speed_max_mps = max(self.speed_max_mps, reading.follower_speed_mps)
             gap, rel = reading.spacing_m, reading.relative_speed_mps
             if reading.fault is None and reading.fresh and math.isfinite(gap) and math.isfinite(rel):
                 if is_collision(gap):
@@ -229,6 +236,11 @@ class Loop:
                     log.text(self.steps, "supervisor/events",
                              f"{prev_state.name} -> {decision.state.name} ({decision.reason or 'recovered'})",
                              level="WARN" if decision.state != ControllerState.ACTIVE else "INFO")
+            driver = getattr(sup, "driver", None)
+            if log is not None and driver is not None:
+                for _, old, new, why in driver.transitions[self._driver_logged:]:
+                    log.text(self.steps, "driver/events", f"{old} -> {new} ({why})")
+                self._driver_logged = len(driver.transitions)
             if log is not None:
                 leader = reading.leader_speed_mps
                 if leader is None:
@@ -296,6 +308,8 @@ class Loop:
             "fallback_steps": sup.fallback_steps,
             "override_steps": sup.override_steps,
             "not_fresh_steps": self.not_fresh,
+            "speed_min_mps": None if math.isinf(self.speed_min_mps) else round(self.speed_min_mps, 6),
+            "speed_max_mps": None if math.isinf(self.speed_max_mps) else round(self.speed_max_mps, 6),
             "source_errors": dict(sorted(self.source_errors.items())),
             "controller_errors": self.controller_errors,
             "controller": self.controller.name,

@@ -16,7 +16,12 @@ raw command to :meth:`Supervisor.decide`. The rules, in order:
 * **Bad input**: a non-finite value (``nonfinite``), a negative gap (``negative_gap``) or
   speed (``negative_speed``), a value outside the physical range of
   :class:`SupervisorConfig` (``out_of_range``), no leader in sight (``no_lead``)
-  -> FALLBACK at once.
+  -> FALLBACK at once. With adaptive cruise control (``Supervisor(..., cruise=...)``,
+  ``runtime.cruise``) no leader in sight is a mode instead: only the own speed is checked,
+  the controller sees a stand-in lead at the radar's range, and the command is the cruise's.
+* **Cruise** (with ``cruise`` only): the controller's command (clipped) becomes
+  ``runtime.cruise.cruise_step``'s: the lower of it and the cruise command toward the set
+  speed, the standstill hold and launch, the ISO 15622 profile; then the rules below.
 * **Stale input**: no new valid frame this period (``fresh=False``). For fewer than
   ``stale_periods`` (3) consecutive periods the controller keeps running on the last
   valid observation (a single lost frame at 10 Hz is not a reason to brake); at the 3rd
@@ -74,6 +79,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -86,6 +92,8 @@ from runtime.contracts import (
     Observation,
     SensorReading,
 )
+from runtime.cruise import MODES, Cruise, CruiseConfig, no_lead_observation
+from runtime.driver import AccState, DriverStateMachine
 from runtime.envelope import F32, REASONS, Envelope, EnvelopeConfig
 
 STALE_PERIODS = 3
@@ -135,7 +143,12 @@ class SupervisorConfig:
 class Supervisor:
     """Stateful checker for one vehicle; :meth:`reset` between events."""
 
-    def __init__(self, config: SupervisorConfig = SupervisorConfig(), dt_s: float = C.DT_S) -> None:
+    def __init__(self, config: SupervisorConfig = SupervisorConfig(), dt_s: float = C.DT_S,
+                 cruise: CruiseConfig | None = None) -> None:
+        """``cruise``: adaptive cruise control above the controller (``runtime.cruise``, ``--set-speed``): then
+        no lead is a mode (cruise to the set speed), not the fault ``no_lead``. None (the default): the paper's
+        car follower. (Not a ``SupervisorConfig`` field: every one of those has its C counterpart, and the
+        generated C has no cruise layer yet.)"""
         self.config = config
         self.dt_s = dt_s
         self.interventions: Counter[str] = Counter()
@@ -143,7 +156,18 @@ class Supervisor:
         self.fallback_steps = 0
         self.override_steps = 0
         self.envelope_steps = 0
+        self.cruise_modes: Counter[str] = Counter()
+        """Periods per mode of the cruise layer (``runtime.cruise.MODES``), when it is on."""
+        self.no_lead_steps = 0
         self._envelope = Envelope(config.envelope, 1, dt_s) if config.envelope.enabled else None
+        self._cruise = Cruise(cruise, 1, dt_s) if cruise is not None else None
+        self._lead = np.ones(1, dtype=bool)
+        self.driver: DriverStateMachine | None = None
+        """The driver's engagement, from the first reading that carries the driver's controls (None: no driver,
+        always engaged)."""
+        self.on_gap: Callable[[str], None] | None = None
+        """Called with the gap setting whenever the driver changes it (the personality switch)."""
+        self._period = 0
         # the thresholds as float32, which the rules compute in (as the generated C does)
         self._limits = tuple(F32(x) for x in (config.max_spacing_m, config.max_speed_mps,
                                                config.max_relative_speed_mps))
@@ -161,8 +185,24 @@ class Supervisor:
         self._last_valid: Observation | None = None
         self._periods_without_valid = 0
         self._valid_streak = 0
+        self._last_lead_valid = True
         if self._envelope is not None:
             self._envelope.reset(1)
+        if self._cruise is not None:
+            self._cruise.reset(1)
+
+    @property
+    def cruise(self) -> Cruise | None:
+        """The cruise layer's state (its ``set_speed_mps`` a driver may change), None when off."""
+        return self._cruise
+
+    def cruise_summary(self) -> dict | None:
+        """The cruise layer for a run summary: its settings and the periods per mode (None: off)."""
+        if self._cruise is None:
+            return None
+        return self._cruise.config.as_dict() | {"modes": dict(sorted(self.cruise_modes.items())),
+                                                "no_lead_steps": self.no_lead_steps,
+                                                "driver": None if self.driver is None else self.driver.summary()}
 
     # -- input ---------------------------------------------------------------------
     def _bad_input(self, r: SensorReading) -> str | None:
@@ -170,6 +210,9 @@ class Supervisor:
             gap, v, rel = (_float32(float(x)) for x in (r.spacing_m, r.follower_speed_mps, r.relative_speed_mps))
         except (TypeError, ValueError):
             return "nonfinite"
+        if self._cruise is not None and not r.lead_valid:  # no lead: a mode; only the own speed is a measurement
+            return "nonfinite" if not math.isfinite(v) else "negative_speed" if v < 0.0 else \
+                "out_of_range" if v > self._limits[1] else None
         if not (math.isfinite(gap) and math.isfinite(v) and math.isfinite(rel)):
             return "nonfinite"
         if gap < 0.0:
@@ -183,9 +226,24 @@ class Supervisor:
             return "no_lead"
         return None
 
+    def _drive(self, reading: SensorReading) -> None:
+        """The driver's controls of this period, into the engagement state machine (cruise control only)."""
+        if reading.driver is None or self._cruise is None:
+            return
+        if self.driver is None:
+            self.driver = DriverStateMachine(set_speed_mps=float(self._cruise.set_speed_mps[0]))
+        gap = self.driver.gap
+        self.driver.step(self._period, reading.driver, float(reading.follower_speed_mps)
+                         if math.isfinite(reading.follower_speed_mps) else 0.0)
+        if self.driver.set_speed_mps is not None:
+            self._cruise.set_speed_mps[:] = self.driver.set_speed_mps
+        if self.driver.gap != gap and self.on_gap is not None:
+            self.on_gap(self.driver.gap)
+
     def check_input(self, reading: SensorReading) -> InputVerdict:
         """The verdict on this period's reading: the observation the controller may use (None:
         do not run it) and the input rule that fired, if any. Pass it to :meth:`decide`."""
+        self._drive(reading)
         reason: str | None
         if reading.fault is not None:
             reason = str(reading.fault)
@@ -194,7 +252,9 @@ class Supervisor:
         else:
             reason = None
         if reason is None and reading.fresh:
-            self._last_valid = reading.observation
+            self._last_lead_valid = bool(reading.lead_valid)
+            self._last_valid = reading.observation if reading.lead_valid else \
+                tuple(float(x) for x in no_lead_observation(reading.follower_speed_mps)[0])
             self._periods_without_valid = 0
             self._valid_streak += 1
         else:
@@ -207,7 +267,7 @@ class Supervisor:
             return InputVerdict(None, reason)
         if self.state == ControllerState.FALLBACK and self._valid_streak < self.config.recovery_frames:
             return InputVerdict(None, None)  # recovering: valid, but not yet trusted
-        return InputVerdict(self._last_valid, None)
+        return InputVerdict(self._last_valid, None, self._last_lead_valid)
 
     # -- command ---------------------------------------------------------------------
     def stopping_distance_violated(self, obs: Observation) -> bool:
@@ -257,6 +317,17 @@ class Supervisor:
                 reason = "clamp"
                 accel = min(max(accel, C.ACCEL_MIN_MPS2), C.ACCEL_MAX_MPS2)
             self.state = ControllerState.ACTIVE
+            lead = verdict.lead_valid
+            if self._cruise is not None and obs is not None:
+                self._obs[0] = obs
+                self._cmd[0] = accel
+                self._lead[0] = lead
+                out, mode = self._cruise.command(self._obs, self._lead, self._cmd)
+                accel = float(out[0])
+                self.cruise_modes[MODES[mode[0]]] += 1
+            if not lead:
+                self.no_lead_steps += 1
+                obs = None  # nothing ahead: the collision rules have nothing to judge
             if cfg.collision_override and obs is not None and self.stopping_distance_violated(obs):
                 reason = "collision_override"
                 accel = C.ACCEL_MIN_MPS2
@@ -271,6 +342,11 @@ class Supervisor:
                     accel = float(limited[0])
                     self.state = ControllerState.OVERRIDE
                     self.envelope_steps += 1
+        if self.driver is not None and self.driver.state == AccState.DISENGAGED:
+            accel, self.state, reason = 0.0, ControllerState.DISENGAGED, None  # the driver drives
+        elif self.driver is not None and self.driver.state == AccState.GAS_OVERRIDE and accel < 0.0:
+            accel = 0.0  # the driver's foot on the gas overrides any braking, the envelope's too
+        self._period += 1
         # belt and braces: whatever happened above, the actuator gets a bounded finite number
         if not math.isfinite(accel):
             accel = cfg.fallback_accel_mps2
@@ -279,7 +355,11 @@ class Supervisor:
         if reason is not None:
             self.interventions[reason] += 1
         self.last_command_mps2 = accel
+        self._cmd[0] = accel
         if self._envelope is not None:
-            self._cmd[0] = accel
             self._envelope.sent(self._cmd)
+            if not verdict.lead_valid:
+                self._envelope.lost_lead(~self._lead)
+        if self._cruise is not None:
+            self._cruise.sent(self._cmd)
         return Decision(accel, self.state, reason)

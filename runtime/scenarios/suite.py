@@ -20,6 +20,8 @@ they are no human recording, so scoring 'human' on these files means nothing). F
                        follower at 50-120 km/h, the stopped car at TTC 2-6 s.
 ``cut_in``             a slower car cuts in at 0.5, 0.75 or 1.0 s headway: follower at 60-120 km/h,
                        the new leader 10, 20 or 30 km/h slower, holding its speed.
+the ACC maneuvers      set speed, lead appearing and leaving, cut-in, stopped car, standstill and go,
+                       grade, driven with the cruise layer (``runtime.scenarios.maneuvers``).
 =====================  ==========================================================================
 
 Queue end and cut-in can start inside the unsafe set (a gap below the RSS distance), where
@@ -42,10 +44,12 @@ import numpy as np
 from runtime import constants as C
 from runtime.atomic import atomic_path
 from runtime.data.events import FOLLOWER_SPEED, LEADER_SPEED, SPACING, Event, validate_event
+from runtime.cruise import CruiseConfig
 from runtime.envelope import REASON_EMERGENCY, EnvelopeConfig, in_safe_set
 from runtime.plant import PlantConfig
 from runtime.reward import time_to_collision_s
 from runtime.scenarios.bundled import event_from_leader
+from runtime.scenarios.maneuvers import MANEUVER_NAMES, maneuver_family
 from runtime.simulation import Trajectories
 
 KMH = 1.0 / 3.6
@@ -69,6 +73,10 @@ class Family:
     plant: PlantConfig = field(default_factory=PlantConfig)
     apart: bool = False
     """Report the runs that start inside the unsafe set apart (cut-in, queue end)."""
+    cruise: CruiseConfig | None = None
+    """Drive with adaptive cruise control (the maneuvers, ``runtime.scenarios.maneuvers``); None: the follower alone."""
+    set_speeds: list[np.ndarray] | None = None
+    """With ``cruise``: each run's set speed per row (a driver's changes)."""
 
 
 def _rows(seconds: float) -> int:
@@ -82,10 +90,11 @@ def _braking(v0_mps: float, decel_mps2: float, stand_s: float = STAND_S) -> np.n
 
 
 def _family(name: str, description: str, mats: Sequence[np.ndarray], labels: Sequence[str],
-            plant: PlantConfig = PlantConfig(), apart: bool = False) -> Family:
+            plant: PlantConfig = PlantConfig(), apart: bool = False, cruise: CruiseConfig | None = None,
+            set_speeds: list[np.ndarray] | None = None) -> Family:
     source = f"suite:{name}"
     return Family(name, description, [Event(validate_event(m, source, i), source, i) for i, m in enumerate(mats)],
-                  list(labels), plant, apart)
+                  list(labels), plant, apart, cruise, set_speeds)
 
 
 # -- Euro NCAP car-to-car rear -----------------------------------------------------------------------
@@ -193,8 +202,10 @@ BUILDERS: dict[str, tuple[Callable[..., Family], bool]] = {
     "sensor_noise": (sensor_noise, True),
     "queue_end": (queue_end, False),
     "cut_in": (cut_in, False),
+    **{name: (lambda name=name: maneuver_family(name), False) for name in MANEUVER_NAMES},
 }
-"""family name -> (builder, whether it needs the shared events); adding a family is one line."""
+"""family name -> (builder, whether it needs the shared events); adding a family is one line (the ACC
+maneuvers: one line in ``runtime.scenarios.maneuvers.MANEUVERS``)."""
 FAMILY_NAMES: tuple[str, ...] = tuple(BUILDERS)
 
 
@@ -249,7 +260,9 @@ SCORE_KEYS: tuple[str, ...] = (
 def started_unsafe(family: Family, envelope: EnvelopeConfig = EnvelopeConfig()) -> np.ndarray:
     """Per run: does it start inside the unsafe set (gap below the RSS distance + the envelope's min gap)?"""
     first = np.array([e.matrix[0] for e in family.events])
-    return ~in_safe_set(first[:, SPACING], first[:, FOLLOWER_SPEED], first[:, LEADER_SPEED], envelope)
+    seen = np.isfinite(first[:, SPACING])  # a run that starts without a lead starts safe
+    return seen & ~in_safe_set(np.where(seen, first[:, SPACING], 0.0), first[:, FOLLOWER_SPEED],
+                               first[:, LEADER_SPEED], envelope)
 
 
 def score_runs(traj: Trajectories, family: Family, envelope: EnvelopeConfig = EnvelopeConfig()) -> dict[str, Any]:
