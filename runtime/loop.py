@@ -5,8 +5,9 @@ Each step of a run:
 1. step the in-process peers (``peers``, e.g. the vehicle simulator on a virtual bus),
 2. ``source.read()`` one observation,
 3. ``supervisor.check_input`` it; run the controller on it when it is usable
-   (the controller call is timed on its own, against its budget),
-4. ``supervisor.decide`` the command (a call over budget falls back, reason
+   (through ``runtime.controller_call``: a worker thread the loop waits for at most the
+   call's budget, and abandons after it),
+4. ``supervisor.decide`` the command (a call over budget, or abandoned, falls back, reason
    ``controller_deadline``); ``source.send`` it,
 5. book-keeping (command hash, TTC, collisions) and the Rerun row, then
 6. ``ratekeeper.keep_time()`` waits for the next deadline (real time) or returns at once
@@ -23,7 +24,10 @@ summary is the sha256 of the sent commands as little-endian float32 bytes, in or
 The deadline (``controller_budget_s``) is the longest the controller call may take before
 its command is too late to act on. By default it applies in real-time pacing only
 (``CONTROLLER_BUDGET_S``); as fast as possible a period is not wall time, and a replay on a
-loaded machine must not depend on its load, so there it applies only when given.
+loaded machine must not depend on its load, so there it applies only when given. At the
+deadline the loop stops waiting: a call that never returns costs its periods their
+commands (each falls back while the worker is held), never the loop its rate, and a stop
+signal interrupts the wait in either pacing.
 
 Memory stays flat however long a run is: timing samples go to fixed-size ring buffers
 (percentiles over the last ``TIMING_WINDOW`` steps; the maxima and counts are over the
@@ -43,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from runtime.controller_call import ControllerCall
 from runtime.contracts import (
     SOURCE_ERROR_FAULT,
     Command,
@@ -131,7 +136,7 @@ class Loop:
         self.collisions = 0
         self.min_ttc_s = math.inf
         self.source_errors: Counter[str] = Counter()
-        self.controller_errors = 0
+        self._call = ControllerCall(controller.act_one, getattr(controller, "interrupt", None))
         self.not_fresh = 0
         self.compute = RingStats()
         self.controller_time = RingStats()
@@ -143,17 +148,37 @@ class Loop:
         self.transitions: list[tuple[int, str, str | None]] = []
         """(step, new state name, reason) of every state change (rare; bounded by faults)."""
 
+    @property
+    def controller_errors(self) -> int:
+        """Controller calls that raised."""
+        return self._call.errors
+
     # -- one run ---------------------------------------------------------------------
     def run(self, source: Source, max_steps: int | None = None, peers: Sequence[Peer] = (),
             on_step: Callable[[int], None] | None = None, stop: Callable[[], bool] | None = None) -> int:
-        """Drive ``source`` until it is finished, ``stop()`` is true or ``max_steps`` steps; returns the steps run."""
+        """Drive ``source`` until it is finished, ``stop()`` is true or ``max_steps`` steps; returns the steps run.
+
+        However the run ends (Ctrl-C and SIGTERM included), a controller call still in flight
+        is interrupted and given ``controller_call.SETTLE_S`` to return."""
+        try:
+            return self._run(source, max_steps, peers, on_step, stop)
+        finally:
+            self._call.settle()
+
+    def close(self) -> None:
+        """End the controller's worker thread (a later run starts another)."""
+        self._call.close()
+
+    def _run(self, source: Source, max_steps: int | None, peers: Sequence[Peer],
+             on_step: Callable[[int], None] | None, stop: Callable[[], bool] | None) -> int:
         sup = self.supervisor
         sup.reset()
-        self.controller.reset(1)
+        if self._call.settle():  # a controller left behind in a call is not reset under its feet
+            self.controller.reset(1)
         rk = self.ratekeeper
         rk.reset()
         clock = self._clock
-        act = self.controller.act_one
+        call = self._call
         budget_s = self.controller_budget_s
         dt = self.dt_s
         log = self.log
@@ -181,14 +206,15 @@ class Loop:
             verdict = sup.check_input(reading)
             tc0 = clock()
             raw: float | None = None
+            late = called = False
             if verdict.observation is not None:
-                try:
-                    raw = float(act(*verdict.observation))
-                except Exception:
-                    self.controller_errors += 1
-                    raw = math.nan
+                skipped = call.skipped
+                raw = call(*verdict.observation, budget_s)
+                called = call.skipped == skipped
+                if raw is None:  # no answer by the deadline, or the worker is still in an abandoned call
+                    raw, late = math.nan, True
             tc1 = clock()
-            decision = sup.decide(raw, verdict, deadline_missed=tc1 - tc0 > budget_s)
+            decision = sup.decide(raw, verdict, deadline_missed=late or tc1 - tc0 > budget_s)
             try:
                 source.send(Command(decision.accel_mps2, decision.state))
             except Exception as exc:
@@ -213,7 +239,8 @@ class Loop:
                     self.min_ttc_s = min(self.min_ttc_s, gap / -rel)
             compute_s, ctrl_s = t1 - t0, tc1 - tc0
             self.compute.add(compute_s)
-            self.controller_time.add(ctrl_s)
+            if called:  # the time the loop waited for the controller (a period it skipped waited for nothing)
+                self.controller_time.add(ctrl_s)
             if not math.isnan(prev_wake):
                 period_s = wake - prev_wake
                 self.period.add(period_s)
@@ -294,6 +321,8 @@ class Loop:
             "not_fresh_steps": self.not_fresh,
             "source_errors": dict(sorted(self.source_errors.items())),
             "controller_errors": self.controller_errors,
+            "controller_abandoned": self._call.abandoned,
+            "controller_skipped_steps": self._call.skipped,
             "controller": self.controller.name,
         }
         if self.log is not None:

@@ -14,6 +14,13 @@ recording, remove temporary files) handles them too.
             status = exit_status(exc)   # 130 for SIGINT, 143 for SIGTERM, 129 for SIGHUP
 
 A signal that is ignored when the block starts (``nohup`` ignores SIGHUP) stays ignored.
+
+Only the first stop signal raises. The ones after it (a service manager that repeats
+SIGTERM, Ctrl-C pressed again, five SIGTERMs 10 ms apart) are counted and otherwise
+ignored until the block ends: an interrupt raised inside the code that writes the summary
+and finishes the recording would lose both and leave the temporary files behind. A process
+that must die at once still can: SIGKILL. :func:`finishing` makes the first one wait too,
+once a command has its results and only writes them.
 """
 
 from __future__ import annotations
@@ -38,28 +45,57 @@ class Interrupted(KeyboardInterrupt):
         return signal.Signals(self.signum).name
 
 
-def _raise_interrupted(signum: int, frame: object) -> None:
-    raise Interrupted(signum)
+_FINISHING = -1
+"""``_StopOnce.first`` of a block whose command is writing its results: no signal raises."""
+
+
+class _StopOnce:
+    """The handler: raises :class:`Interrupted` for the first stop signal, counts the rest."""
+
+    def __init__(self) -> None:
+        self.first: int | None = None
+        self.repeated = 0
+
+    def __call__(self, signum: int, frame: object) -> None:
+        if self.first is None:
+            self.first = signum
+            raise Interrupted(signum)
+        self.repeated += 1  # already stopping: let the first one's clean-up finish
+
+
+_active: list[_StopOnce] = []
+"""The handlers of the :func:`stop_on_signals` blocks now open, innermost last."""
+
+
+def finishing() -> None:
+    """From here to the end of the :func:`stop_on_signals` block, stop signals are counted and
+    ignored: the command has its results and is writing them (a summary, a recording), which a
+    signal must not cut short. Outside a block it does nothing."""
+    if _active and _active[-1].first is None:
+        _active[-1].first = _FINISHING
 
 
 @contextlib.contextmanager
 def stop_on_signals(signals: Sequence[signal.Signals] = STOP_SIGNALS) -> Iterator[None]:
-    """Within the block, each of ``signals`` raises :class:`Interrupted` in the main thread;
-    the previous handlers are restored after it. Outside the main thread (where Python
+    """Within the block, the first of ``signals`` to arrive raises :class:`Interrupted` in the
+    main thread (later ones are ignored); the previous handlers are restored after it. Outside the main thread (where Python
     cannot install handlers) it changes nothing."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     previous = {}
+    handler = _StopOnce()
     for sig in signals:
         if signal.getsignal(sig) is signal.SIG_IGN:
             continue  # nohup and friends: ignored on purpose
-        previous[sig] = signal.signal(sig, _raise_interrupted)
+        previous[sig] = signal.signal(sig, handler)
+    _active.append(handler)
     try:
         yield
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        _active.remove(handler)
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
 
 def signal_name(exc: BaseException) -> str:

@@ -48,10 +48,10 @@ def event_from_leader():
     return _event_from_leader
 
 
-def _spinning_model(path, iterations: int):
-    """An ONNX model that meets the runtime's contract (output 0 m/s^2, the shipped model's
-    metadata) after an ONNX ``Loop`` of ``iterations`` 16x16 matrix products: ~2 us each, so
-    1e4 is a ~20 ms call and 2**62 a call that never ends."""
+def _loop_model(path, trip_nodes: list, trip_inits: list):
+    """A model that meets the runtime's contract (output 0 m/s^2, the shipped model's metadata)
+    after an ONNX ``Loop`` of 16x16 matrix products (~2 us each), as many as the int64 scalar
+    ``trips`` that ``trip_nodes`` compute (from the input ``state`` and ``trip_inits``)."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -65,10 +65,10 @@ def _spinning_model(path, iterations: int):
                  helper.make_tensor_value_info("acc_in", f32, [16, 16])],
         [helper.make_tensor_value_info("c_out", TensorProto.BOOL, []), helper.make_tensor_value_info("acc_out", f32, [16, 16])],
         initializer=[numpy_helper.from_array(np.eye(16, dtype=np.float32) * 0.5, "w_loop")])
-    inits = [numpy_helper.from_array(np.array(iterations, np.int64), "trips"), numpy_helper.from_array(np.array(True), "go"),
+    inits = [*trip_inits, numpy_helper.from_array(np.array(True), "go"),
              numpy_helper.from_array(np.ones((16, 16), np.float32), "acc0"),
              numpy_helper.from_array(np.zeros((3, 1), np.float32), "w"), numpy_helper.from_array(np.float32(0.0), "zero")]
-    nodes = [helper.make_node("Loop", ["trips", "go", "acc0"], ["acc"], body=body),
+    nodes = [*trip_nodes, helper.make_node("Loop", ["trips", "go", "acc0"], ["acc"], body=body),
              helper.make_node("ReduceSum", ["acc"], ["total"], keepdims=0),
              helper.make_node("Mul", ["total", "zero"], ["nothing"]),
              helper.make_node("MatMul", [INPUT_NAME, "w"], ["y"]),
@@ -80,6 +80,48 @@ def _spinning_model(path, iterations: int):
     onnx.checker.check_model(model, full_check=True)
     path.write_bytes(model.SerializeToString())
     return path
+
+
+def _spinning_model(path, iterations: int):
+    """``iterations`` Loop steps per call: 1e4 is a ~20 ms call and 2**62 a call that never ends."""
+    from onnx import numpy_helper
+
+    return _loop_model(path, [], [numpy_helper.from_array(np.array(iterations, np.int64), "trips")])
+
+
+HANG_BAND_M = (10.0, 25.0)
+"""The gaps at which ``hanging_model`` never answers: none of the load-time probe's states
+(a batch whose largest gap is 1000 m) is in it, and every car-following event passes it."""
+HANG_ITERATIONS = 10**15
+"""~60 years of 16x16 matrix products."""
+
+
+def _hanging_model(path):
+    """``HANG_ITERATIONS`` Loop steps when the batch's largest gap lies strictly within
+    ``HANG_BAND_M``, none otherwise: it passes the load-time probe and hangs mid-run."""
+    from onnx import helper, numpy_helper
+
+    from runtime.controllers.onnx_policy import INPUT_NAME
+
+    lo, hi = HANG_BAND_M
+    inits = [numpy_helper.from_array(np.array([0], np.int64), "col_gap"),
+             numpy_helper.from_array(np.float32(lo), "lo"), numpy_helper.from_array(np.float32(hi), "hi"),
+             numpy_helper.from_array(np.array(HANG_ITERATIONS, np.int64), "many"),
+             numpy_helper.from_array(np.array(0, np.int64), "none")]
+    nodes = [helper.make_node("Gather", [INPUT_NAME, "col_gap"], ["gaps"], axis=1),
+             helper.make_node("ReduceMax", ["gaps"], ["gap"], keepdims=0),
+             helper.make_node("Greater", ["gap", "lo"], ["above"]),
+             helper.make_node("Less", ["gap", "hi"], ["below"]),
+             helper.make_node("And", ["above", "below"], ["in_band"]),
+             helper.make_node("Where", ["in_band", "many", "none"], ["trips"])]
+    return _loop_model(path, nodes, inits)
+
+
+@pytest.fixture
+def hanging_model(tmp_path):
+    """The path of a model that passes the load-time probe and never answers at a gap within
+    ``HANG_BAND_M`` (10-25 m)."""
+    return _hanging_model(tmp_path / "hang.onnx")
 
 
 @pytest.fixture

@@ -84,8 +84,10 @@ def test_cf_runtime_budget_option_with_a_really_slow_model(tmp_path, spinning_mo
     assert main(["--source", "replay", "--controller-budget-ms", "1", "--model", str(slow), "--seconds", "2",
                  "--no-rerun", "--no-progress", "--json", str(out)]) == 0
     s = json.loads(out.read_text())
-    assert s["controller_budget_ms"] == 1.0 and s["controller_p50_ms"] > 1.0
-    # every period in which the controller ran was late: it never acts; the rest are the recovery frames
+    assert s["controller_budget_ms"] == 1.0
+    # every call was abandoned at its 1 ms deadline, and while an abandoned call still held the worker the
+    # periods did not call: the controller never acts; the rest are the recovery frames
+    assert s["controller_abandoned"] >= 1 and s["controller_abandoned"] + s["controller_skipped_steps"] >= 5
     assert s["interventions"]["controller_deadline"] >= 5 and s["fallback_steps"] == s["steps"]
 
 

@@ -153,6 +153,8 @@ class OnnxPolicy(ControllerBase):
         self._binding.bind_ortvalue_input(INPUT_NAME, self._one_value)
         self._binding.bind_ortvalue_output(OUTPUT_NAME, self._one_out_value)
         self._run_bound = self._session.run_with_iobinding
+        self._run_options = ort.RunOptions()
+        self._run_options.log_severity_level = 4  # an interrupted run logs an error; the loop counts it
         self._outputs = [OUTPUT_NAME]
         self._run = self._session.run
         self._probe()
@@ -260,8 +262,20 @@ class OnnxPolicy(ControllerBase):
         one[0, 0] = spacing_m
         one[0, 1] = follower_speed_mps
         one[0, 2] = relative_speed_mps
-        self._run_bound(self._binding)
+        try:
+            self._run_bound(self._binding, self._run_options)
+        except Exception:
+            self._run_options.terminate = False  # an interrupted call ends here; the next one runs
+            raise
         return float(self._one_out[0, 0])
+
+    def interrupt(self) -> None:
+        """Stop the ``act_one`` in progress in another thread, or the next one if it has not
+        started yet (it raises there), as soon as onnxruntime next checks (between nodes, and
+        between iterations of a ``Loop``): the runtime loop abandons a call at its deadline and
+        stops it so. One flag, never swapped, so an interrupt cannot miss a call that is just
+        starting; one that comes after its call ended makes the next call raise instead."""
+        self._run_options.terminate = True
 
     # --- provenance ---------------------------------------------------------------------
     def metadata_json(self, key: str, default: Any = None) -> Any:
