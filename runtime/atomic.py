@@ -64,6 +64,21 @@ def _refuse_non_regular(path: Path) -> None:
         raise OSError(errno.EINVAL, "exists and is not a regular file (a device, FIFO or socket)", str(path))
 
 
+def _link_new(tmp: Path, path: Path) -> None:
+    """Give ``tmp``'s file the name ``path`` only if that name is free (FileExistsError), and
+    drop the name ``tmp``. A file system without hard links gets the name reserved by an
+    exclusive creation and then replaced."""
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
+        raise
+    except OSError:  # EPERM / ENOTSUP: no hard links here
+        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        os.replace(tmp, path)
+        return
+    os.unlink(tmp)
+
+
 class AtomicFile:
     """A temporary file beside ``path`` that :meth:`commit` moves onto ``path``.
 
@@ -80,13 +95,24 @@ class AtomicFile:
         self.tmp = Path(name)
         """Where the writer writes (created empty, mode 0600 until the commit)."""
 
-    def commit(self) -> Path:
-        """fsync the temporary file and rename it onto ``path``; return ``path``."""
+    def commit(self, exclusive: bool = False) -> Path:
+        """fsync the temporary file and rename it onto ``path``; return ``path``.
+
+        ``exclusive``: never replace a file already at ``path`` (a hard link, which fails when
+        the name exists, then the temporary name removed): ``FileExistsError``, and the
+        temporary file is kept, so the caller may set another ``path`` and commit again."""
         try:
             _refuse_non_regular(self.path)  # appeared while the writer worked
             os.chmod(self.tmp, _FILE_MODE)
             _fsync(self.tmp)  # data on disk before the rename makes it visible
-            os.replace(self.tmp, self.path)
+            if exclusive:
+                _link_new(self.tmp, self.path)
+            else:
+                os.replace(self.tmp, self.path)
+        except FileExistsError:
+            if not exclusive:
+                self.discard()
+            raise
         except BaseException:
             self.discard()
             raise

@@ -29,7 +29,7 @@ from runtime.contracts import Run, RunContext, SourceOpenError, SourcePlugin
 from runtime.loop import CONTROLLER_BUDGET_S
 from runtime.outputs import OutputPathError, check_outputs, describe_error
 from runtime.reward import PERSONALITY_TARGET_GAP_S, personality_gaps_text
-from runtime.signals import exit_status, signal_name
+from runtime.signals import exit_status, finishing, signal_name
 
 PROG = "cf-runtime"
 
@@ -76,6 +76,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, list[argparse.Act
     src.add_argument("--event", default="all", metavar="INDEX|all",
                      help="which event to drive: an index into the loaded events, or 'all' one after the other "
                           "(default: all)")
+    from runtime.data.budget import add_max_rows_argument
+
+    add_max_rows_argument(src)
     own: dict[str, list[argparse.Action]] = {}
     for name, plugin in sources.items():
         recorder = _Recorder(p.add_argument_group(f"source '{name}'"))
@@ -118,7 +121,10 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, list[argparse.Act
                           "events end; for CAN without the vehicle sim, until Ctrl-C)")
     out = p.add_argument_group("output")
     out.add_argument("--json", metavar="FILE", help="write the run summary as JSON here (atomically)")
-    out.add_argument("--rrd", metavar="FILE", help="save the Rerun recording here (default: runs/<timestamp>.rrd)")
+    out.add_argument("--rrd", metavar="FILE",
+                     help="save the Rerun recording here, replacing a file of that name (default: "
+                          "runs/<timestamp>.rrd, or runs/<timestamp>-2.rrd and so on when that name is taken: a "
+                          "recording never replaces another's)")
     out.add_argument("--spawn", action="store_true", help="also start a Rerun viewer and stream the run to it")
     out.add_argument("--connect", metavar="URL",
                      help="also stream to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
@@ -168,6 +174,7 @@ class _Events:
 
     files: list[str] | None
     which: str
+    max_rows: int | None = None
     chosen: Any = None
 
     def __call__(self) -> list:
@@ -176,7 +183,7 @@ class _Events:
             from runtime.data.selection import choose_events, select_events
 
             try:
-                choice = choose_events(self.files)
+                choice = choose_events(self.files, self.max_rows)
             except (EventDataError, FileNotFoundError) as exc:  # the message names the file
                 raise CliError(f"--events: {exc}" if self.files else str(exc)) from None
             try:
@@ -283,7 +290,7 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
             raise CliError(f"--rt-priority: {exc}") from None
     controller = make_controller(args)
     dt_s = controller.dt_s
-    events = _Events(args.events, args.event)
+    events = _Events(args.events, args.event, args.max_rows)
     context = RunContext(dt_s=dt_s, events=events)
     if plugin.uses_events(args):
         events()  # errors in --events / --event before any recording starts
@@ -293,7 +300,8 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
         from runtime.rerun_log import RerunLog, RerunOptions
 
         try:
-            log = RerunLog(RerunOptions(rrd_path=rrd_path, spawn=args.spawn, connect_url=args.connect), dt_s=dt_s)
+            log = RerunLog(RerunOptions(rrd_path=rrd_path, unique_name=args.rrd is None, spawn=args.spawn,
+                                        connect_url=args.connect), dt_s=dt_s)
         except Exception as exc:
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise CliError(f"--rrd/--spawn/--connect: cannot start the Rerun recording: {first}") from None
@@ -316,6 +324,9 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
             with contextlib.suppress(Exception):
                 log.close()
         raise
+    finally:
+        finishing()  # from here a stop signal (the first, or one of a burst) waits for the results
+        loop.close()  # a controller call still in flight was interrupted by the loop; its worker ends
     saved: Path | None = None
     rrd_error: str | None = None
     if log is not None:

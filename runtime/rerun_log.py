@@ -36,6 +36,7 @@ with the temporary file removed.
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import sys
@@ -98,9 +99,21 @@ SERIES: tuple[str, ...] = INPUTS + DERIVED
 COLUMN = {name: i for i, name in enumerate(INPUTS)}
 
 
+UNIQUE_NAME_TRIES = 1000
+"""Names tried for a recording that must not replace another: ``X.rrd``, ``X-2.rrd``, ...
+(a thousand runs started within one second)."""
+
+
 def default_rrd_path(runs_dir: str | Path = "runs") -> Path:
-    """runs/<UTC timestamp>.rrd"""
+    """runs/<UTC timestamp>.rrd (saved under the first free name of :func:`unique_names`)"""
     return Path(runs_dir) / (time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + ".rrd")
+
+
+def unique_names(path: Path):
+    """``path``, then ``stem-2.suffix``, ``stem-3.suffix``, ... (``UNIQUE_NAME_TRIES`` in all)."""
+    yield path
+    for i in range(2, UNIQUE_NAME_TRIES + 1):
+        yield path.with_name(f"{path.stem}-{i}{path.suffix}")
 
 
 class RecordingError(OSError):
@@ -117,8 +130,11 @@ class RecordingFile:
     Rerun's open never waits for a reader.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, unique: bool = False) -> None:
         self.path = Path(path)
+        self.unique = unique
+        """Save under the first free name of :func:`unique_names` (exclusive creation: two runs
+        that start in the same second keep both recordings) instead of replacing ``path``."""
         self._target = AtomicFile(self.path)
         self._fifo_dir = Path(tempfile.mkdtemp(prefix="cf-rrd-"))
         self.sink_path = self._fifo_dir / "recording.rrd"
@@ -189,7 +205,17 @@ class RecordingFile:
             self._target.discard()
             reason = self.error.strerror or str(self.error)
             raise RecordingError(self.error.errno or 0, f"recording not saved: {reason}", str(self.path))
-        return self._target.commit()
+        if not self.unique:
+            return self._target.commit()
+        for name in unique_names(self.path):
+            self._target.path = name
+            try:
+                self.path = self._target.commit(exclusive=True)
+                return self.path
+            except FileExistsError:
+                continue
+        self._target.discard()
+        raise RecordingError(errno.EEXIST, f"recording not saved: {UNIQUE_NAME_TRIES} names taken", str(self.path))
 
     def discard(self) -> None:
         """Drop the recording (after Rerun has closed its end)."""
@@ -246,6 +272,9 @@ def blueprint():
 class RerunOptions:
     rrd_path: Path | None = None
     """Save the recording here (None: no file)."""
+    unique_name: bool = False
+    """Never replace a file at ``rrd_path``: save under the first free name of
+    :func:`unique_names` (the default ``runs/<timestamp>.rrd`` of cf-runtime)."""
     spawn: bool = False
     """Start a viewer and stream to it."""
     connect_url: str | None = None
@@ -284,7 +313,7 @@ class RerunLog:
         rr = self._rr
         sinks = []
         if options.rrd_path is not None:
-            self.file = RecordingFile(options.rrd_path)
+            self.file = RecordingFile(options.rrd_path, unique=options.unique_name)
             sinks.append(rr.FileSink(str(self.file.sink_path)))
         if options.spawn:
             # the viewer installed beside this interpreter (the venv's bin/), when it is not on PATH

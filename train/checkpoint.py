@@ -8,10 +8,17 @@ networks have the shipped shape); ``state.pt``: everything to resume a populatio
 raises ``CheckpointError`` with a one-line message naming the file, which the command-line
 tools print as their error. torch is imported inside the functions so that importing this
 module (``cf-export --help``) stays cheap.
+
+Memory: a checkpoint is a zip archive that ``torch.save`` writes uncompressed, so what
+loading it allocates is bounded by the file's own size. :func:`check_archive` reads the
+zip directory before ``torch.load`` and refuses a compressed entry (a 1 MB deflate member
+can unpack to gigabytes) and entries whose declared sizes add up to more than the file
+holds, so a zip bomb is refused before one byte of it is unpacked.
 """
 
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 
 from runtime.atomic import atomic_path
@@ -34,13 +41,39 @@ def save_atomic(obj: object, path: str | Path) -> Path:
     return path
 
 
+ZIP_OVERHEAD_BYTES = 1 << 20
+"""Slack between the sum of the entries' sizes and the file's size: zip headers and torch's
+64-byte alignment padding (a few hundred bytes per tensor)."""
+
+
+def check_archive(path: Path) -> None:
+    """CheckpointError unless ``path`` is a zip archive of stored (uncompressed) entries whose
+    sizes fit in the file: what ``torch.save`` writes, and nothing that unpacks to more."""
+    size = path.stat().st_size
+    try:
+        with zipfile.ZipFile(path) as archive:
+            entries = archive.infolist()
+    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: not a torch checkpoint (torch.save writes a zip archive): {exc}") from None
+    packed = [e.filename for e in entries if e.compress_type != zipfile.ZIP_STORED]
+    if packed:
+        raise CheckpointError(f"{path}: compressed entry {packed[0]!r} (and {len(packed) - 1} more); torch.save "
+                              f"stores its entries uncompressed, and a compressed one could unpack to any size")
+    declared = sum(e.file_size for e in entries)
+    if declared > size + ZIP_OVERHEAD_BYTES:
+        raise CheckpointError(f"{path}: its entries declare {declared:,} bytes, the file holds {size:,}; refused "
+                              f"before loading")
+
+
 def load_checkpoint(path: str | Path) -> dict:
-    """The checkpoint's dict (``weights_only=True``: plain tensors and containers only)."""
+    """The checkpoint's dict (``weights_only=True``: plain tensors and containers only), after
+    :func:`check_archive`."""
     import torch
 
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
+    check_archive(path)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:

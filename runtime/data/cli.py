@@ -19,6 +19,7 @@ from pathlib import Path
 
 from runtime.command import run_command
 from runtime.constants import DT_S
+from runtime.data.budget import add_max_rows_argument
 from runtime.data.events import SUFFIXES, EventDataError, EventSet, load_events, write_tidy
 from runtime.data.ngsim import DATA_DIR_ENV, default_data_dir, default_event_files, require_event_files
 from runtime.data.split import PARTS, TRAIN_FRACTION, VALIDATION_FRACTION
@@ -45,6 +46,7 @@ def _events_arg(p: argparse.ArgumentParser) -> None:
         help=f"event files ({', '.join(SUFFIXES)}); events found in an earlier file are dropped from later "
         f"ones. Default: the NGSIM files in the data folder (${DATA_DIR_ENV}, else ./data/ngsim)",
     )
+    add_max_rows_argument(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -154,11 +156,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("files", nargs="+", type=Path, metavar="FILE", help="event files to convert")
     p.add_argument("--out", type=Path, required=True, metavar="FILE", help="output table (.csv or .parquet)")
+    add_max_rows_argument(p)
     return parser
 
 
-def _load(paths: Sequence[Path] | None) -> EventSet:
-    return load_events(list(paths) if paths else require_event_files())
+def _load(paths: Sequence[Path] | None, max_rows: int | None = None) -> EventSet:
+    return load_events(list(paths) if paths else require_event_files(), max_rows)
 
 
 def _check_tidy_out(path: Path, inputs) -> None:
@@ -205,7 +208,7 @@ def cmd_download(args: argparse.Namespace) -> int:
 def cmd_info(args: argparse.Namespace) -> int:
     from runtime.data.split import split_for
 
-    events = _load(args.events)
+    events = _load(args.events, args.max_rows)
     lengths = [e.steps for e in events]
     print("files:")
     for path, n in events.per_file.items():
@@ -255,7 +258,7 @@ def cmd_split(args: argparse.Namespace) -> int:
         raise CliError(f"--validation-fraction {args.validation_fraction}: must be >= 0 and leave test events "
                        f"beside --train-fraction {args.train_fraction}")
     check_outputs({"--out": args.out}, inputs={"--events": args.events or default_event_files()})
-    events = _load(args.events)
+    events = _load(args.events, args.max_rows)
     split = make_split(events.hashes, seed=args.seed, train_fraction=args.train_fraction,
                        validation_fraction=args.validation_fraction)
     split.save(args.out)
@@ -266,7 +269,7 @@ def cmd_split(args: argparse.Namespace) -> int:
 
 def cmd_convert(args: argparse.Namespace) -> int:
     _check_tidy_out(args.out, {"FILE": args.files})
-    events = load_events(args.files)
+    events = load_events(args.files, args.max_rows)
     write_tidy(list(events), args.out)
     print(
         f"wrote {len(events)} events ({events.total_steps} steps, {events.duplicates_removed} duplicates removed) "

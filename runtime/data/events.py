@@ -14,6 +14,12 @@ unpickler of ``runtime.data.npy`` (never ``np.load(allow_pickle=True)``); scipy'
 reader, numpy's CSV parser and pyarrow's Parquet reader only parse. A published NGSIM
 file in the data folder is checked against its sha256 before it is read
 (``runtime.data.ngsim.published_file_problem``).
+
+Every reader counts the rows its file declares before it allocates them
+(``runtime.data.budget``): the ``.npy`` header or the shapes in its pickle, the dimensions in
+the ``.mat`` stream (``runtime.data.mat_scan``), the lines of a CSV, the row count in the
+Parquet metadata. Over the limit (``--max-rows``, ``$CF_MAX_ROWS``) the file is refused with
+one line.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.atomic import atomic_path
+from runtime.data.budget import RowBudget, RowLimitError
 from runtime.data.ngsim import published_file_problem
 
 COLUMNS: tuple[str, ...] = ("spacing_m", "follower_speed_mps", "relative_speed_mps", "leader_speed_mps")
@@ -151,9 +158,15 @@ def validate_event(matrix: object, source: str, index: int) -> np.ndarray:
     return m
 
 
-def _read_mat(path: Path) -> list[object]:
+def _read_mat(path: Path, budget: RowBudget) -> list[object]:
     import scipy.io
 
+    from runtime.data.mat_scan import MatScanError, scan_mat_rows
+
+    try:
+        scan_mat_rows(path, budget)
+    except MatScanError as exc:
+        raise EventDataError(f"{path}: not a readable MATLAB .mat file ({exc})") from None
     try:
         content = scipy.io.loadmat(str(path))
     except Exception as exc:  # scipy raises several types for a bad file
@@ -178,14 +191,14 @@ def _looks_like_event(cell: object) -> bool:
     return isinstance(cell, np.ndarray) and cell.ndim == 2 and cell.shape[1] == 4 and cell.dtype.kind in "fiu"
 
 
-def _read_npy(path: Path) -> list[object]:
+def _read_npy(path: Path, budget: RowBudget) -> list[object]:
     # The published .npy is an object array, which numpy can only store as a pickle; it is
     # read by runtime.data.npy, which builds arrays of numbers and refuses anything else
     # (never np.load(allow_pickle=True), which would run whatever the file's pickle says).
     from runtime.data.npy import NpyRefused, load_npy
 
     try:
-        arr = load_npy(path)
+        arr = load_npy(path, budget)
     except NpyRefused as exc:
         raise EventDataError(str(exc)) from None
     if arr.dtype == object:
@@ -195,7 +208,36 @@ def _read_npy(path: Path) -> list[object]:
     raise EventDataError(f"{path}: expected an object array of (T, 4) events or an (N, T, 4) array, got {arr.shape}")
 
 
-def _read_tidy_columns(path: Path) -> dict[str, np.ndarray]:
+TIDY_TYPES = {"event_id": "an integer or a string", "step": "a number"}
+"""What each column of a Parquet tidy table may hold (the value columns: numbers)."""
+
+
+def _check_parquet_types(path: Path, schema) -> None:
+    """Refuse a Parquet column that is not flat numbers (an event id may be a string) before
+    it is read: a struct, list or dictionary column would reach numpy as Python objects."""
+    import pyarrow.types as pt
+
+    for name in TIDY_COLUMNS:
+        if name not in schema.names:
+            continue
+        t = schema.field(name).type
+        ok = pt.is_integer(t) or pt.is_floating(t) or (name == "event_id" and (pt.is_string(t) or
+                                                                                pt.is_large_string(t)))
+        if not ok:
+            raise EventDataError(f"{path}: column {name} holds {t}, expected {TIDY_TYPES.get(name, 'numbers')}")
+
+
+def _count_lines(path: Path) -> int:
+    """Lines of a text file (the last one may lack its newline), in fixed-size reads."""
+    lines, last = 0, b"\n"
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            lines += chunk.count(b"\n")
+            last = chunk[-1:]
+    return lines + (last != b"\n")
+
+
+def _read_tidy_columns(path: Path, budget: RowBudget) -> dict[str, np.ndarray]:
     if path.suffix == ".parquet":
         try:
             import pyarrow
@@ -206,13 +248,22 @@ def _read_tidy_columns(path: Path) -> dict[str, np.ndarray]:
             raise EventDataError(f"{path}: pyarrow {pyarrow.__version__} can run code from a Parquet file "
                                  f"(CVE-2023-47248); pip install 'pyarrow>=14.0.1', or use the .csv table")
         try:
-            table = pq.read_table(path)
+            meta = pq.ParquetFile(path)
+            rows, schema = meta.metadata.num_rows, meta.schema_arrow
+        except Exception as exc:
+            raise EventDataError(f"{path}: not a readable Parquet file ({exc})") from None
+        budget.take(rows, str(path), "its metadata declares")
+        _check_parquet_types(path, schema)
+        try:
+            table = pq.read_table(path, columns=[c for c in TIDY_COLUMNS if c in schema.names])
         except Exception as exc:
             raise EventDataError(f"{path}: not a readable Parquet file ({exc})") from None
         cols = {name: table.column(name).to_numpy() for name in table.column_names}
     else:
+        budget.take(max(_count_lines(path) - 1, 0), str(path), "holds")  # the header is no row
         try:
-            data = np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding="utf-8")
+            # utf-8-sig: a byte-order mark (Excel writes one) is not part of the first column's name
+            data = np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding="utf-8-sig")
         except Exception as exc:
             raise EventDataError(f"{path}: not a readable CSV file ({exc})") from None
         if data.dtype.names is None:
@@ -233,8 +284,8 @@ def _version_tuple(version: str) -> tuple[int, ...]:
     return tuple(parts)
 
 
-def _read_tidy(path: Path) -> list[object]:
-    cols = _read_tidy_columns(path)
+def _read_tidy(path: Path, budget: RowBudget) -> list[object]:
+    cols = _read_tidy_columns(path, budget)
     ids = np.asarray(cols["event_id"])
     if ids.size == 0:
         return []
@@ -264,9 +315,18 @@ def _read_tidy(path: Path) -> list[object]:
 _READERS = {".mat": _read_mat, ".npy": _read_npy, ".csv": _read_tidy, ".parquet": _read_tidy}
 
 
-def load_event_file(path: str | Path) -> list[Event]:
-    """Every event of one file, validated; raises :class:`EventDataError` on any bad one."""
+def _budget(max_rows: int | None) -> RowBudget:
+    try:
+        return RowBudget.of(max_rows)
+    except ValueError as exc:  # a $CF_MAX_ROWS that is no row count
+        raise EventDataError(str(exc)) from None
+
+
+def load_event_file(path: str | Path, budget: RowBudget | None = None) -> list[Event]:
+    """Every event of one file, validated; raises :class:`EventDataError` on any bad one, and on
+    a file that declares more rows than ``budget`` (default: a new ``RowBudget.of(None)``) has left."""
     path = Path(path)
+    budget = _budget(None) if budget is None else budget
     reader = _READERS.get(path.suffix.lower())
     if reader is None:
         raise EventDataError(f"{path}: unknown event file type; use one of {', '.join(SUFFIXES)}")
@@ -275,20 +335,25 @@ def load_event_file(path: str | Path) -> list[Event]:
     problem = published_file_problem(path)
     if problem:
         raise EventDataError(problem)
-    raw = reader(path)
+    try:
+        raw = reader(path, budget)
+    except RowLimitError as exc:
+        raise EventDataError(str(exc)) from None
     if not raw:
         raise EventDataError(f"{path}: holds no events")
     return [Event(validate_event(m, str(path), i), path.name, i) for i, m in enumerate(raw)]
 
 
-def load_events(paths: Iterable[str | Path]) -> EventSet:
-    """Distinct events of several files: an event found in an earlier file is dropped later."""
+def load_events(paths: Iterable[str | Path], max_rows: int | None = None) -> EventSet:
+    """Distinct events of several files: an event found in an earlier file is dropped later.
+    ``max_rows``: the rows all files together may declare (None: ``runtime.data.budget``'s default)."""
+    budget = _budget(max_rows)
     seen: set[str] = set()
     kept: list[Event] = []
     per_file: dict[str, int] = {}
     duplicates = 0
     for path in paths:
-        events = load_event_file(path)
+        events = load_event_file(path, budget)
         per_file[str(path)] = len(events)
         for e in events:
             if e.hash in seen:

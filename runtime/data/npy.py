@@ -15,6 +15,10 @@ the moment any command reads it. This reader never does:
   dtype may only change its byte order, an array's bytes must match its shape and dtype,
   and an object array may only hold numeric arrays (no nesting, no Python objects).
 
+* Sizes are counted before anything is allocated (``runtime.data.budget``): a numeric
+  array's rows from its header (and its bytes against the file's), an object array's from
+  the shapes of its elements, each reference to a repeated element counted again.
+
 It subclasses the pure-Python ``pickle._Unpickler`` because only that one lets BUILD be
 checked (the C unpickler only exposes ``find_class``); the published file (1.5 MB) still
 loads in milliseconds. Anything refused raises :class:`NpyRefused` with one line that
@@ -29,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 import numpy.lib.format as npy_format
+
+from runtime.data.budget import RowBudget, RowLimitError, rows_of_shape
 
 ELEMENT_KINDS = "biuf"
 """dtype kinds an element may have: booleans, integers, floats (real numbers)."""
@@ -82,7 +88,7 @@ def _check_dtype_state(dt: np.dtype, state: object) -> None:
         raise NpyRefused(f"dtype {dt} state {state!r} would change more than its byte order")
 
 
-def _check_array_state(state: object) -> None:
+def _check_array_state(state: object, budget: RowBudget | None = None, where: str = "") -> None:
     if not (isinstance(state, tuple) and len(state) == 5):
         raise NpyRefused("an array state is not numpy's (version, shape, dtype, fortran, data)")
     version, shape, dt, fortran, data = state
@@ -97,6 +103,8 @@ def _check_array_state(state: object) -> None:
         for x in data:
             if not (isinstance(x, np.ndarray) and type(x) is np.ndarray and x.dtype.kind in ELEMENT_KINDS):
                 raise NpyRefused(f"an element is {type(x).__name__}, not an array of numbers")
+        if budget is not None:  # each reference counts: every element becomes an event of its own
+            budget.take(sum(rows_of_shape(x.shape) for x in data), where, "its elements expand to")
     elif not isinstance(data, bytes) or len(data) != size * dt.itemsize:
         raise NpyRefused(f"array data does not fit shape {shape} and dtype {dt}")
 
@@ -105,6 +113,10 @@ class _NumericArrayUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
     """Builds numpy arrays of numbers (and object arrays of them), nothing else."""
 
     dispatch = dict(pickle._Unpickler.dispatch)  # type: ignore[attr-defined]
+
+    def __init__(self, file, budget: RowBudget | None = None, where: str = "") -> None:
+        super().__init__(file)
+        self.budget, self.where = budget, where
 
     def find_class(self, module: str, name: str) -> object:
         if (module, name) in _RECONSTRUCT:
@@ -122,7 +134,7 @@ class _NumericArrayUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
         state = self.stack.pop()
         inst = self.stack[-1]
         if type(inst) is np.ndarray:
-            _check_array_state(state)
+            _check_array_state(state, self.budget, self.where)
         elif isinstance(inst, np.dtype):
             _check_dtype_state(inst, state)
         else:
@@ -140,11 +152,12 @@ class _NumericArrayUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
     del _op
 
 
-def load_npy(path: str | Path) -> np.ndarray:
+def load_npy(path: str | Path, budget: RowBudget | None = None) -> np.ndarray:
     """The array in a .npy file: numbers, or an object array whose elements are arrays of numbers.
 
     Raises :class:`NpyRefused` (one line naming the file) for anything else, before any of it
-    could run; OSError for a file that cannot be read.
+    could run, and ``RowLimitError`` for more rows than ``budget`` has left, before they are
+    allocated; OSError for a file that cannot be read.
     """
     path = Path(path)
     with open(path, "rb") as f:
@@ -155,6 +168,13 @@ def load_npy(path: str | Path) -> np.ndarray:
         except (ValueError, SyntaxError, EOFError) as exc:  # numpy parses the header with ast.literal_eval
             raise NpyRefused(f"{path}: not a readable .npy file ({exc})") from None
         if not dtype.hasobject:
+            if budget is not None:
+                budget.take(rows_of_shape(shape), str(path), "its header announces")
+            declared = math.prod(shape) * dtype.itemsize
+            held = path.stat().st_size - f.tell()
+            if declared > held:
+                raise NpyRefused(f"{path}: its header announces shape {shape} of {dtype} ({declared:,} bytes), "
+                                 f"the file holds {held:,}: truncated or forged")
             f.seek(0)
             try:
                 return np.load(f, allow_pickle=False)
@@ -163,7 +183,9 @@ def load_npy(path: str | Path) -> np.ndarray:
         if dtype != np.dtype(object):
             raise NpyRefused(f"{path}: dtype {dtype} mixes numbers and Python objects; expected an array of numbers")
         try:
-            arr = _NumericArrayUnpickler(f).load()
+            arr = _NumericArrayUnpickler(f, budget, str(path)).load()
+        except RowLimitError:
+            raise
         except NpyRefused as exc:
             raise NpyRefused(f"{path}: refused, nothing in it was run: {exc}; a .npy event file may hold only "
                              f"arrays of numbers") from None

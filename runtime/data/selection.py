@@ -25,14 +25,15 @@ class EventChoice:
     """Set when the NGSIM files were missing and the bundled scenarios are driven instead."""
 
 
-def choose_events(files: Sequence[str | Path] | None = None) -> EventChoice:
+def choose_events(files: Sequence[str | Path] | None = None, max_rows: int | None = None) -> EventChoice:
     """``files`` when given (``EventDataError`` / ``FileNotFoundError`` if unreadable), else the
-    NGSIM files of the data folder, else the bundled scenarios (with a note saying so)."""
+    NGSIM files of the data folder, else the bundled scenarios (with a note saying so).
+    ``max_rows``: the rows the files may declare (``runtime.data.budget``; None: its default)."""
     if files:
-        return EventChoice(list(load_events(files).events), ", ".join(str(f) for f in files))
+        return EventChoice(list(load_events(files, max_rows).events), ", ".join(str(f) for f in files))
     found = default_event_files()
     if len(found) == len(NGSIM_FILES):
-        return EventChoice(list(load_events(found).events), f"NGSIM ({default_data_dir()})")
+        return EventChoice(list(load_events(found, max_rows).events), f"NGSIM ({default_data_dir()})")
     from runtime.scenarios import SCENARIOS, scenario_events
 
     note = (f"NGSIM event files not found in {default_data_dir()} (run `cf-data download`); running the "
