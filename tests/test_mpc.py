@@ -128,3 +128,17 @@ def test_shipped_tuned_params_are_used_by_the_registry():
 
     assert MPC_TUNED_FILE.is_file(), "runtime/assets/mpc_tuned.json is written by train/calibrate_baselines.py"
     assert make_controller("mpc").params == load_mpc_params()
+
+
+def test_cf_runtime_refuses_a_horizon_that_would_not_fit_in_memory(tmp_path, capsys):
+    """horizon_steps 20000 would build (H x H) matrices of 3.2 GB each: one line, exit 2."""
+    import json
+
+    from runtime.cli import main
+    from runtime.controllers.mpc import MAX_HORIZON_STEPS
+
+    params = tmp_path / "mpc.json"
+    params.write_text(json.dumps({"horizon_steps": 20000}))
+    assert main(["--source", "replay", "--controller", "mpc", "--model", str(params), "--no-rerun"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "horizon_steps" in err[0] and str(MAX_HORIZON_STEPS) in err[0]

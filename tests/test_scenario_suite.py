@@ -154,3 +154,15 @@ def test_cf_scenarios_bad_input_is_one_line_and_exit_2(args, needle, tmp_path, c
     err = capsys.readouterr().err.strip()
     assert err.startswith("cf-scenarios: error:") and needle in err and "\n" not in err
     assert not (tmp_path / "o").exists()
+
+
+def test_events_given_to_families_that_do_not_use_them_are_refused(tmp_path, capsys):
+    """``cf-scenarios --families ccrs --events BAD.npy`` ignored the file and exited 0."""
+    from train.scenario_suite import main as scenarios_main
+
+    bad = tmp_path / "BAD.npy"
+    bad.write_bytes(b"not an array")
+    assert scenarios_main(["--out", str(tmp_path / "out"), "--families", "ccrs", "--events", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--events" in err[0] and "ccrs" in err[0]
+    assert not (tmp_path / "out").exists()

@@ -103,6 +103,10 @@ def _shared(args, families: list[str], explicit: bool) -> tuple[list | None, lis
     """The shared events (or None), the families left, and a note when some were left out."""
     needs = [f for f in families if BUILDERS[f][1]]
     if not needs:
+        if args.events:  # a file given for nothing is a mistake, not something to skip in silence
+            users = [f for f in BUILDERS if BUILDERS[f][1]]
+            raise CliError(f"--events: none of --families {','.join(families)} starts from shared events; only "
+                           f"{', '.join(users)} do")
         return None, families, None
     if args.max_shared is not None and args.max_shared < 1:
         raise CliError(f"--max-shared: must be >= 1, got {args.max_shared}")

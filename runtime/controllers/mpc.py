@@ -46,6 +46,11 @@ MPC_TUNED_FILE = asset_path("mpc_tuned.json")
 """The time gap and standstill gap tuned on the training split (train/calibrate_baselines.py)."""
 
 
+MAX_HORIZON_STEPS = 1000
+"""Longest prediction horizon: 100 s at dt = 0.1 s, far past any car-following look-ahead. The
+condensed QP holds about ten (H x H) float64 matrices: 80 MB at 1000, 32 GB at 20000."""
+
+
 @dataclass(frozen=True)
 class MpcParams(ParamsMixin):
     """Horizon, cost scales and bounds. Cost terms are (x / scale)^2, as in the notebook."""
@@ -72,8 +77,9 @@ class MpcParams(ParamsMixin):
     accel_max_mps2: float = C.ACCEL_MAX_MPS2
 
     def __post_init__(self) -> None:
-        if int(self.horizon_steps) != self.horizon_steps or self.horizon_steps < 1:
-            raise ValueError(f"MpcParams.horizon_steps must be an integer >= 1, got {self.horizon_steps!r}")
+        if int(self.horizon_steps) != self.horizon_steps or not 1 <= self.horizon_steps <= MAX_HORIZON_STEPS:
+            raise ValueError(f"MpcParams.horizon_steps must be an integer within 1..{MAX_HORIZON_STEPS}, got "
+                             f"{self.horizon_steps!r}")
         for f in fields(self):
             v = getattr(self, f.name)
             if not np.isfinite(v):
