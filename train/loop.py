@@ -37,7 +37,8 @@ from train.env import CarFollowingVectorEnv, Transitions
 from train.noise import OUNoise
 from train.population import Population
 from train.replay import PopulationReplay
-from train.run_folder import BEST_FILE, INTERRUPTED_FILE, LAST_FILE, RunFolder
+from train.checkpoint import CheckpointError
+from train.run_folder import BEST_FILE, INTERRUPTED_FILE, LAST_FILE, STATE_FILE, RunFolder
 from train.selection import ExploreStats, Selector
 from train.streams import AgentStreams
 
@@ -105,7 +106,8 @@ def train(population: Population, events: SplitEvents, run_dir: str | Path, *, d
     selector, stats = Selector(population, learner, events.validation, events.test), ExploreStats(k)
     clock = {"start": 0, "loop_wall_s": 0.0, "eval_wall_s": 0.0, "timings": []}
     if resume:
-        _restore(run.load_state(), learner, replay, noise, streams, envs, selector, stats, clock)
+        _restore(run.load_state(), learner, replay, noise, streams, envs, selector, stats, clock,
+                 where=run.dir / STATE_FILE, iterations=schedule.iterations)
     else:
         run.write_start(split or _split_of(events), run_info or {})
         envs.reset()
@@ -264,7 +266,71 @@ def _state(learner, replay, noise, streams, envs, selector, stats, clock) -> dic
             "streams": json.dumps({"gens": streams_state["gens"], "pos": streams_state["pos"]})}
 
 
-def _restore(state: dict, learner, replay, noise, streams, envs, selector, stats, clock) -> None:
+CLOCK_WALL_KEYS = ("loop_wall_s", "eval_wall_s")
+
+
+def _check_like(value, template, at: str) -> None:
+    """``value`` has ``template``'s structure: the same dict keys (a dict empty in the template,
+    such as a fresh optimizer's state, may hold anything), tensors of the same shape and dtype
+    (``replay/data``: any number of rows, checked by ``_check_clock_and_replay``), strings
+    where strings are and numbers where numbers are. ValueError names the first difference."""
+    if isinstance(template, dict):
+        if not isinstance(value, dict):
+            raise ValueError(f"{at or 'the state'} is a {type(value).__name__}, expected a dict")
+        if not template:
+            return
+        missing = [k for k in template if k not in value]
+        if missing:
+            raise ValueError(f"missing key {f'{at}/{missing[0]}'.lstrip('/')}")
+        for key, sub in template.items():
+            _check_like(value[key], sub, f"{at}/{key}")
+    elif isinstance(template, torch.Tensor):
+        if not isinstance(value, torch.Tensor):
+            raise ValueError(f"{at} is a {type(value).__name__}, expected a tensor")
+        if value.dtype != template.dtype or (value.shape != template.shape and at != "/replay/data"):
+            raise ValueError(f"{at} is {value.dtype} {tuple(value.shape)}, expected {template.dtype} "
+                             f"{tuple(template.shape)}")
+    elif isinstance(template, str) and not isinstance(value, str):
+        raise ValueError(f"{at} is a {type(value).__name__}, expected a string")
+    elif isinstance(template, (bool, int, float)) and (isinstance(value, (str, bytes)) or
+                                                       not isinstance(value, (bool, int, float))):
+        raise ValueError(f"{at} is {value!r}, expected a number")
+
+
+def _check_clock_and_replay(state: dict, iterations: int, capacity: int) -> None:
+    clock = state["clock"]
+    start = clock["start"]
+    if type(start) is not int or not 0 <= start <= iterations:
+        raise ValueError(f"clock/start is {start!r}, expected a whole number of iterations within 0..{iterations}")
+    for key in CLOCK_WALL_KEYS:
+        if not (math.isfinite(clock[key]) and clock[key] >= 0):
+            raise ValueError(f"clock/{key} is {clock[key]!r}, expected seconds >= 0")
+    if not isinstance(clock["timings"], list):
+        raise ValueError("clock/timings is not a list")
+    replay = state["replay"]
+    size, pos, data = replay["size"], replay["pos"], replay["data"]
+    if not (type(size) is int and type(pos) is int and 0 <= size <= capacity and 0 <= pos < capacity
+            and data.ndim == 3 and data.shape[1] == size):
+        raise ValueError(f"replay/size {size!r}, replay/pos {pos!r} and replay/data {tuple(data.shape)} do not fit "
+                         f"a replay of {capacity} rows")
+
+
+def _restore(state: dict, learner, replay, noise, streams, envs, selector, stats, clock, *, where: Path,
+             iterations: int) -> None:
+    """Load ``state`` (of ``where``) into the fresh objects, after checking that it has their
+    structure and that its clock lies within the schedule: a tampered or foreign state.pt is a
+    CheckpointError (one line), never a traceback or a loop that runs for ever."""
+    fresh = _state(learner, replay, noise, streams, envs, selector, stats, clock)
+    try:
+        _check_like(state, fresh, "")
+        _check_clock_and_replay(state, iterations, replay.capacity)
+        _load(state, learner, replay, noise, streams, envs, selector, stats, clock)
+    except (ValueError, TypeError, KeyError, IndexError, RuntimeError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise CheckpointError(f"{where}: does not fit this run (tampered, or of another config): {first}") from None
+
+
+def _load(state: dict, learner, replay, noise, streams, envs, selector, stats, clock) -> None:
     learner.load_state_dict(state["learner"])
     replay.load_state_dict(state["replay"])
     selector.load_state_dict(state["selector"])

@@ -28,7 +28,8 @@ from typing import Any
 from runtime.atomic import write_text_atomic
 from runtime.data.split import Split
 from runtime.metrics import METRIC_KEYS, TARGET_GAP_KEYS
-from train.checkpoint import load_checkpoint, save_atomic
+from runtime.data.budget import RowBudget
+from train.checkpoint import CheckpointError, load_checkpoint, save_atomic
 from train.config import dumps
 from train.population import Population
 
@@ -71,7 +72,21 @@ class RunFolder:
 
     @staticmethod
     def read_population(run_dir: str | Path) -> Population:
-        return Population.from_json(json.loads((Path(run_dir) / POPULATION_FILE).read_text(encoding="utf-8")))
+        """The population of a run folder to resume; CheckpointError (one line) for a file that is
+        not one, or that asks for replay memories over the row budget (``runtime.data.budget``:
+        all agents' rows together) before anything is allocated."""
+        path = Path(run_dir) / POPULATION_FILE
+        try:
+            population = Population.from_json(json.loads(path.read_text(encoding="utf-8")))
+        except (ValueError, TypeError, KeyError, AttributeError) as exc:  # JSONDecodeError is a ValueError
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise CheckpointError(f"{path}: not a population of this trainer: {first}") from None
+        try:
+            budget = RowBudget.of(None)
+            budget.take(sum(c.replay_size for c in population.configs), str(path), "its replay memories need")
+        except ValueError as exc:
+            raise CheckpointError(str(exc)) from None
+        return population
 
     def write_start(self, split: Split, run_info: dict[str, Any]) -> None:
         """population.json, config.json, split.json, run.json of the run and of every agent."""

@@ -262,11 +262,14 @@ class OnnxPolicy(ControllerBase):
         one[0, 0] = spacing_m
         one[0, 1] = follower_speed_mps
         one[0, 2] = relative_speed_mps
+        options = self._run_options
         try:
-            self._run_bound(self._binding, self._run_options)
+            self._run_bound(self._binding, options)
         except Exception:
-            self._run_options.terminate = False  # an interrupted call ends here; the next one runs
+            options.terminate = False  # an interrupted call ends here; the next one runs
             raise
+        if options.terminate:  # the interrupt came as the call finished: it must not stop the next one
+            options.terminate = False
         return float(self._one_out[0, 0])
 
     def interrupt(self) -> None:
@@ -274,7 +277,8 @@ class OnnxPolicy(ControllerBase):
         started yet (it raises there), as soon as onnxruntime next checks (between nodes, and
         between iterations of a ``Loop``): the runtime loop abandons a call at its deadline and
         stops it so. One flag, never swapped, so an interrupt cannot miss a call that is just
-        starting; one that comes after its call ended makes the next call raise instead."""
+        starting; a call that ends normally clears it (only an interrupt in the instant between
+        its end and that check makes the next call raise instead)."""
         self._run_options.terminate = True
 
     # --- provenance ---------------------------------------------------------------------

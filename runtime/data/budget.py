@@ -23,8 +23,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 MAX_ROWS_DEFAULT = 10_000_000
-"""Ten million steps: 11.6 days of driving at 10 Hz, about 65 times the published NGSIM events
-(152,000 steps), and 320 MB as float64 matrices (a few times that while loading)."""
+"""Ten million steps: 11.6 days of driving at 10 Hz, about 75 times the published NGSIM events
+(134,072 distinct steps), and 320 MB as float64 matrices (a few times that while loading)."""
 MAX_ROWS_ENV = "CF_MAX_ROWS"
 """The environment variable that sets the default limit of every command."""
 VALUES_PER_ROW = 4
