@@ -319,3 +319,17 @@ def test_real_training_run_exports_with_matching_metrics(tmp_path):
     ours, trainer = p.metadata_json("test_metrics"), p.metadata_json("trainer_test_metrics")
     for key in ("collisions", "min_ttc_below_5s_share", "mean_step_reward", "headway_1_2s_share"):
         assert ours[key] == pytest.approx(trainer[key], abs=1e-4), key
+
+
+def test_a_model_refused_on_load_is_named_by_its_output_and_checkpoint(tmp_path, capsys, monkeypatch):
+    """The checks run on a temporary candidate beside --out; an error names --out and the checkpoint."""
+    import runtime.controllers.onnx_policy as onnx_policy
+
+    ckpt = tmp_path / "best.pt"
+    make_checkpoint(ckpt, seed=4)
+    monkeypatch.setattr(onnx_policy, "DT_MAX_S", 0.01)  # the exported dt_s (0.1 s) is now out of range
+    out = tmp_path / "m.onnx"
+    assert export.main(["--checkpoint", str(ckpt), "--out", str(out), "--no-eval", "--random-states", "1000"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"--out {out} (exported from {ckpt})" in err[0] and ".tmp" not in err[0]
+    assert not out.exists()

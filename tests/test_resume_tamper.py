@@ -29,7 +29,16 @@ def finished_run(ngsim_events, tmp_path_factory):
     return pop, events, out
 
 
-def _first_tensor_key(tree: dict, at: str = "") -> tuple[dict, str]:
+def _copy(run, to):
+    """The run folder's own files (state.pt, population.json, ...) copied to ``to``."""
+    to.mkdir()
+    for f in run.iterdir():
+        if f.is_file():
+            (to / f.name).write_bytes(f.read_bytes())
+    return to
+
+
+def _first_tensor_key(tree: dict) -> tuple[dict, str] | None:
     for key, value in tree.items():
         if isinstance(value, torch.Tensor):
             return tree, key
@@ -63,11 +72,7 @@ def _tamper_negative_clock(state):
                                             (_tamper_negative_clock, "clock/start")])
 def test_a_tampered_state_is_one_line(finished_run, tmp_path, tamper, words):
     pop, events, out = finished_run
-    run = tmp_path / "copy"
-    run.mkdir()
-    for f in out.iterdir():
-        if f.is_file():
-            (run / f.name).write_bytes(f.read_bytes())
+    run = _copy(out, tmp_path / "copy")
     state = checkpoint.load_checkpoint(run / "state.pt")
     tamper(state)
     checkpoint.save_atomic(state, run / "state.pt")
@@ -76,12 +81,7 @@ def test_a_tampered_state_is_one_line(finished_run, tmp_path, tamper, words):
 
 
 def test_cf_train_refuses_a_population_asking_for_a_huge_replay(finished_run, tmp_path, capsys):
-    _, _, out = finished_run
-    run = tmp_path / "copy"
-    run.mkdir()
-    for f in out.iterdir():
-        if f.is_file():
-            (run / f.name).write_bytes(f.read_bytes())
+    run = _copy(finished_run[2], tmp_path / "copy")
     body = json.loads((run / "population.json").read_text())
     body["agents"][0]["config"]["replay_size"] = 10**12
     (run / "population.json").write_text(json.dumps(body))

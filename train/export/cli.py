@@ -186,8 +186,10 @@ def export(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
             candidate.write_bytes(model.SerializeToString())
             try:
                 return OnnxPolicy(candidate)
-            except PolicyLoadError as exc:
-                raise ExportError(str(exc)) from None
+            except PolicyLoadError as exc:  # about the model made from the input, not the temporary name
+                source = args.checkpoint if args.checkpoint is not None else args.from_onnx
+                raise ExportError(str(exc).replace(str(candidate), f"--out {args.out} (exported from {source})")) \
+                    from None
 
         policy = build_and_load(meta)  # the weights do not depend on the metadata: parity on a first write
         parity = _parity(args, weights.to_actor(), candidate, events)
