@@ -141,3 +141,20 @@ def sigint_as_at_a_terminal() -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@pytest.fixture(scope="session")
+def need_tools():
+    """``need_tools("qemu-system-arm", ...)``: skip (one line) without the tools, fail under CI=true,
+    where .ci/run must have installed them."""
+    import shutil
+
+    def check(*tools: str) -> None:
+        missing = [t for t in tools if shutil.which(t) is None]
+        if missing:
+            msg = f"not installed: {', '.join(missing)} (bash .ci/run installs them)"
+            if os.environ.get("CI", "").lower() == "true":
+                pytest.fail(msg)
+            pytest.skip(msg)
+
+    return check
