@@ -160,3 +160,21 @@ def test_cli_json_and_timeout(firmware, tmp_path, capsys):
 def test_decision_frame_bits():
     d = link.decode_decision(struct.pack("<fBBBB", -2.5, 1, 17, 0, 1))
     assert d.accel_mps2 == -2.5 and d.mode == 1 and d.reason == 17 and d.fresh and not d.policy_ran
+
+
+def test_cycles_estimate_traces_the_same_instructions(firmware, device, need_tools):
+    need_tools("arm-none-eabi-objdump")
+    from interfaces.pil.cost import charge, estimate_cycles
+
+    frames = [_frame(i, gap=25.0 - 0.1 * i) for i in range(5)]
+    est = estimate_cycles(firmware.elf, set(firmware.controller_functions), frames)
+    device.reset()
+    counted = [device.calibration.instructions(device.period(f).ticks) for f in frames]
+    # the trace counts the controller's own instructions; SysTick also the call's few
+    assert est.instructions_per_period == pytest.approx(sum(counted) / len(counted), abs=20)
+    assert 1.0 < est.cycles_per_instruction < 2.0
+    assert est.by_class["vdiv"] > 0 and est.by_class["branch taken"] > 0
+    assert charge("vdiv.f32", "s0, s1, s2", False) == ("vdiv", 14)
+    assert charge("push", "{r4, r5, r6, lr}", False) == ("load/store multiple", 5)
+    assert charge("vpush", "{d8-d10}", False) == ("load/store multiple", 4)
+    assert charge("bne.n", "80 <x>", True) == ("branch taken", 3)

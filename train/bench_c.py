@@ -16,6 +16,13 @@ Sizes: ``arm-none-eabi-gcc`` with ``M4_FLAGS``: flash = .text + .rodata + .data,
 ``-fcallgraph-info``), plus ``sizeof(cf_state)``, which the caller owns. Skipped with a
 one-line reason without the toolchain.
 
+On the target: the firmware of ``cf-pil`` (the same C on QEMU's mps2-an386, Cortex-M4F)
+drives the bundled scenarios closed loop, in lockstep with the Python runtime: instructions
+per step (SysTick under ``-icount``), the painted stack's high-water mark, the firmware's
+flash and RAM, and a cycles estimate (``interfaces.pil.cost``: the executed instructions of
+``PIL_TRACE_PERIODS`` periods, each charged its Cortex-M4 cycles). ``cf-pil`` gives the same
+figures over every NGSIM event. Skipped with a one-line reason without qemu-system-arm.
+
 The helpers (``build_m4``, ``m4_report``, ``call_graph``) are what the tests use too.
 """
 
@@ -44,6 +51,10 @@ M4_FLAGS = ("-mcpu=cortex-m4", "-mthumb", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard
 TARGET_STEP_P99_US = 1.0
 TARGET_FLASH_BYTES = 16 * 1024
 TARGET_RAM_BYTES = 2 * 1024
+TARGET_INSTRUCTIONS_MAX = 5000
+GOAL_INSTRUCTIONS_P50 = 1500
+PIL_TRACE_PERIODS = 40
+CORE_CLOCKS_MHZ = {"AN386 (QEMU's mps2-an386)": 25.0, "STM32F405 (netduinoplus2)": 168.0}
 
 HARNESS_C = r"""
 #define _POSIX_C_SOURCE 199309L
@@ -282,9 +293,43 @@ def run_benchmark(c_dir: Path, calls: int, batch: int, onnx_calls: int, rounds: 
             out.update(m4_report(build_m4(header.parent, t)))
         except ToolchainMissing as exc:
             out["m4_skipped"] = str(exc)
+    try:
+        out.update(pil_report(header.parent))
+    except (ToolchainMissing, RuntimeError, OSError) as exc:
+        out["pil_skipped"] = str(exc)
     out["onnx_over_c_step_p50"] = out["onnx_p50_us"] / out["c_step_p50_us"]
     out["onnx_over_c_step_p99"] = out["onnx_p99_us"] / out["c_step_p99_us"]
     return out
+
+
+def pil_report(c_dir: Path) -> dict[str, Any]:
+    """The firmware on the emulated Cortex-M4F: the bundled scenarios closed loop (PIL) and a cycles estimate."""
+    from interfaces.pil.cost import estimate_cycles
+    from interfaces.pil.device import QemuDevice, TwinDevice
+    from interfaces.pil.firmware import build_firmware
+    from interfaces.pil.loop import percentile, run_pil, sensor_frame
+    from interfaces.replay import ReplaySource
+    from runtime.scenarios import scenario_events
+
+    fw = build_firmware(c_dir)
+    events = scenario_events()
+    with QemuDevice(fw.elf) as dev:
+        res = run_pil(events, dev, TwinDevice(c_dir))
+        cal = dev.calibration
+    if res.device_error is not None:
+        raise RuntimeError(f"PIL: {res.device_error}")
+    insns = [cal.instructions(t) for t in res.ticks]
+    source = ReplaySource(events[0])
+    frames = [sensor_frame(source.read(), i) for i in range(PIL_TRACE_PERIODS)]  # the leader's row, held: steady
+    est = estimate_cycles(fw.elf, set(fw.controller_functions), frames)
+    return {"pil_steps": res.steps, "pil_mismatches": res.mismatches, "pil_max_abs_diff_mps2": res.max_abs_diff_mps2,
+            "pil_instructions_per_step_p50": percentile(insns, 50), "pil_instructions_per_step_max": max(insns),
+            "pil_stack_bytes_max": res.stack_bytes_max, "pil_flash_bytes": fw.flash_bytes,
+            "pil_ram_bytes": fw.ram_bytes, "pil_stack_reserved_bytes": fw.stack_reserved_bytes,
+            "pil_trace_periods": est.periods, "pil_trace_instructions_per_step": est.instructions_per_period,
+            "pil_cycles_per_step_estimate": est.cycles_per_period, "pil_cycles_per_instruction": est.cycles_per_instruction,
+            "pil_instruction_classes": est.by_class,
+            "pil_step_us_estimate": {k: est.cycles_per_period / mhz for k, mhz in CORE_CLOCKS_MHZ.items()}}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -328,6 +373,19 @@ def main(argv: list[str] | None = None) -> int:
               f"RAM {r['m4_ram_bytes']} B = static {r['m4_static_ram_bytes']} + worst stack {r['m4_worst_stack_bytes']} "
               f"(target <= {TARGET_RAM_BYTES}); the caller's cf_state {r['cf_state_bytes']} B; "
               f"double-precision helpers: {r['m4_double_helpers'] or 'none'}")
+    if "pil_skipped" in r:
+        print(f"Cortex-M4F in the loop skipped: {r['pil_skipped']}")
+    else:
+        at = ", ".join(f"{us:.1f} us at {k}" for k, us in r["pil_step_us_estimate"].items())
+        print(f"Cortex-M4F in the loop (cf-pil's firmware on QEMU mps2-an386, {r['pil_steps']} steps of the bundled "
+              f"scenarios, {r['pil_mismatches']} commands differing from Python): instructions per step p50 "
+              f"{r['pil_instructions_per_step_p50']:.0f}, max {r['pil_instructions_per_step_max']:.0f} (target max <= "
+              f"{TARGET_INSTRUCTIONS_MAX}: {'met' if r['pil_instructions_per_step_max'] <= TARGET_INSTRUCTIONS_MAX else 'NOT met'}; "
+              f"goal p50 <= {GOAL_INSTRUCTIONS_P50}: {'met' if r['pil_instructions_per_step_p50'] <= GOAL_INSTRUCTIONS_P50 else 'not met'}); "
+              f"stack high-water {r['pil_stack_bytes_max']} B; firmware flash {r['pil_flash_bytes']} B, RAM "
+              f"{r['pil_ram_bytes']} B (stack reserved {r['pil_stack_reserved_bytes']})")
+        print(f"cycles estimate: {r['pil_cycles_per_step_estimate']:.0f} per step ({r['pil_cycles_per_instruction']:.2f} "
+              f"per instruction; {r['pil_trace_periods']} traced periods, Cortex-M4 TRM timings, zero wait states): {at}")
     if args.json:
         write_json_atomic(args.json, r, indent=2)
     return 0

@@ -84,7 +84,8 @@ class QemuDevice:
 
     name = "qemu"
 
-    def __init__(self, elf: Path, timeout_s: float = DEFAULT_PERIOD_TIMEOUT_S) -> None:
+    def __init__(self, elf: Path, timeout_s: float = DEFAULT_PERIOD_TIMEOUT_S, extra_args: tuple[str, ...] | list[str] = ()
+                 ) -> None:
         import shutil
 
         if not shutil.which(QEMU):
@@ -92,7 +93,7 @@ class QemuDevice:
                               f"qemu-system-arm)")
         self.timeout_s = float(timeout_s)
         self.port = _free_port()
-        self.command = qemu_command(elf, self.port)
+        self.command = qemu_command(elf, self.port) + list(extra_args)
         self.proc = subprocess.Popen(self.command, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT)
         self.reader = link.FrameReader()

@@ -25,6 +25,7 @@ from runtime.controllers.c_policy import HEADER, SOURCE, cache_dir, source_files
 
 CC = "arm-none-eabi-gcc"
 SIZE = "arm-none-eabi-size"
+NM = "arm-none-eabi-nm"
 PICOLIBC_SPECS = "picolibc.specs"
 CPU_FLAGS = ("-mcpu=cortex-m4", "-mthumb", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard")
 """The Cortex-M4F of the AN386 image: single-precision FPU, hard-float calling convention."""
@@ -60,6 +61,8 @@ class Firmware:
     elf: Path
     sections: dict[str, int]
     """Section name -> size in bytes, from arm-none-eabi-size -A."""
+    controller_functions: frozenset[str] = frozenset()
+    """The functions of cf_controller.c (its object's text symbols): where the step's cost is counted."""
 
     @property
     def flash_bytes(self) -> int:
@@ -96,8 +99,9 @@ def build_firmware(c_dir: str | Path | None = None, out_dir: str | Path | None =
                                      " ".join(CPU_FLAGS + C_FLAGS + LINK_FLAGS).encode()])).hexdigest()[:32]
     where = Path(out_dir) if out_dir is not None else cache_dir().parent / "firmware" / key
     elf = where / "cf_pil.elf"
-    if elf.is_file():
-        return Firmware(elf, section_sizes(elf))
+    names = where / "controller_functions.txt"
+    if elf.is_file() and names.is_file():
+        return Firmware(elf, section_sizes(elf), frozenset(names.read_text().split()))
     where.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=where) as tmp:
         t = Path(tmp)
@@ -107,9 +111,16 @@ def build_firmware(c_dir: str | Path | None = None, out_dir: str | Path | None =
         cmd = [cc, *CPU_FLAGS, *C_FLAGS, f"--specs={PICOLIBC_SPECS}", *LINK_FLAGS, "-T", str(fw / LINKER_SCRIPT),
                "-I", str(t), "-I", str(fw), str(t / SOURCE), *(str(fw / f) for f in FIRMWARE_SOURCES),
                "-o", str(t / elf.name)]
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-        if out.returncode != 0:
-            first = (out.stderr.strip().splitlines() or ["(no message)"])[0]
-            raise FirmwareBuildError(f"the PIL firmware does not build: {first}")
+        obj = t / "cf_controller.o"
+        for step in (cmd, [cc, *CPU_FLAGS, *C_FLAGS, "-I", str(t), "-c", str(t / SOURCE), "-o", str(obj)]):
+            out = subprocess.run(step, capture_output=True, text=True, timeout=300)
+            if out.returncode != 0:
+                first = (out.stderr.strip().splitlines() or ["(no message)"])[0]
+                raise FirmwareBuildError(f"the PIL firmware does not build: {first}")
+        nm = subprocess.run([require(NM), "--defined-only", str(obj)], capture_output=True, text=True, timeout=60,
+                            check=True).stdout
+        functions = sorted(p[2] for p in (line.split() for line in nm.splitlines()) if len(p) == 3 and p[1] in "tT")
+        (t / names.name).write_text(" ".join(functions) + "\n")
+        os.replace(t / names.name, names)
         os.replace(t / elf.name, elf)
-    return Firmware(elf, section_sizes(elf))
+    return Firmware(elf, section_sizes(elf), frozenset(functions))
