@@ -6,6 +6,7 @@
     cf-bench runtime    the 10 Hz loop on the virtual CAN bus, jitter and compute time
     cf-bench memory     peak RSS of cf-calibrate and cf-eval with one 1e5-step event added
     cf-bench c          the generated C controller's step time beside onnxruntime, and its Cortex-M4 sizes
+    cf-bench fuzz       libFuzzer with AddressSanitizer and UBSan on the generated C controller's step
     cf-bench can-attacks  hostile CAN input against the CAN source, before/after any change
     cf-bench soak       hours of simulated driving over the CAN path, missed steps and memory
 """
@@ -25,6 +26,7 @@ SUBCOMMANDS = {
     "runtime": ("train.bench_runtime", "runtime loop: real-time jitter, compute time, overruns, replay steps/s"),
     "memory": ("train.bench_memory", "peak RSS of cf-calibrate and cf-eval, NGSIM events with and without a long one"),
     "c": ("train.bench_c", "generated C controller: step time inside C vs onnxruntime act_one, Cortex-M4 sizes"),
+    "fuzz": ("train.bench_fuzz", "libFuzzer + ASan + UBSan on the generated C controller's step, 10^7 inputs"),
     "can-attacks": ("train.bench_can_attacks", "hostile CAN input: queued, flooded, replayed frames, impossible losses"),
     "soak": ("train.bench_soak", "24 h of simulated driving over the CAN path: missed steps, memory growth"),
 }
