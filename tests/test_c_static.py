@@ -31,11 +31,13 @@ def test_misra_findings_are_the_documented_deviations(need_tools):
     assert {r: (c_checks.MISRA_CATEGORY[r], n) for r, n in found.items()} == documented
 
 
-def test_eva_proves_the_step_over_the_valid_ranges(need_tools):
+@pytest.mark.parametrize("any_bits", [False, True], ids=["valid_ranges", "any_bits"])
+def test_eva_proves_the_step(need_tools, any_bits):
+    """0 alarms and the bound proven; command_finite stays unknown (docs/embedded.md justifies it)."""
     need_tools("frama-c")
-    r = c_checks.eva()
+    r = c_checks.eva(any_bits=any_bits)
     assert r.alarms == 0, r.log[-3000:]
-    assert r.assertions["command_bounded"] == "valid", r.log[-3000:]
+    assert r.assertions == {"command_finite": "unknown", "command_bounded": "valid"}, r.log[-3000:]
 
 
 def test_short_fuzz_finds_nothing(need_tools, tmp_path):

@@ -42,6 +42,8 @@ EVA_FLAGS = ("-machdep", "x86_32", "-warn-special-float", "none", "-eva", "-eva-
 values, not alarms (the envelope's slack is +inf when no plan is known); the harness asserts
 that the command is finite."""
 EVA_ANY_BITS = "-DCF_EVA_ANY_BITS"
+REPORT_STATUS = {"Valid": "valid", "-": "unknown", "Alarm": "invalid", "Invalid": "invalid", "Dead": "dead"}
+"""The report plugin's status columns, in EVA's words."""
 
 
 def misra_findings(c_dir: str | Path | None = None) -> Counter[str]:
@@ -83,6 +85,6 @@ def eva(c_dir: str | Path | None = None, any_bits: bool = False, timeout_s: floa
         alarms = int(m.group(1))
     statuses = {}
     for name in re.findall(r"assert (\w+):", harness.read_text()):
-        st = re.search(rf"assertion '{name}' got (?:final )?status (\w+)", log)
-        statuses[name] = st.group(1) if st else "valid"
+        st = re.search(rf"^\[\s*([^\]]*?)\s*\] Assertion '{name}'", log, re.M)  # the report plugin's verdict
+        statuses[name] = REPORT_STATUS.get(st.group(1), st.group(1)) if st else "not reached"
     return EvaResult(alarms, statuses, log)
