@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from interfaces.pil.firmware import section_sizes
 from runtime.atomic import write_json_atomic
 from runtime.outputs import check_outputs
 
@@ -214,11 +215,7 @@ def build_m4(c_dir: Path, out_dir: Path) -> M4Build:
     run([cc, *M4_FLAGS, *STRICT_FLAGS, "-fstack-usage", "-fcallgraph-info=su", "-I", str(c_dir), "-c",
          str(c_dir / "cf_controller.c"), "-o", str(obj)], cwd=out_dir)
     ci = obj.with_suffix(".ci")
-    sections = {}
-    for line in run([size, "-A", str(obj)]).stdout.splitlines():
-        parts = line.split()
-        if len(parts) >= 2 and parts[0].startswith(".") and parts[1].isdigit():
-            sections[parts[0]] = int(parts[1])
+    sections = section_sizes(obj, size)
     symbols = [(p[-2], p[-1]) for p in (line.split() for line in run([nm, str(obj)]).stdout.splitlines()) if len(p) >= 2]
     probe = out_dir / "state_probe.c"
     probe.write_text('#include "cf_controller.h"\nconst char cf_state_probe[sizeof(cf_state)] = {0};\n')

@@ -77,8 +77,10 @@ class Firmware:
         return self.sections.get(".stack", 0)
 
 
-def section_sizes(elf: Path) -> dict[str, int]:
-    out = subprocess.run([require(SIZE), "-A", str(elf)], capture_output=True, text=True, timeout=60, check=True)
+def section_sizes(elf: Path, size: str | None = None) -> dict[str, int]:
+    """Section name -> bytes of an ELF or object file (``arm-none-eabi-size -A``)."""
+    out = subprocess.run([size or require(SIZE), "-A", str(elf)], capture_output=True, text=True, timeout=60,
+                         check=True)
     sizes: dict[str, int] = {}
     for line in out.stdout.splitlines():
         parts = line.split()
