@@ -178,3 +178,12 @@ def test_cycles_estimate_traces_the_same_instructions(firmware, device, need_too
     assert charge("push", "{r4, r5, r6, lr}", False) == ("load/store multiple", 5)
     assert charge("vpush", "{d8-d10}", False) == ("load/store multiple", 4)
     assert charge("bne.n", "80 <x>", True) == ("branch taken", 3)
+
+
+def test_control_frames(device):
+    """Options and resets over the link are the C API's answers."""
+    assert device.control(link.OP_SET_OPTION, 1, 0) == 0  # CF_OPTION_ENVELOPE off
+    assert device.control(link.OP_SET_OPTION, 9, 1) == 2  # an unknown option: CF_ERROR_OPTION
+    assert device.control(link.OP_SET_OPTION, 1, 1) == 0
+    assert device.control(link.OP_RESET) == 0
+    assert device.control(0x55) == 2
