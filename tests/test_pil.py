@@ -15,7 +15,7 @@ from interfaces.can_codec import SENSOR_MESSAGE, default_codec
 from interfaces.pil import link
 from interfaces.pil.cli import main as pil_main
 from interfaces.pil.device import QemuDevice, TwinDevice, command_of
-from interfaces.pil.firmware import build_firmware
+from interfaces.pil.firmware import PICOLIBC_SPECS, build_firmware, has_picolibc
 from interfaces.pil.loop import run_pil, sensor_frame
 from runtime.contracts import ControllerState, SensorReading
 from runtime.scenarios import scenario_events
@@ -27,6 +27,8 @@ MAX_INSTRUCTIONS_PER_STEP = 5000
 @pytest.fixture(scope="module")
 def firmware(need_tools):
     need_tools(*TOOLS)
+    if not has_picolibc():
+        need_tools("picolibc (" + PICOLIBC_SPECS + ")")  # reports it missing: skip, or fail under CI
     return build_firmware()
 
 

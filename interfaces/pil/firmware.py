@@ -89,10 +89,22 @@ def section_sizes(elf: Path, size: str | None = None) -> dict[str, int]:
     return sizes
 
 
+def has_picolibc(cc: str | None = None) -> bool:
+    """Whether the compiler finds picolibc's specs file (gcc prints the bare name when it does not)."""
+    cc = cc or shutil.which(CC)
+    if not cc:
+        return False
+    out = subprocess.run([cc, f"-print-file-name={PICOLIBC_SPECS}"], capture_output=True, text=True, timeout=30)
+    return out.stdout.strip() not in ("", PICOLIBC_SPECS)
+
+
 def build_firmware(c_dir: str | Path | None = None, out_dir: str | Path | None = None) -> Firmware:
     """The firmware ELF for the generated C in ``c_dir`` (the shipped model's by default)."""
     header, source = source_files(c_dir)
     cc = require(CC)
+    if not has_picolibc(cc):
+        raise FirmwareBuildError(f"{PICOLIBC_SPECS} not found: install picolibc-arm-none-eabi (Debian/Ubuntu: apt-get "
+                                 f"install picolibc-arm-none-eabi)")
     fw = firmware_dir()
     frames = frames_header().encode()
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
