@@ -57,10 +57,12 @@ def fuzz(c_dir: str | Path | None, runs: int, max_len: int, seed: int, work: Pat
     corpus = work / "corpus"
     corpus.mkdir(exist_ok=True)
     t0 = time.perf_counter()
-    res = subprocess.run([str(exe), f"-runs={runs}", f"-max_len={max_len}", f"-seed={seed}", "-print_final_stats=1",
-                          f"-artifact_prefix={work}/", str(corpus)], capture_output=True, text=True)
+    log_path = work / "fuzz.log"  # libFuzzer's progress lines, readable while it runs
+    with open(log_path, "w") as log_file:
+        res = subprocess.run([str(exe), f"-runs={runs}", f"-max_len={max_len}", f"-seed={seed}", "-print_final_stats=1",
+                              f"-artifact_prefix={work}/", str(corpus)], stdout=log_file, stderr=subprocess.STDOUT)
     wall = time.perf_counter() - t0
-    log = res.stdout + res.stderr
+    log = log_path.read_text(errors="replace")
     done = re.search(r"Done (\d+) runs in (\d+) second", log)
     cov = re.findall(r"cov: (\d+)", log)
     findings = sorted(str(p) for p in work.glob("crash-*")) + sorted(str(p) for p in work.glob("leak-*"))
@@ -78,8 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-len", type=int, default=256, help="longest input in bytes (default 256: 15 periods)")
     p.add_argument("--seed", type=int, default=1, help="libFuzzer's seed (default 1)")
     p.add_argument("--c-dir", type=Path, default=None, help="the generated C (default: runtime/assets/c)")
-    p.add_argument("--work-dir", type=Path, default=None, help="keep the corpus and findings here (default: a "
-                                                                "temporary folder, kept only on a finding)")
+    p.add_argument("--work-dir", type=Path, default=None, help="keep the corpus, findings and libFuzzer's log "
+                                                                "(fuzz.log) here (default: a temporary folder, kept "
+                                                                "only on a finding)")
     p.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     args = p.parse_args(argv)
     if args.runs < 1 or args.max_len < 17:
