@@ -31,8 +31,9 @@ ICOUNT_SHIFT = 7
 """-icount shift: 128 ns of virtual time per instruction; at the board's 25 MHz core clock that is
 3.2 SysTick ticks per instruction, fine enough for a count within one instruction."""
 BOOT_TIMEOUT_S = 30.0
-DEFAULT_PERIOD_TIMEOUT_S = 2.0
-"""Wall-clock seconds the host waits for the firmware's answer to one period."""
+DEFAULT_PERIOD_TIMEOUT_S = 10.0
+"""Wall-clock seconds the host waits for the firmware's answer to one period: the emulator's wall time, not the
+target's (a period takes 3-20 ms on a loaded 2-core machine; 2 s was once exceeded under a load of 15)."""
 
 
 class DeviceError(RuntimeError):
