@@ -314,3 +314,29 @@ def test_impossible_loss_counts_are_rejected_with_their_own_reason():
     (r,) = feed(chk, sensor(9), rx_time_s=100.9)
     assert r.ok and r.lost == 2
     assert (chk.counts.impossible_loss, chk.counts.frames_lost) == (1, 2)
+
+
+@pytest.mark.parametrize("periods", [1, 2, 5, 11])
+def test_the_loss_allowance_is_exactly_the_periods_passed(periods):
+    """At the allowance's boundary, one frame per period: ``periods`` periods after the last
+    trusted frame, a counter that claims ``periods`` frames lost is accepted, one that claims
+    one more is ``impossible_loss``."""
+    for lost, status in ((periods, cc.OK), (periods + 1, cc.IMPOSSIBLE_LOSS)):
+        chk = cc.RxChecker(period_s=0.1)
+        feed(chk, sensor(0))
+        for _ in range(periods - 1):
+            feed(chk)
+        (r,) = feed(chk, sensor((lost + 1) % 16))
+        assert r.status == status, (periods, lost)
+        assert (r.lost, chk.counts.frames_lost) == ((lost, lost) if status == cc.OK else (0, 0))
+
+
+@pytest.mark.parametrize("periods_of_time", [2, 4])
+def test_the_loss_allowance_counts_periods_of_receive_time(periods_of_time):
+    """A reader that ran one period while ``periods_of_time`` periods of receive time passed
+    (it lagged): the allowance is the receive time's periods, to the frame."""
+    for lost, status in ((periods_of_time, cc.OK), (periods_of_time + 1, cc.IMPOSSIBLE_LOSS)):
+        chk = cc.RxChecker(period_s=0.1)
+        feed(chk, sensor(0), rx_time_s=100.0)
+        (r,) = feed(chk, sensor(lost + 1), rx_time_s=100.0 + 0.1 * periods_of_time)
+        assert r.status == status, (periods_of_time, lost)

@@ -230,6 +230,23 @@ def test_a_frame_that_waited_in_a_queue_is_not_fresh():
         assert r.fresh and r.spacing_m == 32.0 and src.counts.frames_lost == 0
 
 
+def test_a_counter_jump_is_a_loss_up_to_one_frame_per_period_and_an_intrusion_beyond():
+    """On the bus, one frame per read: after ``n`` reads without a frame, the next frame may
+    claim ``n + 1`` frames lost (each period's frame, and the one of the period it arrives in);
+    one more is a frame no single sender at one frame per period can have sent."""
+    for silent_reads, jump, fault in ((3, 5, None), (3, 6, "impossible_loss")):
+        ch = channel()
+        with can.Bus(channel=ch, interface="virtual") as sender, CanSource(ch, "virtual") as src:
+            sender.send(sensor_msg(30.0, counter=0))
+            assert src.read().fresh
+            for _ in range(silent_reads):
+                assert not src.read().fresh
+            sender.send(sensor_msg(31.0, counter=jump))
+            r = src.read()
+            assert (r.fresh, r.fault) == (fault is None, fault), jump
+            assert src.counts.frames_lost == (jump - 1 if fault is None else 0)
+
+
 def test_a_flood_above_the_drain_limit_never_yields_old_data_as_fresh():
     """5,000 garbage frames, then one valid frame: the drain limit (1,000 frames per read, and
     the one that shows more are waiting) holds it back for four periods; when it comes out it

@@ -66,6 +66,19 @@ def test_collision_override_flag_reaches_the_supervisor(tmp_path, events_csv):
     assert s["collision_override"] is True
 
 
+def test_collision_override_flag_brakes_when_the_follower_cannot_stop(tmp_path, event_from_leader):
+    """The flag's behaviour, not its echo: a follower at 25 m/s, 40 m behind a 15 m/s leader cannot
+    stop behind it if both brake now; with --collision-override the supervisor overrides the
+    controller with full braking, without it the controller's command goes out (the envelope is
+    off, so it does not brake instead)."""
+    closing = write_tidy([event_from_leader(np.full(30, 15.0), 25.0, 40.0)], tmp_path / "closing.csv")
+    argv = ("--events", str(closing), "--controller", "idm", "--envelope", "off", "--no-rerun")
+    on = run_json(tmp_path, *argv, "--collision-override")
+    off = run_json(tmp_path, *argv)
+    assert on["interventions"].get("collision_override", 0) >= 1 and on["override_steps"] >= 1
+    assert "collision_override" not in off["interventions"] and off["override_steps"] == 0
+
+
 @pytest.mark.parametrize("argv, needle", [
     (["--events", "/nonexistent/x.csv"], "--events"),
     (["--event", "7"], "--event: index 7 out of range"),
