@@ -225,6 +225,64 @@ def test_refuses_newobj_and_damaged_files(tmp_path):
     assert not (tmp_path / "PWNED").exists()
 
 
+class _PersistentRef:
+    """Pickles as a persistent id (PERSID), which no array of numbers carries."""
+
+
+def _persistent_pickle(obj: object) -> bytes:
+    import io
+
+    class P(pickle.Pickler):
+        def persistent_id(self, o):
+            return "ref" if isinstance(o, _PersistentRef) else None
+
+    buf = io.BytesIO()
+    P(buf, protocol=3).dump(obj)
+    return buf.getvalue()
+
+
+def test_refuses_each_way_a_pickle_strays_from_numpy_own(tmp_path):
+    """Every refusal of the loader's checks, each with the reason it names."""
+    arr = _RECONSTRUCT
+
+    def state(shape, dt, data):
+        return _Reduce(arr, (np.ndarray, (0,), b"b"), (1, shape, dt, False, data))
+
+    cases = {
+        "dtype_spec": (_Reduce(np.dtype, (8, False, True)), "not a plain dtype"),
+        "dtype_name": (_Reduce(np.dtype, ("no-such-type", False, True)), "is not a numpy dtype"),
+        "dtype_kind": (_Reduce(np.dtype, ("U4", False, True)), "not one of real numbers"),
+        "state_tuple": (_Reduce(arr, (np.ndarray, (0,), b"b"), [1, 2]), "is not numpy's"),
+        "state_version": (_Reduce(arr, (np.ndarray, (0,), b"b"), (2, (1,), np.dtype("f8"), False, bytes(8))),
+                          "is not numpy's"),
+        "state_shape": (state((-1,), np.dtype("f8"), b""), "not a tuple of sizes"),
+        "object_count": (state((2,), np.dtype(object), [_event()]), "does not hold 2 elements"),
+        "dtype_state": (_Reduce(np.dtype, ("f8", False, True), (3, "<", None, None, None, -1, -1, 0, 1)),
+                        "would change more than its byte order"),
+    }
+    for name, (obj, needle) in cases.items():
+        _refused(_npy_with_pickle(tmp_path / f"{name}.npy", obj), needle)
+    for name, body, needle in (
+            ("persistent", _persistent_pickle([_PersistentRef()]), "never do"),  # PERSID is refused as an opcode
+            # GLOBAL numpy.ndarray, EMPTY_DICT, BUILD: a state set on the ndarray token itself
+            ("build_token", b"\x80\x02cnumpy\nndarray\n}b.", "sets the state of a _NdarrayToken")):
+        path = tmp_path / f"{name}.npy"
+        with open(path, "wb") as f:
+            np.lib.format.write_array_header_1_0(f, {"descr": "|O", "fortran_order": False, "shape": (1,)})
+            f.write(body)
+        _refused(path, needle)
+
+
+def test_refuses_a_pickle_that_is_not_the_array_its_header_announces(tmp_path):
+    two = _object_array_state([_event(), _event()])
+    _refused(_npy_with_pickle(tmp_path / "shape.npy", two, shape=(3,)), "not the object array of shape (3,)")
+    _refused(_npy_with_pickle(tmp_path / "dtype.npy", np.dtype("f8")), "not the object array")
+    numeric = tmp_path / "numeric.npy"
+    np.save(numeric, np.zeros((4, 4)))
+    numeric.write_bytes(numeric.read_bytes()[:-16])  # the header promises 128 bytes of data
+    _refused(numeric, "not a readable .npy file")
+
+
 def test_refusal_is_an_event_data_error(tmp_path):
     path = write_payload(tmp_path / "p.npy", tmp_path / "PWNED")
     with pytest.raises(EventDataError, match=r"p\.npy: refused"):
