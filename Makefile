@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 BASE_STAMP := $(VENV)/.installed-base
 DEV_STAMP  := $(VENV)/.installed-dev
 
-.PHONY: run test data train eval bench sweep-tiny soak clean
+.PHONY: run test data train eval bench mutation sweep-tiny soak clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -31,8 +31,11 @@ run: $(BASE_STAMP)
 	-$(BIN)/cf-data download
 	$(BIN)/cf-runtime --source replay --json runs/runtime.json
 
+# The suite under coverage, its subprocesses included; then the floors (docs/testing.md).
 test: $(DEV_STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m coverage erase
+	$(BIN)/python -m coverage run -m pytest -q
+	$(BIN)/python -m coverage combine -q && $(BIN)/python tests/coverage_floor.py
 
 data: $(BASE_STAMP)
 	$(BIN)/cf-data download
@@ -59,6 +62,10 @@ bench: $(DEV_STAMP)
 	$(BIN)/cf-bench memory --json runs/bench_memory.json
 	$(BIN)/cf-bench c --json runs/bench_c.json
 
+# Mutants of the safety core against each module's own tests; lists every survivor (docs/testing.md).
+mutation: $(DEV_STAMP)
+	nice $(BIN)/cf-bench mutation --json runs/bench_mutation.json
+
 # One hour of simulated driving over the CAN path, as fast as possible (36,000 steps, about
 # half a minute): exits non-zero on a missed step or more than 1 MiB of memory growth after
 # warm-up. `cf-bench soak` without --steps drives 24 h (864,000 steps).
@@ -66,4 +73,4 @@ soak: $(BASE_STAMP)
 	$(BIN)/cf-bench soak --steps 36000 --json runs/soak.json
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis
+	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis .coverage .coverage.*

@@ -152,3 +152,47 @@ def test_command_always_finite_and_bounded(seq, override, envelope):
             assert envelope and (d.reason in ("envelope_emergency", "envelope_release")
                                  or d.state == ControllerState.FALLBACK)
         assert (d.state == ControllerState.FALLBACK) == (obs is None or not math.isfinite(raw))
+
+
+@pytest.mark.parametrize("reading", [
+    SensorReading(0.0, 20.0, 0.0),  # a gap of 0 m is a collision, not a sensor error
+    SensorReading(30.0, 0.0, 0.0),  # standing still
+    SensorReading(100.0, 20.0, 0.0),  # a gap beyond the speed's limit, within the spacing's
+    SensorReading(30.0, 60.0, 0.0),  # a speed beyond the relative speed's limit, within its own
+    SensorReading(250.0, 70.0, -50.0),
+    SensorReading(250.0, 20.0, 50.0),
+])
+def test_input_limits_are_inclusive_and_each_checks_its_own_quantity(reading):
+    obs, d = step(Supervisor(SupervisorConfig(envelope=OFF)), reading, 0.25)  # (the envelope would brake on some)
+    assert obs is not None and d.reason is None and d.accel_mps2 == 0.25
+
+
+@pytest.mark.parametrize("reading, reason", [
+    (SensorReading(-1e-3, 20.0, 0.0), "negative_gap"),
+    (SensorReading(30.0, -1e-3, 0.0), "negative_speed"),
+    (SensorReading(250.01, 20.0, 0.0), "out_of_range"),
+    (SensorReading(30.0, 70.01, 0.0), "out_of_range"),
+    (SensorReading(30.0, 20.0, 50.01), "out_of_range"),
+])
+def test_input_just_past_a_limit_is_refused(reading, reason):
+    assert step(Supervisor(), reading)[1].reason == reason
+
+
+def test_a_new_supervisor_counts_from_zero_and_ramps_from_zero():
+    sup = Supervisor()
+    assert (sup.fallback_entries, sup.fallback_steps, sup.override_steps, sup.envelope_steps) == (0, 0, 0, 0)
+    assert not sup.interventions
+    # a fault in the very first period: the ramp starts from 0 m/s^2 (nothing was sent yet)
+    d = step(sup, SensorReading(math.nan, 20.0, 0.0))[1]
+    assert d.accel_mps2 == pytest.approx(-0.5)
+    sup.reset()
+    assert step(sup, SensorReading(math.nan, 20.0, 0.0))[1].accel_mps2 == pytest.approx(-0.5)
+
+
+def test_recovery_counts_the_valid_frames_before_a_policy_fault():
+    """Recovery needs ``recovery_frames`` valid frames in a row; a fallback for a non-finite
+    command keeps the streak of valid frames it arrived on."""
+    sup = Supervisor()
+    assert step(sup, GOOD, math.nan)[1].reason == "policy_nonfinite"  # frame 1 of the streak
+    states = [step(sup, GOOD, 0.5)[1].state for _ in range(3)]
+    assert states == [ControllerState.FALLBACK, ControllerState.ACTIVE, ControllerState.ACTIVE]

@@ -1,4 +1,4 @@
-"""`cf-bench`: benchmarks that print figures and ratios (never run by the test suite).
+"""`cf-bench`: benchmarks that print figures and ratios (the test suite runs each only in a tiny configuration).
 
     cf-bench train      the population trainer (K = 1, 16, 64) against Stable-Baselines3, env steps/s
     cf-bench quality    the learned controllers against the bars and the goal (classical controllers)
@@ -8,6 +8,7 @@
     cf-bench c          the generated C controller's step time beside onnxruntime, and its Cortex-M4 sizes
     cf-bench can-attacks  hostile CAN input against the CAN source, before/after any change
     cf-bench soak       hours of simulated driving over the CAN path, missed steps and memory
+    cf-bench mutation   mutants of the safety core against each module's own tests, surviving mutants
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ SUBCOMMANDS = {
     "c": ("train.bench_c", "generated C controller: step time inside C vs onnxruntime act_one, Cortex-M4 sizes"),
     "can-attacks": ("train.bench_can_attacks", "hostile CAN input: queued, flooded, replayed frames, impossible losses"),
     "soak": ("train.bench_soak", "24 h of simulated driving over the CAN path: missed steps, memory growth"),
+    "mutation": ("train.bench_mutation", "mutants of the safety core against each module's own tests: survivors"),
 }
 
 
