@@ -113,7 +113,9 @@ def test_collision_override_is_off_by_default_and_brakes_when_on():
     assert step(on, SensorReading(60.0, 20.0, 0.0), 0.2)[1].state == ControllerState.ACTIVE
 
 
-@pytest.mark.parametrize("speed_mps, rel_mps", [(20.0, 0.0), (30.0, -4.0), (10.0, -2.0)])
+@pytest.mark.parametrize("speed_mps, rel_mps", [(20.0, 0.0), (30.0, -4.0), (10.0, -2.0),
+                                               (10.0, -9.1),  # a leader at 0.9 m/s: not yet stopped
+                                               (10.0, -12.0)])  # a leader speed below 0 counts as 0
 def test_collision_override_boundary_holds_the_reaction_distance(speed_mps, rel_mps):
     """gap + v_l^2 / (2 b) >= v_f tau + v_f^2 / (2 b) + s_min, at its boundary: the gap the rule
     needs includes the v_f * tau driven during the reaction time (a hand computation of it)."""
@@ -123,13 +125,20 @@ def test_collision_override_boundary_holds_the_reaction_distance(speed_mps, rel_
     v_l = max(speed_mps + rel_mps, 0.0)
     boundary_gap_m = speed_mps * tau + (speed_mps ** 2 - v_l ** 2) / (2 * b) + s_min
     assert speed_mps * tau >= 1.0  # the reaction term is far above the float32 rounding of the boundary
-    for margin_m in (0.25, 0.5 * speed_mps * tau):
+    for margin_m in (0.05, 0.5 * speed_mps * tau):
         assert on.stopping_distance_violated((boundary_gap_m - margin_m, speed_mps, rel_mps))
         assert not on.stopping_distance_violated((boundary_gap_m + margin_m, speed_mps, rel_mps))
-    d = step(on, SensorReading(boundary_gap_m - 0.25, speed_mps, rel_mps), 1.0)[1]
+    d = step(on, SensorReading(boundary_gap_m - 0.05, speed_mps, rel_mps), 1.0)[1]
     assert d.reason == "collision_override" and d.accel_mps2 == -3.0
-    d = step(Supervisor(cfg), SensorReading(boundary_gap_m + 0.25, speed_mps, rel_mps), 1.0)[1]
+    d = step(Supervisor(cfg), SensorReading(boundary_gap_m + 0.05, speed_mps, rel_mps), 1.0)[1]
     assert d.reason is None and d.accel_mps2 == 1.0
+
+
+def test_collision_override_exactly_on_its_boundary_is_no_violation():
+    """Both cars standing, exactly the minimum gap between them: the rule holds with equality."""
+    on = Supervisor(SupervisorConfig(collision_override=True, envelope=OFF))
+    assert not on.stopping_distance_violated((2.0, 0.0, 0.0))
+    assert on.stopping_distance_violated((1.999, 0.0, 0.0))
 
 
 finite_or_not = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-100, 300))

@@ -90,6 +90,10 @@ EQUIVALENT: dict[str, str] = {
     "supervisor Supervisor.reset: self._periods_without_valid = 0 :: `0` -> `1`":
         "read only while a last valid observation exists, and set to 0 whenever one is stored; after reset "
         "there is none, so the input is stale either way",
+    "supervisor Supervisor.stopping_distance_violated: if v_l < 0.0: :: `<` -> `<=` (1)":
+        "a leader speed of exactly 0 is set to 0",
+    "supervisor Supervisor._ramp: if F32(prev) <= target: :: `<=` -> `<` (1)":
+        "at prev == target the ramp's max(target, prev - jerk * dt) is target, i.e. prev again",
 }
 """Surviving mutants that change no behaviour, by :attr:`Mutant.key`, each with the reason
 (docs/testing.md lists them). Every key must still name a mutant (tests/test_bench_mutation.py)."""
