@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from runtime.contracts import ControllerState, SensorReading
+from runtime.contracts import ControllerState, InputVerdict, SensorReading
 from runtime.envelope import OFF
 from runtime.supervisor import Supervisor, SupervisorConfig
 
@@ -205,3 +205,14 @@ def test_recovery_counts_the_valid_frames_before_a_policy_fault():
     assert step(sup, GOOD, math.nan)[1].reason == "policy_nonfinite"  # frame 1 of the streak
     states = [step(sup, GOOD, 0.5)[1].state for _ in range(3)]
     assert states == [ControllerState.FALLBACK, ControllerState.ACTIVE, ControllerState.ACTIVE]
+
+
+def test_a_missed_deadline_counts_only_for_a_command_the_controller_gave():
+    sup = Supervisor()
+    d = sup.decide(0.5, sup.check_input(GOOD), deadline_missed=True)
+    assert (d.reason, d.state) == ("controller_deadline", ControllerState.FALLBACK)
+    # the input's own verdict stays the reason, with or without a late command
+    assert sup.decide(0.5, InputVerdict(None, "stale"), deadline_missed=True).reason == "stale"
+    # nothing was computed (recovering): no deadline to miss
+    assert sup.decide(None, InputVerdict(None, None), deadline_missed=True).reason is None
+    assert sup.interventions == {"controller_deadline": 1, "stale": 1}
