@@ -216,3 +216,10 @@ def test_a_missed_deadline_counts_only_for_a_command_the_controller_gave():
     # nothing was computed (recovering): no deadline to miss
     assert sup.decide(None, InputVerdict(None, None), deadline_missed=True).reason is None
     assert sup.interventions == {"controller_deadline": 1, "stale": 1}
+
+
+@pytest.mark.parametrize("raw, sent, reason", [(3.0, 3.0, None), (-3.0, -3.0, None), (3.5, 3.0, "clamp"),
+                                               (-7.0, -3.0, "clamp")])
+def test_the_command_bounds_are_inclusive_and_clamp_both_ways(raw, sent, reason):
+    d = step(Supervisor(SupervisorConfig(envelope=OFF)), GOOD, raw)[1]
+    assert (d.accel_mps2, d.reason, d.state) == (sent, reason, ControllerState.ACTIVE)
