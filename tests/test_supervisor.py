@@ -223,3 +223,10 @@ def test_a_missed_deadline_counts_only_for_a_command_the_controller_gave():
 def test_the_command_bounds_are_inclusive_and_clamp_both_ways(raw, sent, reason):
     d = step(Supervisor(SupervisorConfig(envelope=OFF)), GOOD, raw)[1]
     assert (d.accel_mps2, d.reason, d.state) == (sent, reason, ControllerState.ACTIVE)
+
+
+def test_the_envelope_limits_the_command_inside_the_supervisor():
+    sup = Supervisor()  # the envelope is on by default
+    d = step(sup, SensorReading(8.0, 25.0, -10.0), 1.0)[1]  # closing fast on a short gap
+    assert d.state == ControllerState.OVERRIDE and d.reason.startswith("envelope_") and d.accel_mps2 < -3.0
+    assert sup.envelope_steps == 1 and sup.interventions == {d.reason: 1}
