@@ -1,12 +1,12 @@
 """`cf-bench memory`: peak memory of cf-calibrate and cf-eval with one very long event added.
 
-    cf-bench memory [--steps 100000] [--controllers idm,human] [--json FILE]
+    cf-bench memory [--steps 100000] [--controllers idm,human] [--events FILE ...] [--json FILE]
 
 Issue 13, item 6: memory must grow with the data (the number of steps), not with
 events x longest event. The benchmark writes one synthetic event of ``--steps`` steps
 (a leader whose speed swings around 15 m/s, a follower that replays it 1.5 s later) as a
 numeric .npy, and runs each command twice as its own OS process: on the shared NGSIM
-events alone, and on them plus the long event. Each process's peak resident set size
+events (or the ``--events`` files) alone, and on them plus the long event. Each process's peak resident set size
 comes from the kernel (``os.wait4`` rusage ``ru_maxrss``), so the figures include the
 interpreter, numpy, scipy and onnxruntime: compare the two rows of a command, and the
 absolute figure against the 1 GiB goal.
@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=100_000, help="steps of the long event (default 100000)")
     p.add_argument("--controllers", default="idm,human", help="cf-eval --controllers (default idm,human)")
+    p.add_argument("--events", nargs="+", type=Path, metavar="FILE",
+                   help="the base events instead of the NGSIM files (any format cf-eval reads; a smoke test "
+                        "passes a few bundled scenarios with --steps 300)")
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the figures as JSON")
     return p
 
@@ -73,14 +76,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps < 2:
         print("cf-bench memory: --steps must be >= 2", file=sys.stderr)
         return 2
+    missing = [str(f) for f in args.events or () if not f.is_file()]
+    if missing:
+        print(f"cf-bench memory: --events: no such file: {missing[0]}", file=sys.stderr)
+        return 2
     check_outputs({"--json": args.json})
     from runtime.data.ngsim import require_event_files
 
     try:
-        files = [str(f) for f in require_event_files()]
+        files = [str(f) for f in (args.events or require_event_files())]
     except FileNotFoundError as exc:
         print(f"cf-bench memory: {exc}", file=sys.stderr)
         return 2
+    base = "NGSIM" if args.events is None else "--events"
     bin_dir = Path(sys.executable).parent
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -92,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
                         "--json", str(Path(tmp) / "eval.json"), "--events"],
         }
         for name, cmd in commands.items():
-            for label, extra in (("NGSIM", []), (f"NGSIM + {args.steps}-step event", [str(long_path)])):
+            for label, extra in ((base, []), (f"{base} + {args.steps}-step event", [str(long_path)])):
                 print(f"running {name} on {label} ...", file=sys.stderr, flush=True)
                 rc, peak = peak_rss_bytes([*cmd, *files, *extra])
                 rows.append({"command": name, "events": label, "exit": rc, "peak_rss_bytes": peak})

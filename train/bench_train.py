@@ -5,7 +5,7 @@ Both use Table I (lr 1e-3, gamma 0.99, batch 32, replay 7000, tau 0.001), OU noi
 step (SB3: train_freq=1, gradient_steps=1), on the same NGSIM training events and the same
 Gymnasium environment (``CarFollowing-v0``: SB3 drives ``gymnasium.make`` of it, the
 population its vector env), with torch on one thread for both. In one process the runs
-alternate SB3, K = 1, K = 16, K = 64, ``--repeats`` times; medians are reported.
+alternate SB3, K = 1, K = 16, K = 64 (``--populations``), ``--repeats`` times; medians are reported.
 
 * population K: ``train.loop.train`` with the ``paper`` preset and K seeds, one episode over
   the events; the figure is all agents' env steps over the learning loop's wall time
@@ -82,10 +82,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=3000,
                    help="environment steps per agent in each population run, and SB3's steps (default 3000)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="the population's device (default cpu)")
+    p.add_argument("--populations", type=int, nargs="+", default=list(POPULATIONS), metavar="K",
+                   help="population sizes to time (default " + " ".join(map(str, POPULATIONS))
+                        + "; a smoke test runs e.g. --steps 200 --repeats 1 --populations 1 2)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the figures to this JSON file")
     args = p.parse_args(argv)
-    if args.repeats < 1 or args.steps < 200:
-        print("cf-bench train: error: --repeats >= 1 and --steps >= 200 needed", file=sys.stderr)
+    if args.repeats < 1 or args.steps < 200 or min(args.populations) < 1:
+        print("cf-bench train: error: --repeats >= 1, --steps >= 200 and --populations >= 1 needed", file=sys.stderr)
         return 2
     check_outputs({"--json": args.json})
     try:
@@ -112,13 +115,14 @@ def main(argv: list[str] | None = None) -> int:
     train_events = _events_for(list(split.part(events, "train")), args.steps)
     validation, test = list(split.part(events, "validation"))[:4], list(split.part(events, "test"))[:4]
     sb3: list[float] = []
-    pops: dict[int, list[float]] = {k: [] for k in POPULATIONS}
+    populations = sorted(set(args.populations))
+    pops: dict[int, list[float]] = {k: [] for k in populations}
     for r in range(args.repeats):
         sb3.append(_sb3(train_events, args.steps, seed=r + 1))
-        for k in POPULATIONS:
+        for k in populations:
             pops[k].append(_population(k, train_events, validation, test, seed=r + 1, device=args.device))
         print(f"run {r + 1}/{args.repeats}: SB3 {sb3[-1]:.0f} steps/s; population "
-              + ", ".join(f"K={k} {pops[k][-1]:.0f}" for k in POPULATIONS) + " env steps/s", file=sys.stderr)
+              + ", ".join(f"K={k} {pops[k][-1]:.0f}" for k in populations) + " env steps/s", file=sys.stderr)
     out = {
         "sb3_steps_per_s": statistics.median(sb3),
         "population_steps_per_s": {str(k): statistics.median(v) for k, v in pops.items()},
@@ -126,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         "events": len(train_events), "device": args.device, "torch_threads": torch.get_num_threads(),
         "updates_per_env_step": 1, "batch_size": 32,
     }
-    for k in POPULATIONS:
+    for k in populations:
         out[f"ratio_k{k}"] = out["population_steps_per_s"][str(k)] / out["sb3_steps_per_s"]
     text = json.dumps(out, indent=1)
     print(text)
