@@ -307,7 +307,8 @@ def _child(name: str, index: int | None, scratch: str, log: str, tests: list[str
     try:
         # every module of this repository is imported anew (the tests too: a test module imported
         # before, by a pytest that runs this benchmark, would still hold the real module)
-        for mod in [m for m, v in list(sys.modules.items()) if _in_repo(getattr(v, "__file__", None))]:
+        for mod in [m for m, v in list(sys.modules.items())
+                    if m != "__main__" and _in_repo(getattr(v, "__file__", None))]:
             del sys.modules[mod]
         sys.meta_path.insert(0, _MutantFinder(MODULES[name].module, mutated_code(name, index)))
         fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
