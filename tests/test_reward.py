@@ -224,3 +224,14 @@ def test_slot_configs_score_each_slot_with_its_own_reward():
         one = reward_terms(s[i], v[i], dv[i], j[i], configs[i // 2])
         for name in ("reward", "f_ttc", "f_headway", "f_jerk"):
             assert float(getattr(got, name)[i]) == float(getattr(one, name)), (i, name)
+
+
+def test_ttc_and_headway_below_one_unit_of_closing_or_speed_and_at_zero():
+    """Slow closing and slow driving still give finite values (the guards are at 0, not at 1),
+    and exactly 0 is the guarded case."""
+    from runtime.reward import time_headway_s, time_to_collision_s
+
+    assert time_to_collision_s(10.0, -0.5) == pytest.approx(20.0)
+    assert time_to_collision_s(10.0, 0.0) == math.inf
+    assert time_headway_s(10.0, 0.5) == pytest.approx(20.0)
+    assert time_headway_s(10.0, 0.0) == math.inf and time_headway_s(0.0, 0.0) == math.inf

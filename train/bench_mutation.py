@@ -94,6 +94,18 @@ EQUIVALENT: dict[str, str] = {
         "a leader speed of exactly 0 is set to 0",
     "supervisor Supervisor._ramp: if F32(prev) <= target: :: `<=` -> `<` (1)":
         "at prev == target the ramp's max(target, prev - jerk * dt) is target, i.e. prev again",
+    "reward time_to_collision_s: ttc = np.where(closing_mps > 0.0, spacing_m / np.where(closing_mps > 0.0, "
+    "closing_mps, 1.0), np.inf) :: `>` -> `>=` (1) #2":
+        "the inner guard only keeps the division finite; where closing is 0 the outer np.where takes inf anyway",
+    "reward time_to_collision_s: ttc = np.where(closing_mps > 0.0, spacing_m / np.where(closing_mps > 0.0, "
+    "closing_mps, 1.0), np.inf) :: `1.0` -> `2.0`":
+        "the divisor put where nothing closes is never used: the outer np.where takes inf there",
+    "reward time_headway_s: return np.where(moving, spacing_m / np.where(moving, speed, 1.0), np.inf) :: `1.0` -> `2.0`":
+        "the divisor put where the follower stands is never used: the outer np.where takes inf there",
+    "reward f_ttc: danger = ttc <= threshold_s  # NaN compares False: no penalty from undefined TTC :: `<=` -> `<` (1)":
+        "at TTC exactly the threshold the feature is log(1) = 0 either way",
+    "reward f_headway: log_h = np.log(np.where(valid, h, 1.0)) :: `1.0` -> `2.0`":
+        "the stand-in for an invalid headway is never used: the result is np.where(valid, ..., 0.0)",
 }
 """Surviving mutants that change no behaviour, by :attr:`Mutant.key`, each with the reason
 (docs/testing.md lists them). Every key must still name a mutant (tests/test_bench_mutation.py)."""
