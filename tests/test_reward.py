@@ -235,3 +235,18 @@ def test_ttc_and_headway_below_one_unit_of_closing_or_speed_and_at_zero():
     assert time_to_collision_s(10.0, 0.0) == math.inf
     assert time_headway_s(10.0, 0.5) == pytest.approx(20.0)
     assert time_headway_s(10.0, 0.0) == math.inf and time_headway_s(0.0, 0.0) == math.inf
+
+
+def test_config_checks_at_their_boundaries():
+    from runtime.reward import RewardConfig, SlotRewardConfig, headway_mu_for_mode
+
+    with pytest.raises(ValueError, match="must be below ttc_threshold_s"):
+        RewardConfig(ttc_floor_s=7.0, ttc_threshold_s=7.0)
+    assert headway_mu_for_mode(0.5) == pytest.approx(math.log(0.5) + C.HEADWAY_LOGNORM_SIGMA ** 2)
+    with pytest.raises(ValueError, match="must be > 0 s"):
+        headway_mu_for_mode(0.0)
+    one = SlotRewardConfig([RewardConfig()], repeats=1)
+    assert one.w_ttc.shape == (1,)
+    for configs, repeats in (([], 1), ([RewardConfig()], 0)):
+        with pytest.raises(ValueError, match="at least one config and repeats >= 1"):
+            SlotRewardConfig(configs, repeats)

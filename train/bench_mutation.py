@@ -106,6 +106,8 @@ EQUIVALENT: dict[str, str] = {
         "at TTC exactly the threshold the feature is log(1) = 0 either way",
     "reward f_headway: log_h = np.log(np.where(valid, h, 1.0)) :: `1.0` -> `2.0`":
         "the stand-in for an invalid headway is never used: the result is np.where(valid, ..., 0.0)",
+    "reward RewardConfig.to_json: return write_json_atomic(path, self.to_dict(), indent=2) :: `2` -> `3`":
+        "only the JSON file's indentation; from_json reads the same values",
 }
 """Surviving mutants that change no behaviour, by :attr:`Mutant.key`, each with the reason
 (docs/testing.md lists them). Every key must still name a mutant (tests/test_bench_mutation.py)."""
