@@ -340,3 +340,9 @@ def test_the_loss_allowance_counts_periods_of_receive_time(periods_of_time):
         feed(chk, sensor(0), rx_time_s=100.0)
         (r,) = feed(chk, sensor(lost + 1), rx_time_s=100.0 + 0.1 * periods_of_time)
         assert r.status == status, (periods_of_time, lost)
+
+
+def test_rejected_adds_up_every_rejection_and_nothing_else():
+    c = cc.RxCounts(frames=999, accepted=500, crc=1, dlc=2, repeated=4, late=8, range=16, aged=32, replayed=64,
+                    impossible_loss=128, frames_lost=300, counter_jumps=7, resyncs=3, unknown_id=5, ignored=6)
+    assert c.rejected == 255
