@@ -224,3 +224,29 @@ def test_slot_configs_score_each_slot_with_its_own_reward():
         one = reward_terms(s[i], v[i], dv[i], j[i], configs[i // 2])
         for name in ("reward", "f_ttc", "f_headway", "f_jerk"):
             assert float(getattr(got, name)[i]) == float(getattr(one, name)), (i, name)
+
+
+def test_ttc_and_headway_below_one_unit_of_closing_or_speed_and_at_zero():
+    """Slow closing and slow driving still give finite values (the guards are at 0, not at 1),
+    and exactly 0 is the guarded case."""
+    from runtime.reward import time_headway_s, time_to_collision_s
+
+    assert time_to_collision_s(10.0, -0.5) == pytest.approx(20.0)
+    assert time_to_collision_s(10.0, 0.0) == math.inf
+    assert time_headway_s(10.0, 0.5) == pytest.approx(20.0)
+    assert time_headway_s(10.0, 0.0) == math.inf and time_headway_s(0.0, 0.0) == math.inf
+
+
+def test_config_checks_at_their_boundaries():
+    from runtime.reward import RewardConfig, SlotRewardConfig, headway_mu_for_mode
+
+    with pytest.raises(ValueError, match="must be below ttc_threshold_s"):
+        RewardConfig(ttc_floor_s=7.0, ttc_threshold_s=7.0)
+    assert headway_mu_for_mode(0.5) == pytest.approx(math.log(0.5) + C.HEADWAY_LOGNORM_SIGMA ** 2)
+    with pytest.raises(ValueError, match="must be > 0 s"):
+        headway_mu_for_mode(0.0)
+    one = SlotRewardConfig([RewardConfig()], repeats=1)
+    assert one.w_ttc.shape == (1,)
+    for configs, repeats in (([], 1), ([RewardConfig()], 0)):
+        with pytest.raises(ValueError, match="at least one config and repeats >= 1"):
+            SlotRewardConfig(configs, repeats)

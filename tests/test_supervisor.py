@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from runtime.contracts import ControllerState, SensorReading
+from runtime.contracts import ControllerState, InputVerdict, SensorReading
 from runtime.envelope import OFF
 from runtime.supervisor import Supervisor, SupervisorConfig
 
@@ -113,6 +113,34 @@ def test_collision_override_is_off_by_default_and_brakes_when_on():
     assert step(on, SensorReading(60.0, 20.0, 0.0), 0.2)[1].state == ControllerState.ACTIVE
 
 
+@pytest.mark.parametrize("speed_mps, rel_mps", [(20.0, 0.0), (30.0, -4.0), (10.0, -2.0),
+                                               (10.0, -9.1),  # a leader at 0.9 m/s: not yet stopped
+                                               (10.0, -12.0)])  # a leader speed below 0 counts as 0
+def test_collision_override_boundary_holds_the_reaction_distance(speed_mps, rel_mps):
+    """gap + v_l^2 / (2 b) >= v_f tau + v_f^2 / (2 b) + s_min, at its boundary: the gap the rule
+    needs includes the v_f * tau driven during the reaction time (a hand computation of it)."""
+    cfg = SupervisorConfig(collision_override=True, envelope=OFF)
+    on = Supervisor(cfg)
+    b, tau, s_min = cfg.override_brake_mps2, cfg.override_reaction_s, cfg.override_min_gap_m
+    v_l = max(speed_mps + rel_mps, 0.0)
+    boundary_gap_m = speed_mps * tau + (speed_mps ** 2 - v_l ** 2) / (2 * b) + s_min
+    assert speed_mps * tau >= 1.0  # the reaction term is far above the float32 rounding of the boundary
+    for margin_m in (0.05, 0.5 * speed_mps * tau):
+        assert on.stopping_distance_violated((boundary_gap_m - margin_m, speed_mps, rel_mps))
+        assert not on.stopping_distance_violated((boundary_gap_m + margin_m, speed_mps, rel_mps))
+    d = step(on, SensorReading(boundary_gap_m - 0.05, speed_mps, rel_mps), 1.0)[1]
+    assert d.reason == "collision_override" and d.accel_mps2 == -3.0
+    d = step(Supervisor(cfg), SensorReading(boundary_gap_m + 0.05, speed_mps, rel_mps), 1.0)[1]
+    assert d.reason is None and d.accel_mps2 == 1.0
+
+
+def test_collision_override_exactly_on_its_boundary_is_no_violation():
+    """Both cars standing, exactly the minimum gap between them: the rule holds with equality."""
+    on = Supervisor(SupervisorConfig(collision_override=True, envelope=OFF))
+    assert not on.stopping_distance_violated((2.0, 0.0, 0.0))
+    assert on.stopping_distance_violated((1.999, 0.0, 0.0))
+
+
 finite_or_not = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-100, 300))
 
 
@@ -133,3 +161,72 @@ def test_command_always_finite_and_bounded(seq, override, envelope):
             assert envelope and (d.reason in ("envelope_emergency", "envelope_release")
                                  or d.state == ControllerState.FALLBACK)
         assert (d.state == ControllerState.FALLBACK) == (obs is None or not math.isfinite(raw))
+
+
+@pytest.mark.parametrize("reading", [
+    SensorReading(0.0, 20.0, 0.0),  # a gap of 0 m is a collision, not a sensor error
+    SensorReading(30.0, 0.0, 0.0),  # standing still
+    SensorReading(100.0, 20.0, 0.0),  # a gap beyond the speed's limit, within the spacing's
+    SensorReading(30.0, 60.0, 0.0),  # a speed beyond the relative speed's limit, within its own
+    SensorReading(250.0, 70.0, -50.0),
+    SensorReading(250.0, 20.0, 50.0),
+])
+def test_input_limits_are_inclusive_and_each_checks_its_own_quantity(reading):
+    obs, d = step(Supervisor(SupervisorConfig(envelope=OFF)), reading, 0.25)  # (the envelope would brake on some)
+    assert obs is not None and d.reason is None and d.accel_mps2 == 0.25
+
+
+@pytest.mark.parametrize("reading, reason", [
+    (SensorReading(-1e-3, 20.0, 0.0), "negative_gap"),
+    (SensorReading(30.0, -1e-3, 0.0), "negative_speed"),
+    (SensorReading(250.01, 20.0, 0.0), "out_of_range"),
+    (SensorReading(30.0, 70.01, 0.0), "out_of_range"),
+    (SensorReading(30.0, 20.0, 50.01), "out_of_range"),
+])
+def test_input_just_past_a_limit_is_refused(reading, reason):
+    assert step(Supervisor(), reading)[1].reason == reason
+
+
+def test_a_new_supervisor_counts_from_zero_and_ramps_from_zero():
+    sup = Supervisor()
+    assert (sup.fallback_entries, sup.fallback_steps, sup.override_steps, sup.envelope_steps) == (0, 0, 0, 0)
+    assert not sup.interventions
+    # a fault in the very first period: the ramp starts from 0 m/s^2 (nothing was sent yet)
+    d = step(sup, SensorReading(math.nan, 20.0, 0.0))[1]
+    assert d.accel_mps2 == pytest.approx(-0.5)
+    sup.reset()
+    assert step(sup, SensorReading(math.nan, 20.0, 0.0))[1].accel_mps2 == pytest.approx(-0.5)
+
+
+def test_recovery_counts_the_valid_frames_before_a_policy_fault():
+    """Recovery needs ``recovery_frames`` valid frames in a row; a fallback for a non-finite
+    command keeps the streak of valid frames it arrived on."""
+    sup = Supervisor()
+    assert step(sup, GOOD, math.nan)[1].reason == "policy_nonfinite"  # frame 1 of the streak
+    states = [step(sup, GOOD, 0.5)[1].state for _ in range(3)]
+    assert states == [ControllerState.FALLBACK, ControllerState.ACTIVE, ControllerState.ACTIVE]
+
+
+def test_a_missed_deadline_counts_only_for_a_command_the_controller_gave():
+    sup = Supervisor()
+    d = sup.decide(0.5, sup.check_input(GOOD), deadline_missed=True)
+    assert (d.reason, d.state) == ("controller_deadline", ControllerState.FALLBACK)
+    # the input's own verdict stays the reason, with or without a late command
+    assert sup.decide(0.5, InputVerdict(None, "stale"), deadline_missed=True).reason == "stale"
+    # nothing was computed (recovering): no deadline to miss
+    assert sup.decide(None, InputVerdict(None, None), deadline_missed=True).reason is None
+    assert sup.interventions == {"controller_deadline": 1, "stale": 1}
+
+
+@pytest.mark.parametrize("raw, sent, reason", [(3.0, 3.0, None), (-3.0, -3.0, None), (3.5, 3.0, "clamp"),
+                                               (-7.0, -3.0, "clamp")])
+def test_the_command_bounds_are_inclusive_and_clamp_both_ways(raw, sent, reason):
+    d = step(Supervisor(SupervisorConfig(envelope=OFF)), GOOD, raw)[1]
+    assert (d.accel_mps2, d.reason, d.state) == (sent, reason, ControllerState.ACTIVE)
+
+
+def test_the_envelope_limits_the_command_inside_the_supervisor():
+    sup = Supervisor()  # the envelope is on by default
+    d = step(sup, SensorReading(8.0, 25.0, -10.0), 1.0)[1]  # closing fast on a short gap
+    assert d.state == ControllerState.OVERRIDE and d.reason.startswith("envelope_") and d.accel_mps2 < -3.0
+    assert sup.envelope_steps == 1 and sup.interventions == {d.reason: 1}
