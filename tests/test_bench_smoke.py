@@ -25,6 +25,8 @@ SMOKE_TESTS = {
     "c": "test_c_controller.py::test_cf_bench_c_reports_its_figures",
     "can-attacks": "test_can_bench.py::test_attack_benchmark_finds_every_attack_handled",
     "soak": "test_can_bench.py::test_soak_benchmark_reports_missed_steps_and_memory",
+    "fuzz": "test_c_static.py::test_short_fuzz_finds_nothing",
+    "codegen-fuzz": "test_codegen_hostile.py::test_hostile_metadata_is_refused_or_changes_no_token_of_the_c",
     "mutation": "test_bench_mutation.py::test_cf_bench_mutation_kills_and_reports_on_a_small_module",
 }
 """Where each subcommand's smoke test is."""

@@ -19,9 +19,12 @@ import hashlib
 import json
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
+from runtime.atomic import write_json_atomic
 from runtime.c_tokens import shape
+from runtime.outputs import check_outputs
 from train.export import codegen_c
 
 FRAGMENTS = ("*/", "/*", "//", "\n", "\r", "??/", "??=", "??<", "\\", '"', "'", "#", "#define X 1", "}", "{",
@@ -142,9 +145,11 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--examples", type=int, default=10_000, help="hypothesis examples to run (default 10000)")
     p.add_argument("--seed", type=int, default=0, help="hypothesis seed (default 0)")
+    p.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     args = p.parse_args(argv)
     if args.examples < 1:
         p.error("--examples must be >= 1")
+    check_outputs({"--json": args.json})
     try:
         import hypothesis  # noqa: F401
     except ImportError:
@@ -156,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cf-bench codegen-fuzz: FINDING: {exc}")
         return 1
     print(json.dumps(result))
+    if args.json:
+        write_json_atomic(args.json, result, indent=2)
     print(f"{result['examples']} hostile-metadata examples: {result['refused']} refused, {result['accepted']} "
           f"accepted with the clean C's token shape, 0 findings ({result['seconds']} s)")
     return 0
