@@ -21,7 +21,7 @@ controller and the humans who drove the same events are comparable:
 
 Every figure is computed on the trajectories' flat arrays (every event's steps one after
 the other, ``Trajectories.*_steps``), never on arrays padded to the longest event, so the
-memory follows the number of steps (issue 13, item 6). The values that enter each mean and
+memory follows the number of steps, not events x longest event. The values that enter each mean and
 percentile are the same, in the same order, as those the padded arrays gave.
 """
 

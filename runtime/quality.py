@@ -1,4 +1,4 @@
-"""The quality bars: the one home of every threshold a controller is held to (issue 12).
+"""The quality bars: the one home of every threshold a controller is held to.
 
 Each bar is a list of bounds on the metrics of ``runtime.metrics.score`` (deterministic
 policy, closed loop, test split). ``cf-train`` selects its models with them (on the

@@ -23,7 +23,7 @@ from runtime.command import run_command
 
 SUBCOMMANDS = {
     "train": ("train.bench_train", "population DDPG trainer at K = 1, 16, 64 vs Stable-Baselines3, env steps per second"),
-    "quality": ("train.bench_quality", "learned controllers vs the quality bars and the goal of issue 12 (test split)"),
+    "quality": ("train.bench_quality", "learned controllers vs the quality bars and the goal (test split)"),
     "inference": ("train.bench_inference", "policy inference: onnxruntime vs torch, one-state latency and batch throughput"),
     "runtime": ("train.bench_runtime", "runtime loop: real-time jitter, compute time, overruns, replay steps/s"),
     "memory": ("train.bench_memory", "peak RSS of cf-calibrate and cf-eval, NGSIM events with and without a long one"),

@@ -1,4 +1,4 @@
-"""`cf-bench can-attacks`: the hostile inputs of issue 13 (items 2 and 3) against the CAN source.
+"""`cf-bench can-attacks`: hostile inputs (stale, replayed, flooded, forged frames) against the CAN source.
 
 Each attack is played on python-can's virtual bus against ``interfaces.can_source.CanSource``
 as it is installed. The attacker packs its frames itself, from the DBC with cantools and the

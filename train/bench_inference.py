@@ -14,7 +14,7 @@ inter-op thread). Figures:
   with a feed dict) on one row and ``IdmController.act_one``;
 * batch-of-1000 throughput in states per second, both sides.
 
-Target (issue 4): one-state onnxruntime p99 <= 50 us. The figures depend on the machine
+Target: one-state onnxruntime p99 <= 50 us. The figures depend on the machine
 and on what else runs on it; run it on a quiet machine.
 """
 

@@ -2,7 +2,7 @@
 
     cf-bench memory [--steps 100000] [--controllers idm,human] [--events FILE ...] [--json FILE]
 
-Issue 13, item 6: memory must grow with the data (the number of steps), not with
+Memory must grow with the data (the number of steps), not with
 events x longest event. The benchmark writes one synthetic event of ``--steps`` steps
 (a leader whose speed swings around 15 m/s, a follower that replays it 1.5 s later) as a
 numeric .npy, and runs each command twice as its own OS process: on the shared NGSIM
@@ -34,7 +34,7 @@ from runtime.outputs import check_outputs
 from runtime.constants import DT_S
 
 GOAL_BYTES = 1 << 30
-"""Issue 13, item 6: the 557 events plus one 1e5-step event stay under 1 GiB."""
+"""The 557 events plus one 1e5-step event stay under 1 GiB: memory follows the steps, not events x longest event."""
 
 
 def long_event(steps: int) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""`cf-bench quality`: where the learned controllers stand against the bars and the goal of issue 12.
+"""`cf-bench quality`: where the learned controllers stand against the bars and the goal.
 
     cf-bench quality                                        # the shipped models
     cf-bench quality --checkpoints runs/pop/agents/*/best.pt --json runs/bench_quality.json

@@ -8,11 +8,12 @@
 2. As fast as possible: closed-loop replay of ``--replay-steps`` steps (NGSIM events, or
    the bundled scenarios without them), Rerun logging on: steps per second.
 
-Targets (issue 5): jitter p99 <= 1 ms, compute p99 <= 1 ms, 0 overruns. The figures
+Targets: jitter p99 <= 1 ms, compute p99 <= 1 ms, 0 overruns. The figures
 depend on the machine and its load; the JSON records the load average next to them.
 
 ``--stress N`` keeps N CPUs busy during the real-time part: N processes that spin at normal
-priority (issue 13: both cores of a 2-core machine busy, with and without ``--rt-priority``).
+priority (both cores of a 2-core machine busy, with and without ``--rt-priority``): a controller on
+a vehicle shares its CPU, and its deadline must hold then too.
 """
 
 from __future__ import annotations

@@ -222,9 +222,9 @@ FAST = dataclasses.replace(
     select_metric="quality",
     episodes=3,
 )
-"""The first shipped recipe (issue 3), kept to measure the ways of issue 12 against."""
+"""The first shipped recipe, kept as the baseline that each way to a smoother controller below is measured against."""
 
-# --- The ways to a smoother controller (issue 12), each one change to ``fast`` --------------
+# --- The ways to a smoother controller, each one change to ``fast`` ---------------------------
 JERK_CRITIC = dataclasses.replace(FAST, critic_prev_accel=True)
 """The jerk term as a real objective: the critic sees the previous acceleration."""
 DELTA_ACCEL = dataclasses.replace(FAST, action="delta", smooth_weight=0.0)

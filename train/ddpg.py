@@ -13,7 +13,7 @@ Per minibatch (comments below use Algorithm 1's words): set y_i = r_i + gamma
 Q'(s_i+1, mu'(s_i+1)); update the critic by minimising mean (y_i - Q(s_i, a_i))^2; update
 the actor by the sampled policy gradient; update the target networks softly with tau. A
 collision (terminal) does not bootstrap; the end of an event does. The TD3 options (twin
-critics, target-policy smoothing, a delayed actor) and the jerk options of issue 12 are
+critics, target-policy smoothing, a delayed actor) and the jerk options (a smoother controller) are
 switches of ``train.config.TrainConfig``.
 
 The networks take scaled inputs, x = (s - obs_offset) / obs_scale and a / accel_scale
