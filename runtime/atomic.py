@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import json
 import os
 import stat
@@ -176,3 +177,16 @@ def write_json_atomic(path: str | Path, obj: Any, **dumps_kwargs: Any) -> Path:
     ``allow_nan=False``, a non-serialisable value) raises without leaving a trace.
     """
     return write_text_atomic(path, json.dumps(obj, **dumps_kwargs) + "\n")
+
+
+HASH_CHUNK_BYTES = 1 << 16
+"""Read size when hashing a file: a file of any size is hashed in constant memory."""
+
+
+def sha256_file(path: str | Path) -> str:
+    """The file's sha256, hex: what a written or downloaded file is checked by."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(HASH_CHUNK_BYTES), b""):
+            h.update(chunk)
+    return h.hexdigest()

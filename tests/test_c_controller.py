@@ -200,7 +200,7 @@ def test_thresholds_come_from_the_supervisor_config():
 
 
 def test_cf_export_target_c_writes_the_two_files(tmp_path, capsys):
-    from train.export import main
+    from train.export.cli import main
 
     assert main(["--target", "c", "--from-onnx", str(default_model_path()), "--out", str(tmp_path / "c")]) == 0
     assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["cf_controller.c", "cf_controller.h",

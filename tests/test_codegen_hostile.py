@@ -25,7 +25,7 @@ from runtime.controllers.c_policy import CBuildError, CPolicy, build_library, de
 from runtime.controllers.onnx_policy import default_model_path
 from train import bench_codegen_fuzz
 from train.export import codegen_c
-from train.export import main as export_main
+from train.export.cli import main as export_main
 
 from hostile_models import model_with, one_line_error, rewrite_manifest, runtime_main, scratch  # noqa: F401
 

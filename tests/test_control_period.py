@@ -14,7 +14,7 @@ from runtime.contracts import RunContext
 from runtime.controllers.c_policy import CBuildError, CPolicy, default_source_dir
 from runtime.controllers.onnx_policy import OnnxPolicy, PolicyLoadError
 from train.export import codegen_c
-from train.export import main as export_main
+from train.export.cli import main as export_main
 
 from hostile_models import model_with, one_line_error, rewrite_manifest, runtime_main, scratch  # noqa: F401
 

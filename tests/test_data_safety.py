@@ -318,7 +318,7 @@ def test_a_changed_published_file_in_the_data_folder_is_refused(tmp_path, monkey
 def test_the_check_is_cached_by_size_and_mtime(tmp_path, monkeypatch, ngsim_files):
     import os
 
-    import runtime.data.download as download
+    import runtime.atomic as atomic
 
     data = tmp_path / "data"
     data.mkdir()
@@ -326,8 +326,8 @@ def test_the_check_is_cached_by_size_and_mtime(tmp_path, monkeypatch, ngsim_file
         shutil.copyfile(f, data / f.name)
     monkeypatch.setenv(ngsim.DATA_DIR_ENV, str(data))
     calls = []
-    real = download.sha256_file
-    monkeypatch.setattr(download, "sha256_file", lambda p: calls.append(Path(p).name) or real(p))
+    real = atomic.sha256_file
+    monkeypatch.setattr(atomic, "sha256_file", lambda p: calls.append(Path(p).name) or real(p))
     target = data / "val_NGSIM.npy"
     assert ngsim.published_file_problem(target) is None
     assert ngsim.published_file_problem(target) is None

@@ -14,10 +14,10 @@ import torch
 
 from runtime.controllers.onnx_policy import OnnxPolicy
 from runtime.data import load_events
-from runtime.data.download import sha256_file
+from runtime.atomic import sha256_file
 from runtime.data.events import write_tidy
 from runtime.data.split import make_split
-from train import export
+from train.export import cli as export
 from train.export import graph, parity, provenance
 from train.export.weights import ActorWeights
 from train.config import dumps, preset

@@ -112,7 +112,7 @@ def export_best(best: dict[str, dict[str, Any]], trials_dir: Path, out: Path, ev
                 sweep_command: str) -> dict[str, Path]:
     """Export each personality's best trial with cf-export; personality -> ONNX file.
     Raises ``RuntimeError`` when cf-export refuses one (its own error line is printed)."""
-    from train import export
+    from train.export import cli as export
 
     written = {}
     for personality, row in sorted(best.items()):

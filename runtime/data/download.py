@@ -16,7 +16,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from runtime.atomic import atomic_path
+from runtime.atomic import atomic_path, sha256_file
 from runtime.data.ngsim import DATA_DIR_ENV, NGSIM_FILES, RemoteFile, default_data_dir
 
 CHUNK_BYTES = 1 << 16
@@ -35,14 +35,6 @@ class DownloadResult:
     status: str
     """"already verified" (nothing fetched) or "downloaded"."""
     bytes_fetched: int = 0
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(CHUNK_BYTES), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def url_for(remote: RemoteFile, base_url: str | None = None) -> str:

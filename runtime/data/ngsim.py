@@ -17,6 +17,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from runtime import atomic
+
 DATA_DIR_ENV = "CF_DATA_DIR"
 """Environment variable that overrides where the NGSIM files are read and written."""
 
@@ -82,14 +84,12 @@ def published_file_problem(path: str | Path, data_dir: Path | None = None) -> st
     remote = published_file(path, data_dir)
     if remote is None:
         return None
-    from runtime.data.download import sha256_file  # download imports this module
-
     path = Path(path)
     st = path.stat()
     key = (str(path.absolute()), st.st_size, st.st_mtime_ns, st.st_ino)
     digest = _VERIFIED.get(key)
     if digest is None:
-        digest = _VERIFIED[key] = sha256_file(path)
+        digest = _VERIFIED[key] = atomic.sha256_file(path)
     if digest == remote.sha256:
         return None
     return (f"{path}: sha256 {digest[:12]}... is not the published {remote.name}'s ({remote.sha256[:12]}...): "

@@ -4,9 +4,6 @@ One job per module: ``weights`` (the actor's numbers, from a checkpoint or a mod
 file), ``graph`` (the ONNX graph and the model contract's metadata), ``parity`` (each
 engine against the float64 torch actor), ``provenance`` (what the run folder says),
 ``scoring`` (test-split metrics), ``card`` (the model card), ``codegen_c`` (the C
-controller), ``cli`` (the command, ``main``).
+controller), ``cli`` (the command, ``main``). The package itself imports none of them, so
+importing one module (``train.export.graph``) does not load the whole command.
 """
-
-from train.export.cli import main
-
-__all__ = ["main"]

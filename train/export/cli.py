@@ -29,7 +29,7 @@ from typing import Any
 from runtime.atomic import atomic_path, write_text_atomic
 from runtime.command import run_command
 from runtime.outputs import check_outputs
-from runtime.data.download import sha256_file
+from runtime.atomic import sha256_file
 from runtime.controllers.onnx_policy import OnnxPolicy, PolicyLoadError
 from runtime.reward import RewardConfig, personality_reward
 from train.checkpoint import CheckpointError, load_actor, load_checkpoint
