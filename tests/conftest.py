@@ -9,6 +9,7 @@ import os
 import numpy as np
 import pytest
 
+import train  # noqa: F401  (first: MKL's reproducible branch is set before any test's matrix product)
 from runtime.data import EventSet, load_events
 from runtime.data.ngsim import NGSIM_FILES, default_data_dir, default_event_files
 
