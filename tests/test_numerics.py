@@ -29,7 +29,7 @@ def branch_in_a_fresh_process(code: str, mkl_cbwr: str | None) -> str:
     ("import torch; import train; " + PRODUCT + REPORT, None, TRAINER_MKL_CBWR),  # after import torch: in time
     ("import train; " + PRODUCT + REPORT, "AVX2", "AVX2"),  # the user's branch is kept
     (PRODUCT + "import train; " + REPORT, None, "BRANCH_OFF"),  # after a product: too late, CNR stays off
-], ids=["trainer-default", "user-avx2", "user-compatible", "too-late"])
+], ids=["trainer-default", "user-avx2", "too-late"])
 def test_importing_train_sets_the_branch_before_the_first_product(code, mkl_cbwr, expected):
     assert branch_in_a_fresh_process(code, mkl_cbwr) == expected
 
