@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 BASE_STAMP := $(VENV)/.installed-base
 DEV_STAMP  := $(VENV)/.installed-dev
 
-.PHONY: run test data train eval bench sweep-tiny soak clean
+.PHONY: run test test-kernel-paths data train eval bench sweep-tiny soak clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -33,6 +33,13 @@ run: $(BASE_STAMP)
 
 test: $(DEV_STAMP)
 	$(BIN)/python -m pytest -q
+
+# The bit-exact tests again on another CPU kernel path: torch's generic (unvectorised) ATen kernels
+# and MKL's COMPATIBLE branch, where `make test` ran the machine's own (AVX-512 or AVX2, MKL AUTO).
+# An equality that holds on one path only fails here (docs/reproducibility.md; .ci/run runs both).
+KERNEL_PATH_ENV := ATEN_CPU_CAPABILITY=default MKL_CBWR=COMPATIBLE
+test-kernel-paths: $(DEV_STAMP)
+	$(KERNEL_PATH_ENV) $(BIN)/python -m pytest -q -m bitexact
 
 data: $(BASE_STAMP)
 	$(BIN)/cf-data download

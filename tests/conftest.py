@@ -1,6 +1,6 @@
-"""Shared fixtures. Tests that need the NGSIM files skip without them locally, and fail
-in CI (CI=true), where .ci/run must have linked them into data/ngsim. ``event_from_leader``
-builds synthetic events for the controller tests."""
+"""Shared fixtures. A test whose tools or data are missing (the NGSIM files, the C toolchains,
+a tmpfs) skips locally and fails in CI (CI=true, set by .ci/run, which must have provided them):
+``skip_or_fail_in_ci``. ``event_from_leader`` builds synthetic events for the controller tests."""
 
 from __future__ import annotations
 
@@ -14,14 +14,23 @@ from runtime.data import EventSet, load_events
 from runtime.data.ngsim import NGSIM_FILES, default_data_dir, default_event_files
 
 
+IN_CI = os.environ.get("CI", "").lower() == "true"
+"""True under .ci/run: a missing tool or data set is then a failure, never a skip."""
+
+
+def skip_or_fail_in_ci(reason: str, allow_module_level: bool = False):
+    """Skip (locally, where a tool may be absent) or fail (in CI, where .ci/run must provide it)."""
+    if IN_CI:
+        pytest.fail(f"{reason} (CI=true: .ci/run must provide it)", pytrace=False)
+    pytest.skip(reason, allow_module_level=allow_module_level)
+
+
 @pytest.fixture(scope="session")
 def ngsim_files():
     files = default_event_files()
     if len(files) < len(NGSIM_FILES):
-        msg = f"NGSIM event files not found in {default_data_dir()} (run `cf-data download`)"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(msg + "; CI must link them from ../shared/ngsim")
-        pytest.skip(msg)
+        skip_or_fail_in_ci(f"NGSIM event files not found in {default_data_dir()} (run `cf-data download`; "
+                           "CI links them from ../shared/ngsim)")
     return files
 
 

@@ -70,6 +70,7 @@ def test_concurrent_writers_get_distinct_temp_names(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["out.txt"]
 
 
+# Legitimately optional, also in CI: Windows has no POSIX mode bits to compare (CI runs on Linux).
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX permissions")
 def test_mode_is_what_open_would_give_not_mkstemps_0600(tmp_path):
     mask = os.umask(0o022)

@@ -3,7 +3,8 @@ embedded targets, and its equivalence with the Python runtime (ONNX policy + Pyt
 
 Real compilers throughout: the system cc for the binding, the sanitizers and the worked main.c
 of docs/embedded.md; arm-linux-gnueabihf-gcc + qemu-arm (cross-ISA) and arm-none-eabi-gcc
-(Cortex-M4F) where installed (.ci/run installs them; without them those tests skip)."""
+(Cortex-M4F) where installed (.ci/run installs them; without them those tests skip locally and fail
+under CI=true)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import IN_CI, skip_or_fail_in_ci
 
 from runtime.contracts import ControllerState, SensorReading
 from runtime.controllers import make_controller
@@ -33,7 +35,8 @@ from train.export import codegen_c, parity
 
 ROOT = Path(__file__).resolve().parents[1]
 CC = shutil.which("cc") or shutil.which("gcc")
-pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler (apt-get install -y gcc)")
+if CC is None:
+    skip_or_fail_in_ci("no C compiler (apt-get install -y gcc)", allow_module_level=True)
 COMMAND_TOL_MPS2 = 1e-4
 
 
@@ -587,7 +590,7 @@ def test_arm32_under_qemu_gives_bit_identical_commands(tmp_path, main_c, shared_
     try:
         arm_cc, qemu = bench_c.require("arm-linux-gnueabihf-gcc"), bench_c.require("qemu-arm")
     except bench_c.ToolchainMissing as exc:
-        pytest.skip(str(exc))
+        skip_or_fail_in_ci(str(exc))
     _, c, readings = shared_runs
     csv = write_readings_csv(tmp_path / "shared.csv", readings)
     native = run_main(compile_c(tmp_path / "x86", [main_c], "-O2"), csv)
@@ -605,7 +608,7 @@ def test_cortex_m4_object_calls_no_double_helper_and_allocates_nothing(tmp_path)
     try:
         build = bench_c.build_m4(default_source_dir(), tmp_path)
     except bench_c.ToolchainMissing as exc:
-        pytest.skip(str(exc))
+        skip_or_fail_in_ci(str(exc))
     assert build.undefined == [], build.undefined  # no __aeabi_d*, no malloc/free/sbrk, no memset, no libm
     assert not [n for _, n in build.symbols if n.startswith("__aeabi_d")]
     assert build.static_ram_bytes == 0  # no .data, no .bss: nothing mutable but the caller's cf_state
@@ -627,3 +630,4 @@ def test_cf_bench_c_reports_its_figures(tmp_path):
                 "onnx_over_c_step_p99"):
         assert r[key] > 0, key
     assert ("m4_flash_bytes" in r) != ("m4_skipped" in r)
+    assert "m4_flash_bytes" in r or not IN_CI, r["m4_skipped"]

@@ -122,6 +122,7 @@ def test_one_agent_is_plain_torch_ddpg(name):
     torch.testing.assert_close(got[2][0, :, 0], plain.actor.body[2].weight[0], rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.bitexact
 @pytest.mark.parametrize("name", ["paper", "fast", "td3", "jerk-critic", "delta-accel", "long-horizon"])
 def test_batched_equals_unbatched_step_for_step(name):
     """Three agents with different seeds, personalities, learning rates (two Adam groups),
@@ -186,6 +187,7 @@ def test_checkpoint_state_rebuilds_the_actor():
         delta.actor_module(0)
 
 
+@pytest.mark.bitexact
 def test_resume_state_round_trips():
     cfg = preset("td3", seed=6)
     cfgs = [cfg, dataclasses.replace(cfg, seed=7)]
@@ -201,6 +203,7 @@ def test_resume_state_round_trips():
     assert a.updates == b.updates == 10
 
 
+@pytest.mark.bitexact
 def test_adam_step_is_the_optimizers_step_bit_for_bit():
     """The lean step (torch.optim's functional Adam on the optimizer's state) is Adam.step()."""
     torch.manual_seed(0)

@@ -34,6 +34,7 @@ def test_importing_train_sets_the_branch_before_the_first_product(code, mkl_cbwr
     assert branch_in_a_fresh_process(code, mkl_cbwr) == expected
 
 
+@pytest.mark.bitexact
 def test_this_test_process_computes_on_the_pinned_branch():
     """tests/conftest.py imports ``train`` first, so the suite runs on the branch in MKL_CBWR
     (the trainer's unless the caller set one: .ci/run's second pass sets another)."""

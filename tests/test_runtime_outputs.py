@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import sigint_as_at_a_terminal
+from conftest import sigint_as_at_a_terminal, skip_or_fail_in_ci
 
 from interfaces.replay import ReplaySource
 from runtime.cli import main
@@ -144,12 +144,13 @@ def test_a_recording_that_does_not_fit_is_one_line_and_no_file(tmp_path, events_
 
 @pytest.fixture()
 def tiny_tmpfs(tmp_path):
-    """A real 64 KiB tmpfs (needs CAP_SYS_ADMIN: root outside a restricted container); else skip."""
+    """A real 64 KiB tmpfs (needs CAP_SYS_ADMIN: root outside a restricted container); else skip, or fail
+    under CI=true (.ci/run runs as root)."""
     mnt = tmp_path / "tiny"
     mnt.mkdir()
     if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)],
                                            capture_output=True).returncode != 0:
-        pytest.skip("cannot mount a tmpfs here (needs root with CAP_SYS_ADMIN)")
+        skip_or_fail_in_ci("cannot mount a tmpfs here (needs root with CAP_SYS_ADMIN)")
     try:
         yield mnt
     finally:

@@ -20,9 +20,9 @@ import pytest
 try:
     import ray  # noqa: F401
 except ImportError:
-    if os.environ.get("CI", "").lower() == "true":
-        raise
-    pytest.skip("Ray Tune is not installed (pip install -e '.[sweep]')", allow_module_level=True)
+    from conftest import skip_or_fail_in_ci
+
+    skip_or_fail_in_ci("Ray Tune is not installed (pip install -e '.[sweep]')", allow_module_level=True)
 
 import pandas as pd  # noqa: E402
 

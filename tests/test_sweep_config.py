@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import json
-import os
 from pathlib import Path
 
 import pytest
@@ -12,9 +11,9 @@ import pytest
 try:
     import yaml
 except ImportError:
-    if os.environ.get("CI", "").lower() == "true":
-        raise
-    pytest.skip("PyYAML (the sweep extra) is not installed", allow_module_level=True)
+    from conftest import skip_or_fail_in_ci
+
+    skip_or_fail_in_ci("PyYAML (the sweep extra) is not installed", allow_module_level=True)
 
 from train import sweep_cli, sweep_config, sweep_tune  # noqa: E402
 

@@ -35,6 +35,7 @@ def _rows(path) -> list[dict]:
         return list(csv.DictReader(fh))
 
 
+@pytest.mark.bitexact
 def test_a_population_equals_its_agents_trained_alone(ngsim_events, tmp_path):
     """Three agents (seeds, a personality, another learning rate) in one lockstep run give
     the same metrics rows and the same checkpoints as three runs of one agent each."""
@@ -65,6 +66,7 @@ def test_a_population_equals_its_agents_trained_alone(ngsim_events, tmp_path):
         assert best["val_mean_step_reward"] and best["test_headway_median_s"]
 
 
+@pytest.mark.bitexact
 def test_resume_after_ctrl_c_equals_an_uninterrupted_run(ngsim_events, tmp_path, monkeypatch):
     base = preset("td3", **{**SMALL, "episodes": 2})
     pop = Population((base, dataclasses.replace(base, seed=4, personality="aggressive")), ("x", "y"))
