@@ -25,6 +25,19 @@ def skip_or_fail_in_ci(reason: str, allow_module_level: bool = False):
     pytest.skip(reason, allow_module_level=allow_module_level)
 
 
+def assert_sequences_equal(got, expected, what: str = "entries", shown: int = 5) -> None:
+    """``list(got) == list(expected)``; on failure one short message: the lengths, how many entries
+    differ and the first ``shown`` of them (index, both values). Not pytest's diff of two long
+    lists, which for thousands of entries runs for minutes and looks like a hang."""
+    got, expected = list(got), list(expected)
+    if got == expected:
+        return
+    differ = [i for i, (a, b) in enumerate(zip(got, expected)) if a != b]
+    first = "; ".join(f"[{i}] {got[i]!r} != {expected[i]!r}" for i in differ[:shown])
+    raise AssertionError(f"{what}: {len(differ)} of the first {min(len(got), len(expected))} differ, lengths "
+                         f"{len(got)} and {len(expected)}" + (f"; first: {first}" if first else ""))
+
+
 @pytest.fixture(scope="session")
 def ngsim_files():
     files = default_event_files()

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import IN_CI, skip_or_fail_in_ci
+from conftest import IN_CI, assert_sequences_equal, skip_or_fail_in_ci
 
 from runtime.contracts import ControllerState, SensorReading
 from runtime.controllers import make_controller
@@ -130,8 +130,8 @@ def lockstep(events, step_fns) -> tuple[list[list], list[list[SensorReading]]]:
 def assert_equivalent(py: list, c: list, tol: float = COMMAND_TOL_MPS2) -> float:
     """Same length, states and reasons; commands within ``tol``. Returns the max difference."""
     assert len(py) == len(c)
-    assert [d.state for d in c] == [d.state for d in py]
-    assert [d.reason for d in c] == [d.reason for d in py]
+    assert_sequences_equal([d.state for d in c], [d.state for d in py], "states (C, Python)")
+    assert_sequences_equal([d.reason for d in c], [d.reason for d in py], "reasons (C, Python)")
     diff = max((abs(a.accel_mps2 - b.accel_mps2) for a, b in zip(py, c)), default=0.0)
     assert diff <= tol, diff
     assert all(math.isfinite(d.accel_mps2) and -8.0 <= d.accel_mps2 <= 3.0 for d in c)
@@ -141,7 +141,8 @@ def assert_equivalent(py: list, c: list, tol: float = COMMAND_TOL_MPS2) -> float
 def assert_identical(py: list, c: list) -> None:
     """The same decisions, commands equal as numbers (the C and Python computing one float32 rule)."""
     assert len(py) == len(c)
-    assert [(d.accel_mps2, d.state, d.reason) for d in c] == [(d.accel_mps2, d.state, d.reason) for d in py]
+    assert_sequences_equal([(d.accel_mps2, d.state, d.reason) for d in c], [(d.accel_mps2, d.state, d.reason) for d in py],
+                           "decisions (C, Python)")
 
 
 @pytest.fixture(scope="module")
@@ -293,7 +294,8 @@ def test_c_policy_matches_onnxruntime_on_the_parity_states(ngsim_events):
     assert parity.max_abs_diff(c, ort) <= parity.PARITY_TOL_MPS2
     figure(f"C policy vs onnxruntime, {len(states)} states, max |diff| m/s^2", f"{parity.max_abs_diff(c, ort):.3g}")
     one = CPolicy()
-    assert [one.act_one(*map(float, s)) for s in states[:500]] == c[:500].astype(np.float64).tolist()
+    assert_sequences_equal([one.act_one(*map(float, s)) for s in states[:500]], c[:500].astype(np.float64).tolist(),
+                           "act_one, act")
     assert make_controller("ddpg-c").name == "ddpg-c" and make_controller("ddpg-c").dt_s == pytest.approx(0.1)
 
 
@@ -389,7 +391,7 @@ def test_worked_main_c_and_the_sanitizers_agree_with_the_binding(tmp_path, main_
     plain = run_main(compile_c(tmp_path / "plain", [main_c], "-O2"), csv)
     sanitized = run_main(compile_c(tmp_path / "san", [main_c], "-O1", "-g", "-fsanitize=address,undefined",
                                    "-fno-sanitize-recover=all", "-fno-omit-frame-pointer"), csv)
-    assert sanitized == plain
+    assert_sequences_equal(sanitized.splitlines(), plain.splitlines(), "output lines (sanitized, plain)")
     ctl = CController()
     expected = []
     for run in (readings[:1500], readings[1500:]):
@@ -485,7 +487,8 @@ def test_ddpg_c_in_the_runtime_loop_and_cf_runtime(tmp_path):
     for a, b in zip(on["ddpg"], on["ddpg-c"]):
         sup, policy = Supervisor(PY_REFERENCE), make_controller("ddpg-c")
         same = assert_equivalent(a.decisions, [python_step(sup, policy, r) for r in a.readings])
-        assert [(d.state, d.reason) for d in a.decisions] == [(d.state, d.reason) for d in b.decisions]
+        assert_sequences_equal([(d.state, d.reason) for d in a.decisions], [(d.state, d.reason) for d in b.decisions],
+                               "(state, reason) (ddpg, ddpg-c)")
         gap = np.array([[r.spacing_m for r in x.readings] for x in (a, b)])
         assert np.abs(gap[0] - gap[1]).max() <= 0.005
         acted |= {d.reason for d in a.decisions} & ENVELOPE_REASONS
@@ -595,10 +598,11 @@ def test_arm32_under_qemu_gives_bit_identical_commands(tmp_path, main_c, shared_
     csv = write_readings_csv(tmp_path / "shared.csv", readings)
     native = run_main(compile_c(tmp_path / "x86", [main_c], "-O2"), csv)
     arm = run_main(compile_c(tmp_path / "arm", [main_c], "-O2", "-static", cc=arm_cc), csv, (qemu,))
-    assert arm == native
+    assert_sequences_equal(arm.splitlines(), native.splitlines(), "output lines (arm32, x86-64)")
     lines = command_lines(native)
-    assert [int(line[2], 16) for line in lines] == \
-        np.array([d.accel_mps2 for r in c for d in r], dtype=np.float32).view(np.uint32).tolist()
+    assert_sequences_equal([int(line[2], 16) for line in lines],
+                           np.array([d.accel_mps2 for r in c for d in r], dtype=np.float32).view(np.uint32).tolist(),
+                           "command bits (main.c, binding)")
     figure("arm32 under qemu-arm: commands bit-identical to x86-64", len(lines))
     elf = (tmp_path / "arm").read_bytes()[:20]
     assert elf[:4] == b"\x7fELF" and elf[4] == 1 and int.from_bytes(elf[18:20], "little") == 40  # ELF32, EM_ARM
