@@ -5,6 +5,7 @@ a tmpfs) skips locally and fails in CI (CI=true, set by .ci/run, which must have
 from __future__ import annotations
 
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -127,6 +128,50 @@ def _wait_for_stop_handlers(pid: int, timeout_s: float = 60.0) -> None:
                 return
         time.sleep(0.05)
     raise AssertionError(f"process {pid} never installed its SIGTERM/SIGHUP handlers")
+
+
+MODEL_CALLED = b"cf-test: the model is computing"
+"""What ``command_announcing_model_calls`` prints when the announced call begins."""
+
+_ANNOUNCE = """
+import runpy, sys
+import onnxruntime
+method, nth = sys.argv.pop(1), int(sys.argv.pop(1))
+real, calls = getattr(onnxruntime.InferenceSession, method), [0]
+def announced(self, *args, **kwargs):
+    calls[0] += 1
+    if calls[0] == nth:
+        print({marker!r}, flush=True)
+    return real(self, *args, **kwargs)
+setattr(onnxruntime.InferenceSession, method, announced)
+runpy.run_module(sys.argv.pop(1), run_name="__main__", alter_sys=True)
+""".format(marker=MODEL_CALLED.decode())
+
+
+def command_announcing_model_calls(module: str, method: str, nth: int) -> list[str]:
+    """argv of ``python -m module``, unchanged but for one line on stdout, ``MODEL_CALLED``, as its
+    ``nth`` call of onnxruntime's ``InferenceSession.<method>`` begins: the probe at load ("run", 1),
+    or the loop's second controller step ("run_with_iobinding", 2). A test waits for that state
+    (``read_until``) instead of sleeping for a time meant to land there."""
+    return [sys.executable, "-c", _ANNOUNCE, method, str(nth), module]
+
+
+def read_until(proc, stream, marker: bytes, timeout_s: float = 120.0) -> bytes:
+    """What ``proc`` wrote on ``stream`` (its pipe) up to ``marker``. Fails once ``timeout_s`` has passed
+    or the pipe closed without it (the process ended)."""
+    import select
+    import time
+
+    seen, fd = b"", stream.fileno()
+    deadline = time.monotonic() + timeout_s
+    while marker not in seen:
+        left = deadline - time.monotonic()
+        assert left > 0, f"no {marker!r} within {timeout_s} s: {seen[-2000:]!r}"
+        if select.select([fd], [], [], left)[0]:
+            chunk = os.read(fd, 4096)
+            assert chunk, f"the pipe closed before {marker!r} (exit {proc.poll()}): {seen[-2000:]!r}"
+            seen += chunk
+    return seen
 
 
 @pytest.fixture

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import sigint_as_at_a_terminal
+from conftest import MODEL_CALLED, command_announcing_model_calls, read_until, sigint_as_at_a_terminal
 
 from interfaces.replay import ReplaySource
 from runtime.cli import main
@@ -108,16 +108,16 @@ def test_a_probe_that_never_ends_is_stopped_by_its_timeout(spinning_model):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_ctrl_c_and_sigterm_stop_a_probe_that_never_ends(spinning_model, wait_for_stop_handlers, sig):
     forever = spinning_model(FOREVER)
-    proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--source", "replay", "--no-rerun",
-                             "--model", str(forever)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=sigint_as_at_a_terminal)
+    proc = subprocess.Popen([*command_announcing_model_calls("runtime.cli", "run", 1), "--source", "replay",
+                             "--no-rerun", "--model", str(forever)], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                            preexec_fn=sigint_as_at_a_terminal)
     try:
         wait_for_stop_handlers(proc.pid)
-        time.sleep(1.0)  # the model loads in milliseconds: now it is in the probe (whose timeout is 5 s)
+        read_until(proc, proc.stdout, MODEL_CALLED)  # the probe has begun (its timeout is 5 s)
         assert proc.poll() is None
         proc.send_signal(sig)
-        # Ended by the signal, not by the probe's 5 s timeout (that exits 2 with its own line). No bound on
-        # the time taken: on a loaded machine the model load itself can outlast a fixed sleep.
+        # Ended by the signal, not by the probe's 5 s timeout (that exits 2 with its own line).
         out, err = proc.communicate(timeout=60)
     finally:
         proc.kill()

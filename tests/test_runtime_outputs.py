@@ -15,11 +15,11 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import pytest
-from conftest import sigint_as_at_a_terminal, skip_or_fail_in_ci
+from conftest import (MODEL_CALLED, command_announcing_model_calls, read_until, sigint_as_at_a_terminal,
+                      skip_or_fail_in_ci)
 
 from interfaces.replay import ReplaySource
 from runtime.cli import main
@@ -177,25 +177,14 @@ def test_a_full_disk_for_the_summary_is_one_line(tiny_tmpfs, events_csv, capsys)
 
 
 # -- SIGTERM and SIGHUP end a run like Ctrl-C -----------------------------------------------------------
-def read_until(proc: subprocess.Popen, marker: bytes, timeout_s: float = 60.0) -> bytes:
-    """stderr of ``proc`` up to ``marker`` (the progress bar: the run has started)."""
-    seen = b""
-    deadline = time.monotonic() + timeout_s
-    while marker not in seen:
-        assert time.monotonic() < deadline and proc.poll() is None, seen
-        seen += os.read(proc.stderr.fileno(), 4096)
-    return seen
-
-
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
 def test_a_stop_signal_finishes_the_summary_and_the_recording(tmp_path, events_csv, sig):
     rrd, out = tmp_path / "run.rrd", tmp_path / "s.json"
-    proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--events", str(events_csv), "--realtime",
-                             "--rrd", str(rrd), "--json", str(out)], cwd=REPO,
+    proc = subprocess.Popen([*command_announcing_model_calls("runtime.cli", "run_with_iobinding", 2), "--events",
+                             str(events_csv), "--realtime", "--rrd", str(rrd), "--json", str(out)], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=sigint_as_at_a_terminal)
     try:
-        read_until(proc, b"replay:")  # the progress bar is drawn as the loop starts
-        time.sleep(0.5)
+        read_until(proc, proc.stdout, MODEL_CALLED)  # the loop's second step: the first is done
         proc.send_signal(sig)
         _, err = proc.communicate(timeout=30)
     finally:
