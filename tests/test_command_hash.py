@@ -1,6 +1,7 @@
 """The same shipped model gives the same commands: the command sha256 of one shared event
 and of the bundled scenarios, pinned per model. A refactoring must leave them unchanged; a
-new shipped model adds its own line (with the command that produced it)."""
+new shipped model adds its own line (with the command that produced it). Exact run to run and
+on the CPUs measured (single-threaded onnxruntime; docs/reproducibility.md says where not)."""
 
 from __future__ import annotations
 

@@ -84,7 +84,8 @@ class BatchedMLP:
     gradient is exactly 0 and Adam never moves it): with a single output column, a batch of
     one matrix product takes another kernel than a batch of several (matrix-vector), whose
     sums round differently. With two columns every K runs the same kernels, and agent k
-    computes bit for bit the same numbers alone (K = 1) as in any population.
+    computes bit for bit the same numbers alone (K = 1) as in any population (with oneMKL in its
+    reproducible mode, ``train.numerics``: without it, MKL on some CPUs orders a batch's sums otherwise).
     """
 
     ALIGN = 64
