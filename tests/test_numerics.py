@@ -41,4 +41,5 @@ def test_this_test_process_computes_on_the_pinned_branch():
     import torch
 
     torch.nn.Linear(3, 4)(torch.randn(5, 3))
-    assert mkl_branch() == os.environ[MKL_CBWR].removeprefix("BRANCH=").split(",")[0]
+    asked = os.environ[MKL_CBWR].removeprefix("BRANCH=").split(",")[0]
+    assert mkl_branch() == (asked or "BRANCH_OFF")  # an empty value leaves CNR off
