@@ -141,8 +141,10 @@ def assert_equivalent(py: list, c: list, tol: float = COMMAND_TOL_MPS2) -> float
 def assert_identical(py: list, c: list) -> None:
     """The same decisions, commands equal as numbers (the C and Python computing one float32 rule)."""
     assert len(py) == len(c)
-    assert_sequences_equal([(d.accel_mps2, d.state, d.reason) for d in c], [(d.accel_mps2, d.state, d.reason) for d in py],
-                           "decisions (C, Python)")
+    def decisions(ds):
+        return [(d.accel_mps2, d.state, d.reason) for d in ds]
+
+    assert_sequences_equal(decisions(c), decisions(py), "decisions (C, Python)")
 
 
 @pytest.fixture(scope="module")
