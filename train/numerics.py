@@ -30,7 +30,9 @@ TRAINER_MKL_CBWR = "AUTO"
 pick. On an AVX-512 Intel Xeon it computes bit for bit what MKL_CBWR unset does (the same weights after
 300 population updates of the fast and paper presets) at the same speed, so the figures measured before
 this setting still reproduce; AVX2 and COMPATIBLE give other weights there (other kernels) and
-COMPATIBLE runs slower. On an AMD EPYC, AUTO, AVX2 and COMPATIBLE each make batched = alone hold."""
+COMPATIBLE runs slower. On an AMD EPYC, AUTO, AVX2 and COMPATIBLE each make batched = alone hold; on the
+Intel Xeon AVX2 breaks it (tests/test_ddpg.py::test_batched_equals_unbatched_step_for_step[paper], step 1),
+so AVX2 is no branch to pin for every CPU."""
 
 _BRANCH_NAMES = {0: "OFF", 1: "BRANCH_OFF", 2: "AUTO", 3: "COMPATIBLE", 4: "SSE2", 6: "SSSE3", 7: "SSE4_1",
                  8: "SSE4_2", 9: "AVX", 10: "AVX2", 11: "AVX512_MIC", 12: "AVX512", 13: "AVX512_MIC_E1",
