@@ -1,26 +1,50 @@
-"""Shared fixtures. Tests that need the NGSIM files skip without them locally, and fail
-in CI (CI=true), where .ci/run must have linked them into data/ngsim. ``event_from_leader``
-builds synthetic events for the controller tests."""
+"""Shared fixtures. A test whose tools or data are missing (the NGSIM files, the C toolchains,
+a tmpfs) skips locally and fails in CI (CI=true, set by .ci/run, which must have provided them):
+``skip_or_fail_in_ci``. ``event_from_leader`` builds synthetic events for the controller tests."""
 
 from __future__ import annotations
 
 import os
+import sys
 
 import numpy as np
 import pytest
 
+import train  # noqa: F401  (first: MKL's reproducible branch is set before any test's matrix product)
 from runtime.data import EventSet, load_events
 from runtime.data.ngsim import NGSIM_FILES, default_data_dir, default_event_files
+
+
+IN_CI = os.environ.get("CI", "").lower() == "true"
+"""True under .ci/run: a missing tool or data set is then a failure, never a skip."""
+
+
+def skip_or_fail_in_ci(reason: str, allow_module_level: bool = False):
+    """Skip (locally, where a tool may be absent) or fail (in CI, where .ci/run must provide it)."""
+    if IN_CI:
+        pytest.fail(f"{reason} (CI=true: .ci/run must provide it)", pytrace=False)
+    pytest.skip(reason, allow_module_level=allow_module_level)
+
+
+def assert_sequences_equal(got, expected, what: str = "entries", shown: int = 5) -> None:
+    """``list(got) == list(expected)``; on failure one short message: the lengths, how many entries
+    differ and the first ``shown`` of them (index, both values). Not pytest's diff of two long
+    lists, which for thousands of entries runs for minutes and looks like a hang."""
+    got, expected = list(got), list(expected)
+    if got == expected:
+        return
+    differ = [i for i, (a, b) in enumerate(zip(got, expected)) if a != b]
+    first = "; ".join(f"[{i}] {got[i]!r} != {expected[i]!r}" for i in differ[:shown])
+    raise AssertionError(f"{what}: {len(differ)} of the first {min(len(got), len(expected))} differ, lengths "
+                         f"{len(got)} and {len(expected)}" + (f"; first: {first}" if first else ""))
 
 
 @pytest.fixture(scope="session")
 def ngsim_files():
     files = default_event_files()
     if len(files) < len(NGSIM_FILES):
-        msg = f"NGSIM event files not found in {default_data_dir()} (run `cf-data download`)"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(msg + "; CI must link them from ../shared/ngsim")
-        pytest.skip(msg)
+        skip_or_fail_in_ci(f"NGSIM event files not found in {default_data_dir()} (run `cf-data download`; "
+                           "CI links them from ../shared/ngsim)")
     return files
 
 
@@ -146,6 +170,50 @@ def _wait_for_stop_handlers(pid: int, timeout_s: float = 60.0) -> None:
                 return
         time.sleep(0.05)
     raise AssertionError(f"process {pid} never installed its SIGTERM/SIGHUP handlers")
+
+
+MODEL_CALLED = b"cf-test: the model is computing"
+"""What ``command_announcing_model_calls`` prints when the announced call begins."""
+
+_ANNOUNCE = """
+import runpy, sys
+import onnxruntime
+method, nth = sys.argv.pop(1), int(sys.argv.pop(1))
+real, calls = getattr(onnxruntime.InferenceSession, method), [0]
+def announced(self, *args, **kwargs):
+    calls[0] += 1
+    if calls[0] == nth:
+        print({marker!r}, flush=True)
+    return real(self, *args, **kwargs)
+setattr(onnxruntime.InferenceSession, method, announced)
+runpy.run_module(sys.argv.pop(1), run_name="__main__", alter_sys=True)
+""".format(marker=MODEL_CALLED.decode())
+
+
+def command_announcing_model_calls(module: str, method: str, nth: int) -> list[str]:
+    """argv of ``python -m module``, unchanged but for one line on stdout, ``MODEL_CALLED``, as its
+    ``nth`` call of onnxruntime's ``InferenceSession.<method>`` begins: the probe at load ("run", 1),
+    or the loop's second controller step ("run_with_iobinding", 2). A test waits for that state
+    (``read_until``) instead of sleeping for a time meant to land there."""
+    return [sys.executable, "-c", _ANNOUNCE, method, str(nth), module]
+
+
+def read_until(proc, stream, marker: bytes, timeout_s: float = 120.0) -> bytes:
+    """What ``proc`` wrote on ``stream`` (its pipe) up to ``marker``. Fails once ``timeout_s`` has passed
+    or the pipe closed without it (the process ended)."""
+    import select
+    import time
+
+    seen, fd = b"", stream.fileno()
+    deadline = time.monotonic() + timeout_s
+    while marker not in seen:
+        left = deadline - time.monotonic()
+        assert left > 0, f"no {marker!r} within {timeout_s} s: {seen[-2000:]!r}"
+        if select.select([fd], [], [], left)[0]:
+            chunk = os.read(fd, 4096)
+            assert chunk, f"the pipe closed before {marker!r} (exit {proc.poll()}): {seen[-2000:]!r}"
+            seen += chunk
+    return seen
 
 
 @pytest.fixture
