@@ -44,7 +44,7 @@ def test_dbc_describes_both_frames_with_counter_and_crc():
                                                 "CRC"]
     assert [s.name for s in command.signals] == ["ACCEL_CMD_MPS2", "CONTROLLER_STATE", "COUNTER", "CRC"]
     accel = command.get_signal_by_name("ACCEL_CMD_MPS2")
-    # the emergency envelope's braking (-8 m/s^2, issue 10) fits, at 0.001 m/s^2 in 16 bits
+    # the emergency envelope's braking (-8 m/s^2) fits, at 0.001 m/s^2 in 16 bits
     assert accel.minimum <= -8.0 and accel.maximum >= 3.0 and accel.scale <= 0.001
     assert accel.unit == "m/s^2"
     ranges = {s.name: (s.minimum, s.maximum) for s in sensor.signals}
@@ -104,7 +104,7 @@ def test_command_round_trip_within_resolution(accel, state, counter):
 
 
 def test_command_carries_the_emergency_range():
-    """Issue 10: the envelope brakes down to -8 m/s^2; the command signal carries it, bit-exact
+    """The envelope brakes down to -8 m/s^2; the command signal carries it, bit-exact
     at its resolution, and saturates only beyond its valid range."""
     for accel in (-8.0, -7.999, -9.5, -10.0, 9.25):
         assert decode_command(encode_command(accel)).accel_cmd_mps2 == pytest.approx(accel, abs=1e-9)
@@ -259,7 +259,7 @@ def test_command_checker():
         cc.RxChecker(0x123)
 
 
-# --- fresh means recent; replays and impossible losses (issue 13, item 2) ---------------------
+# --- fresh means recent; replays and impossible losses -----------------------------------------
 def test_a_frame_older_than_one_period_is_never_accepted():
     chk = cc.RxChecker(period_s=0.1)
     assert feed(chk, sensor(0), deadline_s=10.0, rx_time_s=9.95)[0].ok  # 50 ms old: fresh

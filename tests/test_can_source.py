@@ -181,7 +181,7 @@ def test_all_faults_in_one_run_match_the_injected_counts():
 
 
 def test_a_replayed_frame_on_the_bus_is_a_fault():
-    """Issue 13: a captured valid frame sent again, its counter the one expected next."""
+    """A replay attack: a captured valid frame sent again, its counter the one expected next."""
     src, faulty, readings = run([Fault.replay(start=100, age=16), Fault.replay(start=200, age=32),
                                  Fault.replay(start=250, age=13)])
     assert faulty.injected.replayed == 3 and (src.counts.replayed, src.counts.impossible_loss) == (2, 1)

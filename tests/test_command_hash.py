@@ -20,7 +20,7 @@ PINNED: dict[str, tuple[str, str]] = {
         "7ddebd6259709ab73e5e6d01b6399fdce6d624eeb7077aca76d8f4978df0d90c",  # with the envelope (was 576460a4...)
     ),
     # the same actor re-exported as a float32 graph (cf-export --from-onnx, see MODEL_CARD.md): commands
-    # within float32 rounding of the above, so new hashes. The safety envelope (issue 10, on by default)
+    # within float32 rounding of the above, so new hashes. The safety envelope (on by default)
     # leaves event 0 as it was and acts in two bundled scenarios (hard_braking: the stop behind the standing
     # leader; stop_and_go: the slow phases): the scenarios' hash before it was 1db1d772c1ca960d... The
     # envelope computing in float32 (as the generated C does; branch c-envelope) moves the commands it sets
@@ -29,7 +29,7 @@ PINNED: dict[str, tuple[str, str]] = {
         "74af3beb28dbbd231b6069ba202ae52435019abdb18c363c1e98334fc685c8f8",
         "b3f1b36e8a2f91edad1ff8a681b74474610f21222041b7920ccf8ef74e7d4828",
     ),
-    # issue 12's default model: the population trainer's agent paper-seed3 of `cf-train --preset default
+    # the shipped default model: the population trainer's agent paper-seed3 of `cf-train --preset default
     # --out runs/final --seed 1 2 3 4 5 --personality paper relaxed standard aggressive` (MODEL_CARD.md)
     "6a797ffad4566abc492db39c48f155557cdc89c0dc5897e23bae6e5cfd06d0a2": (
         "142bb1e1b5779f13181e88e716b3a62fe4e8b671fba146dbdd1098240a1c9a2e",

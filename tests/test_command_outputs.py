@@ -1,4 +1,4 @@
-"""Issue 13, item 5, for the other commands: outputs checked before the work with the one helper
+"""For the commands other than cf-runtime: outputs checked before the work with the one helper
 (``runtime.outputs.check_outputs``), errors as one line with status 2, SIGTERM like Ctrl-C."""
 
 from __future__ import annotations

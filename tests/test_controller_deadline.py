@@ -1,4 +1,4 @@
-"""Issue 13, item 4: the controller has a deadline.
+"""The controller has a deadline: a late call falls back instead of delaying the command.
 
 A call over its budget makes that period fall back (``controller_deadline``); a model whose
 load-time probe would never end is stopped by a timeout and by Ctrl-C/SIGTERM; a model's

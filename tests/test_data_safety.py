@@ -1,4 +1,4 @@
-"""Issue 13, item 1: no data file runs code, and a published file changed in the data folder is refused.
+"""No data file runs code, and a published file changed in the data folder is refused.
 
 The payload is a .npy whose pickle calls ``open(marker, "w")``: ``np.load(allow_pickle=True)``
 creates the marker file. Every command that reads events is run on it through its installed

@@ -181,7 +181,7 @@ def test_no_missed_step_over_the_can_path(tmp_path):
 
 class Flood:
     """A second thread of this process sending ``rate_hz`` garbage frames per second (in bursts
-    every 10 ms) on ``channel``, for the flood tests (issue 13, item 3)."""
+    every 10 ms) on ``channel``, for the flood tests."""
 
     def __init__(self, channel: str, rate_hz: float, data: bytes = bytes(8), arbitration_id: int = SENSOR_FRAME_ID):
         self.bus = can.Bus(channel=channel, interface="virtual")

@@ -1,4 +1,4 @@
-"""Issue 13, item 5, for cf-runtime: errors before the work, nothing half-written.
+"""For cf-runtime: errors before the work, nothing half-written.
 
 Output paths are checked before the run; the .rrd is written under a temporary name and
 moved into place when complete; a full disk (here: a file-size limit, and a real tiny tmpfs

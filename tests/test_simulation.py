@@ -204,7 +204,7 @@ def test_replaying_the_human_acceleration_reproduces_the_data(ngsim_events):
     assert np.abs(traj.spacing_m - human.spacing_m).max() < 0.3
 
 
-# --- issue 13, item 6: memory follows the steps, not events x longest event ---------------
+# --- memory follows the steps, not events x longest event ---------------------------------
 
 @pytest.fixture()
 def one_long_beside_short(event_from_leader) -> list[np.ndarray]:

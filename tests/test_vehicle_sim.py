@@ -222,7 +222,7 @@ def test_events_are_chosen_by_the_data_layer(tmp_path):
 
 
 def test_the_vehicle_takes_the_emergency_braking_the_dbc_carries():
-    """Issue 10: the envelope's -8 m/s^2 reaches the plant over the bus, not clipped to the policy's -3."""
+    """The envelope's -8 m/s^2 reaches the plant over the bus, not clipped to the policy's -3."""
     ch = channel()
     with VehicleSim(ch, "virtual", [wave_event()]) as sim, CanSource(ch, "virtual") as src:
         applied = []
