@@ -45,3 +45,14 @@ if __name__ == "__main__" and "--fix" in sys.argv:
     readme_path.write_text(readme_with_deviations(readme_path.read_text(encoding="utf-8"),
                                                   (ROOT / "docs" / "deviations.md").read_text(encoding="utf-8")),
                            encoding="utf-8")
+
+
+ISSUE_NUMBER = re.compile(r"issue *[0-9]+", re.I)
+"""A comment that cites a ticket tells a reader of the repository nothing: it states the rule instead."""
+
+
+def test_no_source_file_cites_an_issue_number():
+    found = [f"{path.relative_to(ROOT)}:{n}" for folder in ("train", "runtime", "interfaces", "tests")
+             for path in sorted((ROOT / folder).rglob("*.py"))
+             for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1) if ISSUE_NUMBER.search(line)]
+    assert found == []
