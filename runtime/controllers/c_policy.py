@@ -179,10 +179,18 @@ def _define(text: str, name: str) -> str | None:
     return m.group(1) if m else None
 
 
+_SHAPE_CHECKED: set[tuple[str, str]] = set()
+"""(header sha256, source sha256) of the sources that passed ``_check_shape`` in this process: the
+tokenizer is pure Python, and the same bytes always give the same verdict."""
+
+
 def _check_shape(v: VerifiedSources) -> None:
     """CBuildError unless the two files are the generator's code with other data: the shipped C's tokens
     (numbers included) but for the tables of weights and the #defines' values, and an envelope history
     that fits its buffer (the one pair of #defines whose values could make the C write out of bounds)."""
+    key = (hashlib.sha256(v.header_bytes).hexdigest(), hashlib.sha256(v.source_bytes).hexdigest())
+    if key in _SHAPE_CHECKED:
+        return
     texts = {}
     for path, data in ((v.header, v.header_bytes), (v.source, v.source_bytes)):
         try:
@@ -198,6 +206,7 @@ def _check_shape(v: VerifiedSources) -> None:
             and int(periods) <= int(slots) <= 1_000_000):
         raise CBuildError(f"{v.header}: CF_ENVELOPE_HISTORY_SLOTS {slots} does not hold CF_ENV_HISTORY_PERIODS "
                           f"{periods} of {v.source.name}: " + _regenerate_hint(v.header.parent))
+    _SHAPE_CHECKED.add(key)
 
 
 def _private(path: Path) -> str | None:
