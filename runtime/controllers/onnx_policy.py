@@ -152,6 +152,9 @@ class OnnxPolicy(ControllerBase):
         self._run_bound = self._session.run_with_iobinding
         self._run_options = ort.RunOptions()
         self._run_options.log_severity_level = 4  # an interrupted run logs an error; the loop counts it
+        # "no graph capture", said explicitly: onnxruntime's Python wrapper looks this entry up on every run
+        # with options, and a missing entry costs a C++ exception, ~10x the 3-30-1 MLP's own time
+        self._run_options.add_run_config_entry("gpu_graph_id", "-1")
         self._outputs = [OUTPUT_NAME]
         self._run = self._session.run
         self._probe()
