@@ -363,8 +363,8 @@ def test_every_supervisor_rule_matches_the_python_supervisor(override, envelope)
     # the fallback ramp was exercised: commands between 0 and -2 m/s^2 reached in 0.5 m/s^2 steps
     assert any(d.state == ControllerState.FALLBACK and -2.0 < d.accel_mps2 < 0.0 for d in c)
     # the Python supervisor on the C policy: the same float32 rules, so the very same decisions
-    sup = Supervisor(config)
-    assert_identical([python_step(sup, CPolicy(), r) for r in readings], c)
+    sup, policy = Supervisor(config), CPolicy()
+    assert_identical([python_step(sup, policy, r) for r in readings], c)
 
 
 def test_the_c_names_every_fault_the_sources_report():
