@@ -348,8 +348,8 @@ def test_every_supervisor_rule_matches_the_python_supervisor(override, envelope)
     readings = random_readings(6000, seed=int(override))
     config = SupervisorConfig(collision_override=override, envelope=EnvelopeConfig(enabled=envelope))
     ctl = CController(collision_override=override, envelope=envelope)
-    sup = Supervisor(config)
-    py = [python_step(sup, OnnxPolicy(), r) for r in readings]
+    sup, policy = Supervisor(config), OnnxPolicy()
+    py = [python_step(sup, policy, r) for r in readings]
     c = [ctl.step(r) for r in readings]
     figure(f"rule by rule, override {override}, envelope {envelope}, max |diff| m/s^2",
            f"{assert_equivalent(py, c):.3g}")
