@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 
 import numpy as np
 import pytest
@@ -22,6 +23,10 @@ from runtime.envelope import (
     REASONS,
     Envelope,
     EnvelopeConfig,
+    add_envelope_arguments,
+    envelope_from_args,
+    envelope_options,
+    envelope_summary,
     in_safe_set,
     max_safe_accel_mps2,
     plan_travel_m,
@@ -144,6 +149,26 @@ def test_rss_safe_distance_is_lemma_2_by_hand():
     assert float(rss_safe_distance_m(0.0, 30.0, CFG)) == 0.0  # [.]_+: a fast leader needs no gap
 
 
+def test_rss_safe_distance_at_low_speeds_and_negative_speeds_as_standstill():
+    rho, a, b = 0.25, 3.0, 8.0
+
+    def by_hand(v, vl):
+        return max(v * rho + 0.5 * a * rho ** 2 + (v + rho * a) ** 2 / (2 * b) - vl ** 2 / (2 * b), 0.0)
+
+    for v, vl in ((0.0, 0.0), (0.5, 0.0), (10.0, 0.5), (10.0, 0.0)):
+        assert float(rss_safe_distance_m(v, vl, CFG)) == pytest.approx(by_hand(v, vl), rel=1e-12)
+    # a negative reading is a car standing (a reversing leader does not stop the follower sooner)
+    assert float(rss_safe_distance_m(-3.0, 0.0, CFG)) == pytest.approx(by_hand(0.0, 0.0), rel=1e-12)
+    assert float(rss_safe_distance_m(10.0, -2.0, CFG)) == pytest.approx(by_hand(10.0, 0.0), rel=1e-12)
+
+
+def test_the_safe_set_takes_the_readings_error_bounds_against_the_follower():
+    errs = EnvelopeConfig(gap_error_m=2.0, relative_speed_error_mps=1.0)
+    edge = float(rss_safe_distance_m(20.0, 14.0, errs)) + errs.min_gap_m + 2.0  # the leader 1 m/s slower
+    assert in_safe_set(np.array([edge - 1e-6, edge + 1e-6]), 20.0, 15.0, errs).tolist() == [False, True]
+    assert in_safe_set(edge - 1.0, 20.0, 15.0, CFG)  # without the error bounds, a metre less is still safe
+
+
 def test_max_safe_accel_is_the_follower_accel_exactly_on_the_boundary_and_grows_with_the_gap():
     v, vl = np.full(5, 20.0), np.full(5, 15.0)
     edge = float(rss_safe_distance_m(20.0, 15.0, CFG)) + CFG.min_gap_m
@@ -157,6 +182,36 @@ def test_max_safe_accel_is_the_follower_accel_exactly_on_the_boundary_and_grows_
     assert max_safe_accel_mps2(edge, 20.0, 15.0, -np.inf, nodelay) > CFG.follower_accel_mps2
     # no room at all: nothing fits
     assert max_safe_accel_mps2(0.5, 10.0, 0.0, 0.0, CFG) == -np.inf
+
+
+@pytest.mark.parametrize("cfg", [CFG, EnvelopeConfig(actuator_delay_s=0.0)], ids=["delay", "no-delay"])
+def test_a_car_that_stops_within_the_plan_travels_its_braking_distance_only(cfg):
+    assert float(plan_travel_m(0.5, -8.0, -8.0, cfg)) == pytest.approx(0.5 ** 2 / (2 * 8.0), rel=1e-6)
+    assert float(plan_travel_m(0.0, 0.0, 0.0, cfg)) == 0.0  # standing, commanded 0: it stays where it is
+    assert float(plan_travel_m(0.0, -8.0, -8.0, cfg)) == 0.0
+
+
+@pytest.mark.parametrize("cfg", [CFG, EnvelopeConfig(actuator_delay_s=0.0)], ids=["delay", "no-delay"])
+def test_the_largest_safe_command_spends_the_whole_budget(cfg):
+    """c* is the largest command that fits: the plan it certifies (R during the delay, c* for one
+    period, then b_f to a stop) travels exactly the budget gap - min_gap + v_l^2 / (2 b_l), in each
+    branch: c* held for all of rho (a1 >= R), the pipeline's R first (a1 < R), and a stop within the
+    period (little room)."""
+    rng = np.random.default_rng(1)
+    n = 20_000
+    v, vl = rng.uniform(0, 40, n), rng.uniform(0, 40, n)
+    r = rng.choice([3.0, 1.0, -2.0], n)
+    gap = rss_safe_distance_m(v, vl, cfg) + cfg.min_gap_m + rng.normal(0, 5, n)
+    gap = np.where(rng.uniform(size=n) < 0.1, cfg.min_gap_m + rng.uniform(0, 2, n), gap)  # little room
+    gap, v, vl, r = (x.astype(np.float32).astype(np.float64) for x in (gap, v, vl, r))
+    c = max_safe_accel_mps2(gap, v, vl, r, cfg, dtype=np.float64)
+    budget = gap - cfg.min_gap_m + vl * vl / (2 * cfg.leader_brake_mps2)
+    fits = np.isfinite(c)
+    travel = plan_travel_m(v, c, r, cfg, dtype=np.float64)
+    assert fits.mean() > 0.5 and np.abs(travel[fits] - budget[fits]).max() < 1e-6
+    assert (budget[~fits] <= 1e-9).all() or cfg.delay_s > 0  # no command fits only without any room
+    branches = [fits & (c >= r), fits & (c < r) & (v + c * cfg.response_time_s(DT) > 0), fits & (c < -8.0)]
+    assert all(b.sum() > 100 for b in branches)
 
 
 @pytest.mark.parametrize("cfg", [CFG, EnvelopeConfig(actuator_delay_s=0.0)], ids=["delay", "no-delay"])
@@ -190,6 +245,21 @@ def test_config_refuses_what_the_argument_cannot_cover():
         EnvelopeConfig(min_gap_m=-1.0)
     assert EnvelopeConfig(actuator_delay_s=0.15).history_periods(DT) == 2
     assert EnvelopeConfig(actuator_delay_s=0.1).history_periods(DT) == 1
+    assert EnvelopeConfig(actuator_delay_s=0.0).history_periods(DT) == 0
+
+
+def test_the_slack_rate_lies_in_zero_to_one_both_ends_checked():
+    assert EnvelopeConfig(slack_rate=1.0).slack_rate == 1.0  # the end 1 is allowed: no slack kept
+    for bad in (0.0, 1.0 + 1e-9, 1.5):
+        with pytest.raises(ValueError, match="slack_rate"):
+            EnvelopeConfig(slack_rate=bad)
+
+
+def test_the_delay_is_actuator_plus_sensor_and_a_rounding_excess_adds_no_period():
+    both = EnvelopeConfig(actuator_delay_s=0.1, sensor_delay_s=0.2)
+    assert both.delay_s == pytest.approx(0.3) and both.response_time_s(DT) == pytest.approx(0.4)
+    assert both.delay_s / DT > 3.0  # 0.30000000000000004 / 0.1: the float sum is a hair above 3 periods
+    assert both.history_periods(DT) == 3
 
 
 # -- the release, the hysteresis, the reasons -------------------------------------------------------
@@ -242,6 +312,67 @@ def test_a_stopped_follower_behind_a_stopped_leader_stays_stopped():
         out, code = env.limit(np.array([[gap + 1.0, 0.0, 3.0]]), np.array([0.8]))
         env.sent(out)
     assert float(out[0]) == 0.8 and int(code[0]) == 0
+
+
+def test_a_lost_lead_ends_the_hysteresis_and_forgets_the_slack_of_that_car_only():
+    env = Envelope(CFG, 2)
+    danger = np.array([[6.0, 20.0, -8.0], [6.0, 20.0, -8.0]])
+    out, code = env.limit(danger, np.array([1.0, 1.0]))
+    env.sent(out)
+    assert env.engaged.tolist() == [True, True] and np.isfinite(env.slack_m).all()
+    env.lost_lead(np.array([True, False]))
+    assert env.engaged.tolist() == [False, True]
+    assert env.slack_m[0] == np.inf and np.isfinite(env.slack_m[1]) and env.slack_m.dtype == np.float32
+    # the car without a lead is judged afresh: a safe gap now lets its command through at once, unramped
+    out, code = env.limit(np.array([[80.0, 12.0, 0.0], [80.0, 12.0, 0.0]]), np.array([1.0, 1.0]))
+    assert out[0] == 1.0 and code[0] == 0
+    assert out[1] < 1.0 and REASONS[code[1]] == "envelope_release"
+
+
+def _envelope_parser(both: bool = False):
+    import argparse
+
+    p = argparse.ArgumentParser(prog="x")
+    add_envelope_arguments(p, both=both)
+    return p
+
+
+def test_the_command_line_gives_the_config_and_back():
+    p = _envelope_parser()
+    assert "(default: on)" in p.format_help() and envelope_from_args(p.parse_args([])) == CFG
+    both = _envelope_parser(both=True)
+    assert "default: both" in both.format_help() and envelope_from_args(both.parse_args([])).enabled
+    off = envelope_from_args(p.parse_args(["--envelope", "off"]))
+    assert not off.enabled and envelope_options(off) == ["--envelope", "off"]
+    assert envelope_options(CFG) == []
+    given = ["--envelope-delay-s", "0.2", "--envelope-leader-brake", "6", "--envelope-brake", "6",
+             "--envelope-min-gap-m", "0"]
+    cfg = envelope_from_args(p.parse_args(given))
+    assert (cfg.actuator_delay_s, cfg.leader_brake_mps2, cfg.follower_brake_mps2, cfg.min_gap_m) == (0.2, 6.0, 6.0, 0.0)
+    assert cfg.emergency_accel_mps2 == -6.0  # a leader assumed to brake less than 8: the bound is its braking
+    assert envelope_options(cfg) == given and envelope_from_args(p.parse_args(envelope_options(cfg))) == cfg
+    low = envelope_from_args(p.parse_args(["--envelope-leader-brake", "0.5", "--envelope-brake", "0.5",
+                                           "--envelope-min-gap-m", "0.5"]))
+    assert (low.follower_brake_mps2, low.emergency_accel_mps2, low.min_gap_m) == (0.5, -0.5, 0.5)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--envelope-brake", "0"], "--envelope-brake: must be a number > 0"),
+    (["--envelope-leader-brake", "inf"], "--envelope-leader-brake: must be a number > 0"),
+    (["--envelope-min-gap-m", "-0.5"], "--envelope-min-gap-m: must be a number >= 0"),
+    (["--envelope-gap-error-m", "nan"], "--envelope-gap-error-m: must be a number >= 0"),
+    (["--envelope-brake", "8.5"], "more than --envelope-leader-brake"),
+    (["--envelope-leader-brake", "9", "--envelope-brake", "8.5"], "more than the emergency bound"),
+])
+def test_the_command_line_refuses_what_the_envelope_cannot_cover(argv, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        envelope_from_args(_envelope_parser().parse_args(argv))
+
+
+def test_the_summary_gives_the_response_time_to_the_nanosecond():
+    s = envelope_summary(CFG)
+    assert s["response_time_s"] == 0.25 and s["actuator_delay_s"] == CFG.actuator_delay_s and s["enabled"]
+    assert envelope_summary(EnvelopeConfig(sensor_delay_s=4e-10))["response_time_s"] == 0.25
 
 
 def test_off_is_the_controller_alone_and_reasons_are_named():
