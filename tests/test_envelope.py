@@ -185,6 +185,13 @@ def test_max_safe_accel_is_the_follower_accel_exactly_on_the_boundary_and_grows_
 
 
 @pytest.mark.parametrize("cfg", [CFG, EnvelopeConfig(actuator_delay_s=0.0)], ids=["delay", "no-delay"])
+def test_exactly_no_budget_left_a_standing_car_may_stand_and_a_moving_one_has_no_command(cfg):
+    # min_gap_m behind a standing leader: nothing more may be travelled
+    assert float(max_safe_accel_mps2(cfg.min_gap_m, 0.0, 0.0, 0.0, cfg)) == 0.0  # standing still fits exactly
+    assert float(max_safe_accel_mps2(cfg.min_gap_m, 5.0, 0.0, 0.0, cfg)) == -np.inf  # moving: no braking fits
+
+
+@pytest.mark.parametrize("cfg", [CFG, EnvelopeConfig(actuator_delay_s=0.0)], ids=["delay", "no-delay"])
 def test_a_car_that_stops_within_the_plan_travels_its_braking_distance_only(cfg):
     assert float(plan_travel_m(0.5, -8.0, -8.0, cfg)) == pytest.approx(0.5 ** 2 / (2 * 8.0), rel=1e-6)
     assert float(plan_travel_m(0.0, 0.0, 0.0, cfg)) == 0.0  # standing, commanded 0: it stays where it is
@@ -312,6 +319,29 @@ def test_a_stopped_follower_behind_a_stopped_leader_stays_stopped():
         out, code = env.limit(np.array([[gap + 1.0, 0.0, 3.0]]), np.array([0.8]))
         env.sent(out)
     assert float(out[0]) == 0.8 and int(code[0]) == 0
+
+
+def test_the_rule_plans_with_the_gap_and_the_leader_less_their_error_bounds():
+    rng = np.random.default_rng(2)
+    n = 400  # float32-exact readings: quarter metres, whole m/s
+    gap, v, rel = rng.integers(8, 240, n) / 4.0, rng.integers(0, 35, n).astype(float), rng.integers(-10, 6, n) * 1.0
+    u = np.full(n, 3.0)
+    errs = EnvelopeConfig(gap_error_m=2.0, relative_speed_error_mps=1.0)
+    out_e, code_e = Envelope(errs, n).limit(np.column_stack([gap, v, rel]), u)
+    out, code = Envelope(CFG, n).limit(np.column_stack([gap - 2.0, v, rel - 1.0]), u)
+    assert (code != 0).sum() > 50 and np.array_equal(out_e, out) and np.array_equal(code_e, code)
+
+
+def test_the_barrier_keeps_seventy_percent_of_the_last_slack():
+    # within the policy's range the plan's slack may shrink by at most slack_rate (0.3) per period
+    v = 20.0
+    edge = float(rss_safe_distance_m(v, v, CFG)) + CFG.min_gap_m  # +3 m/s^2 fits exactly here
+    env = Envelope(CFG, 1)
+    env.slack_m[0] = 15.0  # the last plan had 15 m to spare; +3 now would leave 10 m
+    out, code = env.limit(np.array([[edge + 10.0, v, 0.0]]), np.array([3.0]))
+    assert REASONS[code[0]] == "envelope_limit" and -3.0 < out[0] < 3.0
+    env.sent(out)
+    assert float(env.slack_m[0]) == pytest.approx(0.7 * 15.0, abs=2e-3)
 
 
 def test_a_lost_lead_ends_the_hysteresis_and_forgets_the_slack_of_that_car_only():

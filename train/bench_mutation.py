@@ -108,6 +108,24 @@ EQUIVALENT: dict[str, str] = {
         "the stand-in for an invalid headway is never used: the result is np.where(valid, ..., 0.0)",
     "reward RewardConfig.to_json: return write_json_atomic(path, self.to_dict(), indent=2) :: `2` -> `3`":
         "only the JSON file's indentation; from_json reads the same values",
+    "envelope envelope_params: history_periods=config.history_periods(dt_s), has_delay=d > 0.0, :: `>` -> `>=` (1)":
+        "with no delay (d = 0) there is no pipeline (k = 0, R = -inf): the pipeline's step then travels 0 m and "
+        "ends at v, a1 >= -inf always picks a1, and the plan's x1 + x2 is x2: the same bits",
+    "envelope _Ops.__init__: self.zero, self.one, self.inf = dtype(0.0), dtype(1.0), dtype(math.inf) :: "
+    "`1.0` -> `2.0`":
+        "`one` is only the stand-in divisor where the other branch of a where is taken (a moving car's stop "
+        "distance, a stop within no room): never in a result",
+    "envelope _array_ops: return _Ops(np.where, lambda a, b: np.where(b > a, b, a), lambda a, b: np.where(b < a, b, "
+    "a), np.sqrt, dtype) :: `>` -> `>=` (1)":
+        "differs from the builtin max only where the two values are equal, in the sign of a zero: at most a -0 "
+        "command for a +0 one (the same acceleration, the same CAN frame); reasons compare values, where -0 == +0",
+    "envelope _array_ops: return _Ops(np.where, lambda a, b: np.where(b > a, b, a), lambda a, b: np.where(b < a, b, "
+    "a), np.sqrt, dtype) :: `<` -> `<=` (1)":
+        "differs from the builtin min only where the two values are equal, in the sign of a zero: at most a -0 "
+        "command for a +0 one (the same acceleration, the same CAN frame); reasons compare values, where -0 == +0",
+    "envelope _max_accel_then_brake: room = ops.where(budget_m > ops.zero, budget_m, ops.one) :: `>` -> `>=` (1)":
+        "room only keeps the stop-within division finite; at a budget of exactly 0 the result's own where takes "
+        "-inf (or, at v = 0, keeps_moving), never that quotient",
 }
 """Surviving mutants that change no behaviour, by :attr:`Mutant.key`, each with the reason
 (docs/testing.md lists them). Every key must still name a mutant (tests/test_bench_mutation.py)."""
