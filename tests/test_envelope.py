@@ -342,6 +342,24 @@ def test_the_barrier_keeps_seventy_percent_of_the_last_slack():
     assert REASONS[code[0]] == "envelope_limit" and -3.0 < out[0] < 3.0
     env.sent(out)
     assert float(env.slack_m[0]) == pytest.approx(0.7 * 15.0, abs=2e-3)
+    # keeping 70 % of 20 m would take braking harder than -3: the barrier brakes at -3 exactly (its floor),
+    # and that is a limit within the policy's range, not an emergency
+    env = Envelope(CFG, 1)
+    env.slack_m[0] = 20.0
+    out, code = env.limit(np.array([[edge + 10.0, v, 0.0]]), np.array([3.0]))
+    assert out[0] == -3.0 and REASONS[code[0]] == "envelope_limit"
+
+
+@pytest.mark.parametrize("delay", [0.0, 1e-11], ids=["none", "below-a-period-rounding"])
+def test_on_a_safe_gap_every_command_passes_as_given_and_nothing_is_ramped(delay):
+    # the release ramp follows only a period in which the envelope lowered the command; a delay too short
+    # to hold any earlier command (k = 0) leaves nothing in the pipeline
+    env = Envelope(EnvelopeConfig(actuator_delay_s=delay), 1)
+    assert env.k == 0
+    for u in (-3.0, 3.0, -3.0, 3.0, 0.0, 2.0):
+        out, code = env.limit(np.array([[80.0, 12.0, 0.0]]), np.array([u]))
+        env.sent(out)
+        assert out[0] == u and code[0] == 0 and not env.engaged[0]
 
 
 def test_a_lost_lead_ends_the_hysteresis_and_forgets_the_slack_of_that_car_only():
