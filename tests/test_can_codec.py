@@ -366,5 +366,12 @@ def test_the_loss_allowance_counts_periods_of_receive_time(periods_of_time):
 
 def test_rejected_adds_up_every_rejection_and_nothing_else():
     c = cc.RxCounts(frames=999, accepted=500, crc=1, dlc=2, repeated=4, late=8, range=16, aged=32, replayed=64,
-                    impossible_loss=128, frames_lost=300, counter_jumps=7, resyncs=3, unknown_id=5, ignored=6)
-    assert c.rejected == 255
+                    impossible_loss=128, two_senders=256, future_stamp=512, auth=1024, freshness=2048,
+                    frames_lost=300, counter_jumps=7, resyncs=3, unknown_id=5, ignored=6)
+    assert c.rejected == 4095
+
+
+def test_a_secured_message_is_checked_only_with_its_key():
+    with pytest.raises(ValueError, match="needs the key"):
+        cc.RxChecker(cc.default_codec().secured_form(cc.SENSOR_MESSAGE))
+    assert cc.RxChecker(cc.SENSOR_MESSAGE).secoc is None  # a plain message needs none

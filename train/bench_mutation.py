@@ -69,9 +69,9 @@ class Target:
 MODULES = {
     "envelope": Target("runtime.envelope", (), ("tests/test_envelope.py",)),
     "supervisor": Target("runtime.supervisor", (), ("tests/test_supervisor.py",)),
-    # the receiver: the checks of one message's frames, and the node's receive loop
+    # the receiver: the checks of one message's frames (SecOC's among them), and the node's receive loop
     "can_receiver": Target("interfaces.can_codec", ("RxChecker", "RxCounts", "RxResult"),
-                           ("tests/test_can_codec.py", "tests/test_can_source.py")),
+                           ("tests/test_can_codec.py", "tests/test_can_source.py", "tests/test_can_secoc.py")),
     "can_endpoint": Target("interfaces.can_endpoint", ("CanEndpoint", "Received"),
                            ("tests/test_can_source.py",)),
     "kinematics": Target("runtime.kinematics", (), ("tests/test_kinematics.py",)),
