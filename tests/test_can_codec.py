@@ -194,6 +194,34 @@ def test_checker_accepts_a_clean_stream():
     assert (c.accepted, c.frames_lost, c.rejected, c.periods) == (40, 0, 0, 40)
 
 
+def test_before_any_frame_is_accepted_no_period_counts_as_without_one():
+    chk = cc.RxChecker()
+    assert chk.periods_without_valid is None
+    feed(chk)
+    feed(chk, sensor(0)[:-1])  # a short frame: rejected, nothing accepted yet
+    assert chk.periods_without_valid is None and chk.counts.periods == 2
+    feed(chk, sensor(0))
+    feed(chk)
+    assert chk.periods_without_valid == 1
+
+
+def test_a_frame_refused_for_a_stamp_in_the_future_was_sent_and_is_no_loss():
+    chk = cc.RxChecker()
+
+    def one(counter, stamp_age_s=None):
+        chk.begin_period(None)
+        r = chk.check(cc.SENSOR_FRAME_ID, sensor(counter), stamp_age_s=stamp_age_s)
+        chk.end_period()
+        return r
+
+    assert one(0).ok
+    assert one(1, stamp_age_s=-(cc.FUTURE_TOLERANCE_S + 0.01)).status == cc.FUTURE
+    feed(chk)  # counter 2 never arrives
+    r = one(3)
+    assert r.ok and r.lost == 1 and chk.counts.frames_lost == 1 and chk.counts.future_stamp == 1
+    assert one(4, stamp_age_s=-cc.FUTURE_TOLERANCE_S).ok  # exactly at the tolerance is not in the future
+
+
 def test_checker_counts_repeated_jumps_late_and_corrupt_frames_exactly():
     chk = cc.RxChecker()
     feed(chk, sensor(0))

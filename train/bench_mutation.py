@@ -108,6 +108,19 @@ EQUIVALENT: dict[str, str] = {
         "the stand-in for an invalid headway is never used: the result is np.where(valid, ..., 0.0)",
     "reward RewardConfig.to_json: return write_json_atomic(path, self.to_dict(), indent=2) :: `2` -> `3`":
         "only the JSON file's indentation; from_json reads the same values",
+    "can_receiver RxChecker.__init__: self._period = 0 :: `0` -> `1`":
+        "only _period - _last_trusted_period is read, and the first trusted frame sets _last_trusted_period to "
+        "_period: the offset cancels",
+    "can_receiver RxChecker.__init__: self._last_trusted_period = 0 :: `0` -> `1`":
+        "never read before the first trusted frame sets it (with no counter yet, the check trusts the frame "
+        "before reading `since`)",
+    "can_receiver RxChecker.__init__: self._ahead = 0  # frames refused as two senders' since the last trusted "
+    "one :: `0` -> `1`":
+        "read only after a trusted frame, which sets it to 0 (the two-senders rule needs this period's counter, "
+        "which only a trusted or repeated frame gives)",
+    "can_receiver RxChecker.__init__: self._between = 0  # frames of this id since the last trusted one that the "
+    "sender did send (crc, dlc, aged, ...) :: `0` -> `1`":
+        "read only for a counter jump after a trusted frame, which sets it to 0",
     "envelope envelope_params: history_periods=config.history_periods(dt_s), has_delay=d > 0.0, :: `>` -> `>=` (1)":
         "with no delay (d = 0) there is no pipeline (k = 0, R = -inf): the pipeline's step then travels 0 m and "
         "ends at v, a1 >= -inf always picks a1, and the plan's x1 + x2 is x2: the same bits",
