@@ -205,21 +205,39 @@ def test_before_any_frame_is_accepted_no_period_counts_as_without_one():
     assert chk.periods_without_valid == 1
 
 
-def test_a_frame_refused_for_a_stamp_in_the_future_was_sent_and_is_no_loss():
-    chk = cc.RxChecker()
+def _corrupt(data: bytes) -> bytes:
+    return data[:-1] + bytes([data[-1] ^ 0xFF])
 
-    def one(counter, stamp_age_s=None):
-        chk.begin_period(None)
-        r = chk.check(cc.SENSOR_FRAME_ID, sensor(counter), stamp_age_s=stamp_age_s)
+
+@pytest.mark.parametrize("refusal", ["future", "aged", "crc"])
+def test_a_frame_refused_on_arrival_was_sent_and_is_no_loss(refusal):
+    # refused for its stamp, its age or its CRC: the sender did send it, so a later counter jump over it
+    # counts only the frames that never came
+    chk = cc.RxChecker(period_s=0.25)
+
+    def one(counter, stamp_age_s=None, rx_time_s=None, data=None):
+        chk.begin_period(10.5)
+        r = chk.check(cc.SENSOR_FRAME_ID, data or sensor(counter), stamp_age_s=stamp_age_s, rx_time_s=rx_time_s)
         chk.end_period()
         return r
 
     assert one(0).ok
-    assert one(1, stamp_age_s=-(cc.FUTURE_TOLERANCE_S + 0.01)).status == cc.FUTURE
+    r = {"future": lambda: one(1, stamp_age_s=-(cc.FUTURE_TOLERANCE_S + 0.01)),
+         "aged": lambda: one(1, rx_time_s=10.0),
+         "crc": lambda: one(1, data=_corrupt(sensor(1)))}[refusal]()
+    assert r.status == {"future": cc.FUTURE, "aged": cc.AGED, "crc": cc.CRC}[refusal]
     feed(chk)  # counter 2 never arrives
     r = one(3)
-    assert r.ok and r.lost == 1 and chk.counts.frames_lost == 1 and chk.counts.future_stamp == 1
-    assert one(4, stamp_age_s=-cc.FUTURE_TOLERANCE_S).ok  # exactly at the tolerance is not in the future
+    assert r.ok and r.lost == 1 and chk.counts.frames_lost == 1 and chk.counts.rejected == 1
+
+
+def test_the_stamp_and_age_limits_are_inclusive():
+    chk = cc.RxChecker(period_s=0.25)
+    assert feed(chk, sensor(0), deadline_s=10.5, rx_time_s=10.25)[0].ok  # exactly one period old
+    assert feed(chk, sensor(1), deadline_s=10.75, rx_time_s=10.4375)[0].status == cc.AGED
+    chk.begin_period(None)
+    assert chk.check(cc.SENSOR_FRAME_ID, sensor(2), stamp_age_s=-cc.FUTURE_TOLERANCE_S).ok  # exactly the tolerance
+    chk.end_period()
 
 
 def test_checker_counts_repeated_jumps_late_and_corrupt_frames_exactly():
