@@ -231,6 +231,17 @@ def test_a_frame_refused_on_arrival_was_sent_and_is_no_loss(refusal):
     assert r.ok and r.lost == 1 and chk.counts.frames_lost == 1 and chk.counts.rejected == 1
 
 
+def test_a_frame_ahead_in_the_same_period_is_a_second_sender_up_to_the_largest_jump_and_was_sent():
+    chk = cc.RxChecker()
+    r = feed(chk, sensor(0), sensor(cc.MAX_COUNTER_JUMP))
+    assert r[0].ok and r[1].status == cc.TWO_SENDERS
+    chk = cc.RxChecker()
+    assert [x.status for x in feed(chk, sensor(0), sensor(1))] == [cc.OK, cc.TWO_SENDERS]
+    feed(chk)  # counter 2 never arrives
+    r = feed(chk, sensor(3))[0]
+    assert r.ok and r.lost == 1 and chk.counts.frames_lost == 1  # counter 1 was sent (by whoever sent it)
+
+
 def test_the_stamp_and_age_limits_are_inclusive():
     chk = cc.RxChecker(period_s=0.25)
     assert feed(chk, sensor(0), deadline_s=10.5, rx_time_s=10.25)[0].ok  # exactly one period old
