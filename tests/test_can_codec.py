@@ -234,12 +234,29 @@ def test_a_frame_refused_on_arrival_was_sent_and_is_no_loss(refusal):
 def test_a_frame_ahead_in_the_same_period_is_a_second_sender_up_to_the_largest_jump_and_was_sent():
     chk = cc.RxChecker()
     r = feed(chk, sensor(0), sensor(cc.MAX_COUNTER_JUMP))
-    assert r[0].ok and r[1].status == cc.TWO_SENDERS
+    assert r[0].ok and r[1].status == cc.TWO_SENDERS and r[1].lost == 0
     chk = cc.RxChecker()
     assert [x.status for x in feed(chk, sensor(0), sensor(1))] == [cc.OK, cc.TWO_SENDERS]
     feed(chk)  # counter 2 never arrives
     r = feed(chk, sensor(3))[0]
     assert r.ok and r.lost == 1 and chk.counts.frames_lost == 1  # counter 1 was sent (by whoever sent it)
+
+
+def test_each_frame_refused_as_a_second_senders_allows_one_more_lost_frame():
+    # a sender catching up after a stall did send the frame ahead: one more frame of allowance, not two
+    for jump, status in ((3, cc.OK), (4, cc.IMPOSSIBLE_LOSS)):
+        chk = cc.RxChecker()
+        feed(chk, sensor(0), sensor(1))
+        assert feed(chk, sensor(jump))[0].status == status, jump
+
+
+def test_a_jump_after_exactly_the_largest_outage_is_still_counted_not_resynchronised():
+    chk = cc.RxChecker()
+    feed(chk, sensor(0))
+    for _ in range(cc.MAX_COUNTER_JUMP - 1):
+        feed(chk)
+    r = feed(chk, sensor(cc.MAX_COUNTER_JUMP))[0]
+    assert r.ok and r.lost == cc.MAX_COUNTER_JUMP - 1 and chk.counts.resyncs == 0
 
 
 def test_the_stamp_and_age_limits_are_inclusive():
