@@ -257,6 +257,13 @@ def test_a_jump_after_exactly_the_largest_outage_is_still_counted_not_resynchron
         feed(chk)
     r = feed(chk, sensor(cc.MAX_COUNTER_JUMP))[0]
     assert r.ok and r.lost == cc.MAX_COUNTER_JUMP - 1 and chk.counts.resyncs == 0
+    # one more period: the loss is unknown, the counter resynchronised, and no loss is reported
+    chk = cc.RxChecker()
+    assert feed(chk, sensor(0))[0].lost == 0  # the first frame: nothing known missing
+    for _ in range(cc.MAX_COUNTER_JUMP):
+        feed(chk)
+    r = feed(chk, sensor(cc.MAX_COUNTER_JUMP + 1))[0]
+    assert r.ok and r.lost == 0 and chk.counts.resyncs == 1 and chk.counts.frames_lost == 0
 
 
 def test_the_stamp_and_age_limits_are_inclusive():
