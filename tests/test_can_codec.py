@@ -266,6 +266,20 @@ def test_a_jump_after_exactly_the_largest_outage_is_still_counted_not_resynchron
     assert r.ok and r.lost == 0 and chk.counts.resyncs == 1 and chk.counts.frames_lost == 0
 
 
+def test_refusals_by_counter_report_no_loss_and_an_impossible_jump_counts_as_sent():
+    chk = cc.RxChecker()
+    r = feed(chk, sensor(0), sensor(0, gap=30.0))
+    assert r[1].status == cc.REPLAYED and r[1].lost == 0
+    r = feed(chk, sensor(0))[0]
+    assert r.status == cc.REPEATED and r.lost == 0
+    chk = cc.RxChecker()
+    feed(chk, sensor(0))
+    r = feed(chk, sensor(5))[0]
+    assert r.status == cc.IMPOSSIBLE_LOSS and r.lost == 0
+    r = feed(chk, sensor(3))[0]  # the refused frame was one the sender sent: of 1 and 2, one counts lost
+    assert r.ok and r.lost == 1
+
+
 def test_the_stamp_and_age_limits_are_inclusive():
     chk = cc.RxChecker(period_s=0.25)
     assert feed(chk, sensor(0), deadline_s=10.5, rx_time_s=10.25)[0].ok  # exactly one period old
