@@ -280,6 +280,15 @@ def test_refusals_by_counter_report_no_loss_and_an_impossible_jump_counts_as_sen
     assert r.ok and r.lost == 1
 
 
+def test_a_counter_seen_again_behind_this_periods_frame_is_a_second_sender_and_a_late_one_no_loss():
+    chk = cc.RxChecker()
+    feed(chk, sensor(0))
+    r = feed(chk, sensor(1), sensor(0))
+    assert r[0].ok and r[1].status == cc.TWO_SENDERS and r[1].lost == 0 and chk.counts.two_senders == 1
+    r = feed(chk, sensor(0))[0]  # the next period: only late
+    assert r.status == cc.LATE and r.lost == 0 and chk.counts.late == 1 and chk.counts.two_senders == 1
+
+
 def test_the_stamp_and_age_limits_are_inclusive():
     chk = cc.RxChecker(period_s=0.25)
     assert feed(chk, sensor(0), deadline_s=10.5, rx_time_s=10.25)[0].ok  # exactly one period old
