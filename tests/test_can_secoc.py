@@ -108,6 +108,21 @@ def test_forged_replayed_and_future_frames_are_refused():
     assert (chk.counts.auth, chk.counts.freshness, chk.counts.future_stamp, chk.counts.accepted) == (2, 1, 1, 3)
 
 
+def test_a_frame_refused_for_a_future_freshness_value_was_sent_and_is_no_loss():
+    clock = [1_800_000_000.0]
+    sender, receiver = SecOC(KEY, wall_clock=lambda: clock[0]), SecOC(KEY, wall_clock=lambda: clock[0])
+    chk = checker(receiver)
+    assert in_a_period(chk, secured(0, sender)).ok
+    clock[0] += 0.1
+    assert in_a_period(chk, secured(1, SecOC(KEY, wall_clock=lambda: clock[0] + 1.0))).status == cc.FUTURE
+    clock[0] += 0.1
+    chk.begin_period(None)  # counter 2 never arrives
+    chk.end_period()
+    clock[0] += 0.1
+    r = in_a_period(chk, secured(3, sender))
+    assert r.ok and r.lost == 1 and chk.counts.frames_lost == 1
+
+
 def test_a_genuine_frame_held_back_is_aged_by_its_authenticated_freshness():
     """An attacker that delays a genuine frame (and restamps it on the bus) cannot hide its age:
     the freshness value says when the sender sent it."""
