@@ -134,6 +134,11 @@ def test_a_genuine_frame_held_back_is_aged_by_its_authenticated_freshness():
     chk.begin_period(100.0)
     r = chk.check(SECURED_ID, held, rx_time_s=100.0, stamp_age_s=0.0)  # "just arrived", says the bus
     assert r.status == cc.AGED
+    assert chk.counts.aged == 1 and chk.counts.rejected == 1
+    # sent now (its freshness value says so), received now: taken, within the one-period age limit
+    r = chk.check(SECURED_ID, secured(1, sender), rx_time_s=100.0, stamp_age_s=0.0)
+    assert r.ok and chk.counts.aged == 1
+    chk.end_period()
 
 
 def test_a_receiver_of_secured_frames_needs_the_key():
