@@ -289,6 +289,20 @@ def test_a_counter_seen_again_behind_this_periods_frame_is_a_second_sender_and_a
     assert r.status == cc.LATE and r.lost == 0 and chk.counts.late == 1 and chk.counts.two_senders == 1
 
 
+def test_a_counter_taken_at_a_resynchronisation_is_no_longer_missing():
+    chk = cc.RxChecker()
+    feed(chk, sensor(0))
+    feed(chk)
+    feed(chk)
+    assert feed(chk, sensor(3))[0].lost == 2  # 1 and 2 missing
+    for _ in range(cc.MAX_COUNTER_JUMP + 1):
+        feed(chk)
+    assert feed(chk, sensor(2))[0].ok and chk.counts.resyncs == 1  # resynchronised on 2
+    assert feed(chk, sensor(3))[0].ok
+    r = feed(chk, sensor(2))[0]  # 2 again: late, not a missing frame that turned up
+    assert r.status == cc.LATE and chk.counts.frames_lost == 2
+
+
 def test_the_stamp_and_age_limits_are_inclusive():
     chk = cc.RxChecker(period_s=0.25)
     assert feed(chk, sensor(0), deadline_s=10.5, rx_time_s=10.25)[0].ok  # exactly one period old
