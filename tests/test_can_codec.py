@@ -194,6 +194,124 @@ def test_checker_accepts_a_clean_stream():
     assert (c.accepted, c.frames_lost, c.rejected, c.periods) == (40, 0, 0, 40)
 
 
+def test_before_any_frame_is_accepted_no_period_counts_as_without_one():
+    chk = cc.RxChecker()
+    assert chk.periods_without_valid is None
+    feed(chk)
+    feed(chk, sensor(0)[:-1])  # a short frame: rejected, nothing accepted yet
+    assert chk.periods_without_valid is None and chk.counts.periods == 2
+    feed(chk, sensor(0))
+    feed(chk)
+    assert chk.periods_without_valid == 1
+
+
+def _corrupt(data: bytes) -> bytes:
+    return data[:-1] + bytes([data[-1] ^ 0xFF])
+
+
+@pytest.mark.parametrize("refusal", ["future", "aged", "crc"])
+def test_a_frame_refused_on_arrival_was_sent_and_is_no_loss(refusal):
+    # refused for its stamp, its age or its CRC: the sender did send it, so a later counter jump over it
+    # counts only the frames that never came
+    chk = cc.RxChecker(period_s=0.25)
+
+    def one(counter, stamp_age_s=None, rx_time_s=None, data=None):
+        chk.begin_period(10.5)
+        r = chk.check(cc.SENSOR_FRAME_ID, data or sensor(counter), stamp_age_s=stamp_age_s, rx_time_s=rx_time_s)
+        chk.end_period()
+        return r
+
+    assert one(0).ok
+    r = {"future": lambda: one(1, stamp_age_s=-(cc.FUTURE_TOLERANCE_S + 0.01)),
+         "aged": lambda: one(1, rx_time_s=10.0),
+         "crc": lambda: one(1, data=_corrupt(sensor(1)))}[refusal]()
+    assert r.status == {"future": cc.FUTURE, "aged": cc.AGED, "crc": cc.CRC}[refusal]
+    feed(chk)  # counter 2 never arrives
+    r = one(3)
+    assert r.ok and r.lost == 1 and chk.counts.frames_lost == 1 and chk.counts.rejected == 1
+
+
+def test_a_frame_ahead_in_the_same_period_is_a_second_sender_up_to_the_largest_jump_and_was_sent():
+    chk = cc.RxChecker()
+    r = feed(chk, sensor(0), sensor(cc.MAX_COUNTER_JUMP))
+    assert r[0].ok and r[1].status == cc.TWO_SENDERS and r[1].lost == 0
+    chk = cc.RxChecker()
+    assert [x.status for x in feed(chk, sensor(0), sensor(1))] == [cc.OK, cc.TWO_SENDERS]
+    feed(chk)  # counter 2 never arrives
+    r = feed(chk, sensor(3))[0]
+    assert r.ok and r.lost == 1 and chk.counts.frames_lost == 1  # counter 1 was sent (by whoever sent it)
+
+
+def test_each_frame_refused_as_a_second_senders_allows_one_more_lost_frame():
+    # a sender catching up after a stall did send the frame ahead: one more frame of allowance, not two
+    for jump, status in ((3, cc.OK), (4, cc.IMPOSSIBLE_LOSS)):
+        chk = cc.RxChecker()
+        feed(chk, sensor(0), sensor(1))
+        assert feed(chk, sensor(jump))[0].status == status, jump
+
+
+def test_a_jump_after_exactly_the_largest_outage_is_still_counted_not_resynchronised():
+    chk = cc.RxChecker()
+    feed(chk, sensor(0))
+    for _ in range(cc.MAX_COUNTER_JUMP - 1):
+        feed(chk)
+    r = feed(chk, sensor(cc.MAX_COUNTER_JUMP))[0]
+    assert r.ok and r.lost == cc.MAX_COUNTER_JUMP - 1 and chk.counts.resyncs == 0
+    # one more period: the loss is unknown, the counter resynchronised, and no loss is reported
+    chk = cc.RxChecker()
+    assert feed(chk, sensor(0))[0].lost == 0  # the first frame: nothing known missing
+    for _ in range(cc.MAX_COUNTER_JUMP):
+        feed(chk)
+    r = feed(chk, sensor(cc.MAX_COUNTER_JUMP + 1))[0]
+    assert r.ok and r.lost == 0 and chk.counts.resyncs == 1 and chk.counts.frames_lost == 0
+
+
+def test_refusals_by_counter_report_no_loss_and_an_impossible_jump_counts_as_sent():
+    chk = cc.RxChecker()
+    r = feed(chk, sensor(0), sensor(0, gap=30.0))
+    assert r[1].status == cc.REPLAYED and r[1].lost == 0
+    r = feed(chk, sensor(0))[0]
+    assert r.status == cc.REPEATED and r.lost == 0
+    chk = cc.RxChecker()
+    feed(chk, sensor(0))
+    r = feed(chk, sensor(5))[0]
+    assert r.status == cc.IMPOSSIBLE_LOSS and r.lost == 0
+    r = feed(chk, sensor(3))[0]  # the refused frame was one the sender sent: of 1 and 2, one counts lost
+    assert r.ok and r.lost == 1
+
+
+def test_a_counter_seen_again_behind_this_periods_frame_is_a_second_sender_and_a_late_one_no_loss():
+    chk = cc.RxChecker()
+    feed(chk, sensor(0))
+    r = feed(chk, sensor(1), sensor(0))
+    assert r[0].ok and r[1].status == cc.TWO_SENDERS and r[1].lost == 0 and chk.counts.two_senders == 1
+    r = feed(chk, sensor(0))[0]  # the next period: only late
+    assert r.status == cc.LATE and r.lost == 0 and chk.counts.late == 1 and chk.counts.two_senders == 1
+
+
+def test_a_counter_taken_at_a_resynchronisation_is_no_longer_missing():
+    chk = cc.RxChecker()
+    feed(chk, sensor(0))
+    feed(chk)
+    feed(chk)
+    assert feed(chk, sensor(3))[0].lost == 2  # 1 and 2 missing
+    for _ in range(cc.MAX_COUNTER_JUMP + 1):
+        feed(chk)
+    assert feed(chk, sensor(2))[0].ok and chk.counts.resyncs == 1  # resynchronised on 2
+    assert feed(chk, sensor(3))[0].ok
+    r = feed(chk, sensor(2))[0]  # 2 again: late, not a missing frame that turned up
+    assert r.status == cc.LATE and chk.counts.frames_lost == 2
+
+
+def test_the_stamp_and_age_limits_are_inclusive():
+    chk = cc.RxChecker(period_s=0.25)
+    assert feed(chk, sensor(0), deadline_s=10.5, rx_time_s=10.25)[0].ok  # exactly one period old
+    assert feed(chk, sensor(1), deadline_s=10.75, rx_time_s=10.4375)[0].status == cc.AGED
+    chk.begin_period(None)
+    assert chk.check(cc.SENSOR_FRAME_ID, sensor(2), stamp_age_s=-cc.FUTURE_TOLERANCE_S).ok  # exactly the tolerance
+    chk.end_period()
+
+
 def test_checker_counts_repeated_jumps_late_and_corrupt_frames_exactly():
     chk = cc.RxChecker()
     feed(chk, sensor(0))
@@ -366,5 +484,12 @@ def test_the_loss_allowance_counts_periods_of_receive_time(periods_of_time):
 
 def test_rejected_adds_up_every_rejection_and_nothing_else():
     c = cc.RxCounts(frames=999, accepted=500, crc=1, dlc=2, repeated=4, late=8, range=16, aged=32, replayed=64,
-                    impossible_loss=128, frames_lost=300, counter_jumps=7, resyncs=3, unknown_id=5, ignored=6)
-    assert c.rejected == 255
+                    impossible_loss=128, two_senders=256, future_stamp=512, auth=1024, freshness=2048,
+                    frames_lost=300, counter_jumps=7, resyncs=3, unknown_id=5, ignored=6)
+    assert c.rejected == 4095
+
+
+def test_a_secured_message_is_checked_only_with_its_key():
+    with pytest.raises(ValueError, match="needs the key"):
+        cc.RxChecker(cc.default_codec().secured_form(cc.SENSOR_MESSAGE))
+    assert cc.RxChecker(cc.SENSOR_MESSAGE).secoc is None  # a plain message needs none

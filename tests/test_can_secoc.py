@@ -108,6 +108,21 @@ def test_forged_replayed_and_future_frames_are_refused():
     assert (chk.counts.auth, chk.counts.freshness, chk.counts.future_stamp, chk.counts.accepted) == (2, 1, 1, 3)
 
 
+def test_a_frame_refused_for_a_future_freshness_value_was_sent_and_is_no_loss():
+    clock = [1_800_000_000.0]
+    sender, receiver = SecOC(KEY, wall_clock=lambda: clock[0]), SecOC(KEY, wall_clock=lambda: clock[0])
+    chk = checker(receiver)
+    assert in_a_period(chk, secured(0, sender)).ok
+    clock[0] += 0.1
+    assert in_a_period(chk, secured(1, SecOC(KEY, wall_clock=lambda: clock[0] + 1.0))).status == cc.FUTURE
+    clock[0] += 0.1
+    chk.begin_period(None)  # counter 2 never arrives
+    chk.end_period()
+    clock[0] += 0.1
+    r = in_a_period(chk, secured(3, sender))
+    assert r.ok and r.lost == 1 and chk.counts.frames_lost == 1
+
+
 def test_a_genuine_frame_held_back_is_aged_by_its_authenticated_freshness():
     """An attacker that delays a genuine frame (and restamps it on the bus) cannot hide its age:
     the freshness value says when the sender sent it."""
@@ -119,6 +134,11 @@ def test_a_genuine_frame_held_back_is_aged_by_its_authenticated_freshness():
     chk.begin_period(100.0)
     r = chk.check(SECURED_ID, held, rx_time_s=100.0, stamp_age_s=0.0)  # "just arrived", says the bus
     assert r.status == cc.AGED
+    assert chk.counts.aged == 1 and chk.counts.rejected == 1
+    # sent now (its freshness value says so), received now: taken, within the one-period age limit
+    r = chk.check(SECURED_ID, secured(1, sender), rx_time_s=100.0, stamp_age_s=0.0)
+    assert r.ok and chk.counts.aged == 1
+    chk.end_period()
 
 
 def test_a_receiver_of_secured_frames_needs_the_key():

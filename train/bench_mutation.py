@@ -69,9 +69,9 @@ class Target:
 MODULES = {
     "envelope": Target("runtime.envelope", (), ("tests/test_envelope.py",)),
     "supervisor": Target("runtime.supervisor", (), ("tests/test_supervisor.py",)),
-    # the receiver: the checks of one message's frames, and the node's receive loop
+    # the receiver: the checks of one message's frames (SecOC's among them), and the node's receive loop
     "can_receiver": Target("interfaces.can_codec", ("RxChecker", "RxCounts", "RxResult"),
-                           ("tests/test_can_codec.py", "tests/test_can_source.py")),
+                           ("tests/test_can_codec.py", "tests/test_can_source.py", "tests/test_can_secoc.py")),
     "can_endpoint": Target("interfaces.can_endpoint", ("CanEndpoint", "Received"),
                            ("tests/test_can_source.py",)),
     "kinematics": Target("runtime.kinematics", (), ("tests/test_kinematics.py",)),
@@ -108,6 +108,37 @@ EQUIVALENT: dict[str, str] = {
         "the stand-in for an invalid headway is never used: the result is np.where(valid, ..., 0.0)",
     "reward RewardConfig.to_json: return write_json_atomic(path, self.to_dict(), indent=2) :: `2` -> `3`":
         "only the JSON file's indentation; from_json reads the same values",
+    "can_receiver RxChecker.__init__: self._period = 0 :: `0` -> `1`":
+        "only _period - _last_trusted_period is read, and the first trusted frame sets _last_trusted_period to "
+        "_period: the offset cancels",
+    "can_receiver RxChecker.__init__: self._last_trusted_period = 0 :: `0` -> `1`":
+        "never read before the first trusted frame sets it (with no counter yet, the check trusts the frame "
+        "before reading `since`)",
+    "can_receiver RxChecker.__init__: self._ahead = 0  # frames refused as two senders' since the last trusted "
+    "one :: `0` -> `1`":
+        "read only after a trusted frame, which sets it to 0 (the two-senders rule needs this period's counter, "
+        "which only a trusted or repeated frame gives)",
+    "can_receiver RxChecker.__init__: self._between = 0  # frames of this id since the last trusted one that the "
+    "sender did send (crc, dlc, aged, ...) :: `0` -> `1`":
+        "read only for a counter jump after a trusted frame, which sets it to 0",
+    "envelope envelope_params: history_periods=config.history_periods(dt_s), has_delay=d > 0.0, :: `>` -> `>=` (1)":
+        "with no delay (d = 0) there is no pipeline (k = 0, R = -inf): the pipeline's step then travels 0 m and "
+        "ends at v, a1 >= -inf always picks a1, and the plan's x1 + x2 is x2: the same bits",
+    "envelope _Ops.__init__: self.zero, self.one, self.inf = dtype(0.0), dtype(1.0), dtype(math.inf) :: "
+    "`1.0` -> `2.0`":
+        "`one` is only the stand-in divisor where the other branch of a where is taken (a moving car's stop "
+        "distance, a stop within no room): never in a result",
+    "envelope _array_ops: return _Ops(np.where, lambda a, b: np.where(b > a, b, a), lambda a, b: np.where(b < a, b, "
+    "a), np.sqrt, dtype) :: `>` -> `>=` (1)":
+        "differs from the builtin max only where the two values are equal, in the sign of a zero: at most a -0 "
+        "command for a +0 one (the same acceleration, the same CAN frame); reasons compare values, where -0 == +0",
+    "envelope _array_ops: return _Ops(np.where, lambda a, b: np.where(b > a, b, a), lambda a, b: np.where(b < a, b, "
+    "a), np.sqrt, dtype) :: `<` -> `<=` (1)":
+        "differs from the builtin min only where the two values are equal, in the sign of a zero: at most a -0 "
+        "command for a +0 one (the same acceleration, the same CAN frame); reasons compare values, where -0 == +0",
+    "envelope _max_accel_then_brake: room = ops.where(budget_m > ops.zero, budget_m, ops.one) :: `>` -> `>=` (1)":
+        "room only keeps the stop-within division finite; at a budget of exactly 0 the result's own where takes "
+        "-inf (or, at v = 0, keeps_moving), never that quotient",
 }
 """Surviving mutants that change no behaviour, by :attr:`Mutant.key`, each with the reason
 (docs/testing.md lists them). Every key must still name a mutant (tests/test_bench_mutation.py)."""
