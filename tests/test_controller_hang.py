@@ -73,7 +73,8 @@ def _signal_when(loops, ready, signals, gap_s: float = 0.0) -> dict:
                 time.sleep(gap_s)
             os.kill(os.getpid(), sig)
 
-    threading.Thread(target=watch, daemon=True).start()
+    seen["thread"] = threading.Thread(target=watch, daemon=True)
+    seen["thread"].start()
     return seen
 
 
@@ -123,8 +124,16 @@ def test_sigterm_ends_a_fast_run_stuck_in_a_call_without_a_deadline(tmp_path, ha
 
 def test_a_burst_of_sigterms_loses_nothing(tmp_path, hanging_model, in_band_events, loops):
     """Five SIGTERMs 10 ms apart: the first stops the run, the rest wait for its results."""
-    _signal_when(loops, lambda loop: loop.steps >= 3, [signal.SIGTERM] * 5, gap_s=0.010)
-    assert main(_args(in_band_events, hanging_model, tmp_path, "--realtime")) == 128 + signal.SIGTERM
+    # cf-runtime restores the handlers it found when it returns: those of the burst that come after
+    # that reach this one, not the default action (which would end the test process itself)
+    after_return = []
+    previous = signal.signal(signal.SIGTERM, lambda *_: after_return.append(1))
+    try:
+        seen = _signal_when(loops, lambda loop: loop.steps >= 3, [signal.SIGTERM] * 5, gap_s=0.010)
+        assert main(_args(in_band_events, hanging_model, tmp_path, "--realtime")) == 128 + signal.SIGTERM
+        seen["thread"].join(10)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     s = json.loads((tmp_path / "run.json").read_text())
     assert s["interrupted_by"] == "SIGTERM" and all(math.isfinite(s[k]) for k in ("steps", "wall_s"))
     assert (tmp_path / "run.rrd").stat().st_size > 0 and _no_temporary_files(tmp_path)
