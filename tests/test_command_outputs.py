@@ -80,7 +80,7 @@ def test_cf_export_never_writes_over_its_checkpoint(checkpoint, capsys, option):
     (["--parity-tol", "nan"], "--parity-tol nan: must be a positive number"),
     (["--opset", "99"], "--opset 99: must be within 17.."),
     (["--split", "/nonexistent/split.json"], "--split /nonexistent/split.json: no such file"),
-    (["--c-out", "CKPT"], "--c-out: "),
+    (["--c-out", "CKPT"], "--c-out (cf_controller.h): "),
 ])
 def test_cf_export_bad_options_before_the_work(checkpoint, capsys, argv, needle):
     from train.export.cli import main

@@ -280,7 +280,7 @@ def test_refuses_a_pickle_that_is_not_the_array_its_header_announces(tmp_path):
     numeric = tmp_path / "numeric.npy"
     np.save(numeric, np.zeros((4, 4)))
     numeric.write_bytes(numeric.read_bytes()[:-16])  # the header promises 128 bytes of data
-    _refused(numeric, "not a readable .npy file")
+    _refused(numeric, "the file holds 112: truncated or forged")  # the row budget reads the header first
 
 
 def test_refusal_is_an_event_data_error(tmp_path):

@@ -323,11 +323,11 @@ def test_real_training_run_exports_with_matching_metrics(tmp_path):
 
 def test_a_model_refused_on_load_is_named_by_its_output_and_checkpoint(tmp_path, capsys, monkeypatch):
     """The checks run on a temporary candidate beside --out; an error names --out and the checkpoint."""
-    import runtime.controllers.onnx_policy as onnx_policy
+    import runtime.control_period as control_period
 
     ckpt = tmp_path / "best.pt"
     make_checkpoint(ckpt, seed=4)
-    monkeypatch.setattr(onnx_policy, "DT_MAX_S", 0.01)  # the exported dt_s (0.1 s) is now out of range
+    monkeypatch.setattr(control_period, "DT_MAX_S", 0.01)  # the exported dt_s (0.1 s) is now out of range
     out = tmp_path / "m.onnx"
     assert export.main(["--checkpoint", str(ckpt), "--out", str(out), "--no-eval", "--random-states", "1000"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

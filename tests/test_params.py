@@ -43,7 +43,7 @@ def test_each_class_keeps_its_own_validation():
         AccParams.from_dict({"time_gap_s": -1})
     with pytest.raises(ValueError, match="IDM parameter min_gap_m must be a finite positive number"):
         IdmParams.from_dict({"min_gap_m": 0})
-    with pytest.raises(ValueError, match="MpcParams.horizon_steps must be an integer >= 1"):
+    with pytest.raises(ValueError, match=r"MpcParams.horizon_steps must be an integer within 1\.\.1000"):
         MpcParams.from_dict({"horizon_steps": 0})
     assert MpcParams.from_dict({"horizon_steps": 5.0}).horizon_steps == 5
 
