@@ -10,17 +10,17 @@ DEV_STAMP  := $(VENV)/.installed-dev
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet --quiet --upgrade pip
 
 # Base install: the runtime's dependencies only (no torch).
 $(BASE_STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e .
+	$(BIN)/python -m pip install --quiet --quiet -e .
 	touch $@
 
 # Everything the suite needs: training (torch CPU), tests, Ray Tune for cf-sweep's tests and SUMO for cf-ring's
 # (the base install stays free of Ray and torch).
 $(DEV_STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e '.[train,test,sweep,sumo]'
+	$(BIN)/python -m pip install --quiet --quiet -e '.[train,test,sweep,sumo]'
 	touch $@ $(BASE_STAMP)
 
 # The main job, on the base install (no torch): fetch the NGSIM events (skipped when
@@ -68,7 +68,7 @@ sweep-tiny: $(DEV_STAMP)
 
 # Benchmarks (figures and ratios, never part of the tests); cf-bench train needs .[bench].
 bench: $(DEV_STAMP)
-	$(BIN)/python -m pip install --quiet -e '.[train,test,bench]'
+	$(BIN)/python -m pip install --quiet --quiet -e '.[train,test,bench]'
 	$(BIN)/cf-bench inference --json runs/bench_inference.json
 	$(BIN)/cf-bench runtime --json runs/bench_runtime.json
 	$(BIN)/cf-bench train --json runs/bench_train.json

@@ -19,6 +19,13 @@ IN_CI = os.environ.get("CI", "").lower() == "true"
 """True under .ci/run: a missing tool or data set is then a failure, never a skip."""
 
 
+def pytest_configure(config):
+    """Under CI: failures, slow tests and a changed checkout said as they happen (tests/ci_watch.py)."""
+    import ci_watch
+
+    ci_watch.pytest_configure(config)
+
+
 def skip_or_fail_in_ci(reason: str, allow_module_level: bool = False):
     """Skip (locally, where a tool may be absent) or fail (in CI, where .ci/run must provide it)."""
     if IN_CI:

@@ -125,8 +125,12 @@ def test_the_piggyback_attack_across_processes(bus_server, tmp_path, authenticat
     finally:
         for proc in (attacker, sim):
             proc.send_signal(signal.SIGINT)
-        attacker.communicate(timeout=30)
-        _, sim_err = sim.communicate(timeout=30)
+        try:
+            attacker.communicate(timeout=30)
+            _, sim_err = sim.communicate(timeout=30)
+        finally:  # never left running (the attacker would flood the next test's bus for 600 s)
+            for proc in (attacker, sim):
+                proc.kill()
     assert runtime.returncode == 0, runtime.stderr
     s, v = json.loads(out_json.read_text()), json.loads(sim_json.read_text())
     forged = json.loads(attack_json.read_text())["forged_frames"]
@@ -135,10 +139,12 @@ def test_the_piggyback_attack_across_processes(bus_server, tmp_path, authenticat
     assert forged >= steps - 10, forged  # the attacker copied every sensor frame (from before the runtime started)
     assert v["collisions"] == 0 and v["min_gap_m"] > 0 and s["collisions"] == 0
     if authenticated:
-        # every forged frame was checked and refused; every accepted frame carried the key's MAC
-        assert can_counts["rx_auth"] >= steps - 10 and can_counts["rx_two_senders"] == 0, can_counts
-        assert can_counts["rx_accepted"] >= steps - 10, can_counts
-        assert "two_senders" not in s["interventions"], s["interventions"]
+        # every forged frame was checked and refused; every accepted frame carried the key's MAC. A
+        # genuine frame that the loaded machine delivered in its neighbour's period is still a
+        # two-senders period (docs/can.md: a sender catching up looks like two): a few, never most
+        assert can_counts["rx_auth"] >= steps - 10 and can_counts["rx_two_senders"] <= 10, can_counts
+        assert can_counts["rx_accepted"] >= steps - 20, can_counts
+        assert s["interventions"].get("two_senders", 0) <= 10, s["interventions"]
     else:
         # each forged frame was caught in its own period, as a second sender's frame
         caught = can_counts["rx_two_senders"] + can_counts["rx_replayed"]

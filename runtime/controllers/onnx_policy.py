@@ -59,8 +59,11 @@ DEFAULT_MODEL = "ddpg_default.onnx"
 
 PROBE_TIMEOUT_S = 5.0
 """Longest the load-time probe may run; the shipped model needs well under a millisecond."""
-PROBE_STOP_GRACE_S = 2.0
-"""How long a stopped probe is given to return after ``RunOptions.terminate`` is set."""
+PROBE_STOP_GRACE_S = 10.0
+"""How long a stopped probe is given to return after ``RunOptions.terminate`` is set. It returns
+within milliseconds on an idle machine; the wait ends as soon as it does, so a long grace costs only
+a loaded machine's delay, where a short one let the process exit with the thread still inside
+onnxruntime, which aborts (SIGABRT instead of the signal's status)."""
 
 # States that probe the loaded model once: zero speed, gap 0 and 200 m, large closing
 # and opening speeds. A model whose output leaves its declared bounds is refused.
