@@ -18,10 +18,10 @@ from interfaces.can_secoc import KeyFileError, secoc_from_key_file
 from interfaces.vehicle_sim import COMMAND_TIMEOUT_S, TIMEOUT_DECEL_MPS2, VehicleSim
 from interfaces.vehicle_sim_run import run_realtime
 from runtime.atomic import write_json_atomic
-from runtime.command import run_command
+from runtime.command_main import run_command
 from runtime.data.events import EventDataError
 from runtime.data.selection import choose_events, select_events
-from runtime.outputs import check_outputs
+from runtime.output_paths import check_outputs
 
 PROG = "cf-vehicle-sim"
 
@@ -105,7 +105,7 @@ def print_summary(summary: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Errors (bad input, a bus that cannot be opened, a --json that cannot be written) are one
     line and status 2; SIGTERM and SIGHUP end the run like Ctrl-C, with its summary written
-    (``runtime.command``)."""
+    (``runtime.command_main``)."""
     args = build_parser().parse_args(argv)
     return run_command(PROG, lambda: _main(args), errors=(_UsageError,))
 

@@ -24,12 +24,12 @@ from typing import Any
 
 from runtime import plugins
 from runtime.atomic import write_json_atomic
-from runtime.command import fail, run_command
+from runtime.command_main import fail, run_command
 from runtime.contracts import Run, RunContext, SourceOpenError, SourcePlugin
 from runtime.loop import CONTROLLER_BUDGET_S
-from runtime.outputs import OutputPathError, check_outputs, describe_error
+from runtime.output_paths import OutputPathError, check_outputs, describe_error
 from runtime.reward import PERSONALITY_TARGET_GAP_S, personality_gaps_text
-from runtime.signals import exit_status, finishing, signal_name
+from runtime.os_signals import exit_status, finishing, signal_name
 
 PROG = "cf-runtime"
 
@@ -334,7 +334,7 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
     extra: dict[str, Any] = {}
     try:
         extra = _drive(plugin, args, context, loop, max_steps, progress=not args.no_progress)
-    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP (runtime.signals): finish like the end of a run
+    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP (runtime.os_signals): finish like the end of a run
         interrupted = signal_name(exc)
     except (CliError, SourceOpenError):
         if log is not None:  # the run did not happen: leave no recording (an older file stays as it was)

@@ -57,4 +57,4 @@ PAPER_DDPG_JERK_RANGE_MPS3: float = 5.0  # DDPG jerk "-5 to 5 m/s^3" (Fig. "jerk
 PAPER_HUMAN_JERK_RANGE_MPS3: float = 10.0  # NGSIM jerk "-10 to 10 m/s^3"
 PAPER_HUMAN_HEADWAY_RANGE_S: tuple[float, float] = (0.0, 6.0)  # NGSIM headways "0s to 6s" (Fig. "hdwres")
 
-# Table I and section "Exploration Noise of Action" live in train/config.py (torch side).
+# Table I and section "Exploration Noise of Action" live in train/rl/config.py (torch side).

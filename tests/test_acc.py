@@ -64,7 +64,7 @@ def test_params_validate_and_round_trip(tmp_path):
 
 
 def test_shipped_tuned_params_are_used_by_the_registry():
-    assert ACC_TUNED_FILE.is_file(), "runtime/assets/acc_tuned.json is written by train/calibrate_baselines.py"
+    assert ACC_TUNED_FILE.is_file(), "runtime/assets/acc_tuned.json is written by train/calibration/baselines.py"
     shipped = load_acc_params()
     assert make_controller("acc").params == shipped
     assert shipped != AccParams()  # tuned, not the textbook gains

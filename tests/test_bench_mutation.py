@@ -5,7 +5,7 @@ from __future__ import annotations
 import ast
 import json
 
-from train import bench_mutation as bm
+from train.bench import mutation as bm
 
 
 def test_mutants_are_listed_in_a_fixed_order_and_each_compiles_to_other_code():
@@ -44,7 +44,7 @@ def test_the_collision_override_reaction_term_is_a_mutant():
 
 
 def test_cf_bench_mutation_kills_and_reports_on_a_small_module(tmp_path, capsys):
-    from train.bench import main
+    from train.bench.cli import main
 
     out = tmp_path / "mutation.json"
     assert main(["mutation", "--module", "kinematics", "--max-mutants", "3", "--json", str(out)]) == 0

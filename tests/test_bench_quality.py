@@ -8,10 +8,10 @@ import json
 import pytest
 import torch
 
-from train import bench_quality
-from train.checkpoint import CHECKPOINT_FORMAT, save_atomic
-from train.config import preset, to_dict
-from train.ddpg import PopulationDDPG
+from train.bench import quality as bench_quality
+from train.rl.checkpoint import CHECKPOINT_FORMAT, save_atomic
+from train.rl.config import preset, to_dict
+from train.rl.ddpg import PopulationDDPG
 
 torch.set_num_threads(1)
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from train import bench
+from train.bench import cli as bench
 
 TESTS = Path(__file__).parent
 SMOKE_TESTS = {
@@ -107,7 +107,7 @@ def test_cf_bench_memory_reports_peak_rss_per_command(tmp_path, capsys):
 def test_the_long_event_of_cf_bench_memory_is_a_valid_event():
     from runtime.data.events import validate_event
 
-    m = bench.importlib.import_module("train.bench_memory").long_event(500)
+    m = bench.importlib.import_module("train.bench.memory").long_event(500)
     assert m.shape == (500, 4)
     validate_event(m, "long event", 0)
     np.testing.assert_allclose(m[:, 3] - m[:, 1], m[:, 2])

@@ -30,7 +30,7 @@ from runtime.envelope import OFF, EnvelopeConfig
 from runtime.scenarios import scenario_events
 from runtime.simulation import BatchSimulator
 from runtime.supervisor import Supervisor, SupervisorConfig
-from train import bench_c
+from train.bench import c_controller as bench_c
 from train.export import codegen_c, parity
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -508,7 +508,7 @@ def test_ddpg_c_in_the_runtime_loop_and_cf_runtime(tmp_path):
 
 
 def test_cf_eval_metrics_of_ddpg_c_equal_ddpg(ngsim_events):
-    from train.evaluate import evaluate
+    from train.evaluation.evaluate import evaluate
 
     m = evaluate(ngsim_events, ["ddpg", "ddpg-c"], progress=False, envelope=EnvelopeConfig()).metrics
     assert m["ddpg"]["envelope_intervention_share"] > 0  # the envelope on, and acting
@@ -625,7 +625,7 @@ def test_cortex_m4_object_calls_no_double_helper_and_allocates_nothing(tmp_path)
 
 
 def test_cf_bench_c_reports_its_figures(tmp_path):
-    from train.bench import main
+    from train.bench.cli import main
 
     out = tmp_path / "c.json"
     assert main(["c", "--calls", "2000", "--batch", "100", "--onnx-calls", "200", "--rounds", "1",

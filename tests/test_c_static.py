@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from train import c_checks
+from train.export import c_checks
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "embedded.md"
 
@@ -25,7 +25,7 @@ def test_misra_findings_are_the_documented_deviations(need_tools):
     found = c_checks.misra_findings()
     assert found, "cppcheck's MISRA addon reported nothing: is the addon installed?"
     unknown = set(found) - set(c_checks.MISRA_CATEGORY)
-    assert not unknown, f"rules without a category in train/c_checks.py: {sorted(unknown)}"
+    assert not unknown, f"rules without a category in train/export/c_checks.py: {sorted(unknown)}"
     assert not [r for r in found if c_checks.MISRA_CATEGORY[r] == "mandatory"]
     documented = documented_deviations()
     assert {r: (c_checks.MISRA_CATEGORY[r], n) for r, n in found.items()} == documented
@@ -42,7 +42,7 @@ def test_eva_proves_the_step(need_tools, any_bits):
 
 def test_short_fuzz_finds_nothing(need_tools, tmp_path):
     need_tools("clang")
-    from train import bench_fuzz
+    from train.bench import fuzz as bench_fuzz
 
     r = bench_fuzz.fuzz(None, 3000, 256, 1, tmp_path)
     assert r["runs"] == 3000 and r["exit_status"] == 0 and r["findings"] == []
@@ -52,7 +52,7 @@ def test_short_fuzz_finds_nothing(need_tools, tmp_path):
 def test_fuzz_target_aborts_on_a_contract_breach(need_tools, tmp_path):
     """The fuzz target is real: the same harness on a controller whose bound is broken reports it."""
     need_tools("clang")
-    from train import bench_fuzz
+    from train.bench import fuzz as bench_fuzz
     from runtime.controllers.c_policy import source_files
 
     header, source = source_files()

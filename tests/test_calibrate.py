@@ -10,7 +10,7 @@ import pytest
 
 from runtime.data.events import EventSet, write_tidy
 from runtime.reward import RewardConfig
-from train.calibrate import calibrate, fit_headway_lognorm, main, ttc_percentile_s
+from train.calibration.cli import calibrate, fit_headway_lognorm, main, ttc_percentile_s
 
 
 def synthetic_events(n: int, seed: int, mu: float = 0.3, sigma: float = 0.25) -> list[np.ndarray]:

@@ -14,7 +14,7 @@ from runtime.controllers.idm import IdmController, IdmParams
 from runtime.controllers.mpc import MpcController, MpcParams
 from runtime.data.split import split_for
 from runtime.simulation import Trajectories, rollout
-from train import calibrate_baselines as cb
+from train.calibration import baselines as cb
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 
-from train import bench_can_attacks, bench_soak
+from train.bench import can_attacks as bench_can_attacks
+
+from train.bench import soak as bench_soak
 
 
 def test_soak_benchmark_reports_missed_steps_and_memory(tmp_path, capsys):

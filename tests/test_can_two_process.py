@@ -40,6 +40,19 @@ def wait_for_port(port: int, proc: subprocess.Popen, timeout_s: float = 20.0) ->
     raise TimeoutError(f"no bus server on 127.0.0.1:{port}")
 
 
+def wait_for_line(proc: subprocess.Popen, text: str, timeout_s: float = 60.0) -> str:
+    """The first line of ``proc``'s stderr holding ``text`` (a process that says it is on the bus):
+    a loaded machine takes seconds to start a Python process, and a run started before its peer
+    is on the bus counts those seconds as stale periods."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        line = proc.stderr.readline()
+        if text in line:
+            return line
+        assert line or proc.poll() is None, f"exited with {proc.returncode} before saying {text!r}"
+    raise TimeoutError(f"no line with {text!r} in {timeout_s} s")
+
+
 @pytest.fixture
 def bus_server(tmp_path):
     """``cf-bus-server --port PORT``; yields the channel URL."""
@@ -64,6 +77,7 @@ def test_vehicle_sim_and_runtime_in_two_processes_over_the_remote_bus(bus_server
                            cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                            preexec_fn=sigint_as_at_a_terminal)
     try:
+        on_bus = wait_for_line(sim, " on remote:")
         runtime = subprocess.run([str(BIN / "cf-runtime"), "--source", url, "--can-interface", "remote",
                                   "--seconds", str(RUNTIME_SECONDS), "--json", str(out_json)],
                                  cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
@@ -94,7 +108,7 @@ def test_vehicle_sim_and_runtime_in_two_processes_over_the_remote_bus(bus_server
     assert v["interrupted"] and v["commands"]["accepted"] >= steps - 3 - late and v["commands"]["crc"] == 0, v
     assert late <= 25, v["commands"]
     assert v["moved_steps"] >= steps - 5 and v["collisions"] == 0
-    assert "on remote:ws://127.0.0.1:" in sim_err
+    assert "on remote:ws://127.0.0.1:" in on_bus
 
 
 @pytest.mark.parametrize("authenticated", [False, True], ids=["plain", "authenticated"])
@@ -116,9 +130,8 @@ def test_the_piggyback_attack_across_processes(bus_server, tmp_path, authenticat
                                  "--json", str(attack_json)], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, preexec_fn=sigint_as_at_a_terminal)
     try:
-        t_end = time.monotonic() + 60
-        while "on the bus" not in (attacker.stderr.readline() or "") and time.monotonic() < t_end:
-            assert attacker.poll() is None, attacker.stderr.read()
+        wait_for_line(sim, " on remote:")
+        wait_for_line(attacker, "on the bus")
         runtime = subprocess.run([str(BIN / "cf-runtime"), "--source", url, "--can-interface", "remote", "--seconds",
                                   str(RUNTIME_SECONDS), "--json", str(out_json), "--no-rerun", *key],
                                  cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)

@@ -23,7 +23,7 @@ from runtime.c_tokens import shape
 from runtime.controllers import c_policy
 from runtime.controllers.c_policy import CBuildError, CPolicy, build_library, default_source_dir, verified_sources
 from runtime.controllers.onnx_policy import default_model_path
-from train import bench_codegen_fuzz
+from train.bench import codegen_fuzz as bench_codegen_fuzz
 from train.export import codegen_c
 from train.export.cli import main as export_main
 
@@ -226,13 +226,13 @@ def test_c_out_never_overwrites_an_input_named_like_a_generated_file(scratch, ca
 def test_a_list_valued_weight_in_the_checkpoint_is_one_line(scratch, capsys):
     import torch
 
-    from train.networks import Actor
+    from train.rl.networks import Actor
 
     state = Actor().state_dict()
     state["body.0.weight"] = [torch.zeros(3)] * 64
     torch.save({"actor": state}, "list.pt")
     assert export_main(["--checkpoint", "list.pt", "--out", "m.onnx", "--no-eval"]) == 2
-    one_line_error(capsys, "body.0.weight", "not train.networks.Actor tensors")
+    one_line_error(capsys, "body.0.weight", "not train.rl.networks.Actor tensors")
 
 
 def test_events_with_one_event_is_one_line(scratch, capsys):

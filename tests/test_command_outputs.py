@@ -1,5 +1,5 @@
 """For the commands other than cf-runtime: outputs checked before the work with the one helper
-(``runtime.outputs.check_outputs``), errors as one line with status 2, SIGTERM like Ctrl-C."""
+(``runtime.output_paths.check_outputs``), errors as one line with status 2, SIGTERM like Ctrl-C."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from runtime.data.events import write_tidy
-from runtime.outputs import OutputPathError, check_outputs
+from runtime.output_paths import OutputPathError, check_outputs
 from runtime.scenarios import hard_braking, pulling_away
 
 REPO = Path(__file__).resolve().parents[1]
@@ -53,7 +53,7 @@ def test_check_outputs_sees_through_links_and_hard_links(tmp_path):
 def checkpoint(tmp_path):
     import torch
 
-    from train.networks import Actor
+    from train.rl.networks import Actor
 
     torch.manual_seed(0)
     path = tmp_path / "run" / "best.pt"
@@ -94,7 +94,7 @@ def test_cf_export_bad_options_before_the_work(checkpoint, capsys, argv, needle)
 
 # -- cf-eval, cf-calibrate, cf-data, cf-bench -------------------------------------------------------
 def test_cf_eval_never_writes_over_its_events(events_csv, tmp_path, capsys):
-    from train.eval_cli import main
+    from train.evaluation.cli import main
 
     before = events_csv.read_bytes()
     for argv in (["--json", str(events_csv)], ["--json", str(tmp_path / "e.json"), "--report", str(events_csv)],
@@ -106,7 +106,7 @@ def test_cf_eval_never_writes_over_its_events(events_csv, tmp_path, capsys):
 
 
 def test_cf_calibrate_never_writes_over_its_events(events_csv, capsys):
-    from train.calibrate import main
+    from train.calibration.cli import main
 
     before = events_csv.read_bytes()
     assert main(["--events", str(events_csv), "--write-config", str(events_csv)]) == 2
@@ -128,7 +128,7 @@ def test_cf_data_outputs_checked_with_the_shared_helper(events_csv, tmp_path, ca
 
 def test_cf_bench_checks_its_json_before_benchmarking(tmp_path, capsys):
     from runtime.controllers.onnx_policy import default_model_path
-    from train.bench import main
+    from train.bench.cli import main
 
     model = tmp_path / "m.onnx"
     model.write_bytes(default_model_path().read_bytes())
@@ -150,7 +150,7 @@ LIMITED = textwrap.dedent("""
 
 def test_cf_eval_figures_that_do_not_fit_are_one_line(events_csv, tmp_path):
     figs = tmp_path / "figs"
-    proc = subprocess.run([sys.executable, "-c", LIMITED, str(8 * 1024), "train.eval_cli:main", "--events",
+    proc = subprocess.run([sys.executable, "-c", LIMITED, str(8 * 1024), "train.evaluation.cli:main", "--events",
                            str(events_csv), "--controllers", "idm", "--no-progress", "--json", str(tmp_path / "e.json"),
                            "--figures", str(figs)], cwd=REPO, capture_output=True, text=True, timeout=300)
     err = proc.stderr.strip().splitlines()
@@ -162,7 +162,7 @@ def test_cf_eval_figures_that_do_not_fit_are_one_line(events_csv, tmp_path):
 def test_sigterm_ends_cf_eval_like_ctrl_c(events_csv, tmp_path, wait_for_stop_handlers):
     out = tmp_path / "e.json"
     many = write_tidy([hard_braking(), pulling_away()] * 40, tmp_path / "many.csv")
-    proc = subprocess.Popen([sys.executable, "-m", "train.eval_cli", "--events", str(many), "--controllers", "mpc",
+    proc = subprocess.Popen([sys.executable, "-m", "train.evaluation.cli", "--events", str(many), "--controllers", "mpc",
                              "--no-progress", "--json", str(out)], cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:

@@ -154,7 +154,7 @@ def test_loop_and_rollout_give_the_same_commands(family):
                                         "mpc"])
 def test_standstill_holds_and_starts_with_the_leader(controller):
     from runtime.controllers.onnx_policy import personality_model_path
-    from train.scenario_suite import SUITE_PLANT
+    from train.scenarios.suite import SUITE_PLANT
 
     ctl = make_controller("ddpg", model_path=str(personality_model_path(controller[5:]))) \
         if controller.startswith("ddpg-") else make_controller(controller)
@@ -169,7 +169,7 @@ def test_standstill_holds_and_starts_with_the_leader(controller):
 
 # -- the maneuver suite in cf-scenarios -------------------------------------------------------------------------
 def test_cf_scenarios_scores_the_maneuvers(tmp_path, capsys):
-    from train import scenario_suite
+    from train.scenarios import suite as scenario_suite
 
     out = tmp_path / "suite"
     assert scenario_suite.main(["--out", str(out), "--families", "set_speed,cut_out", "--controllers",

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from train import replay as R
-from train.config import preset
-from train.ddpg import PopulationDDPG, adam_step, init_bodies, lr_groups
-from train.networks import Actor, Critic
+from train.rl import replay_memory as R
+from train.rl.config import preset
+from train.rl.ddpg import PopulationDDPG, adam_step, init_bodies, lr_groups
+from train.rl.networks import Actor, Critic
 
 torch.set_num_threads(1)
 

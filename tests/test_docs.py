@@ -56,3 +56,72 @@ def test_no_source_file_cites_an_issue_number():
              for path in sorted((ROOT / folder).rglob("*.py"))
              for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1) if ISSUE_NUMBER.search(line)]
     assert found == []
+
+
+DOC_FILES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+BACKTICKED = re.compile(r"`([^`\s]+)`")
+FENCED = re.compile(r"```.*?```", re.S)
+PACKAGES = ("runtime", "train", "interfaces")
+
+
+def _tracked_tops() -> set[str]:
+    """The top-level folders of the checkout that a path in the docs may start with (``runs/``
+    and other outputs are not among them: they do not exist in a fresh clone)."""
+    return {p.name for p in ROOT.iterdir() if p.is_dir() and (p.name in PACKAGES or p.name in
+                                                               ("docs", "tests", "data", ".ci", "scripts"))}
+
+
+def backticked_paths(markdown: str, tops: set[str]) -> list[str]:
+    """The paths of the checkout written in backticks outside fenced code: a word with a ``/``
+    whose first part is a top-level folder (``path::name`` and ``path:line`` keep the path)."""
+    found = []
+    for word in BACKTICKED.findall(FENCED.sub("", markdown)):
+        word = word.rstrip(".,;:)")
+        if "/" in word and word.split("/")[0] in tops and not any(c in word for c in "*<>{}$|"):
+            found.append(word.split("::")[0].split(":")[0])
+    return found
+
+
+def backticked_names(markdown: str) -> list[str]:
+    """The dotted names of the three packages written in backticks (``runtime.cruise.cruise_step``)."""
+    dotted = re.compile(r"`((?:%s)(?:\.[A-Za-z_]\w*)+)" % "|".join(PACKAGES))
+    return dotted.findall(FENCED.sub("", markdown))
+
+
+def _resolves(name: str) -> bool:
+    """A module, or an attribute chain of the longest importable module prefix."""
+    import importlib
+
+    parts = name.split(".")
+    for i in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:i]))
+        except ImportError:
+            continue
+        for attribute in parts[i:]:
+            if not hasattr(obj, attribute):
+                return False
+            obj = getattr(obj, attribute)
+        return True
+    return False
+
+
+def test_backticked_paths_finders_see_paths_and_only_paths():
+    text = "`runtime/envelope.py` and `docs/acc.md:12`, `runs/out.rrd`, `a/b`, `x`\n```\n`train/gone.py`\n```"
+    assert backticked_paths(text, {"runtime", "docs"}) == ["runtime/envelope.py", "docs/acc.md"]
+    assert backticked_names("`runtime.cruise.cruise_step`, `numpy.float32`") == ["runtime.cruise.cruise_step"]
+    assert _resolves("runtime.cruise.cruise_step") and not _resolves("runtime.cruise.no_such_rule")
+
+
+def test_every_path_in_the_readme_and_docs_exists():
+    tops = _tracked_tops()
+    missing = sorted({f"{doc.relative_to(ROOT)}: {path}" for doc in DOC_FILES
+                      for path in backticked_paths(doc.read_text(encoding="utf-8"), tops)
+                      if not (ROOT / path).exists()})
+    assert missing == []
+
+
+def test_every_module_and_name_in_the_readme_and_docs_exists():
+    missing = sorted({f"{doc.relative_to(ROOT)}: {name}" for doc in DOC_FILES
+                      for name in backticked_names(doc.read_text(encoding="utf-8")) if not _resolves(name)})
+    assert missing == []

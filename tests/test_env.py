@@ -14,7 +14,7 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 
 from runtime.reward import RewardConfig, personality_reward
-from train.env import ENV_ID, CarFollowingEnv, CarFollowingVectorEnv
+from train.rl.env import ENV_ID, CarFollowingEnv, CarFollowingVectorEnv
 
 pytestmark = pytest.mark.ngsim
 
@@ -152,14 +152,14 @@ def test_registered_with_gymnasium(ngsim_events):
     obs, _ = envs.reset(seed=0)
     assert envs.observation_space.contains(obs) and envs.action_space.shape == (3, 1)
     spec = gymnasium.spec(ENV_ID)
-    assert spec.entry_point == "train.env:CarFollowingEnv"
-    assert spec.vector_entry_point == "train.env:CarFollowingVectorEnv"
+    assert spec.entry_point == "train.rl.env:CarFollowingEnv"
+    assert spec.vector_entry_point == "train.rl.env:CarFollowingVectorEnv"
 
 
 def test_a_fresh_interpreter_makes_it_by_module_id(ngsim_files):
-    """Gymnasium 1.x has no plugin discovery: "train.env:CarFollowing-v0" imports the module
+    """Gymnasium 1.x has no plugin discovery: "train.rl.env:CarFollowing-v0" imports the module
     that registers it; without events it drives the training split."""
-    code = ("import gymnasium; env = gymnasium.make('train.env:CarFollowing-v0'); "
+    code = ("import gymnasium; env = gymnasium.make('train.rl.env:CarFollowing-v0'); "
             "print(env.unwrapped.n_events, gymnasium.make('CarFollowing-v0').unwrapped.n_events)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={**os.environ, "CF_DATA_DIR": str(ngsim_files[0].parent)})

@@ -10,9 +10,9 @@ import pytest
 from runtime.data.events import write_tidy
 from runtime.metrics import score
 from runtime.simulation import Trajectories
-from train import eval_cli
-from train.evaluate import evaluate
-from train.report import comparison_lines
+from train.evaluation import cli as eval_cli
+from train.evaluation.evaluate import evaluate
+from train.evaluation.report import comparison_lines
 
 EXPECTED_KEYS = {"events", "steps", "collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "headway_p1_s",
                  "headway_median_s",

@@ -20,8 +20,8 @@ from runtime.data.split import make_split
 from train.export import cli as export
 from train.export import graph, parity, provenance
 from train.export.weights import ActorWeights
-from train.config import dumps, preset
-from train.networks import Actor
+from train.rl.config import dumps, preset
+from train.rl.networks import Actor
 
 torch.set_num_threads(1)
 
@@ -266,7 +266,7 @@ def test_metrics_json_is_recorded(tmp_path):
 
 
 def test_infer_preset_from_saved_config():
-    from train.config import to_dict
+    from train.rl.config import to_dict
 
     assert provenance.infer_preset(json.loads(dumps(preset("paper", seed=3, episodes=5)))) == ("paper", {})
     assert provenance.infer_preset(to_dict(preset("fast"))) == ("fast", {})
@@ -301,7 +301,7 @@ def test_failed_parity_keeps_the_previous_model(tmp_path, capsys):
 def test_real_training_run_exports_with_matching_metrics(tmp_path):
     """cf-train (1 episode on synthetic events) -> cf-export: the run folder is read as the
     trainer writes it, and the exported model's closed-loop test metrics equal the trainer's."""
-    from train import cli
+    from train.rl import cli
 
     events = write_tidy(synthetic_events(), tmp_path / "events.csv")
     run = tmp_path / "run"

@@ -190,7 +190,7 @@ def test_a_struct_event_id_parquet_column_is_one_line(tmp_path):
 
 
 def test_a_deflate_checkpoint_is_refused_before_torch_load(tmp_path):
-    from train.checkpoint import CheckpointError, load_checkpoint
+    from train.rl.checkpoint import CheckpointError, load_checkpoint
 
     path = tmp_path / "bomb.pt"
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf, zf.open("bomb/data.pkl", "w") as f:

@@ -126,7 +126,7 @@ def test_params_validate_and_registry(tmp_path):
 def test_shipped_tuned_params_are_used_by_the_registry():
     from runtime.controllers.mpc import MPC_TUNED_FILE, load_mpc_params
 
-    assert MPC_TUNED_FILE.is_file(), "runtime/assets/mpc_tuned.json is written by train/calibrate_baselines.py"
+    assert MPC_TUNED_FILE.is_file(), "runtime/assets/mpc_tuned.json is written by train/calibration/baselines.py"
     assert make_controller("mpc").params == load_mpc_params()
 
 

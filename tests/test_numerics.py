@@ -27,11 +27,21 @@ def branch_in_a_fresh_process(code: str, mkl_cbwr: str | None) -> str:
 
 @pytest.mark.parametrize("code, mkl_cbwr, expected", [
     ("import torch; import train; " + PRODUCT + REPORT, None, TRAINER_MKL_CBWR),  # after import torch: in time
-    ("import train; " + PRODUCT + REPORT, "AVX2", "AVX2"),  # the user's branch is kept
     (PRODUCT + "import train; " + REPORT, None, "BRANCH_OFF"),  # after a product: too late, CNR stays off
-], ids=["trainer-default", "user-avx2", "too-late"])
+], ids=["trainer-default", "too-late"])
 def test_importing_train_sets_the_branch_before_the_first_product(code, mkl_cbwr, expected):
     assert branch_in_a_fresh_process(code, mkl_cbwr) == expected
+
+
+@pytest.mark.parametrize("users_branch", ["AVX2", "COMPATIBLE"])
+def test_a_branch_the_user_set_is_kept(users_branch):
+    """MKL computes on the branch it gives the user's value without ``train`` (which branch that is
+    depends on the CPU: an AMD EPYC runs AVX2 as AUTO), and the variable keeps the user's value."""
+    without_train = branch_in_a_fresh_process(PRODUCT + REPORT, users_branch)  # MKL read it before train
+    with_train = branch_in_a_fresh_process(
+        "import train; " + PRODUCT + REPORT, users_branch)
+    assert with_train == without_train
+    assert branch_in_a_fresh_process("import os, train; print(os.environ['MKL_CBWR'])", users_branch) == users_branch
 
 
 @pytest.mark.bitexact

@@ -18,7 +18,7 @@ from runtime.platoon import experiments as X
 from runtime.platoon import measures as M
 from runtime.platoon.simulator import envelope_for_plant, equilibrium_gap_m, simulate_platoon
 from runtime.simulation import rollout
-from train import platoon_cli
+from train.platoon import cli as platoon_cli
 
 DELAY_S, LAG_S, DT_S = 0.2, 0.3, 0.1
 PLANT = PlantConfig(actuator_delay_s=DELAY_S, actuator_lag_s=LAG_S)

@@ -1,4 +1,4 @@
-"""The replay memory D (train.replay): a ring buffer per agent that overwrites its oldest
+"""The replay memory D (train.rl.replay_memory): a ring buffer per agent that overwrites its oldest
 transitions when full, samples uniformly what it holds, and saves and restores exactly."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from train.replay import COLS, PopulationReplay
+from train.rl.replay_memory import COLS, PopulationReplay
 
 
 def rows(k: int, first: int, n: int) -> torch.Tensor:

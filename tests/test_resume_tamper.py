@@ -10,10 +10,12 @@ import json
 import pytest
 import torch
 
-from train import checkpoint, loop
-from train.cli import main as cf_train
-from train.config import preset
-from train.population import Population
+from train.rl import checkpoint
+
+from train.rl import training_loop as loop
+from train.rl.cli import main as cf_train
+from train.rl.config import preset
+from train.rl.population import Population
 
 pytestmark = pytest.mark.ngsim
 

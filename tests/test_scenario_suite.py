@@ -25,7 +25,8 @@ from runtime.scenarios.suite import (
     write_events,
 )
 from runtime.simulation import rollout
-from train import eval_cli, scenario_suite
+from train.evaluation import cli as eval_cli
+from train.scenarios import suite as scenario_suite
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -158,7 +159,7 @@ def test_cf_scenarios_bad_input_is_one_line_and_exit_2(args, needle, tmp_path, c
 
 def test_events_given_to_families_that_do_not_use_them_are_refused(tmp_path, capsys):
     """``cf-scenarios --families ccrs --events BAD.npy`` ignored the file and exited 0."""
-    from train.scenario_suite import main as scenarios_main
+    from train.scenarios.suite import main as scenarios_main
 
     bad = tmp_path / "BAD.npy"
     bad.write_bytes(b"not an array")

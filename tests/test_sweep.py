@@ -27,7 +27,7 @@ except ImportError:
 import pandas as pd  # noqa: E402
 
 from runtime.controllers.onnx_policy import OnnxPolicy  # noqa: E402
-from train import sweep_trial  # noqa: E402
+from train.sweep import trial as sweep_trial  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "examples" / "sweep-tiny.yaml"

@@ -15,7 +15,11 @@ except ImportError:
 
     skip_or_fail_in_ci("PyYAML (the sweep extra) is not installed", allow_module_level=True)
 
-from train import sweep_cli, sweep_config, sweep_tune  # noqa: E402
+from train.sweep import cli as sweep_cli  # noqa: E402
+
+from train.sweep import config as sweep_config
+
+from train.sweep import tune as sweep_tune
 
 TINY = Path(__file__).resolve().parents[1] / "examples" / "sweep-tiny.yaml"
 

@@ -1,4 +1,4 @@
-"""The sweep's adapter to the trainer (``train.sweep_trial``), without Ray: the three-way split,
+"""The sweep's adapter to the trainer (``train.sweep.trial``), without Ray: the three-way split,
 validation metrics reported per evaluation, the test split scored once, and a trial folder that
 is never trained twice."""
 
@@ -11,7 +11,8 @@ import torch
 
 from runtime.metrics import score
 from runtime.simulation import rollout
-from train import checkpoint, sweep_trial
+from train.rl import checkpoint
+from train.sweep import trial as sweep_trial
 
 torch.set_num_threads(1)
 PARAMS = {"preset": "fast", "personality": "paper", "seed": 1, "episodes": 1, "evals_per_episode": 2, "n_envs": 4,

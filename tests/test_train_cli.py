@@ -12,8 +12,9 @@ import pytest
 import torch
 
 from runtime.data.events import write_tidy
-from train import checkpoint, cli
-from train.config import PRESETS, STRUCTURAL, TrainConfig, field_docs
+from train.rl import checkpoint
+from train.rl import cli
+from train.rl.config import PRESETS, STRUCTURAL, TrainConfig, field_docs
 
 torch.set_num_threads(1)
 
@@ -27,7 +28,7 @@ def _help(capsys) -> str:
 
 def test_help_is_generated_from_the_config_docstrings(capsys):
     """Every TrainConfig field is an option whose help is the field's docstring and the presets'
-    values, so the help cannot drift from train/config.py."""
+    values, so the help cannot drift from train/rl/config.py."""
     text = _help(capsys)
     fields = dataclasses.fields(TrainConfig)
     assert set(field_docs()) == {f.name for f in fields}
@@ -131,8 +132,8 @@ def test_tiny_population_run_then_resume(ngsim_events, tmp_path, capsys):
 
 
 def test_several_presets_make_one_population_when_their_shapes_agree(tmp_path, capsys):
-    from train.config import preset
-    from train.population import Population
+    from train.rl.config import preset
+    from train.rl.population import Population
 
     pop = Population.grid({"fast": preset("fast"), "long-horizon": preset("long-horizon")}, {"seed": [1, 2]})
     assert pop.names == ("fast-seed1", "fast-seed2", "long-horizon-seed1", "long-horizon-seed2")

@@ -14,10 +14,11 @@ import torch
 from runtime.metrics import score
 from runtime.contracts import ControllerBase
 from runtime.simulation import rollout
-from train import checkpoint, loop
-from train.config import preset
-from train.ddpg import PopulationDDPG
-from train.population import Population
+from train.rl import checkpoint
+from train.rl import training_loop as loop
+from train.rl.config import preset
+from train.rl.ddpg import PopulationDDPG
+from train.rl.population import Population
 
 torch.set_num_threads(1)
 pytestmark = pytest.mark.ngsim

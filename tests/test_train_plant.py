@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from runtime.plant import PlantConfig
-from train.config import STRUCTURAL, TrainConfig
-from train.env import CarFollowingVectorEnv
+from train.rl.config import STRUCTURAL, TrainConfig
+from train.rl.env import CarFollowingVectorEnv
 
 
 def _event(steps: int = 40) -> np.ndarray:

@@ -10,7 +10,7 @@ Transportation Research Part C 48, fitted to a production ACC: k_gap = 0.23 s^-2
 k_speed = 0.07 s^-1. Their gap is measured to the leader's rear; a
 standstill gap s0 is added here so the law stops short of the leader. The gains, time
 gap and s0 shipped in ``assets/acc_tuned.json`` were tuned on the training split for the
-paper's reward by ``train/calibrate_baselines.py`` (README, "Evaluation").
+paper's reward by ``train/calibration/baselines.py`` (README, "Evaluation").
 
 The controller is stateless: one row of observation in, one acceleration out, for any
 batch size, like the ONNX policy.
@@ -28,7 +28,7 @@ from runtime.assets_path import asset_path
 from runtime.controllers.params import ParamsController, ParamsMixin
 
 ACC_TUNED_FILE = asset_path("acc_tuned.json")
-"""Gains and time gap tuned on the training split (written by train/calibrate_baselines.py)."""
+"""Gains and time gap tuned on the training split (written by train/calibration/baselines.py)."""
 
 
 @dataclass(frozen=True)
@@ -54,7 +54,7 @@ class AccParams(ParamsMixin):
 
 
 def load_acc_params(path: str | Path = ACC_TUNED_FILE) -> AccParams:
-    """The tuned parameters from a JSON file written by ``train/calibrate_baselines.py``."""
+    """The tuned parameters from a JSON file written by ``train/calibration/baselines.py``."""
     return AccParams.from_json(path)
 
 
@@ -98,7 +98,7 @@ class AccController(ParamsController):
 
 def make_acc(model_path: str | Path | None = None, **kwargs) -> AccController:
     """Registry factory (``runtime.controllers``): the tuned ACC, or parameters from a JSON
-    file written by train/calibrate_baselines.py; ``kwargs`` override single fields of
+    file written by train/calibration/baselines.py; ``kwargs`` override single fields of
     :class:`AccParams`. Falls back to the textbook gains when no tuned file ships."""
     path = Path(model_path) if model_path else ACC_TUNED_FILE
     params = load_acc_params(path) if (model_path or path.is_file()) else AccParams()

@@ -111,7 +111,7 @@ class IdmController(ParamsController):
 
 
 IDM_CALIBRATED_FILE = asset_path("idm_calibrated.json")
-"""IDM parameters calibrated on the training split (train/calibrate_baselines.py)."""
+"""IDM parameters calibrated on the training split (train/calibration/baselines.py)."""
 
 
 def make_idm(model_path: str | None = None, **kwargs) -> IdmController:

@@ -10,7 +10,7 @@ the README ("Evaluation"): the prediction uses the paper's trapezoidal spacing u
 step, not only between the planned ones; the standstill gap is not 0; and the notebook's
 state bounds (gap >= 0, v <= 41 m/s) are left out, so the QP is always feasible (below).
 The gap policy (time gap, standstill gap) shipped in ``assets/mpc_tuned.json`` was chosen
-on the training split for the paper's reward by ``train/calibrate_baselines.py``.
+on the training split for the paper's reward by ``train/calibration/baselines.py``.
 
 Condensed QP. With u = (a_0 .. a_{H-1}) the only variables, every predicted quantity is
 affine in u, so for each follower
@@ -43,7 +43,7 @@ from runtime.assets_path import asset_path
 from runtime.controllers.params import ParamsController, ParamsMixin
 
 MPC_TUNED_FILE = asset_path("mpc_tuned.json")
-"""The time gap and standstill gap tuned on the training split (train/calibrate_baselines.py)."""
+"""The time gap and standstill gap tuned on the training split (train/calibration/baselines.py)."""
 
 
 MAX_HORIZON_STEPS = 1000

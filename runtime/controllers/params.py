@@ -3,7 +3,7 @@
 Each parameter class is a frozen dataclass of numbers that keeps its own validation in
 ``__post_init__``; this mixin only maps it to and from a dict of plain numbers and a JSON
 file, the same way for all of them, so the tuned files written by
-``train/calibrate_baselines.py`` (``{"params": {...}, ...provenance}``) load everywhere alike.
+``train/calibration/baselines.py`` (``{"params": {...}, ...provenance}``) load everywhere alike.
 """
 
 from __future__ import annotations

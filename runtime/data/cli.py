@@ -7,7 +7,7 @@
     cf-data convert FILE... --out FILE      events as the tidy CSV/Parquet table
 
 Errors print one line on stderr and exit with status 2; outputs are checked before the work
-(``runtime.outputs``), and SIGTERM and SIGHUP stop it like Ctrl-C (``runtime.command``).
+(``runtime.output_paths``), and SIGTERM and SIGHUP stop it like Ctrl-C (``runtime.command_main``).
 """
 
 from __future__ import annotations
@@ -17,13 +17,13 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from runtime.command import run_command
+from runtime.command_main import run_command
 from runtime.constants import DT_S
 from runtime.data.budget import add_max_rows_argument
 from runtime.data.events import SUFFIXES, EventDataError, EventSet, load_events, write_tidy
 from runtime.data.ngsim import DATA_DIR_ENV, default_data_dir, default_event_files, require_event_files
 from runtime.data.split import PARTS, TRAIN_FRACTION, VALIDATION_FRACTION
-from runtime.outputs import check_outputs
+from runtime.output_paths import check_outputs
 
 PROG = "cf-data"
 TIDY_SUFFIXES = (".csv", ".parquet")

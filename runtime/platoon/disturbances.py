@@ -11,7 +11,7 @@ controller's equilibrium gap and settles what the grid search left), then the di
 * :func:`sine_profiles`: the leader's speed oscillates around an equilibrium, v_eq + A sin(w t),
   one platoon per (equilibrium, frequency) pair: the stepped-sine sweep that measures the
   frequency response of speed from car to car.
-* NGSIM leaders (``train.platoon_cli``): a recorded leader's speed replayed at the head.
+* NGSIM leaders (``train.platoon.cli``): a recorded leader's speed replayed at the head.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The platoon experiments of ``cf-platoon``: the dip, the sine sweep and NGSIM leaders, each run
 as one batch and reduced to the measures of ``runtime.platoon.measures`` (JSON-ready dicts).
-No figures here (``train.platoon_cli`` draws them from the runs kept in :class:`Experiment`)."""
+No figures here (``train.platoon.cli`` draws them from the runs kept in :class:`Experiment`)."""
 
 from __future__ import annotations
 

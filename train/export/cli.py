@@ -27,12 +27,12 @@ from pathlib import Path
 from typing import Any
 
 from runtime.atomic import atomic_path, write_text_atomic
-from runtime.command import run_command
-from runtime.outputs import check_outputs
+from runtime.command_main import run_command
+from runtime.output_paths import check_outputs
 from runtime.atomic import sha256_file
 from runtime.controllers.onnx_policy import OnnxPolicy, PolicyLoadError
 from runtime.reward import RewardConfig, personality_reward
-from train.checkpoint import CheckpointError, load_actor, load_checkpoint
+from train.rl.checkpoint import CheckpointError, load_actor, load_checkpoint
 from train.export.graph import OPSET, GraphError, build_model, contract_metadata
 from train.export.parity import (ENGINES, PARITY_RANDOM_STATES, PARITY_TOL_MPS2, engine_parity, max_abs_diff,
                                  parity_states, torch_reference)

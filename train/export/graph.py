@@ -64,7 +64,7 @@ def build_model(weights: ActorWeights, metadata: dict[str, str], opset: int = OP
     initializers = [numpy_helper.from_array(np.asarray(v, dtype=np.float32), name)
                     for name, v in weights.arrays().items()]
     nodes = [
-        # the same operations, in the same order, as train.networks.Actor.forward
+        # the same operations, in the same order, as train.rl.networks.Actor.forward
         helper.make_node("Sub", [INPUT_NAME, W.OBS_OFFSET], ["state_centred"], name="scale_sub"),
         helper.make_node("Div", ["state_centred", W.OBS_SCALE], ["state_scaled"], name="scale_div"),
         helper.make_node("Gemm", ["state_scaled", W.HIDDEN_WEIGHT, W.HIDDEN_BIAS], ["hidden_pre"], name="hidden",

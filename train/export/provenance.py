@@ -31,12 +31,12 @@ def _read_metrics_csv(path: Path) -> list[dict[str, str]]:
 
 
 def infer_preset(config: dict[str, Any]) -> tuple[str, dict[str, Any]]:
-    """The ``train.config`` preset a saved config came from, and the fields that differ.
+    """The ``train.rl.config`` preset a saved config came from, and the fields that differ.
 
     The trainer saves the config's fields, not the preset's name, so it is recovered
     here as the preset with the fewest differing fields (``seed``, ``episodes`` and
     ``n_envs`` are command-line overrides and do not count as differences)."""
-    from train.config import PRESETS, to_dict
+    from train.rl.config import PRESETS, to_dict
 
     overridable = {"seed", "episodes", "n_envs"}
     best: tuple[int, str, dict[str, Any]] | None = None
@@ -51,7 +51,7 @@ def infer_preset(config: dict[str, Any]) -> tuple[str, dict[str, Any]]:
 
 
 def _train_command(preset_name: str, config: dict[str, Any], run_dir: Path) -> str:
-    from train.config import PRESETS, to_dict
+    from train.rl.config import PRESETS, to_dict
 
     ref = to_dict(PRESETS[preset_name])
     cmd = ["cf-train", "--preset", preset_name, "--out", str(run_dir)]

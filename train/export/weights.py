@@ -66,7 +66,7 @@ class ActorWeights:
 
     @classmethod
     def from_actor(cls, actor) -> ActorWeights:
-        """The weights of a ``train.networks.Actor``."""
+        """The weights of a ``train.rl.networks.Actor``."""
         sd = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in actor.state_dict().items()}
         return cls(sd["obs_offset"].reshape(3), sd["obs_scale"].reshape(3), sd["body.0.weight"], sd["body.0.bias"],
                    sd["body.2.weight"], sd["body.2.bias"], float(actor.accel_bound_mps2))
@@ -117,10 +117,10 @@ class ActorWeights:
                    arrays[OUT_WEIGHT], arrays[OUT_BIAS].reshape(1), float(arrays[ACCEL_BOUND]))
 
     def to_actor(self):
-        """A ``train.networks.Actor`` (eval mode) holding these weights: the parity reference."""
+        """A ``train.rl.networks.Actor`` (eval mode) holding these weights: the parity reference."""
         import torch
 
-        from train.networks import Actor
+        from train.rl.networks import Actor
 
         actor = Actor(hidden=self.hidden_units, obs_offset=self.obs_offset.tolist(), obs_scale=self.obs_scale.tolist())
         actor.accel_bound_mps2 = self.accel_bound_mps2

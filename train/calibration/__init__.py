@@ -1,0 +1,1 @@
+"""Fitting the classical controllers to the training split: `cf-calibrate` (cli) and the baselines."""

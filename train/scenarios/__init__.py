@@ -1,0 +1,1 @@
+"""The scenario and maneuver suite: `cf-scenarios` (suite)."""
