@@ -27,6 +27,7 @@ except ImportError:
 import pandas as pd  # noqa: E402
 
 from runtime.controllers.onnx_policy import OnnxPolicy  # noqa: E402
+from train.sweep import reaper  # noqa: E402
 from train.sweep import trial as sweep_trial  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,8 +85,13 @@ def test_tiny_sweep_writes_the_table_best_model_and_figure(uninterrupted):
     assert (uninterrupted / "sweep.png").stat().st_size > 10_000
 
 
-def _kill_when(proc: subprocess.Popen, marker: Path, timeout_s: float) -> None:
-    """SIGKILL the driver and the Ray processes of its session (its process group) once ``marker`` exists."""
+RAY_GONE_S = reaper.GRACE_S + 20
+"""Longest a killed driver's Ray may outlive it (its watchdog's SIGTERM, then SIGKILL)."""
+
+
+def _kill_when(proc: subprocess.Popen, marker: Path, timeout_s: float) -> tuple[dict[int, int], dict[int, str]]:
+    """SIGKILL the driver alone (``kill -9 PID``) once ``marker`` exists; returns the processes it
+    had started (Ray's among them), which its watchdog is then to end, and their command lines."""
     deadline = time.monotonic() + timeout_s
     while not marker.exists():
         if proc.poll() is not None:
@@ -94,8 +100,21 @@ def _kill_when(proc: subprocess.Popen, marker: Path, timeout_s: float) -> None:
             os.killpg(proc.pid, signal.SIGKILL)
             pytest.fail(f"{marker} did not appear in {timeout_s} s")
         time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGKILL)
+    started = reaper.descendants(proc.pid)
+    names = {pid: reaper.command_line(pid) for pid in started}
+    os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
+    return started, names
+
+
+def _ray_ends_with_its_driver(started: dict[int, int], names: dict[int, str]) -> None:
+    assert any("raylet" in n for n in names.values()), names  # Ray was running
+    deadline = time.monotonic() + RAY_GONE_S
+    while reaper.alive(started) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = reaper.alive(started)
+    reaper.end(left, grace_s=1.0)  # the next sweep of this module gets the machine's CPUs either way
+    assert not left, {pid: names.get(pid, "?")[:80] for pid in left}
 
 
 def test_killed_sweep_resumes_and_each_trial_runs_to_the_end_once(uninterrupted, tmp_path):
@@ -104,7 +123,9 @@ def test_killed_sweep_resumes_and_each_trial_runs_to_the_end_once(uninterrupted,
         proc = subprocess.Popen(_command(out), cwd=ROOT, stdout=log, stderr=log, start_new_session=True)
         # Two trials run at once: once trial_0002 has finished the first of its two episodes
         # (its state.pt is written then), trials 0 and 1 are done and 2 and 3 are mid-run.
-        _kill_when(proc, out / "trials" / "trial_0002" / sweep_trial.TRAINER_DIR / "state.pt", SWEEP_TIMEOUT_S)
+        started, names = _kill_when(proc, out / "trials" / "trial_0002" / sweep_trial.TRAINER_DIR / "state.pt",
+                                    SWEEP_TIMEOUT_S)
+    _ray_ends_with_its_driver(started, names)
     assert not (out / "trials.csv").exists()
     done_before = [t for t in ("trial_0000", "trial_0001") if (out / "trials" / t / sweep_trial.FINAL_FILE).exists()]
     assert done_before, "no trial had finished when the driver was killed"

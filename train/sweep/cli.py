@@ -155,6 +155,10 @@ def main(argv: list[str] | None = None) -> int:
 
     import ray
 
+    if not args.address:  # a local Ray ends with this process, even one killed with SIGKILL
+        from train.sweep import reaper
+
+        reaper.start()
     sweep_tune.start_ray(args.address, args.num_cpus, args.object_store_mb or DEFAULT_OBJECT_STORE_MB, args.verbose)
     try:
         results, statuses = sweep_tune.fit(cfg, data, out, progress=not args.no_progress)
