@@ -1,7 +1,7 @@
 """A resumed run folder is checked before it is used: a tampered ``state.pt`` (a key missing, a
-weight of the wrong shape, a clock that is a string, or negative and so would run for ever) and
-a ``population.json`` asking for a 1e12-row replay are each refused by cf-train in one line with
-exit 2, never a traceback or an allocation."""
+weight or one of Adam's moments of the wrong shape, a step count that is NaN, a clock that is a
+string, or negative and so would run for ever) and a ``population.json`` asking for a 1e12-row
+replay are each refused by cf-train in one line with exit 2, never a traceback or an allocation."""
 
 from __future__ import annotations
 
@@ -60,6 +60,16 @@ def _tamper_shape(state):
     tree[key] = torch.zeros(1, dtype=tree[key].dtype)
 
 
+def _tamper_moment(state):
+    moments = state["learner"]["critic_opt"]["state"]
+    assert moments, "the run made no update: the test needs Adam's moments"
+    moments[0]["exp_avg_sq"] = torch.zeros(3)
+
+
+def _tamper_step(state):
+    state["learner"]["actor_opt"]["state"][0]["step"] = torch.tensor(float("nan"))
+
+
 def _tamper_string_clock(state):
     state["clock"]["start"] = "3"
 
@@ -70,6 +80,8 @@ def _tamper_negative_clock(state):
 
 @pytest.mark.parametrize("tamper, words", [(_tamper_missing, "missing key selector"),
                                             (_tamper_shape, "expected torch.float32"),
+                                            (_tamper_moment, r"critic_opt/state/0/exp_avg_sq is .* \(3,\), expected"),
+                                            (_tamper_step, "actor_opt/state/0/step"),
                                             (_tamper_string_clock, "expected a number"),
                                             (_tamper_negative_clock, "clock/start")])
 def test_a_tampered_state_is_one_line(finished_run, tmp_path, tamper, words):

@@ -25,6 +25,7 @@ exported ``train.rl.networks.Actor`` carries the same scaling in its buffers.
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -286,9 +287,34 @@ class PopulationDDPG:
         with torch.no_grad():
             self.actor_target.copy_(state["actor_target"])
             self.critic_target.copy_(state["critic_target"])
-        self.actor_opt.load_state_dict(state["actor_opt"])
-        self.critic_opt.load_state_dict(state["critic_opt"])
+        for name in ("actor_opt", "critic_opt"):
+            getattr(self, name).load_state_dict(state[name])
+            _check_adam_state(getattr(self, name), name)
         self.updates = int(state["updates"])
+
+
+def _check_adam_state(opt: torch.optim.Adam, name: str) -> None:
+    """The moments Adam loaded fit the weights they step: ``exp_avg`` and ``exp_avg_sq`` of each
+    parameter's shape and dtype, ``step`` a finite count >= 0 (``Optimizer.load_state_dict``
+    takes any tensors, and a wrong one would fail steps later, mid-training). ValueError names it."""
+    for g, group in enumerate(opt.param_groups):
+        for param in group["params"]:
+            st = opt.state.get(param)
+            if not st:
+                continue
+            for key in ("exp_avg", "exp_avg_sq"):
+                moment = st.get(key)
+                fits = isinstance(moment, torch.Tensor) and moment.shape == param.shape
+                if not (fits and moment.dtype == param.dtype):
+                    got = (f"{moment.dtype} {tuple(moment.shape)}" if isinstance(moment, torch.Tensor)
+                           else type(moment).__name__)
+                    raise ValueError(f"learner/{name}/state/{g}/{key} is {got}, expected {param.dtype} "
+                                     f"{tuple(param.shape)}")
+            step = st.get("step")
+            count = float(step) if isinstance(step, (torch.Tensor, int, float)) and torch.as_tensor(step).numel() == 1 \
+                else math.nan
+            if not (math.isfinite(count) and count >= 0):
+                raise ValueError(f"learner/{name}/state/{g}/step is {step!r}, expected a count >= 0")
 
 
 def adam_step(opt: torch.optim.Adam) -> None:
