@@ -141,6 +141,66 @@ def test_a_genuine_frame_held_back_is_aged_by_its_authenticated_freshness():
     chk.end_period()
 
 
+def test_a_freshness_value_up_to_the_tolerance_ahead_is_taken():
+    """The future limit is inclusive: exactly ``FUTURE_TOLERANCE_S`` ahead (a value whose float
+    difference is exact: receiver at 0 s, sender at 0.01 s) is taken, one microsecond more is not."""
+    receiver = SecOC(KEY, wall_clock=lambda: 0.0)
+    at_limit = SecOC(KEY, wall_clock=lambda: cc.FUTURE_TOLERANCE_S)
+    assert in_a_period(checker(receiver), secured(0, at_limit)).ok
+    beyond = SecOC(KEY, wall_clock=lambda: cc.FUTURE_TOLERANCE_S + 1e-6)
+    assert in_a_period(checker(receiver), secured(0, beyond)).status == cc.FUTURE
+
+
+def _sent_behind(behind_s: float, stamp_age_s: float, deadline_after_rx_s: float) -> str:
+    """The verdict on a secured frame whose freshness value is ``behind_s`` older than the
+    receiver's clock, received at 1 s with a bus stamp ``stamp_age_s`` old, for a deadline
+    ``deadline_after_rx_s`` later; the age limit is 0.125 s (dyadic: every difference is exact)."""
+    now = 1_800_000_000.0
+    chk = cc.RxChecker("CF_SENSOR_SECURED", period_s=0.125, secoc=SecOC(KEY, wall_clock=lambda: now))
+    chk.begin_period(1.0 + deadline_after_rx_s)
+    return chk.check(SECURED_ID, secured(0, SecOC(KEY, wall_clock=lambda: now - behind_s)), rx_time_s=1.0,
+                     stamp_age_s=stamp_age_s).status
+
+
+def test_the_age_of_a_secured_frame_is_the_part_its_bus_stamp_does_not_explain():
+    """Sent-time estimate: the arrival less the freshness age beyond the stamp's age. Sent 62.5 ms
+    ago by its freshness value, stamped 31.25 ms ago: sent 31.25 ms before arrival, so a deadline
+    93.75 ms after arrival makes it exactly the 125 ms limit old (taken: the limit is inclusive);
+    were the stamp ignored, or its age added, it would be older."""
+    assert _sent_behind(0.0625, 0.03125, 0.09375) == cc.OK
+    assert _sent_behind(0.0625, 0.0, 0.09375) == cc.AGED  # the same frame without a bus stamp's age
+    assert _sent_behind(0.0625, None, 0.09375) == cc.AGED  # no stamp at all
+    assert _sent_behind(0.0, 0.0, 0.125) == cc.OK  # exactly at the limit by arrival alone
+    assert _sent_behind(0.25, 0.0, 0.0) == cc.AGED  # sent before arrival: older, never younger
+    assert _sent_behind(0.0, 0.0625, 0.09375) == cc.OK  # a stamp older than the freshness age adds nothing
+
+
+def test_a_secured_frame_refused_as_aged_was_sent_and_is_no_loss():
+    """Counter 1 comes aged by its freshness value, counter 2 never comes, counter 3 is taken:
+    one frame lost (2), since the sender did send 1."""
+    base = 1_800_000_000.0
+    clock = [base]
+    receiver = SecOC(KEY, wall_clock=lambda: clock[0])
+    chk = checker(receiver)
+
+    def period(p: int, data: bytes | None) -> cc.RxResult | None:
+        clock[0] = base + 0.1 * p
+        chk.begin_period(100.0 + 0.1 * p)
+        r = None if data is None else chk.check(SECURED_ID, data, rx_time_s=100.0 + 0.1 * p, stamp_age_s=0.0)
+        chk.end_period()
+        return r
+
+    def sent_at(counter: int, t_s: float) -> bytes:
+        return secured(counter, SecOC(KEY, wall_clock=lambda: t_s))
+
+    assert period(0, sent_at(0, base - 0.09)).ok  # 90 ms old: within the limit
+    # newer than counter 0 by its freshness value, but 150 ms old at its period's deadline
+    assert period(1, sent_at(1, base - 0.05)).status == cc.AGED
+    assert period(2, None) is None
+    r = period(3, sent_at(3, base + 0.3))
+    assert r.ok and r.lost == 1 and chk.counts.frames_lost == 1 and chk.counts.aged == 1
+
+
 def test_a_receiver_of_secured_frames_needs_the_key():
     with pytest.raises(ValueError, match="needs the key"):
         cc.RxChecker("CF_SENSOR_SECURED")
