@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 BASE_STAMP := $(VENV)/.installed-base
 DEV_STAMP  := $(VENV)/.installed-dev
 
-.PHONY: run test coverage test-kernel-paths data train eval bench mutation sweep-tiny soak clean
+.PHONY: run test test-fast test-kernel-paths data train eval bench mutation sweep-tiny soak clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -33,15 +33,13 @@ run: $(BASE_STAMP)
 
 # The suite under coverage, its subprocesses included; then the floors (docs/testing.md).
 test: $(DEV_STAMP)
-	$(BIN)/python -m pytest -q
-
-# The suite under coverage (subprocesses included) and its floors (docs/testing.md). Not yet part of
-# `make test`: the merged suite has not yet been run under coverage, and its timing-sensitive tests
-# must first be shown to hold at coverage's slowdown.
-coverage: $(DEV_STAMP)
 	$(BIN)/python -m coverage erase
 	$(BIN)/python -m coverage run -m pytest -q
 	$(BIN)/python -m coverage combine -q && $(BIN)/python tests/coverage_floor.py
+
+# The suite alone, without coverage (about 1.5x faster: docs/testing.md).
+test-fast: $(DEV_STAMP)
+	$(BIN)/python -m pytest -q
 
 # The bit-exact tests again on another CPU kernel path: torch's generic (unvectorised) ATen kernels
 # and MKL's COMPATIBLE branch, where `make test` ran the machine's own (AVX-512 or AVX2, MKL AUTO).

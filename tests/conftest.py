@@ -260,6 +260,19 @@ def sigint_as_at_a_terminal() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
+COVERAGE_START_VARIABLES = ("COVERAGE_PROCESS_START", "COVERAGE_PROCESS_CONFIG")
+"""What makes a Python child measure itself under ``make test`` (``patch = ["subprocess"]``)."""
+
+
+def env_unmeasured() -> dict[str, str]:
+    """The environment for a child that coverage must not measure: one run under a file-size limit
+    (RLIMIT_FSIZE) below the size of coverage's data file, which it writes at exit, could not save
+    it, and would print coverage's traceback beside the one line the test reads."""
+    import os
+
+    return {k: v for k, v in os.environ.items() if k not in COVERAGE_START_VARIABLES}
+
+
 @pytest.fixture(scope="session")
 def need_tools():
     """``need_tools("qemu-system-arm", ...)``: skip (one line) without the tools, fail under CI=true,

@@ -19,20 +19,19 @@ import coverage
 
 REPO = Path(__file__).resolve().parents[1]
 SAFETY_FLOORS = {
-    "runtime/envelope.py": 98.0,
-    "runtime/supervisor.py": 93.5,
-    "interfaces/can_codec.py": 91.5,
-    "interfaces/can_endpoint.py": 77.5,
+    "runtime/envelope.py": 99.5,
+    "runtime/supervisor.py": 98.0,
+    "interfaces/can_codec.py": 98.0,
+    "interfaces/can_endpoint.py": 96.0,
     "runtime/kinematics.py": 100.0,
-    "runtime/reward.py": 96.0,
+    "runtime/reward.py": 99.0,
     "runtime/cruise.py": 100.0,
 }
 """Line coverage (%) each safety module keeps: the envelope, the supervisor, the CAN receiver
-(codec and endpoint), the kinematics, the reward and the cruise rule. Each is what these test files
-alone gave it, rounded down: tests/test_envelope.py, test_supervisor.py, test_can_codec.py,
-test_can_source.py, test_kinematics.py, test_reward.py and test_cruise.py (docs/testing.md); the whole
-suite gives it at least that. The CAN endpoint's reconnect and bus-error paths are run by
-tests/test_can_reconnect.py and test_runtime_can.py, not by these."""
+(codec and endpoint), the kinematics, the reward and the cruise rule. Each is what the whole suite
+gave it under ``make test`` (docs/testing.md: envelope 100, supervisor 98.2, codec 98.3, endpoint
+96.1, kinematics 100, reward 99.3, cruise 100), rounded down to the half per cent: a change may add
+lines to a safety module only together with the tests that run them."""
 
 
 def percent(cov: coverage.Coverage, path: Path) -> float:

@@ -11,6 +11,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from conftest import env_unmeasured
 
 from runtime.data.events import write_tidy
 from runtime.output_paths import OutputPathError, check_outputs
@@ -152,7 +153,8 @@ def test_cf_eval_figures_that_do_not_fit_are_one_line(events_csv, tmp_path):
     figs = tmp_path / "figs"
     proc = subprocess.run([sys.executable, "-c", LIMITED, str(8 * 1024), "train.evaluation.cli:main", "--events",
                            str(events_csv), "--controllers", "idm", "--no-progress", "--json", str(tmp_path / "e.json"),
-                           "--figures", str(figs)], cwd=REPO, capture_output=True, text=True, timeout=300)
+                           "--figures", str(figs)], cwd=REPO, capture_output=True, text=True, timeout=300,
+                          env=env_unmeasured())
     err = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(err) == 1, proc.stderr
     assert err[0].startswith("cf-eval: error:") and "File too large" in err[0] and str(figs) in err[0]

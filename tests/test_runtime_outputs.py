@@ -18,8 +18,8 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from conftest import (MODEL_CALLED, command_announcing_model_calls, read_until, sigint_as_at_a_terminal,
-                      skip_or_fail_in_ci)
+from conftest import (MODEL_CALLED, command_announcing_model_calls, env_unmeasured, read_until,
+                      sigint_as_at_a_terminal, skip_or_fail_in_ci)
 
 from interfaces.replay import ReplaySource
 from runtime.cli import main
@@ -132,7 +132,7 @@ def test_a_recording_that_does_not_fit_is_one_line_and_no_file(tmp_path, events_
     rrd, out = tmp_path / "big.rrd", tmp_path / "s.json"
     proc = subprocess.run([sys.executable, "-c", RUN, str(64 * 1024), "--events", str(events_csv), "--no-progress",
                            "--rrd", str(rrd), "--json", str(out)], cwd=REPO, capture_output=True, text=True,
-                          timeout=120)
+                          timeout=120, env=env_unmeasured())
     err = proc.stderr.strip().splitlines()
     assert proc.returncode == 2, proc.stderr
     assert len(err) == 1 and err[0].startswith("cf-runtime: error: --rrd:") and "recording not saved" in err[0], err
