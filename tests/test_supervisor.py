@@ -230,3 +230,84 @@ def test_the_envelope_limits_the_command_inside_the_supervisor():
     d = step(sup, SensorReading(8.0, 25.0, -10.0), 1.0)[1]  # closing fast on a short gap
     assert d.state == ControllerState.OVERRIDE and d.reason.startswith("envelope_") and d.accel_mps2 < -3.0
     assert sup.envelope_steps == 1 and sup.interventions == {d.reason: 1}
+
+
+# -- the cruise and driver paths (runtime.cruise, runtime.driver) -------------------------------------------
+def _cruising(set_speed_mps: float = 30.0) -> Supervisor:
+    from runtime.cruise import CruiseConfig
+
+    return Supervisor(cruise=CruiseConfig(set_speed_mps))
+
+
+@pytest.mark.parametrize("speed_mps, reason", [(0.0, None), (35.0, None), (60.0, None), (70.0, None),
+                                               (-0.001, "negative_speed"), (70.001, "out_of_range"),
+                                               (math.inf, "nonfinite")])
+def test_without_a_lead_only_the_own_speed_is_judged_within_inclusive_limits(speed_mps, reason):
+    """No lead is a mode: the gap and relative speed are no measurement, the own speed is, within
+    [0, 70 m/s] inclusive (above the 50 m/s relative-speed limit too: that limit is not the speed's)."""
+    verdict = _cruising().check_input(SensorReading(math.nan, speed_mps, math.nan, lead_valid=False))
+    assert verdict.reason == reason
+
+
+def test_each_cruising_period_is_counted_once_in_its_mode():
+    sup = _cruising()
+    for gap_m in (40.0, 40.0, 40.0):
+        sup.decide(0.0, sup.check_input(SensorReading(gap_m, 25.0, 0.0)))
+    sup.decide(0.0, sup.check_input(SensorReading(math.nan, 25.0, math.nan, lead_valid=False)))
+    assert sum(sup.cruise_modes.values()) == 4 and sup.no_lead_steps == 1
+
+
+def test_the_drivers_controls_are_stamped_with_their_period_and_reach_the_cruise():
+    from runtime.driver import DriverInput
+
+    sup = _cruising(30.0)
+    for period in range(4):
+        press = DriverInput(engage=True) if period == 3 else DriverInput()
+        sup.decide(0.5, sup.check_input(SensorReading(40.0, 20.0, 0.0, driver=press)))
+    assert sup.driver.transitions == [(3, "DISENGAGED", "ENGAGED", "engage")]
+    assert sup.driver.set_speed_mps == 20.0 and sup.cruise.set_speed_mps[0] == 20.0  # engaged at the car's speed
+    sup.decide(0.5, sup.check_input(SensorReading(40.0, 20.0, 0.0, driver=DriverInput(set_speed_mps=25.0))))
+    assert sup.cruise.set_speed_mps[0] == 25.0
+
+
+def test_engaging_at_an_unknown_speed_sets_zero():
+    from runtime.driver import DriverInput
+
+    sup = _cruising(30.0)
+    sup.check_input(SensorReading(40.0, math.nan, 0.0, driver=DriverInput(engage=True)))
+    assert sup.driver.set_speed_mps == 0.0 and sup.cruise.set_speed_mps[0] == 0.0
+
+
+def test_the_gap_callback_comes_once_per_change():
+    from runtime.driver import DriverInput
+
+    sup = _cruising()
+    calls: list[str] = []
+    sup.on_gap = calls.append
+    for gap in (None, "relaxed", "relaxed", None, "aggressive", "aggressive"):
+        sup.check_input(SensorReading(40.0, 20.0, 0.0, driver=DriverInput(gap=gap)))
+    assert calls == ["relaxed", "aggressive"]
+
+
+@pytest.mark.parametrize("policy_mps2", [-2.0, 0.5, 1.0])
+def test_gas_override_takes_away_braking_only(policy_mps2):
+    """Under the gas pedal the command is the engaged one when it accelerates, 0 when it would brake."""
+    from runtime.driver import DriverInput
+
+    def command(gas: bool) -> float:
+        sup = _cruising(30.0)
+        sup.check_input(SensorReading(80.0, 20.0, 0.0, driver=DriverInput(engage=True, set_speed_mps=30.0)))
+        d = sup.decide(policy_mps2, sup.check_input(SensorReading(80.0, 20.0, 0.0, driver=DriverInput(gas=gas))))
+        assert sup.driver.state.name == ("GAS_OVERRIDE" if gas else "ENGAGED")
+        return d.accel_mps2
+
+    engaged = command(gas=False)
+    assert engaged != 0.0 and command(gas=True) == (engaged if engaged > 0.0 else 0.0)
+
+
+def test_a_lost_lead_ends_the_envelopes_hold():
+    sup = _cruising(30.0)
+    d = sup.decide(1.0, sup.check_input(SensorReading(12.0, 20.0, -5.0)))  # closing fast: the envelope holds back
+    assert d.reason is not None and d.reason.startswith("envelope") and sup._envelope.engaged[0]
+    sup.decide(1.0, sup.check_input(SensorReading(math.nan, 20.0, math.nan, lead_valid=False)))
+    assert not sup._envelope.engaged[0]  # a lead seen again is judged afresh

@@ -68,7 +68,8 @@ class Target:
 
 MODULES = {
     "envelope": Target("runtime.envelope", (), ("tests/test_envelope.py",)),
-    "supervisor": Target("runtime.supervisor", (), ("tests/test_supervisor.py",)),
+    "supervisor": Target("runtime.supervisor", (), ("tests/test_supervisor.py", "tests/test_cruise.py",
+                                                    "tests/test_driver.py")),
     # the receiver: the checks of one message's frames (SecOC's among them), and the node's receive loop
     "can_receiver": Target("interfaces.can_codec", ("RxChecker", "RxCounts", "RxResult"),
                            ("tests/test_can_codec.py", "tests/test_can_source.py", "tests/test_can_secoc.py")),
@@ -87,6 +88,15 @@ EQUIVALENT: dict[str, str] = {
     "supervisor Supervisor.__init__: self._envelope = Envelope(config.envelope, 1, dt_s) if config.envelope.enabled "
     "else None :: `1` -> `2`":
         "__init__ ends with reset(), which sizes the envelope for one car again (Envelope.reset(1))",
+    "supervisor Supervisor.__init__: self._cruise = Cruise(cruise, 1, dt_s) if cruise is not None else None "
+    ":: `1` -> `2`":
+        "__init__ ends with reset(), which sizes the cruise for one car again (Cruise.reset(1))",
+    "supervisor Supervisor.reset: self._last_lead_valid = True :: `True` -> `False`":
+        "read only with a last valid observation; after reset there is none (every period is stale) until a "
+        "fresh valid reading, which sets _last_lead_valid itself",
+    "supervisor Supervisor.decide: elif self.driver is not None and self.driver.state == AccState.GAS_OVERRIDE "
+    "and accel < 0.0: :: `<` -> `<=` (1)":
+        "at a command of exactly 0 the override sets 0 again (the sign of a zero at most)",
     "supervisor Supervisor.reset: self._periods_without_valid = 0 :: `0` -> `1`":
         "read only while a last valid observation exists, and set to 0 whenever one is stored; after reset "
         "there is none, so the input is stale either way",
