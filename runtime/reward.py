@@ -186,6 +186,17 @@ def target_gap_s(personality: str) -> float:
     return PERSONALITY_TARGET_GAP_S[personality]
 
 
+def scoring_target_gap_s(personality: str | None) -> float | None:
+    """The target gap that a model of ``personality`` is scored against (``runtime.metrics.score``'s
+    ``target_gap_s``): the one answer of every command that scores (cf-eval, cf-export's card, the
+    trainer's evaluations, cf-bench quality). A driving personality's target; None for the paper's
+    reward and for no personality: its headway term is a distribution fitted to the data, not a
+    target, and its bar (``runtime.quality.DEFAULT_BAR``) judges the 1-2 s share instead."""
+    if personality is None or personality == PAPER_PERSONALITY:
+        return None
+    return target_gap_s(personality)
+
+
 def personality_reward(personality: str = PAPER_PERSONALITY, **fields_: float) -> RewardConfig:
     """The paper's reward with the headway mode at the personality's target gap (sigma
     unchanged); ``"paper"`` is the paper's reward itself. ``fields_`` override other

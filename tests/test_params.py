@@ -39,10 +39,24 @@ def test_unknown_fields_and_bad_files_name_the_problem(tmp_path, cls, kind):
 
 
 def test_each_class_keeps_its_own_validation():
-    with pytest.raises(ValueError, match=r"AccParams.time_gap_s must be finite and >= 0"):
+    """Each through runtime.config_checks: one wording of a field's refusal for every config."""
+    with pytest.raises(ValueError, match=r"AccParams.time_gap_s must be >= 0, got -1"):
         AccParams.from_dict({"time_gap_s": -1})
-    with pytest.raises(ValueError, match="IDM parameter min_gap_m must be a finite positive number"):
+    assert AccParams.from_dict({"time_gap_s": 0}).time_gap_s == 0  # >= 0: zero is a value
+    with pytest.raises(ValueError, match="AccParams.gap_gain_per_s2 must be a finite number, got nan"):
+        AccParams.from_dict({"gap_gain_per_s2": float("nan")})
+    with pytest.raises(ValueError, match="IdmParams.min_gap_m must be > 0, got 0"):
         IdmParams.from_dict({"min_gap_m": 0})
+    with pytest.raises(ValueError, match="IdmParams.accel_exponent must be a finite number, got inf"):
+        IdmParams.from_dict({"accel_exponent": float("inf")})
+    with pytest.raises(ValueError, match="MpcParams.jerk_max_mps3 must be > 0, got 0"):
+        MpcParams.from_dict({"jerk_max_mps3": 0})
+    with pytest.raises(ValueError, match="MpcParams.time_gap_s must be >= 0, got -0.5"):
+        MpcParams.from_dict({"time_gap_s": -0.5})
+    with pytest.raises(ValueError, match="MpcParams.accel_min_mps2 must be a finite number, got nan"):
+        MpcParams.from_dict({"accel_min_mps2": float("nan")})
+    with pytest.raises(ValueError, match="accel_min_mps2 must be below accel_max_mps2"):
+        MpcParams.from_dict({"accel_min_mps2": 3.0})
     with pytest.raises(ValueError, match=r"MpcParams.horizon_steps must be an integer within 1\.\.1000"):
         MpcParams.from_dict({"horizon_steps": 0})
     assert MpcParams.from_dict({"horizon_steps": 5.0}).horizon_steps == 5

@@ -250,3 +250,13 @@ def test_config_checks_at_their_boundaries():
     for configs, repeats in (([], 1), ([RewardConfig()], 0)):
         with pytest.raises(ValueError, match="at least one config and repeats >= 1"):
             SlotRewardConfig(configs, repeats)
+
+
+def test_scoring_has_one_target_gap_per_personality():
+    """The one answer every scoring command gives: a personality's target, none for the paper's reward."""
+    from runtime.reward import scoring_target_gap_s
+
+    assert scoring_target_gap_s(None) is None and scoring_target_gap_s("paper") is None
+    assert [scoring_target_gap_s(p) for p in ("relaxed", "standard", "aggressive")] == [1.75, 1.45, 1.25]
+    with pytest.raises(ValueError, match="unknown personality"):
+        scoring_target_gap_s("sporty")

@@ -25,6 +25,7 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.assets_path import asset_path
+from runtime.config_checks import check_numbers
 from runtime.controllers.params import ParamsController, ParamsMixin
 
 ACC_TUNED_FILE = asset_path("acc_tuned.json")
@@ -47,10 +48,7 @@ class AccParams(ParamsMixin):
     """k_speed (1/s): acceleration per m/s of relative speed."""
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if not np.isfinite(value) or value < 0:
-                raise ValueError(f"AccParams.{f.name} must be finite and >= 0, got {value!r}")
+        check_numbers(self, non_negative=[f.name for f in fields(self)])
 
 
 def load_acc_params(path: str | Path = ACC_TUNED_FILE) -> AccParams:

@@ -25,6 +25,7 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.assets_path import asset_path
+from runtime.config_checks import check_numbers
 from runtime.controllers.params import ParamsController, ParamsMixin
 
 MIN_GAP_M = 0.01
@@ -52,10 +53,7 @@ class IdmParams(ParamsMixin):
     """delta: how fast acceleration falls as v approaches v0 (Treiber et al. 2000, Table I)."""
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"IDM parameter {f.name} must be a finite positive number, got {value!r}")
+        check_numbers(self, positive=[f.name for f in fields(self)])
 
 
 def idm_accel_mps2(spacing_m, follower_speed_mps, relative_speed_mps, params: IdmParams = IdmParams()) -> np.ndarray:

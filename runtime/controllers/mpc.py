@@ -32,7 +32,7 @@ infeasible block would fail the whole batch.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +40,7 @@ import scipy.sparse as sp
 
 from runtime import constants as C
 from runtime.assets_path import asset_path
+from runtime.config_checks import check_numbers
 from runtime.controllers.params import ParamsController, ParamsMixin
 
 MPC_TUNED_FILE = asset_path("mpc_tuned.json")
@@ -80,15 +81,9 @@ class MpcParams(ParamsMixin):
         if int(self.horizon_steps) != self.horizon_steps or not 1 <= self.horizon_steps <= MAX_HORIZON_STEPS:
             raise ValueError(f"MpcParams.horizon_steps must be an integer within 1..{MAX_HORIZON_STEPS}, got "
                              f"{self.horizon_steps!r}")
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if not np.isfinite(v):
-                raise ValueError(f"MpcParams.{f.name} must be finite, got {v!r}")
-        for name in ("gap_error_scale_m", "relative_speed_scale_mps", "jerk_scale_mps3", "jerk_max_mps3"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"MpcParams.{name} must be > 0")
-        if self.accel_scale_mps2 < 0 or self.time_gap_s < 0 or self.standstill_gap_m < 0:
-            raise ValueError("MpcParams: accel_scale_mps2, time_gap_s and standstill_gap_m must be >= 0")
+        check_numbers(self,
+                      positive=("gap_error_scale_m", "relative_speed_scale_mps", "jerk_scale_mps3", "jerk_max_mps3"),
+                      non_negative=("accel_scale_mps2", "time_gap_s", "standstill_gap_m"))
         if not self.accel_min_mps2 < self.accel_max_mps2:
             raise ValueError("MpcParams: accel_min_mps2 must be below accel_max_mps2")
 

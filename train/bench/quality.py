@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     from runtime.data.ngsim import require_event_files
     from runtime.data.split import split_for
     from runtime.metrics import score
-    from runtime.reward import personality_reward, target_gap_s
+    from runtime.reward import personality_reward, scoring_target_gap_s
     from runtime.simulation import Trajectories, rollout
     from train.rl.checkpoint import CheckpointError
     from train.evaluation.evaluate import evaluate
@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     out: dict = {"events": len(test), "classical": classical, "candidates": {}}
     for name, (ctrl, personality) in candidates.items():
         m = score(rollout(ctrl, list(test)), human, reward=personality_reward(personality),
-                  target_gap_s=target_gap_s(personality))
+                  target_gap_s=scoring_target_gap_s(personality))
         bar = bar_for(personality)
         entry = {"personality": personality, "metrics": m, "bar": bar.name, "passes_bar": bar.passes(m)}
         if personality == "paper":

@@ -24,7 +24,7 @@ from runtime.data.events import EventSet
 from runtime.envelope import EnvelopeConfig, envelope_summary
 from runtime.metrics import TARGET_GAP_KEYS, score
 from runtime.plant import PlantConfig
-from runtime.reward import RewardConfig, personality_reward, target_gap_s
+from runtime.reward import RewardConfig, personality_reward, scoring_target_gap_s
 from runtime.simulation import Trajectories, rollout
 
 PROG = "cf-eval"
@@ -139,7 +139,7 @@ def evaluate(events: EventSet, controllers: Sequence[str], model_path: Path | No
     human = Trajectories.human(ev)
     out = Evaluation(events, envelope, plant, personality=personality)
     reward = personality_reward(personality) if personality else RewardConfig()
-    gap = target_gap_s(personality) if personality else None
+    gap = scoring_target_gap_s(personality)
     steps_each = int(max(e.steps for e in ev)) - 1
     built = {name: make(name, model_path) for name in controllers if name != HUMAN}  # fail before any work
     with tqdm(total=steps_each * len(built), desc=PROG, unit="step", disable=not progress, leave=False) as bar:

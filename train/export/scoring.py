@@ -14,13 +14,13 @@ def score_test_split(policy: Controller, events, split_file: Path | None, person
     a driving personality's model is scored with its reward and target gap."""
     from runtime.data.split import split_for
     from runtime.metrics import score
-    from runtime.reward import PAPER_PERSONALITY, personality_reward, target_gap_s
+    from runtime.reward import personality_reward, scoring_target_gap_s
     from runtime.simulation import Trajectories, rollout
 
     split = split_for(events, split_file)
     _, test = split.apply(events)
     human = Trajectories.human(list(test))
     how = {"reward": personality_reward(personality),
-           "target_gap_s": None if personality == PAPER_PERSONALITY else target_gap_s(personality)}
+           "target_gap_s": scoring_target_gap_s(personality)}
     return {"split_sha256": split.sha256, "events": len(test),
             "model": score(rollout(policy, list(test)), human, **how), "human": score(human, **how)}

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from runtime.metrics import score
-from runtime.reward import target_gap_s
+from runtime.reward import scoring_target_gap_s
 from runtime.contracts import ControllerBase
 from runtime.simulation import BatchSimulator, Trajectories, rollout
 from train.rl.ddpg import PopulationDDPG
@@ -81,5 +81,5 @@ def evaluate_agents(learner: PopulationDDPG, agents: Sequence[int], events: Sequ
     for i, k in enumerate(agents):
         cfg = learner.configs[k]
         out.append(score(_events(traj, i * n, (i + 1) * n), human, reward=cfg.eval_reward_config(),
-                         target_gap_s=target_gap_s(cfg.personality)))
+                         target_gap_s=scoring_target_gap_s(cfg.personality)))
     return out
