@@ -57,7 +57,7 @@ import contextlib
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import can
@@ -185,6 +185,8 @@ class Received:
     """The newest accepted frame of the period (None: none)."""
     fault: str | None
     """Why the period cannot be trusted (see the module doc); None: it can."""
+    side: dict[str, Any] = field(default_factory=dict)
+    """The newest accepted frame of each side message this period, by message name (absent: none)."""
 
     @property
     def fresh(self) -> bool:
@@ -196,6 +198,11 @@ class CanEndpoint:
 
     rx_message: str
     tx_message: str
+    side_messages: tuple[str, ...] = ()
+    """Other messages this node receives beside ``rx_message``, each checked by its own receiver
+    (counter, CRC, age) and returned in ``Received.side``; their faults never make a period's
+    ``rx_message`` untrusted. Plain frames only: with ``secoc`` they are not received (an
+    unauthenticated frame cannot be trusted beside authenticated ones)."""
 
     def __init__(
         self,
@@ -244,6 +251,10 @@ class CanEndpoint:
             if interface == "socketcan":
                 bus_kwargs.setdefault("fd", True)  # secured frames are CAN FD
         self.checker = RxChecker(rx_name, self.codec, period_s=period_s, max_age_s=max_age_s, secoc=secoc)
+        self.side_checkers: dict[int, RxChecker] = {} if secoc is not None else {
+            self.codec.message(name).frame_id: RxChecker(name, self.codec, period_s=period_s, max_age_s=max_age_s)
+            for name in self.side_messages}
+        self._side_tx_counters: dict[str, int] = {}
         self._tx = self.codec.message(tx_name)
         self._tx_dbmsg = self.codec.db.get_message_by_frame_id(self._tx.frame_id)
         self._tx_counter = 0
@@ -307,11 +318,13 @@ class CanEndpoint:
         """Drain and check this period's frames (see the module doc); never raises."""
         checker = self.checker
         deadline = self._period_deadline(self._clock())
-        checker.begin_period(deadline)
+        for c in (checker, *self.side_checkers.values()):
+            c.begin_period(deadline)
+        side: dict[str, Any] = {}
         if not self._bus_ready():
             self.rx_errors += 1
             self.bus_down_periods += 1
-            checker.end_period()
+            self._end_periods()
             return Received(None, BUS_FAULT)
         accepted = accepted_time = None
         fault: str | None = None
@@ -328,9 +341,13 @@ class CanEndpoint:
                 # as old as the bus stamp says, never younger than its arrival here (a stamp
                 # can only age a frame; one from the future is a fault)
                 rx_time = arrival - max(0.0, stamp_age or 0.0)
-                res = checker.check(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
-                                    msg.is_error_frame, rx_time_s=rx_time, stamp_age_s=stamp_age)
-                if res.ok:
+                by = self.side_checkers.get(msg.arbitration_id, checker)
+                res = by.check(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
+                               msg.is_error_frame, rx_time_s=rx_time, stamp_age_s=stamp_age)
+                if by is not checker:
+                    if res.ok:
+                        side[self.codec.message(by.frame_id).name] = res.frame
+                elif res.ok:
                     accepted, accepted_time, fault = res.frame, rx_time, None
                 elif res.fault in INTRUSION_FAULTS:
                     intrusion = res.fault
@@ -349,7 +366,7 @@ class CanEndpoint:
             self.rx_errors += 1
             fault = BUS_FAULT
             self._bus_failed(exc)
-        checker.end_period()
+        self._end_periods()
         if fault != BUS_FAULT:
             if overloaded:
                 self.overloaded_periods += 1
@@ -360,7 +377,11 @@ class CanEndpoint:
                 fault = None
                 self.max_accepted_age_s = max(self.max_accepted_age_s, deadline - accepted_time)
                 self.last_accepted_rx_s = accepted_time
-        return Received(accepted, fault)
+        return Received(accepted, fault, side)
+
+    def _end_periods(self) -> None:
+        for c in (self.checker, *self.side_checkers.values()):
+            c.end_period()
 
     # -- send ------------------------------------------------------------------------------
     def transmit(self, **fields: Any) -> bool:
@@ -369,7 +390,17 @@ class CanEndpoint:
         if self.secoc is not None:
             data = self.secoc.protect(self._tx_dbmsg, data)
         self._tx_counter = (self._tx_counter + 1) % self._tx.counter_modulo
-        msg = can.Message(arbitration_id=self._tx.frame_id, data=data, is_extended_id=False, is_fd=len(data) > 8)
+        return self._send(self._tx.frame_id, data)
+
+    def transmit_side(self, message: str, data_for_counter: Callable[[int], bytes]) -> bool:
+        """Send one plain frame of another ``message`` (its payload from ``data_for_counter(counter)``)
+        with that message's own rolling counter; False when the send failed."""
+        counter = self._side_tx_counters.get(message, 0)
+        self._side_tx_counters[message] = (counter + 1) % self.codec.message(message).counter_modulo
+        return self._send(self.codec.message(message).frame_id, data_for_counter(counter))
+
+    def _send(self, frame_id: int, data: bytes) -> bool:
+        msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_fd=len(data) > 8)
         if not self._bus_ready():
             self.tx_errors += 1
             return False
@@ -390,6 +421,8 @@ class CanEndpoint:
     def endpoint_counters(self) -> dict[str, Any]:
         """The receiver's and sender's counters, flat (``rx_*``, ``tx_*``)."""
         out: dict[str, Any] = {f"rx_{k}": v for k, v in self.counts.as_dict().items()}
+        for frame_id, c in self.side_checkers.items():
+            out[f"rx_{self.codec.message(frame_id).name.lower()}"] = {k: v for k, v in c.counts.as_dict().items() if v}
         out.update(rx_errors=self.rx_errors, rx_overloaded_periods=self.overloaded_periods,
                    rx_late_reads=self.late_reads, rx_max_accepted_age_ms=round(self.max_accepted_age_s * 1e3, 3),
                    tx_frames=self.frames_sent, tx_errors=self.tx_errors, bus_error=self.bus_error,

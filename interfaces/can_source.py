@@ -42,6 +42,7 @@ from typing import Any
 from interfaces.can_codec import COMMAND_MESSAGE, SENSOR_MESSAGE
 from interfaces.can_endpoint import DEFAULT_PERIOD_S, BusUnavailableError, CanEndpoint, open_bus
 from interfaces.can_secoc import KeyFileError, secoc_from_key_file
+from interfaces.driver_frame import DRIVER_MESSAGE, driver_input
 from runtime.contracts import (
     Command,
     Run,
@@ -61,6 +62,8 @@ class CanSource(CanEndpoint, Source):
     name = "can"
     rx_message = SENSOR_MESSAGE
     tx_message = COMMAND_MESSAGE
+    side_messages = (DRIVER_MESSAGE,)
+    """The driver's controls (``CF_DRIVER``), when the vehicle sends them: ``SensorReading.driver``."""
 
     def __init__(self, channel: str = "vcan0", interface: str = "socketcan", period_s: float = DEFAULT_PERIOD_S,
                  *, rx_wait_s: float = 0.0, **endpoint: Any) -> None:
@@ -78,10 +81,12 @@ class CanSource(CanEndpoint, Source):
         if got.frame is not None:
             self._last = got.frame
         f = self._last
+        driver = driver_input(got.side[DRIVER_MESSAGE]) if DRIVER_MESSAGE in got.side else None
         if f is None:
-            return SensorReading(math.nan, math.nan, math.nan, lead_valid=False, fresh=False, fault=got.fault)
+            return SensorReading(math.nan, math.nan, math.nan, lead_valid=False, fresh=False, fault=got.fault,
+                                 driver=driver)
         return SensorReading(f.gap_m, f.ego_speed_mps, f.rel_speed_mps, lead_valid=f.lead_valid, fresh=got.fresh,
-                             fault=got.fault, leader_speed_mps=f.ego_speed_mps + f.rel_speed_mps)
+                             fault=got.fault, leader_speed_mps=f.ego_speed_mps + f.rel_speed_mps, driver=driver)
 
     def send(self, command: Command) -> None:
         self.transmit(accel_cmd_mps2=command.accel_mps2, controller_state=int(command.state))
@@ -105,6 +110,7 @@ class CanPlugin(SourcePlugin):
                "ws://127.0.0.1:PORT/ for --can-interface remote; any name with --can-interface), the vehicle at "
                "the other end (cf-vehicle-sim); real time unless --fast")
     realtime_by_default = True
+    borrowed_options = ("--driver-script",)  # with --with-vehicle-sim: the vehicle's driver, sent as CF_DRIVER
 
     def add_arguments(self, parser: Any) -> None:
         parser.add_argument("--can-interface", default=None, metavar="NAME",
@@ -138,11 +144,16 @@ class CanPlugin(SourcePlugin):
         except KeyFileError as exc:
             raise SourceOpenError(f"--can-key: {exc}") from None
         if args.with_vehicle_sim:
+            from interfaces.replay import driver_script_from_args
             from interfaces.vehicle_sim import VehicleSim
 
+            driver = driver_script_from_args(args, context.dt_s)  # the vehicle's driver, over CF_DRIVER
+            if driver is not None and secoc is not None:
+                raise SourceOpenError("--driver-script: CF_DRIVER frames are plain; they are not sent beside --can-key")
             try:
                 peers["vehicle_sim"] = VehicleSim(channel, interface, list(context.events()), None,
-                                                  period_s=context.dt_s, secoc=secoc)
+                                                  period_s=context.dt_s, secoc=secoc, driver=driver,
+                                                  wheel_set_speed_mps=args.set_speed or 30.0)
             except Exception as exc:  # python-can raises OSError / CanError subclasses per backend
                 raise SourceOpenError(f"--with-vehicle-sim: cannot start the vehicle simulator on {channel}: "
                                       f"{exc}") from None

@@ -100,6 +100,19 @@ class ReplaySource(Source):
         self._closed = True
 
 
+def driver_script_from_args(args: Any, dt_s: float) -> DriverScript | None:
+    """``--driver-script`` (None without it); SourceOpenError in one line when it cannot drive: no
+    ``--set-speed`` (the driver's controls drive the cruise), or a file that is not a script."""
+    if not getattr(args, "driver_script", None):
+        return None
+    if getattr(args, "set_speed", None) is None:
+        raise SourceOpenError("--driver-script: needs --set-speed (the driver's controls drive the cruise)")
+    try:
+        return DriverScript.load(args.driver_script, dt_s)
+    except ValueError as exc:
+        raise SourceOpenError(f"--driver-script: {exc}") from None
+
+
 class ReplayPlugin(SourcePlugin):
     """``--source replay``: every chosen event in turn, closed loop, in this process."""
 
@@ -112,7 +125,8 @@ class ReplayPlugin(SourcePlugin):
         parser.add_argument("--driver-script", metavar="FILE.json",
                             help="a scripted driver (runtime.driver.DriverScript): timed engage, cancel, resume, set "
                                  "speed, gap setting, brake and gas; needs --set-speed (the speed a first resume "
-                                 "returns to); the car starts disengaged")
+                                 "returns to); the car starts disengaged. With a CAN source and --with-vehicle-sim, "
+                                 "the vehicle simulator's driver, sent as CF_DRIVER frames")
 
     def uses_events(self, args: Any) -> bool:
         return True
@@ -125,14 +139,7 @@ class ReplayPlugin(SourcePlugin):
             plant = plant_from_args(args, context.dt_s)
         except ValueError as exc:
             raise SourceOpenError(str(exc)) from None
-        driver = None
-        if getattr(args, "driver_script", None):
-            if getattr(args, "set_speed", None) is None:
-                raise SourceOpenError("--driver-script: needs --set-speed (the driver's controls drive the cruise)")
-            try:
-                driver = DriverScript.load(args.driver_script, context.dt_s)
-            except ValueError as exc:
-                raise SourceOpenError(f"--driver-script: {exc}") from None
+        driver = driver_script_from_args(args, context.dt_s)
         for event in context.events():
             yield Run(ReplaySource(event, plant=plant, driver=driver), steps=event.steps - 1)
 

@@ -47,17 +47,20 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
 from interfaces.can_codec import COMMAND_MESSAGE, SENSOR_MESSAGE
 from interfaces.can_endpoint import CanEndpoint
+from interfaces.driver_frame import DRIVER_MESSAGE, encode_driver
 from runtime import constants as C
 from runtime.contracts import ControllerState
+from runtime.cruise import check_set_speed
 from runtime.data.events import Event, validate_event
 from runtime.data.selection import select_events
+from runtime.driver import DriverInput, DriverScript
 from runtime.simulation import BatchSimulator
 
 COMMAND_TIMEOUT_S = 0.5
@@ -126,8 +129,14 @@ class VehicleSim(CanEndpoint):
         wait_for_command: bool = True,
         command_timeout_s: float = COMMAND_TIMEOUT_S,
         timeout_decel_mps2: float = TIMEOUT_DECEL_MPS2,
+        driver: DriverScript | None = None,
+        wheel_set_speed_mps: float = 30.0,
         **endpoint: Any,
     ) -> None:
+        """``driver``: a scripted driver whose controls go out as ``CF_DRIVER`` frames each period
+        (before ``CF_SENSOR``) and whose pedals act on the car as in replay
+        (``DriverScript.pedal_accel_mps2``); ``wheel_set_speed_mps``: the set speed on the wheel
+        until the script chooses another (every frame carries it)."""
         if not command_timeout_s > 0:
             raise ValueError("command_timeout_s must be positive")
         if not len(events):
@@ -138,6 +147,13 @@ class VehicleSim(CanEndpoint):
         self.wait_for_command = wait_for_command
         self.command_timeout_periods = max(1, int(round(command_timeout_s / period_s)))
         self.timeout_decel_mps2 = timeout_decel_mps2
+        self.driver = driver
+        self.wheel_set_speed_mps = check_set_speed(wheel_set_speed_mps, "wheel_set_speed_mps")
+        self.wheel_gap = "standard"
+        """The gap setting on the wheel (``runtime.driver.GAP_SETTINGS``)."""
+        self.driver_frames_sent = 0
+        if driver is not None:
+            driver.reset()
         gap = self.codec.spec(SENSOR_MESSAGE, "GAP_M")
         accel = self.codec.spec(COMMAND_MESSAGE, "ACCEL_CMD_MPS2")
         self.gap_max_m = gap.maximum
@@ -202,6 +218,8 @@ class VehicleSim(CanEndpoint):
             self.moved_steps += 1
             self.rows_driven += 1
             self.timeout_periods += timed_out
+        if self.driver is not None:
+            self._send_driver(self.driver.input(self.steps))
         s = self._sim
         gap = float(s.spacing_m[0])
         sent = self.transmit(gap_m=gap, ego_speed_mps=float(s.follower_speed_mps[0]),
@@ -211,8 +229,19 @@ class VehicleSim(CanEndpoint):
         self.steps += 1
         return self.state
 
+    def _send_driver(self, inp: DriverInput) -> None:
+        """The wheel holds its set speed and gap setting until the script chooses others; every frame carries both."""
+        if inp.set_speed_mps is not None:
+            self.wheel_set_speed_mps = inp.set_speed_mps
+        self.wheel_gap = inp.gap or self.wheel_gap
+        inp = replace(inp, gap=self.wheel_gap)
+        if self.transmit_side(DRIVER_MESSAGE, lambda k: encode_driver(inp, self.wheel_set_speed_mps, k, self.codec)):
+            self.driver_frames_sent += 1
+
     def _accel(self) -> tuple[float, bool]:
         held = self._command.accel_cmd_mps2 if self._command is not None else 0.0
+        if self.driver is not None:
+            held = self.driver.pedal_accel_mps2(held)  # the driver's feet act on the car, as in replay
         if self._command is not None and self._periods_since_command >= self.command_timeout_periods:
             return min(held, self.timeout_decel_mps2), True
         return held, False
@@ -259,6 +288,7 @@ class VehicleSim(CanEndpoint):
             "bus_error": self.bus_error,
             "bus_reconnects": self.reconnects,
             "commands": self.counts.as_dict(),
+            "driver_frames_sent": self.driver_frames_sent,
         }
 
 

@@ -17,10 +17,13 @@ from interfaces.can_endpoint import BusUnavailableError
 from interfaces.can_secoc import KeyFileError, secoc_from_key_file
 from interfaces.vehicle_sim import COMMAND_TIMEOUT_S, TIMEOUT_DECEL_MPS2, VehicleSim
 from interfaces.vehicle_sim_run import run_realtime
+from runtime import constants as C
 from runtime.atomic import write_json_atomic
 from runtime.command_main import run_command
 from runtime.data.events import EventDataError
+from runtime.cruise import check_set_speed
 from runtime.data.selection import choose_events, select_events
+from runtime.driver import DriverScript
 from runtime.output_paths import check_outputs
 
 PROG = "cf-vehicle-sim"
@@ -55,6 +58,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="authenticate the CAN frames (AUTOSAR SecOC, CAN FD) with the key in FILE (32 hex digits, "
                         "readable by its owner only; python -m interfaces.can_secoc FILE makes one); cf-runtime needs "
                         "the same key (--can-key FILE). Unauthenticated commands are then ignored")
+    p.add_argument("--driver-script", type=Path, default=None, metavar="FILE.json",
+                   help="a scripted driver (runtime.driver.DriverScript, the format of cf-runtime --driver-script): "
+                        "its controls go out as CF_DRIVER frames every period and its pedals act on the car; "
+                        "cf-runtime consumes them with --set-speed (plain frames: not sent with --can-key)")
+    p.add_argument("--wheel-set-speed", type=float, default=30.0, metavar="MPS",
+                   help="with --driver-script: the set speed on the driver's wheel until the script chooses "
+                        "another (default 30 m/s; every CF_DRIVER frame carries it)")
     p.add_argument("--json", type=Path, default=None, help="write the run summary to this JSON file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -81,11 +91,24 @@ def _open(args: argparse.Namespace) -> VehicleSim:
         secoc = secoc_from_key_file(args.can_key)
     except KeyFileError as exc:
         raise _UsageError(f"--can-key: {exc}") from None
+    driver = None
+    if args.driver_script is not None:
+        if secoc is not None:
+            raise _UsageError("--driver-script: CF_DRIVER frames are plain; they are not sent beside --can-key")
+        try:
+            driver = DriverScript.load(args.driver_script, C.DT_S)
+        except ValueError as exc:
+            raise _UsageError(f"--driver-script: {exc}") from None
+        try:
+            check_set_speed(args.wheel_set_speed, "--wheel-set-speed")
+        except ValueError as exc:
+            raise _UsageError(str(exc)) from None
     if choice.note:
         print(f"{PROG}: {choice.note}", file=sys.stderr)
     try:
         return VehicleSim(args.channel, args.can_interface, choice.events, picked,
-                          wait_for_command=not args.no_wait, command_timeout_s=args.command_timeout, secoc=secoc)
+                          wait_for_command=not args.no_wait, command_timeout_s=args.command_timeout, secoc=secoc,
+                          driver=driver, wheel_set_speed_mps=args.wheel_set_speed)
     except BusUnavailableError as exc:
         raise _UsageError(str(exc)) from None
 
@@ -111,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(args: argparse.Namespace) -> int:
-    check_outputs({"--json": args.json}, inputs={"--events": args.events or [], "--can-key": args.can_key})
+    check_outputs({"--json": args.json}, inputs={"--events": args.events or [], "--can-key": args.can_key,
+                                                       "--driver-script": args.driver_script})
     sim = _open(args)
     with sim:
         what = (f"event {sim.event.source}#{sim.event.index} ({sim.event.steps} rows)" if len(sim.events) == 1

@@ -234,7 +234,7 @@ def _check_options(args: argparse.Namespace, plugin: SourcePlugin, own: dict[str
         if name == plugin.name:
             continue
         for action in actions:
-            if getattr(args, action.dest) != action.default:
+            if getattr(args, action.dest) != action.default and action.option_strings[0] not in plugin.borrowed_options:
                 raise CliError(f"{action.option_strings[0]}: an option of the '{name}' source, not of "
                                f"'{plugin.name}' (--source {args.source})")
     if (args.events or args.event != "all") and not plugin.uses_events(args):

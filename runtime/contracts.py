@@ -223,6 +223,9 @@ class SourcePlugin(ABC):
     """One line for ``cf-runtime --help``."""
     realtime_by_default: bool = False
     """Pace at the control rate unless --fast is given (a real bus); else as fast as possible."""
+    borrowed_options: tuple[str, ...] = ()
+    """Options another source declares that this one reads too (the CAN source's vehicle simulator
+    drives the replay source's ``--driver-script``); the others of other sources are refused."""
 
     def add_arguments(self, parser: Any) -> None:  # noqa: B027 - optional hook
         """Add this source's options: ``parser.add_argument`` is argparse's (an argument group

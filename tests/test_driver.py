@@ -99,3 +99,53 @@ def test_cf_runtime_drives_a_scripted_driver(tmp_path):
     _, state = read_series(rrd, "supervisor/state")
     assert (state == ControllerState.DISENGAGED).sum() == 10 + 50  # before the engage, and brake to resume
     assert main(["--source", "replay", "--events", str(events), "--driver-script", str(script), "--no-rerun"]) == 2
+
+
+# -- the driver on the bus: CF_DRIVER from the vehicle to the runtime -------------------------------------------
+def test_the_vehicle_sends_the_drivers_controls_and_the_runtime_follows_them_over_can(tmp_path):
+    """cf-runtime on a CAN bus with the vehicle simulator in the loop: the simulator's scripted driver
+    goes out as CF_DRIVER frames, CanSource hands them to the supervisor, and the same transitions
+    happen as in replay; the gap button switches the personality models."""
+    from runtime.cli import main
+    from runtime.data.events import write_tidy
+
+    events = write_tidy([event_from_leader(np.full(701, 22.0), 35.0, 22.0)], tmp_path / "lead.csv")
+    script = tmp_path / "driver.json"
+    script.write_text(json.dumps(SCRIPT))
+    out = tmp_path / "s.json"
+    assert main(["--source", "cf_driver_bus", "--can-interface", "virtual", "--with-vehicle-sim", "--fast",
+                 "--events", str(events), "--set-speed", "30", "--driver-script", str(script), "--json", str(out),
+                 "--no-rerun", "--no-progress"]) == 0
+    s = json.loads(out.read_text())
+    assert s["cruise"]["driver"]["events"] == {"brake": 1, "engage": 1, "gap": 2, "gas": 1, "gas_released": 1,
+                                                "resume": 1}
+    assert s["cruise"]["driver"]["transitions"] == 5 and s["collisions"] == 0
+    assert s["model"]["controller"] == "ddpg-gap" and s["model"]["switches"] == 2
+    assert s["can"]["rx_cf_driver"]["accepted"] >= 690 and s["can"]["rx_cf_driver"].get("crc", 0) == 0
+
+
+def test_a_driver_frame_that_fails_its_checks_is_no_press():
+    """CF_DRIVER frames have their own receiver: a bad CRC is refused (counted), the period's
+    sensor frame is still taken, and the reading carries no driver input."""
+    from interfaces.can_source import CanSource
+    from interfaces.driver_frame import DRIVER_MESSAGE, encode_driver
+    from interfaces.vehicle_sim import VehicleSim
+
+    sim = VehicleSim("cf_driver_crc", "virtual", [event_from_leader(np.full(50, 20.0), 30.0, 20.0)], 0)
+    src = CanSource("cf_driver_crc", "virtual")
+    try:
+        good = encode_driver(DriverInput(engage=True), 25.0, 0, sim.codec)
+        bad = good[:-1] + bytes([good[-1] ^ 0xFF])
+        sim.transmit_side(DRIVER_MESSAGE, lambda k: bad)
+        sim.step()
+        r = src.read()
+        assert r.fresh and r.driver is None
+        sim.transmit_side(DRIVER_MESSAGE, lambda k: encode_driver(DriverInput(engage=True), 25.0, k, sim.codec))
+        sim.step()
+        r = src.read()
+        assert r.fresh and r.driver == DriverInput(engage=True, set_speed_mps=25.0, gap="standard")
+        counts = src.summary()["rx_cf_driver"]
+        assert counts["crc"] == 1 and counts["accepted"] == 1
+    finally:
+        src.close()
+        sim.close()
