@@ -292,3 +292,28 @@ def test_cli_runs_in_real_time_against_a_controller(tmp_path):
     assert summary["moved_steps"] >= 10 and summary["commands"]["accepted"] >= 10
     assert summary["commands"]["crc"] == 0 and summary["collisions"] == 0 and fresh >= 10
     assert math.isfinite(summary["min_gap_m"])
+
+
+@pytest.mark.parametrize("script, extra, words", [
+    ('[{"t_s": 1.0, "honk": true}]', [], "--driver-script: driver script entry 0: unknown keys honk"),
+    ("not json", [], "--driver-script:"),
+    ('[{"t_s": 1.0, "engage": true}]', ["--wheel-set-speed", "99"], "--wheel-set-speed: must be a speed in [0, 70]"),
+])
+def test_a_driver_script_that_cannot_drive_is_one_line(tmp_path, capsys, script, extra, words):
+    path = tmp_path / "driver.json"
+    path.write_text(script)
+    assert main(["--channel", "cf_vsim_driver", "--can-interface", "virtual", "--driver-script", str(path),
+                 *extra]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0], err
+
+
+def test_driver_frames_are_not_sent_beside_authenticated_ones(tmp_path, capsys):
+    from interfaces.can_secoc import write_new_key
+
+    path = tmp_path / "driver.json"
+    path.write_text('[{"t_s": 1.0, "engage": true}]')
+    key = write_new_key(tmp_path / "can.key")
+    assert main(["--channel", "cf_vsim_driver_key", "--can-interface", "virtual", "--driver-script", str(path),
+                 "--can-key", str(key)]) == 2
+    assert "CF_DRIVER frames are plain" in capsys.readouterr().err
