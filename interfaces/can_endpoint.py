@@ -251,9 +251,11 @@ class CanEndpoint:
             if interface == "socketcan":
                 bus_kwargs.setdefault("fd", True)  # secured frames are CAN FD
         self.checker = RxChecker(rx_name, self.codec, period_s=period_s, max_age_s=max_age_s, secoc=secoc)
-        self.side_checkers: dict[int, RxChecker] = {} if secoc is not None else {
-            self.codec.message(name).frame_id: RxChecker(name, self.codec, period_s=period_s, max_age_s=max_age_s)
-            for name in self.side_messages}
+        self._side_names = {} if secoc is not None else {self.codec.message(name).frame_id: name
+                                                         for name in self.side_messages}
+        self.side_checkers: dict[int, RxChecker] = {
+            frame_id: RxChecker(name, self.codec, period_s=period_s, max_age_s=max_age_s)
+            for frame_id, name in self._side_names.items()}
         self._side_tx_counters: dict[str, int] = {}
         self._tx = self.codec.message(tx_name)
         self._tx_dbmsg = self.codec.db.get_message_by_frame_id(self._tx.frame_id)
@@ -346,7 +348,7 @@ class CanEndpoint:
                                msg.is_error_frame, rx_time_s=rx_time, stamp_age_s=stamp_age)
                 if by is not checker:
                     if res.ok:
-                        side[self.codec.message(by.frame_id).name] = res.frame
+                        side[self._side_names[msg.arbitration_id]] = res.frame
                 elif res.ok:
                     accepted, accepted_time, fault = res.frame, rx_time, None
                 elif res.fault in INTRUSION_FAULTS:
@@ -422,7 +424,7 @@ class CanEndpoint:
         """The receiver's and sender's counters, flat (``rx_*``, ``tx_*``)."""
         out: dict[str, Any] = {f"rx_{k}": v for k, v in self.counts.as_dict().items()}
         for frame_id, c in self.side_checkers.items():
-            out[f"rx_{self.codec.message(frame_id).name.lower()}"] = {k: v for k, v in c.counts.as_dict().items() if v}
+            out[f"rx_{self._side_names[frame_id].lower()}"] = {k: v for k, v in c.counts.as_dict().items() if v}
         out.update(rx_errors=self.rx_errors, rx_overloaded_periods=self.overloaded_periods,
                    rx_late_reads=self.late_reads, rx_max_accepted_age_ms=round(self.max_accepted_age_s * 1e3, 3),
                    tx_frames=self.frames_sent, tx_errors=self.tx_errors, bus_error=self.bus_error,

@@ -150,10 +150,10 @@ class CanPlugin(SourcePlugin):
             driver = driver_script_from_args(args, context.dt_s)  # the vehicle's driver, over CF_DRIVER
             if driver is not None and secoc is not None:
                 raise SourceOpenError("--driver-script: CF_DRIVER frames are plain; they are not sent beside --can-key")
+            wheel = {} if driver is None else {"driver": driver, "wheel_set_speed_mps": args.set_speed}
             try:
                 peers["vehicle_sim"] = VehicleSim(channel, interface, list(context.events()), None,
-                                                  period_s=context.dt_s, secoc=secoc, driver=driver,
-                                                  wheel_set_speed_mps=args.set_speed or 30.0)
+                                                  period_s=context.dt_s, secoc=secoc, **wheel)
             except Exception as exc:  # python-can raises OSError / CanError subclasses per backend
                 raise SourceOpenError(f"--with-vehicle-sim: cannot start the vehicle simulator on {channel}: "
                                       f"{exc}") from None

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _snapshot(data_files: list[Path]) -> dict[str, object]:
-    """What later tests rely on, as comparable values (a missing file is None)."""
+    """What later tests rely on, as comparable values (a missing file or stream says why)."""
     def stat(path: Path):
         try:
             st = path.stat()
@@ -84,6 +84,5 @@ class CiWatch:
             self.state = now
 
 
-def pytest_configure(config: pytest.Config) -> None:
-    if os.environ.get("CI", "").lower() == "true":
-        config.pluginmanager.register(CiWatch(config), "ci_watch")
+def register(config: pytest.Config) -> None:
+    config.pluginmanager.register(CiWatch(config), "ci_watch")

@@ -21,9 +21,10 @@ IN_CI = os.environ.get("CI", "").lower() == "true"
 
 def pytest_configure(config):
     """Under CI: failures, slow tests and a changed checkout said as they happen (tests/ci_watch.py)."""
-    import ci_watch
+    if IN_CI:
+        import ci_watch
 
-    ci_watch.pytest_configure(config)
+        ci_watch.register(config)
 
 
 def skip_or_fail_in_ci(reason: str, allow_module_level: bool = False):
@@ -268,8 +269,6 @@ def env_unmeasured() -> dict[str, str]:
     """The environment for a child that coverage must not measure: one run under a file-size limit
     (RLIMIT_FSIZE) below the size of coverage's data file, which it writes at exit, could not save
     it, and would print coverage's traceback beside the one line the test reads."""
-    import os
-
     return {k: v for k, v in os.environ.items() if k not in COVERAGE_START_VARIABLES}
 
 

@@ -62,13 +62,9 @@ DOC_FILES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 BACKTICKED = re.compile(r"`([^`\s]+)`")
 FENCED = re.compile(r"```.*?```", re.S)
 PACKAGES = ("runtime", "train", "interfaces")
-
-
-def _tracked_tops() -> set[str]:
-    """The top-level folders of the checkout that a path in the docs may start with (``runs/``
-    and other outputs are not among them: they do not exist in a fresh clone)."""
-    return {p.name for p in ROOT.iterdir() if p.is_dir() and (p.name in PACKAGES or p.name in
-                                                               ("docs", "tests", "data", ".ci", "scripts"))}
+CHECKOUT_TOPS = {*PACKAGES, "docs", "tests", "data", ".ci"}
+"""The top-level folders of the checkout that a path in the docs may start with (``runs/`` and
+other outputs are not among them: they do not exist in a fresh clone)."""
 
 
 def backticked_paths(markdown: str, tops: set[str]) -> list[str]:
@@ -114,9 +110,8 @@ def test_backticked_paths_finders_see_paths_and_only_paths():
 
 
 def test_every_path_in_the_readme_and_docs_exists():
-    tops = _tracked_tops()
     missing = sorted({f"{doc.relative_to(ROOT)}: {path}" for doc in DOC_FILES
-                      for path in backticked_paths(doc.read_text(encoding="utf-8"), tops)
+                      for path in backticked_paths(doc.read_text(encoding="utf-8"), CHECKOUT_TOPS)
                       if not (ROOT / path).exists()})
     assert missing == []
 

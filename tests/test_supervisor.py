@@ -9,6 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from runtime.contracts import ControllerState, InputVerdict, SensorReading
+from runtime.cruise import CruiseConfig
+from runtime.driver import DriverInput
 from runtime.envelope import OFF
 from runtime.supervisor import Supervisor, SupervisorConfig
 
@@ -234,8 +236,6 @@ def test_the_envelope_limits_the_command_inside_the_supervisor():
 
 # -- the cruise and driver paths (runtime.cruise, runtime.driver) -------------------------------------------
 def _cruising(set_speed_mps: float = 30.0) -> Supervisor:
-    from runtime.cruise import CruiseConfig
-
     return Supervisor(cruise=CruiseConfig(set_speed_mps))
 
 
@@ -258,8 +258,6 @@ def test_each_cruising_period_is_counted_once_in_its_mode():
 
 
 def test_the_drivers_controls_are_stamped_with_their_period_and_reach_the_cruise():
-    from runtime.driver import DriverInput
-
     sup = _cruising(30.0)
     for period in range(4):
         press = DriverInput(engage=True) if period == 3 else DriverInput()
@@ -271,16 +269,12 @@ def test_the_drivers_controls_are_stamped_with_their_period_and_reach_the_cruise
 
 
 def test_engaging_at_an_unknown_speed_sets_zero():
-    from runtime.driver import DriverInput
-
     sup = _cruising(30.0)
     sup.check_input(SensorReading(40.0, math.nan, 0.0, driver=DriverInput(engage=True)))
     assert sup.driver.set_speed_mps == 0.0 and sup.cruise.set_speed_mps[0] == 0.0
 
 
 def test_the_gap_callback_comes_once_per_change():
-    from runtime.driver import DriverInput
-
     sup = _cruising()
     calls: list[str] = []
     sup.on_gap = calls.append
@@ -292,8 +286,6 @@ def test_the_gap_callback_comes_once_per_change():
 @pytest.mark.parametrize("policy_mps2", [-2.0, 0.5, 1.0])
 def test_gas_override_takes_away_braking_only(policy_mps2):
     """Under the gas pedal the command is the engaged one when it accelerates, 0 when it would brake."""
-    from runtime.driver import DriverInput
-
     def command(gas: bool) -> float:
         sup = _cruising(30.0)
         sup.check_input(SensorReading(80.0, 20.0, 0.0, driver=DriverInput(engage=True, set_speed_mps=30.0)))

@@ -311,8 +311,10 @@ def _check_adam_state(opt: torch.optim.Adam, name: str) -> None:
                     raise ValueError(f"learner/{name}/state/{g}/{key} is {got}, expected {param.dtype} "
                                      f"{tuple(param.shape)}")
             step = st.get("step")
-            count = float(step) if isinstance(step, (torch.Tensor, int, float)) and torch.as_tensor(step).numel() == 1 \
-                else math.nan
+            try:
+                count = float(step)  # a one-element tensor or a number; anything else is no count
+            except (TypeError, ValueError, RuntimeError):
+                count = math.nan
             if not (math.isfinite(count) and count >= 0):
                 raise ValueError(f"learner/{name}/state/{g}/step is {step!r}, expected a count >= 0")
 

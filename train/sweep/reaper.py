@@ -56,16 +56,16 @@ def start_time(pid: int) -> Identity | None:
 
 
 def descendants(root: int) -> dict[int, Identity]:
-    """Every live process below ``root`` in the process tree, as {pid: start time}."""
-    children: dict[int, list[int]] = {}
+    """Every live process below ``root`` in the process tree, as {pid: start time} (one pass over /proc)."""
+    children: dict[int, list[tuple[int, Identity]]] = {}
     for entry in os.listdir("/proc"):
         if entry.isdigit() and (fields := _stat(int(entry))) is not None:
-            children.setdefault(int(fields[1]), []).append(int(entry))
+            children.setdefault(int(fields[1]), []).append((int(entry), int(fields[19])))
     found: dict[int, Identity] = {}
     stack = list(children.get(root, []))
     while stack:
-        pid = stack.pop()
-        if pid not in found and (started := start_time(pid)) is not None:
+        pid, started = stack.pop()
+        if pid not in found:
             found[pid] = started
             stack.extend(children.get(pid, []))
     return found
