@@ -7,7 +7,7 @@ and evaluation. Readings carry the simulator's float32 observation (what the pol
 trained on) and the true leader speed for logging.
 
 One ``read()`` then one ``send()`` per period: ``send`` steps the simulator. The reading has no
-lead (``lead_valid`` false) beyond the radar's 250 m (``runtime.plant.RADAR_RANGE_M``), as the
+lead (``lead_valid`` false) beyond the radar's 250 m (``runtime.contracts.RADAR_RANGE_M``), as the
 vehicle simulator's radar, and in the event rows marked without one
 (``runtime.data.events.no_lead_rows``). The source
 is ``finished`` after the event's last data row or a collision (``collided``).
@@ -37,7 +37,7 @@ from runtime.contracts import (
     SourcePlugin,
 )
 from runtime.data.events import Event
-from runtime.driver import DriverScript
+from runtime.safety.driver import DriverScript
 from runtime.plant import PlantConfig, add_plant_arguments, plant_from_args
 from runtime.simulation import BatchSimulator
 
@@ -123,7 +123,7 @@ class ReplayPlugin(SourcePlugin):
     def add_arguments(self, parser: Any) -> None:
         add_plant_arguments(parser)
         parser.add_argument("--driver-script", metavar="FILE.json",
-                            help="a scripted driver (runtime.driver.DriverScript): timed engage, cancel, resume, set "
+                            help="a scripted driver (runtime.safety.driver.DriverScript): timed engage, cancel, resume, set "
                                  "speed, gap setting, brake and gas; needs --set-speed (the speed a first resume "
                                  "returns to); the car starts disengaged. With a CAN source and --with-vehicle-sim, "
                                  "the vehicle simulator's driver, sent as CF_DRIVER frames")

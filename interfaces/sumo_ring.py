@@ -38,7 +38,7 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.contracts import Controller
-from runtime.envelope import Envelope, EnvelopeConfig
+from runtime.safety.envelope import Envelope, EnvelopeConfig
 from runtime.plant import Actuator, PlantConfig
 
 RING_LENGTH_M: float = 260.0

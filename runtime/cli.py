@@ -23,19 +23,16 @@ from pathlib import Path
 from typing import Any
 
 from runtime import plugins
-from runtime.atomic import write_json_atomic
-from runtime.command_main import fail, run_command
+from runtime.common.atomic import write_json_atomic
+from runtime.common.command_main import UsageError, fail, run_command
 from runtime.contracts import Run, RunContext, SourceOpenError, SourcePlugin
 from runtime.loop import CONTROLLER_BUDGET_S
-from runtime.output_paths import OutputPathError, check_outputs, describe_error
-from runtime.reward import PERSONALITY_TARGET_GAP_S, personality_gaps_text
-from runtime.os_signals import exit_status, finishing, signal_name
+from runtime.common.output_paths import OutputPathError, check_outputs, describe_error
+from runtime.scoring.reward import PERSONALITY_TARGET_GAP_S, personality_gaps_text
+from runtime.common.os_signals import exit_status, finishing, signal_name
 
 PROG = "cf-runtime"
 
-
-class CliError(Exception):
-    """A user error: one line naming the option or file, exit code 2."""
 
 
 @cache
@@ -103,12 +100,12 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, list[argparse.Act
     ctl.add_argument("--collision-override", action="store_true",
                      help="enable the supervisor's stopping-distance collision override (full braking while the "
                           "follower could not stop behind the leader); off by default")
-    from runtime.envelope import add_envelope_arguments
+    from runtime.safety.envelope import add_envelope_arguments
 
     add_envelope_arguments(ctl)
-    from runtime.cruise import add_cruise_arguments
+    from runtime.safety.cruise import add_cruise_arguments
 
-    add_cruise_arguments(p.add_argument_group("adaptive cruise control (runtime.cruise)"))
+    add_cruise_arguments(p.add_argument_group("adaptive cruise control (runtime.safety.cruise)"))
     run = p.add_argument_group("pacing")
     pace = run.add_mutually_exclusive_group()
     pace.add_argument("--realtime", dest="realtime", action="store_true", default=None,
@@ -139,16 +136,16 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, list[argparse.Act
 # -- helpers ------------------------------------------------------------------------------
 def resolve_source(name: str, args: argparse.Namespace) -> SourcePlugin:
     """The plugin of ``--source name``: a registered name, else the plugin that accepts it
-    (a CAN channel), else a CliError listing the registered sources."""
+    (a CAN channel), else a UsageError listing the registered sources."""
     sources = source_plugins()
     if not name:
-        raise CliError("--source: empty name")
+        raise UsageError("--source: empty name")
     if name in sources:
         return sources[name]
     for plugin in sources.values():
         if plugin.accepts_name(name, args):
             return plugin
-    raise CliError(f"--source {name}: not a registered source ({', '.join(sources) or 'none installed'}) and not a "
+    raise UsageError(f"--source {name}: not a registered source ({', '.join(sources) or 'none installed'}) and not a "
                    f"CAN channel name (can0, vcan0, slcan0, a URL, or any name with --can-interface)")
 
 
@@ -156,11 +153,11 @@ def make_controller(args: argparse.Namespace):
     from runtime.controllers import make_controller as make
 
     if args.model and not Path(args.model).is_file():
-        raise CliError(f"--model: {args.model}: no such file")
+        raise UsageError(f"--model: {args.model}: no such file")
     model = args.model
     if args.personality:
         if args.controller != "ddpg" or args.model:
-            raise CliError("--personality chooses the ddpg controller's model: use it with --controller ddpg and "
+            raise UsageError("--personality chooses the ddpg controller's model: use it with --controller ddpg and "
                            "without --model")
         from runtime.controllers.onnx_policy import personality_model_path
 
@@ -168,7 +165,7 @@ def make_controller(args: argparse.Namespace):
     try:
         return make(args.controller, model_path=model)
     except (ValueError, OSError) as exc:  # PolicyLoadError is a ValueError
-        raise CliError(f"--model: {exc}") from None
+        raise UsageError(f"--model: {exc}") from None
 
 
 @dataclass
@@ -188,11 +185,11 @@ class _Events:
             try:
                 choice = choose_events(self.files, self.max_rows)
             except (EventDataError, FileNotFoundError) as exc:  # the message names the file
-                raise CliError(f"--events: {exc}" if self.files else str(exc)) from None
+                raise UsageError(f"--events: {exc}" if self.files else str(exc)) from None
             try:
                 indices = select_events(choice.events, self.which)
             except ValueError as exc:
-                raise CliError(f"--event: {exc}") from None
+                raise UsageError(f"--event: {exc}") from None
             if choice.note:
                 print(f"cf-runtime: {choice.note}", file=sys.stderr)
             self.chosen = ([choice.events[i] for i in indices], choice.description)
@@ -235,17 +232,17 @@ def _check_options(args: argparse.Namespace, plugin: SourcePlugin, own: dict[str
             continue
         for action in actions:
             if getattr(args, action.dest) != action.default and action.option_strings[0] not in plugin.borrowed_options:
-                raise CliError(f"{action.option_strings[0]}: an option of the '{name}' source, not of "
+                raise UsageError(f"{action.option_strings[0]}: an option of the '{name}' source, not of "
                                f"'{plugin.name}' (--source {args.source})")
     if (args.events or args.event != "all") and not plugin.uses_events(args):
-        raise CliError(f"--events/--event: the '{plugin.name}' source drives no events here")
+        raise UsageError(f"--events/--event: the '{plugin.name}' source drives no events here")
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
-        raise CliError(f"--seconds: must be a positive number, got {args.seconds}")
+        raise UsageError(f"--seconds: must be a positive number, got {args.seconds}")
     if args.controller_budget_ms is not None and not args.controller_budget_ms > 0:
-        raise CliError(f"--controller-budget-ms: must be a positive number of milliseconds (or inf), "
+        raise UsageError(f"--controller-budget-ms: must be a positive number of milliseconds (or inf), "
                        f"got {args.controller_budget_ms}")
     if args.no_rerun and (args.rrd or args.spawn or args.connect):
-        raise CliError("--no-rerun: cannot be combined with --rrd, --spawn or --connect")
+        raise UsageError("--no-rerun: cannot be combined with --rrd, --spawn or --connect")
 
 
 def _rrd_path(args: argparse.Namespace) -> Path | None:
@@ -266,7 +263,7 @@ def _check_output_paths(args: argparse.Namespace, plugin: SourcePlugin, rrd_path
     try:
         check_outputs({"--json": args.json, "--rrd": rrd_path}, inputs={"--model": model, "--events": events})
     except OutputPathError as exc:
-        raise CliError(str(exc)) from None
+        raise UsageError(str(exc)) from None
 
 
 # -- the run ---------------------------------------------------------------------------------
@@ -274,10 +271,10 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
     """One cf-runtime run; its summary. A recording that could not be saved whole is no result:
     the summary's ``rrd`` is then None and ``rrd_error`` says why."""
     from runtime.loop import Loop
-    from runtime.supervisor import Supervisor, SupervisorConfig
+    from runtime.safety.supervisor import Supervisor, SupervisorConfig
 
-    from runtime.cruise import cruise_from_args
-    from runtime.envelope import envelope_from_args, envelope_summary
+    from runtime.safety.cruise import cruise_from_args
+    from runtime.safety.envelope import envelope_from_args, envelope_summary
 
     plugin = resolve_source(args.source, args)
     _check_options(args, plugin, own)
@@ -285,7 +282,7 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
         envelope = envelope_from_args(args)
         cruise = cruise_from_args(args)
     except ValueError as exc:
-        raise CliError(str(exc)) from None
+        raise UsageError(str(exc)) from None
     rrd_path = _rrd_path(args)
     _check_output_paths(args, plugin, rrd_path)
     realtime = args.realtime if args.realtime is not None else plugin.realtime_by_default
@@ -293,11 +290,11 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
         from runtime.ratekeeper import set_realtime_priority
 
         if not realtime:
-            raise CliError("--rt-priority: only with real-time pacing (--realtime, or a CAN source)")
+            raise UsageError("--rt-priority: only with real-time pacing (--realtime, or a CAN source)")
         try:
             set_realtime_priority(args.rt_priority)
         except (ValueError, OSError) as exc:
-            raise CliError(f"--rt-priority: {exc}") from None
+            raise UsageError(f"--rt-priority: {exc}") from None
     controller = make_controller(args)
     gap_switch = getattr(args, "driver_script", None) and args.controller == "ddpg" and not args.model \
         and not args.personality
@@ -310,7 +307,7 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
     try:
         context = RunContext(dt_s=dt_s, events=events)
     except ValueError as exc:  # a controller plugin whose period breaks runtime.control_period's rule
-        raise CliError(f"--controller {args.controller}: {exc}") from None
+        raise UsageError(f"--controller {args.controller}: {exc}") from None
     if plugin.uses_events(args):
         events()  # errors in --events / --event before any recording starts
     max_steps = int(round(args.seconds / dt_s)) if args.seconds is not None else None
@@ -323,7 +320,7 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
                                         connect_url=args.connect), dt_s=dt_s)
         except Exception as exc:
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-            raise CliError(f"--rrd/--spawn/--connect: cannot start the Rerun recording: {first}") from None
+            raise UsageError(f"--rrd/--spawn/--connect: cannot start the Rerun recording: {first}") from None
     supervisor = Supervisor(SupervisorConfig(collision_override=args.collision_override, envelope=envelope),
                             dt_s=dt_s, cruise=cruise)
     if gap_switch:
@@ -334,9 +331,9 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
     extra: dict[str, Any] = {}
     try:
         extra = _drive(plugin, args, context, loop, max_steps, progress=not args.no_progress)
-    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP (runtime.os_signals): finish like the end of a run
+    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP (runtime.common.os_signals): finish like the end of a run
         interrupted = signal_name(exc)
-    except (CliError, SourceOpenError):
+    except (UsageError, SourceOpenError):
         if log is not None:  # the run did not happen: leave no recording (an older file stays as it was)
             log.discard()
         raise
@@ -401,7 +398,7 @@ def _drive(plugin: SourcePlugin, args: argparse.Namespace, context: RunContext, 
             if bar is not None:
                 bar.update(done)
     except SourceOpenError as exc:
-        raise CliError(str(exc)) from None
+        raise UsageError(str(exc)) from None
     finally:
         if bar is not None:
             bar.close()
@@ -424,7 +421,7 @@ def main(argv: list[str] | None = None) -> int:
     parser, own = build_parser()
     args = parser.parse_args(argv)
     # SIGTERM and SIGHUP end the run like Ctrl-C (inside run(): summary and recording finished)
-    return run_command(PROG, lambda: _main(args, own), errors=(CliError, SourceOpenError))
+    return run_command(PROG, lambda: _main(args, own), errors=(SourceOpenError,))
 
 
 def _main(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> int:

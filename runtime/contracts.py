@@ -34,12 +34,17 @@ class ControllerState(enum.IntEnum):
     ACTIVE = 0
     """The controller's command passed through."""
     FALLBACK = 1
-    """Bad, stale or corrupt input: bounded deceleration ramp (runtime.supervisor)."""
+    """Bad, stale or corrupt input: bounded deceleration ramp (runtime.safety.supervisor)."""
     OVERRIDE = 2
-    """Collision avoidance: the safety envelope (runtime.envelope), or the optional stopping-distance rule."""
+    """Collision avoidance: the safety envelope (runtime.safety.envelope), or the optional stopping-distance rule."""
     DISENGAGED = 3
-    """The driver disengaged the cruise control (runtime.driver): no command of its own (0 m/s^2); the
+    """The driver disengaged the cruise control (runtime.safety.driver): no command of its own (0 m/s^2); the
     driver drives. Only with the driver's controls."""
+
+
+RADAR_RANGE_M = 250.0
+"""The radar's range: beyond it a source reports no lead (``lead_valid`` false), as the DBC's
+LEAD_VALID does; the DBC's GAP_M range and the supervisor's ``max_spacing_m``."""
 
 
 @dataclass(frozen=True)
@@ -51,7 +56,7 @@ class SensorReading:
     relative_speed_mps: float
     """Leader minus follower speed, m/s; positive: gap opening."""
     lead_valid: bool = True
-    """The radar sees a leader."""
+    """The radar sees a leader (none beyond ``RADAR_RANGE_M``)."""
     fresh: bool = True
     """A new valid frame arrived this period (False: nothing new, the values are the last ones)."""
     fault: str | None = None
@@ -60,7 +65,7 @@ class SensorReading:
     leader_speed_mps: float | None = None
     """Ground truth for logging where the source knows it (replay, vehicle sim)."""
     driver: Any = None
-    """The driver's controls this period (``runtime.driver.DriverInput``), where the source has a driver."""
+    """The driver's controls this period (``runtime.safety.driver.DriverInput``), where the source has a driver."""
 
     @property
     def observation(self) -> Observation:

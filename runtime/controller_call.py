@@ -8,7 +8,7 @@ every later period falls back too, without calling. When the abandoned call ends
 its answer is dropped and the next period calls again. So a controller that computes for
 ever (an ONNX ``Loop`` taken only at some gaps, which no load-time probe sees) costs the
 run its commands, never its period, and never its stop signals: the main thread waits on
-a lock, which a signal interrupts (``runtime.os_signals``).
+a lock, which a signal interrupts (``runtime.common.os_signals``).
 
 A controller with an ``interrupt()`` method (``OnnxPolicy``: onnxruntime's
 ``RunOptions.terminate``) is told to stop an abandoned call, so the worker is free again

@@ -61,7 +61,7 @@ from runtime.contracts import (
 )
 from runtime.kinematics import is_collision
 from runtime.ratekeeper import Ratekeeper
-from runtime.supervisor import Supervisor
+from runtime.safety.supervisor import Supervisor
 
 TIMING_WINDOW = 1 << 17
 """Steps kept for timing percentiles: 131072 steps = 3.6 h at 10 Hz."""

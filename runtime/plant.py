@@ -5,7 +5,7 @@ and the controller sees the true gap, speed and relative speed. ``PlantConfig`` 
 real car has, each off by default (so the default plant is the paper's):
 
 * **Command bounds** ``[accel_min_mps2, accel_max_mps2]`` = [-8, 3] m/s^2: the actuator
-  takes the safety envelope's emergency braking (``runtime.envelope``), below the policy's
+  takes the safety envelope's emergency braking (``runtime.safety.envelope``), below the policy's
   own [-3, 3]. Every controller clips its own output to [-3, 3]; only the envelope goes lower.
 * **Actuator delay** ``actuator_delay_s`` = d: the command sent at step k acts over
   [k dt + d, (k+1) dt + d]. With d = (m + f) dt (m whole periods, 0 <= f < 1) the
@@ -43,11 +43,10 @@ from typing import Any
 import numpy as np
 
 from runtime import constants as C
-from runtime.config_checks import check_numbers
-from runtime.envelope import EMERGENCY_ACCEL_MPS2
+from runtime.common.config_checks import check_numbers
+from runtime.contracts import RADAR_RANGE_M
+from runtime.safety.envelope import EMERGENCY_ACCEL_MPS2
 
-RADAR_RANGE_M = 250.0
-"""The simulated radar's range: the DBC's GAP_M range and the supervisor's ``max_spacing_m``."""
 G_MPS2 = 9.80665
 """Standard gravity (ISO 80000-3), for the road grade's disturbance."""
 MAX_GRADE = 0.3

@@ -27,7 +27,7 @@ absolute positions grow to kilometres and would leave the cars as dots.
 
 The file is written whole or not at all (:class:`RecordingFile`): Rerun's file sink writes
 into a pipe, a thread copies the pipe into a temporary file beside the target
-(``runtime.atomic.AtomicFile``), and :meth:`RerunLog.close` moves it into place only when
+(``runtime.common.atomic.AtomicFile``), and :meth:`RerunLog.close` moves it into place only when
 every byte was written and the file ends with Rerun's footer. A write error (a full disk)
 is kept, the pipe is still drained so Rerun's writer never fails or blocks (a failing file
 sink can leave ``disconnect`` waiting forever), and ``close`` raises :class:`RecordingError`
@@ -50,9 +50,9 @@ from pathlib import Path
 import numpy as np
 
 from runtime import constants as C
-from runtime.atomic import AtomicFile
+from runtime.common.atomic import AtomicFile
 from runtime.contracts import StepRecord
-from runtime.reward import reward_terms, time_headway_s, time_to_collision_s
+from runtime.scoring.reward import reward_terms, time_headway_s, time_to_collision_s
 
 FLUSH_TIMEOUT_S = 5.0
 """Longest wait for Rerun to drain its sinks at the end of a run."""
@@ -94,7 +94,7 @@ DERIVED: tuple[str, ...] = (
     "reward/f_jerk",
     "reward/total",
 )
-"""Computed from the inputs at flush time, vectorised with ``runtime.reward`` (off the step path)."""
+"""Computed from the inputs at flush time, vectorised with ``runtime.scoring.reward`` (off the step path)."""
 SERIES: tuple[str, ...] = INPUTS + DERIVED
 COLUMN = {name: i for i, name in enumerate(INPUTS)}
 
@@ -426,7 +426,7 @@ class RerunLog:
 
 
 def derived_series(columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """TTC, headway and the paper's reward features of logged rows (``runtime.reward``)."""
+    """TTC, headway and the paper's reward features of logged rows (``runtime.scoring.reward``)."""
     gap = columns["gap/spacing_m"]
     speed = columns["speed/follower_mps"]
     rel = columns["speed/relative_mps"]

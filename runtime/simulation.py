@@ -2,7 +2,7 @@
 
 The leader's speed is replayed from the data; the follower is moved by the paper's
 kinematic update (``runtime.kinematics``) from the commanded acceleration, and each step
-is scored with the paper's reward (``runtime.reward``). This one simulator is used by
+is scored with the paper's reward (``runtime.scoring.reward``). This one simulator is used by
 the Gymnasium env and the vectorised training env (``train``), by evaluation and by the
 runtime's replay source, so all of them give the same numbers.
 
@@ -21,7 +21,7 @@ index, so finished events can be replaced by new ones (training) or left idle
   safety envelope's emergency braking reaches below the policy's -3; every controller clips
   its own output to [-3, 3]); an optional actuator delay and lag act on the command, and an
   optional sensor delay and noise on what ``observation()`` reports. The defaults are the
-  paper's ideal plant. ``rollout`` can put the safety envelope (``runtime.envelope``)
+  paper's ideal plant. ``rollout`` can put the safety envelope (``runtime.safety.envelope``)
   between the controller and the simulator, as the runtime's supervisor does.
 
 Memory grows with the data, not with events x longest event. The
@@ -52,11 +52,11 @@ from runtime.data.events import (
     Event,
     no_lead_rows,
 )
-from runtime.cruise import Cruise, CruiseConfig, no_lead_observation
-from runtime.envelope import Envelope, EnvelopeConfig
+from runtime.safety.cruise import Cruise, CruiseConfig, no_lead_observation
+from runtime.safety.envelope import Envelope, EnvelopeConfig
 from runtime.kinematics import is_collision, kinematic_step
 from runtime.plant import Actuator, PlantConfig, Sensor
-from runtime.reward import RewardConfig, RewardTerms, reward_terms
+from runtime.scoring.reward import RewardConfig, RewardTerms, reward_terms
 
 
 @dataclass
@@ -259,7 +259,7 @@ class Trajectories:
     Stored without padding: the steps of all events one after the other (``*_steps``, flat
     arrays of ``lengths.sum()`` values; event i is ``[starts[i], starts[i] + lengths[i])``,
     its commands ``[command_starts[i], ... + lengths[i] - 1)``), so the memory is that of
-    the steps. ``runtime.metrics`` scores these flat arrays.
+    the steps. ``runtime.scoring.metrics`` scores these flat arrays.
 
     The padded arrays of the first version, ``spacing_m``, ``follower_speed_mps``,
     ``leader_speed_mps`` ((N, width), padded with each event's last value) and
@@ -305,7 +305,7 @@ class Trajectories:
         """(sum of max(lengths - 1, 0),) the controller's commands, where known (not for humans), as sent
         (after the safety envelope)."""
         self.reason_steps = None if reasons is None else np.asarray(reasons, dtype=np.int8)
-        """Aligned with ``command_steps``: what the safety envelope did each step (``runtime.envelope.REASONS``;
+        """Aligned with ``command_steps``: what the safety envelope did each step (``runtime.safety.envelope.REASONS``;
         0: nothing); None when the rollout ran without it."""
 
     @classmethod
@@ -401,7 +401,7 @@ def rollout(controller: Controller, events: Sequence[Event | np.ndarray], reward
     """Drive every event closed loop with ``controller``, all events at once (one batch).
 
     The controller's commands are clipped to the policy's [-3, 3] m/s^2 (as the supervisor
-    does); ``cruise`` (when given: adaptive cruise control, ``runtime.cruise``) then takes the
+    does); ``cruise`` (when given: adaptive cruise control, ``runtime.safety.cruise``) then takes the
     lower of them and the cruise command, cruises where no lead is seen, stops and holds behind a
     stopped leader and keeps the ISO 15622 profile (``set_speeds``: each event's set speed per row,
     a driver's changes; else the config's); ``envelope`` (when given and enabled) then

@@ -164,7 +164,7 @@ def spinning_model(tmp_path):
 
 
 def _wait_for_stop_handlers(pid: int, timeout_s: float = 60.0) -> None:
-    """Until process ``pid`` catches SIGTERM and SIGHUP (``runtime.os_signals.stop_on_signals`` is
+    """Until process ``pid`` catches SIGTERM and SIGHUP (``runtime.common.os_signals.stop_on_signals`` is
     on): bits 15 and 1 of SigCgt in /proc/PID/status."""
     import signal
     import time

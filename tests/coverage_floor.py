@@ -19,13 +19,13 @@ import coverage
 
 REPO = Path(__file__).resolve().parents[1]
 SAFETY_FLOORS = {
-    "runtime/envelope.py": 99.5,
-    "runtime/supervisor.py": 98.0,
-    "interfaces/can_codec.py": 97.5,
-    "interfaces/can_endpoint.py": 95.0,
+    "runtime/safety/envelope.py": 99.5,
+    "runtime/safety/supervisor.py": 98.0,
+    "interfaces/can/codec.py": 97.5,
+    "interfaces/can/endpoint.py": 95.0,
     "runtime/kinematics.py": 100.0,
-    "runtime/reward.py": 99.0,
-    "runtime/cruise.py": 100.0,
+    "runtime/scoring/reward.py": 99.0,
+    "runtime/safety/cruise.py": 100.0,
 }
 """Line coverage (%) each safety module keeps: the envelope, the supervisor, the CAN receiver
 (codec and endpoint), the kinematics, the reward and the cruise rule. Each is what the whole suite

@@ -1,4 +1,4 @@
-"""runtime.atomic: the one temp-file-then-rename writer."""
+"""runtime.common.atomic: the one temp-file-then-rename writer."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from runtime.atomic import atomic_path, write_bytes_atomic, write_json_atomic, write_text_atomic
+from runtime.common.atomic import atomic_path, write_bytes_atomic, write_json_atomic, write_text_atomic
 
 
 def test_writes_and_creates_parent_folders(tmp_path):

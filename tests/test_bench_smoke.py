@@ -15,19 +15,19 @@ import pytest
 
 from train.bench import cli as bench
 
-TESTS = Path(__file__).parent
+ROOT = Path(__file__).resolve().parents[1]
 SMOKE_TESTS = {
-    "train": "test_bench_smoke.py::test_cf_bench_train_times_the_population_and_sb3",
-    "quality": "test_bench_quality.py::test_candidates_are_held_to_their_bars_and_the_goal",
-    "inference": "test_bench_smoke.py::test_cf_bench_inference_compares_onnxruntime_and_torch",
-    "runtime": "test_bench_smoke.py::test_cf_bench_runtime_reports_jitter_compute_and_replay_rate",
-    "memory": "test_bench_smoke.py::test_cf_bench_memory_reports_peak_rss_per_command",
-    "c": "test_c_controller.py::test_cf_bench_c_reports_its_figures",
-    "can-attacks": "test_can_bench.py::test_attack_benchmark_finds_every_attack_handled",
-    "soak": "test_can_bench.py::test_soak_benchmark_reports_missed_steps_and_memory",
-    "fuzz": "test_c_static.py::test_short_fuzz_finds_nothing",
-    "codegen-fuzz": "test_codegen_hostile.py::test_hostile_metadata_is_refused_or_changes_no_token_of_the_c",
-    "mutation": "test_bench_mutation.py::test_cf_bench_mutation_kills_and_reports_on_a_small_module",
+    "train": "tests/test_bench_smoke.py::test_cf_bench_train_times_the_population_and_sb3",
+    "quality": "tests/test_bench_quality.py::test_candidates_are_held_to_their_bars_and_the_goal",
+    "inference": "tests/test_bench_smoke.py::test_cf_bench_inference_compares_onnxruntime_and_torch",
+    "runtime": "tests/test_bench_smoke.py::test_cf_bench_runtime_reports_jitter_compute_and_replay_rate",
+    "memory": "tests/test_bench_smoke.py::test_cf_bench_memory_reports_peak_rss_per_command",
+    "c": "tests/test_c_controller.py::test_cf_bench_c_reports_its_figures",
+    "can-attacks": "tests/test_can_bench.py::test_attack_benchmark_finds_every_attack_handled",
+    "soak": "tests/test_can_bench.py::test_soak_benchmark_reports_missed_steps_and_memory",
+    "fuzz": "tests/test_c_static.py::test_short_fuzz_finds_nothing",
+    "codegen-fuzz": "tests/test_codegen_hostile.py::test_hostile_metadata_is_refused_or_changes_no_token_of_the_c",
+    "mutation": "tests/test_bench_mutation.py::test_cf_bench_mutation_kills_and_reports_on_a_small_module",
 }
 """Where each subcommand's smoke test is."""
 
@@ -40,7 +40,7 @@ def test_every_subcommand_has_a_smoke_test():
     assert set(SMOKE_TESTS) == set(bench.SUBCOMMANDS)
     for where in SMOKE_TESTS.values():
         file, name = where.split("::")
-        assert re.search(rf"^def {name}\(", (TESTS / file).read_text(), re.M), where
+        assert re.search(rf"^def {name}\(", (ROOT / file).read_text(), re.M), where
 
 
 @pytest.mark.parametrize("name", sorted(bench.SUBCOMMANDS))

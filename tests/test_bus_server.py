@@ -14,7 +14,7 @@ import can
 import pytest
 from test_can_two_process import free_port, wait_for_port
 
-from interfaces.bus_server import BusServer
+from interfaces.bus_server.server import BusServer
 
 BIN = Path(sys.executable).parent
 

@@ -26,10 +26,10 @@ from runtime.controllers import make_controller
 from runtime.controllers.c_policy import (CController, CPolicy, default_source_dir, drive, source_files,
                                           write_readings_csv)
 from runtime.controllers.onnx_policy import OnnxPolicy, default_model_path
-from runtime.envelope import OFF, EnvelopeConfig
+from runtime.safety.envelope import OFF, EnvelopeConfig
 from runtime.scenarios import scenario_events
 from runtime.simulation import BatchSimulator
-from runtime.supervisor import Supervisor, SupervisorConfig
+from runtime.safety.supervisor import Supervisor, SupervisorConfig
 from train.bench import c_controller as bench_c
 from train.export import codegen_c, parity
 
@@ -368,11 +368,11 @@ def test_every_supervisor_rule_matches_the_python_supervisor(override, envelope)
 
 
 def test_the_c_names_every_fault_the_sources_report():
-    """The CAN receiver's faults (frame verdicts of interfaces.can_codec, period verdicts of
-    interfaces.can_endpoint) and a failed read: the C knows each by name (no generic CF_FAULT_OTHER),
+    """The CAN receiver's faults (frame verdicts of interfaces.can.codec, period verdicts of
+    interfaces.can.endpoint) and a failed read: the C knows each by name (no generic CF_FAULT_OTHER),
     and gives it as the reason, as the Python supervisor does."""
-    from interfaces.can_codec import FAULT_OF_STATUS
-    from interfaces.can_endpoint import BUS_FAULT, OVERLOAD_FAULT
+    from interfaces.can.codec import FAULT_OF_STATUS
+    from interfaces.can.endpoint import BUS_FAULT, OVERLOAD_FAULT
     from runtime.contracts import SOURCE_ERROR_FAULT
 
     names = {*FAULT_OF_STATUS.values(), BUS_FAULT, OVERLOAD_FAULT, SOURCE_ERROR_FAULT}
@@ -549,10 +549,10 @@ def test_can_fault_injection_matches_the_python_runtime(case):
 
     import can
 
-    from interfaces.can_codec import COMMAND_FRAME_ID
-    from interfaces.can_source import CanSource
-    from interfaces.faults import Fault, FaultyBus
-    from interfaces.vehicle_sim import VehicleSim
+    from interfaces.can.codec import COMMAND_FRAME_ID
+    from interfaces.can.source import CanSource
+    from interfaces.can.faults import Fault, FaultyBus
+    from interfaces.can.vehicle_sim import VehicleSim
     from runtime.loop import Loop
     from runtime.scenarios import SCENARIOS
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from runtime.data.events import EventSet, write_tidy
-from runtime.reward import RewardConfig
+from runtime.scoring.reward import RewardConfig
 from train.calibration.cli import calibrate, fit_headway_lognorm, main, ttc_percentile_s
 
 

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import cantools
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from interfaces import can_codec as cc
+from interfaces.can import codec as cc
 from runtime.contracts import ControllerState
 
 codec = cc.default_codec()
@@ -167,8 +168,8 @@ def test_a_changed_dbc_changes_the_codec(tmp_path):
 
 
 def test_docs_table_is_the_dbc():
-    doc = (cc.DBC_PATH.parents[1] / "docs" / "can.md").read_text()
-    assert codec.markdown_table() in doc, "docs/can.md: paste `python -m interfaces.can_codec`"
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "can.md").read_text()
+    assert codec.markdown_table() in doc, "docs/can.md: paste `python -m interfaces.can.codec`"
 
 
 # --- receiver checks (frames fed directly; the bus tests are in test_can_source.py) ---------

@@ -14,9 +14,9 @@ from pathlib import Path
 import can
 from test_can_two_process import free_port, wait_for_port
 
-from interfaces.can_codec import SENSOR_FRAME_ID, default_codec
-from interfaces.can_endpoint import shutdown_quietly
-from interfaces.can_source import CanSource
+from interfaces.can.codec import SENSOR_FRAME_ID, default_codec
+from interfaces.can.endpoint import shutdown_quietly
+from interfaces.can.source import CanSource
 
 BIN = Path(sys.executable).parent
 WAIT_S = 20.0

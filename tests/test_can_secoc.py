@@ -17,11 +17,11 @@ from cryptography.hazmat.primitives.ciphers.algorithms import AES128
 from cryptography.hazmat.primitives.cmac import CMAC
 from test_can_source import NO_AGE, event
 
-from interfaces import can_codec as cc
-from interfaces.can_secoc import KeyFileError, SecOC, load_key, write_new_key
-from interfaces.can_source import CanSource
-from interfaces.faults import Fault, FaultyBus
-from interfaces.vehicle_sim import VehicleSim
+from interfaces.can import codec as cc
+from interfaces.can.secoc import KeyFileError, SecOC, load_key, write_new_key
+from interfaces.can.source import CanSource
+from interfaces.can.faults import Fault, FaultyBus
+from interfaces.can.vehicle_sim import VehicleSim
 from runtime.contracts import Command
 
 KEY = bytes(range(16))

@@ -1,4 +1,4 @@
-"""CanSource on a real python-can virtual bus, with faults injected by interfaces.faults.
+"""CanSource on a real python-can virtual bus, with faults injected by interfaces.can.faults.
 
 Every fault kind is injected on the vehicle sim's sending bus; the receiver's counters
 must match what the injector did, exactly, and the readings must say what happened.
@@ -14,7 +14,7 @@ import can
 import numpy as np
 import pytest
 
-from interfaces.can_codec import (
+from interfaces.can.codec import (
     COMMAND_FRAME_ID,
     COMMAND_MESSAGE,
     SENSOR_FRAME_ID,
@@ -22,9 +22,9 @@ from interfaces.can_codec import (
     RxChecker,
     default_codec,
 )
-from interfaces.can_source import BusUnavailableError, CanSource, open_bus
-from interfaces.faults import Fault, FaultyBus, seconds_to_frames
-from interfaces.vehicle_sim import VehicleSim
+from interfaces.can.source import BusUnavailableError, CanSource, open_bus
+from interfaces.can.faults import Fault, FaultyBus, seconds_to_frames
+from interfaces.can.vehicle_sim import VehicleSim
 from runtime.contracts import Command, ControllerState
 
 NO_AGE = math.inf

@@ -117,7 +117,7 @@ def test_the_piggyback_attack_across_processes(bus_server, tmp_path, authenticat
     Authenticated (--can-key on both ends): every forged frame refused, the real ones taken, no
     collision. Plain: every forged frame a two-senders fault in the period it came, and the
     vehicle, braked by the fallback, does not collide either."""
-    from interfaces.can_secoc import write_new_key
+    from interfaces.can.secoc import write_new_key
 
     url = bus_server
     env = dict(os.environ, PYTHONUNBUFFERED="1")

@@ -19,7 +19,7 @@ import numpy as np
 import onnx
 import pytest
 
-from runtime.c_tokens import shape
+from runtime.controllers.c_tokens import shape
 from runtime.controllers import c_policy
 from runtime.controllers.c_policy import CBuildError, CPolicy, build_library, default_source_dir, verified_sources
 from runtime.controllers.onnx_policy import default_model_path
@@ -276,7 +276,7 @@ def test_commands_below_minus_3_come_only_from_an_envelope_emergency(engine):
     """The header and the supervisor's docstring: below -3 only in the period the envelope brakes
     (envelope_emergency), its release ramp (envelope_release), and FALLBACK periods holding it."""
     from runtime.contracts import ControllerState
-    from runtime.supervisor import Supervisor
+    from runtime.safety.supervisor import Supervisor
 
     readings = braking_readings(4000, seed=2)
     if engine == "c":

@@ -1,5 +1,5 @@
 """For the commands other than cf-runtime: outputs checked before the work with the one helper
-(``runtime.output_paths.check_outputs``), errors as one line with status 2, SIGTERM like Ctrl-C."""
+(``runtime.common.output_paths.check_outputs``), errors as one line with status 2, SIGTERM like Ctrl-C."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import pytest
 from conftest import env_unmeasured
 
 from runtime.data.events import write_tidy
-from runtime.output_paths import OutputPathError, check_outputs
+from runtime.common.output_paths import OutputPathError, check_outputs
 from runtime.scenarios import hard_braking, pulling_away
 
 REPO = Path(__file__).resolve().parents[1]

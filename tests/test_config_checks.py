@@ -1,4 +1,4 @@
-"""runtime.config_checks.check_numbers: each refusal at its boundary, through the real configs
+"""runtime.common.config_checks.check_numbers: each refusal at its boundary, through the real configs
 that use it (PlantConfig, EnvelopeConfig) and a config of its own."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 import pytest
 
-from runtime.config_checks import check_numbers
-from runtime.envelope import EnvelopeConfig
+from runtime.common.config_checks import check_numbers
+from runtime.safety.envelope import EnvelopeConfig
 from runtime.plant import PlantConfig
 
 

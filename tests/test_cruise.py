@@ -1,4 +1,4 @@
-"""Adaptive cruise control (runtime.cruise): the set speed over the follower, no lead as a mode, the
+"""Adaptive cruise control (runtime.safety.cruise): the set speed over the follower, no lead as a mode, the
 ISO 15622 profile, standstill and go; the same rule in the supervisor (cf-runtime) and in rollout."""
 
 from __future__ import annotations
@@ -10,17 +10,17 @@ import numpy as np
 import pytest
 
 from interfaces.replay import ReplaySource
-from runtime import cruise as K
+from runtime.safety import cruise as K
 from runtime.cli import main
 from runtime.contracts import Command, ControllerState, SensorReading
 from runtime.controllers import make_controller
 from runtime.data.events import EventDataError, no_lead_rows, validate_event, write_tidy
 from runtime.loop import Loop
-from runtime.plant import RADAR_RANGE_M
+from runtime.contracts import RADAR_RANGE_M
 from runtime.scenarios.bundled import event_from_leader
 from runtime.scenarios.maneuvers import Run, maneuver_family, maneuver_scores
 from runtime.simulation import rollout
-from runtime.supervisor import Supervisor, SupervisorConfig
+from runtime.safety.supervisor import Supervisor, SupervisorConfig
 
 
 def pulling_away_out_of_range() -> np.ndarray:
@@ -154,7 +154,7 @@ def test_loop_and_rollout_give_the_same_commands(family):
                                         "mpc"])
 def test_standstill_holds_and_starts_with_the_leader(controller):
     from runtime.controllers.onnx_policy import personality_model_path
-    from train.scenarios.suite import SUITE_PLANT
+    from train.scenarios.run import SUITE_PLANT
 
     ctl = make_controller("ddpg", model_path=str(personality_model_path(controller[5:]))) \
         if controller.startswith("ddpg-") else make_controller(controller)
@@ -169,7 +169,7 @@ def test_standstill_holds_and_starts_with_the_leader(controller):
 
 # -- the maneuver suite in cf-scenarios -------------------------------------------------------------------------
 def test_cf_scenarios_scores_the_maneuvers(tmp_path, capsys):
-    from train.scenarios import suite as scenario_suite
+    from train.scenarios import cli as scenario_suite
 
     out = tmp_path / "suite"
     assert scenario_suite.main(["--out", str(out), "--families", "set_speed,cut_out", "--controllers",

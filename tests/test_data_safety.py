@@ -318,7 +318,7 @@ def test_a_changed_published_file_in_the_data_folder_is_refused(tmp_path, monkey
 def test_the_check_is_cached_by_size_and_mtime(tmp_path, monkeypatch, ngsim_files):
     import os
 
-    import runtime.atomic as atomic
+    import runtime.common.atomic as atomic
 
     data = tmp_path / "data"
     data.mkdir()

@@ -79,7 +79,7 @@ def backticked_paths(markdown: str, tops: set[str]) -> list[str]:
 
 
 def backticked_names(markdown: str) -> list[str]:
-    """The dotted names of the three packages written in backticks (``runtime.cruise.cruise_step``)."""
+    """The dotted names of the three packages written in backticks (``runtime.safety.cruise.cruise_step``)."""
     dotted = re.compile(r"`((?:%s)(?:\.[A-Za-z_]\w*)+)" % "|".join(PACKAGES))
     return dotted.findall(FENCED.sub("", markdown))
 
@@ -103,10 +103,10 @@ def _resolves(name: str) -> bool:
 
 
 def test_backticked_paths_finders_see_paths_and_only_paths():
-    text = "`runtime/envelope.py` and `docs/acc.md:12`, `runs/out.rrd`, `a/b`, `x`\n```\n`train/gone.py`\n```"
-    assert backticked_paths(text, {"runtime", "docs"}) == ["runtime/envelope.py", "docs/acc.md"]
-    assert backticked_names("`runtime.cruise.cruise_step`, `numpy.float32`") == ["runtime.cruise.cruise_step"]
-    assert _resolves("runtime.cruise.cruise_step") and not _resolves("runtime.cruise.no_such_rule")
+    text = "`runtime/safety/envelope.py` and `docs/acc.md:12`, `runs/out.rrd`, `a/b`, `x`\n```\n`train/gone.py`\n```"
+    assert backticked_paths(text, {"runtime", "docs"}) == ["runtime/safety/envelope.py", "docs/acc.md"]
+    assert backticked_names("`runtime.safety.cruise.cruise_step`, `numpy.float32`") == ["runtime.safety.cruise.cruise_step"]
+    assert _resolves("runtime.safety.cruise.cruise_step") and not _resolves("runtime.safety.cruise.no_such_rule")
 
 
 def test_every_path_in_the_readme_and_docs_exists():

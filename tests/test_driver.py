@@ -1,4 +1,4 @@
-"""The driver's controls (runtime.driver): the engagement state machine, a scripted driver through the
+"""The driver's controls (runtime.safety.driver): the engagement state machine, a scripted driver through the
 replay source and the supervisor, gas override, brake disengage, resume, and the bumpless gap switch."""
 
 from __future__ import annotations
@@ -11,11 +11,11 @@ import pytest
 from interfaces.replay import ReplaySource
 from runtime.contracts import ControllerState
 from runtime.controllers.gap_switch import GapSwitch
-from runtime.cruise import CruiseConfig, iso_jerk_limit_mps3
-from runtime.driver import AccState, DriverInput, DriverScript, DriverStateMachine
+from runtime.safety.cruise import CruiseConfig, iso_jerk_limit_mps3
+from runtime.safety.driver import AccState, DriverInput, DriverScript, DriverStateMachine
 from runtime.loop import Loop
 from runtime.scenarios.bundled import event_from_leader
-from runtime.supervisor import Supervisor
+from runtime.safety.supervisor import Supervisor
 
 
 def test_state_machine_transitions():
@@ -127,9 +127,9 @@ def test_the_vehicle_sends_the_drivers_controls_and_the_runtime_follows_them_ove
 def test_a_driver_frame_that_fails_its_checks_is_no_press():
     """CF_DRIVER frames have their own receiver: a bad CRC is refused (counted), the period's
     sensor frame is still taken, and the reading carries no driver input."""
-    from interfaces.can_source import CanSource
-    from interfaces.driver_frame import DRIVER_MESSAGE, encode_driver
-    from interfaces.vehicle_sim import VehicleSim
+    from interfaces.can.source import CanSource
+    from interfaces.can.driver_frame import DRIVER_MESSAGE, encode_driver
+    from interfaces.can.vehicle_sim import VehicleSim
 
     sim = VehicleSim("cf_driver_crc", "virtual", [event_from_leader(np.full(50, 20.0), 30.0, 20.0)], 0)
     src = CanSource("cf_driver_crc", "virtual")

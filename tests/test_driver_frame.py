@@ -1,5 +1,5 @@
 """CF_DRIVER, the driver's cruise controls on the bus: counter and CRC as every frame, round trip to
-runtime.driver.DriverInput, out-of-range and corrupt frames rejected."""
+runtime.safety.driver.DriverInput, out-of-range and corrupt frames rejected."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import itertools
 
 import pytest
 
-from interfaces import can_codec as cc
-from interfaces.driver_frame import DRIVER_MESSAGE, driver_input, encode_driver
-from runtime.driver import GAP_SETTINGS, DriverInput
+from interfaces.can import codec as cc
+from interfaces.can.driver_frame import DRIVER_MESSAGE, driver_input, encode_driver
+from runtime.safety.driver import GAP_SETTINGS, DriverInput
 
 CODEC = cc.default_codec()
 FRAME_ID = CODEC.frame_id(DRIVER_MESSAGE)

@@ -13,7 +13,7 @@ import torch
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 
-from runtime.reward import RewardConfig, personality_reward
+from runtime.scoring.reward import RewardConfig, personality_reward
 from train.rl.env import ENV_ID, CarFollowingEnv, CarFollowingVectorEnv
 
 pytestmark = pytest.mark.ngsim

@@ -1,4 +1,4 @@
-"""The safety envelope (runtime.envelope): the no-collision guarantee, property-tested over
+"""The safety envelope (runtime.safety.envelope): the no-collision guarantee, property-tested over
 random safe starts, leaders braking at most 8 m/s^2 and any controller (always +3 m/s^2
 included), with and without actuator delay; the rule's formulas; the rate-limited release;
 the supervisor's use of it; the emergency range on the CAN path."""
@@ -14,12 +14,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from interfaces.can_codec import COMMAND_FRAME_ID, COMMAND_MESSAGE, default_codec
-from interfaces.can_source import CanSource
-from interfaces.vehicle_sim import VehicleSim
+from interfaces.can.codec import COMMAND_FRAME_ID, COMMAND_MESSAGE, default_codec
+from interfaces.can.source import CanSource
+from interfaces.can.vehicle_sim import VehicleSim
 from runtime import constants as C
 from runtime.contracts import Command, ControllerBase, ControllerState, SensorReading
-from runtime.envelope import (
+from runtime.safety.envelope import (
     REASONS,
     Envelope,
     EnvelopeConfig,
@@ -34,7 +34,7 @@ from runtime.envelope import (
 )
 from runtime.plant import PlantConfig
 from runtime.simulation import rollout
-from runtime.supervisor import Supervisor, SupervisorConfig
+from runtime.safety.supervisor import Supervisor, SupervisorConfig
 
 CFG = EnvelopeConfig()
 DT = C.DT_S

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from runtime.data.events import write_tidy
-from runtime.metrics import score
+from runtime.scoring.metrics import score
 from runtime.simulation import Trajectories
 from train.evaluation import cli as eval_cli
 from train.evaluation.evaluate import evaluate

@@ -14,7 +14,7 @@ import torch
 
 from runtime.controllers.onnx_policy import OnnxPolicy
 from runtime.data import load_events
-from runtime.atomic import sha256_file
+from runtime.common.atomic import sha256_file
 from runtime.data.events import write_tidy
 from runtime.data.split import make_split
 from train.export import cli as export

@@ -1,7 +1,9 @@
-"""No import cycles among the project's modules: a module's top-level imports (what runs when it is
-imported, ``if TYPE_CHECKING:`` blocks aside) never lead back to it. A cycle works only by import
-order, and loads more than the importer asked for (``import train.export.graph`` once loaded the
-whole ``cf-export`` command). Imports inside functions are deliberate late imports and not counted."""
+"""No import cycles among the project's modules, module-level or lazy: no import of a module, at
+its top or inside a function (``if TYPE_CHECKING:`` blocks aside), leads back to it. A module-level
+cycle works only by import order and loads more than the importer asked for (``import
+train.export.graph`` once loaded the whole ``cf-export`` command); a lazy one hides two modules that
+need each other, whose shared part belongs in a third (``runtime.scenarios.family``, once a private
+function of the suite that the maneuvers imported late)."""
 
 from __future__ import annotations
 
@@ -22,15 +24,18 @@ def _modules(root: Path, packages=PACKAGES) -> dict[str, Path]:
     return mods
 
 
-def _top_level_imports(tree: ast.Module) -> Iterator[tuple[str, str | None]]:
-    for node in tree.body:
-        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+def _imports(tree: ast.Module) -> Iterator[tuple[str, str | None]]:
+    """(module, name or None) of every absolute import, at the top or in a function; not those in an
+    ``if TYPE_CHECKING:`` block, which never run."""
+    skipped = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)
+               for n in ast.walk(node)}
+    for n in ast.walk(tree):
+        if id(n) in skipped:
             continue
-        for n in ast.walk(node) if isinstance(node, (ast.If, ast.Try, ast.With)) else [node]:
-            if isinstance(n, ast.Import):
-                yield from ((a.name, None) for a in n.names)
-            elif isinstance(n, ast.ImportFrom) and n.level == 0 and n.module:
-                yield from ((n.module, a.name) for a in n.names)
+        if isinstance(n, ast.Import):
+            yield from ((a.name, None) for a in n.names)
+        elif isinstance(n, ast.ImportFrom) and n.level == 0 and n.module:
+            yield from ((n.module, a.name) for a in n.names)
 
 
 def import_graph(root: Path, packages=PACKAGES) -> dict[str, set[str]]:
@@ -40,7 +45,7 @@ def import_graph(root: Path, packages=PACKAGES) -> dict[str, set[str]]:
     graph: dict[str, set[str]] = {}
     for name, path in mods.items():
         deps = set()
-        for module, attr in _top_level_imports(ast.parse(path.read_text(encoding="utf-8"))):
+        for module, attr in _imports(ast.parse(path.read_text(encoding="utf-8"))):
             target = f"{module}.{attr}" if attr and f"{module}.{attr}" in mods else module
             while target and target not in mods:
                 target = target.rpartition(".")[0]
@@ -96,8 +101,10 @@ def test_a_cycle_through_a_package_init_is_found(tmp_path):
     (pkg / "sub" / "cli.py").write_text("import json\n\ndef main():\n    from runtime.a import x\n")
     (pkg / "sub" / "graph.py").write_text("from runtime import sub\n")
     (pkg / "a.py").write_text("from runtime.sub.graph import y\n")
-    graph = import_graph(tmp_path, ("runtime",))
-    assert cycles(graph) == []  # the function-level import in cli.main is not a cycle
-    # importing runtime.sub.graph runs runtime/sub/__init__.py first, which imports cli, which imports a
+    # importing runtime.sub.graph runs runtime/sub/__init__.py first, which imports cli, whose main imports a
+    found = [["runtime.a", "runtime.sub", "runtime.sub.cli"]]
+    assert cycles(import_graph(tmp_path, ("runtime",))) == found  # a lazy import closes a cycle too
     (pkg / "sub" / "cli.py").write_text("from runtime.a import x\n")
-    assert cycles(import_graph(tmp_path, ("runtime",))) == [["runtime.a", "runtime.sub", "runtime.sub.cli"]]
+    assert cycles(import_graph(tmp_path, ("runtime",))) == found
+    (pkg / "sub" / "cli.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from runtime.a import x\n")
+    assert cycles(import_graph(tmp_path, ("runtime",))) == []  # never runs

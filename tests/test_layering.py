@@ -1,5 +1,7 @@
 """The folders show the layers: train -> interfaces -> runtime, never the other way round,
-and the base install (runtime, interfaces) needs no training stack.
+and the base install (runtime, interfaces) needs no training stack. Inside the layers the rooms
+keep their own order (``ROOM_MAY_IMPORT``, ``TOP_ROOMS``; docs/architecture.md draws it), and
+every command is its room's ``cli`` module.
 
 Every import statement of every module is read with ``ast`` (module level and inside
 functions alike), so a lazy import cannot hide a wrong direction.
@@ -27,16 +29,62 @@ FORBIDDEN = ("torch", "gymnasium", "pandas", "matplotlib")
 """Not in the base install: runtime/ and interfaces/ must run without them."""
 
 
-def imported_modules(path: Path) -> list[tuple[int, str]]:
-    """(line, top-level package) of every absolute import in ``path``."""
+ROOM_MAY_IMPORT = {
+    "train.rl": ("train.rl", "train.plotting"),
+    "train.export": ("train.export", "train.rl.networks", "train.rl.checkpoint", "train.rl.config", "train.plotting"),
+    "runtime.safety": ("runtime.safety", "runtime.constants", "runtime.contracts", "runtime.common"),
+}
+"""Room -> the only project modules (and the packages under them) it may import, within its own layer:
+the learner stands alone in train/; the exporter reads a trained actor (its networks, its checkpoint, and
+the config a run saved) and nothing else of the learner; the safety room (the supervisor, the envelope,
+the cruise and the driver's state machine, twinned in the generated C) rests only on constants,
+contracts and the shared helpers, so its rules can be read (and proved) alone."""
+TOP_ROOMS = ("train.bench", "train.sweep", "train.scenarios", "train.ring")
+"""Rooms on top: no module outside one of them imports it."""
+TRAIN_TOP_MODULES = {"__init__.py", "plotting.py"}
+"""train/'s own modules, beside its rooms: the package and the one helper every figure shares."""
+
+
+def imported_names(path: Path) -> list[tuple[int, str]]:
+    """(line, dotted module) of every absolute import in ``path`` (``from a.b import c``: ``a.b.c``)."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
     found = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            found += [(node.lineno, alias.name.split(".")[0]) for alias in node.names]
+            found += [(node.lineno, alias.name) for alias in node.names]
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            found.append((node.lineno, node.module.split(".")[0]))
+            found += [(node.lineno, f"{node.module}.{alias.name}") for alias in node.names]
     return found
+
+
+def imported_modules(path: Path) -> list[tuple[int, str]]:
+    """(line, top-level package) of every absolute import in ``path``."""
+    return sorted({(line, name.split(".")[0]) for line, name in imported_names(path)})
+
+
+def _module(path: Path, root: Path) -> str:
+    parts = path.relative_to(root).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _within(name: str, prefixes) -> bool:
+    return any(name == p or name.startswith(p + ".") for p in prefixes)
+
+
+def room_violations(root: Path = ROOT) -> list[str]:
+    """'file:line imports X' for every import that breaks ``ROOM_MAY_IMPORT`` or ``TOP_ROOMS``."""
+    bad = []
+    for path in sorted(p for layer in LAYERS for p in (root / layer).rglob("*.py")):
+        me = _module(path, root)
+        for line, name in imported_names(path):
+            layer = name.split(".")[0]
+            for room, allowed in ROOM_MAY_IMPORT.items():
+                if _within(me, [room]) and name.startswith(room.split(".")[0] + ".") and not _within(name, allowed):
+                    bad.append(f"{path.relative_to(root)}:{line} imports {name}")
+            for room in TOP_ROOMS:
+                if _within(name, [room]) and not _within(me, [room]) and layer in LAYERS:
+                    bad.append(f"{path.relative_to(root)}:{line} imports {name}")
+    return sorted(set(bad))
 
 
 def violations(layer: str, root: Path = ROOT) -> list[str]:
@@ -55,6 +103,46 @@ def violations(layer: str, root: Path = ROOT) -> list[str]:
 @pytest.mark.parametrize("layer", LAYERS)
 def test_every_import_goes_down_the_layers(layer):
     assert violations(layer) == []
+
+
+def test_the_rooms_keep_their_order():
+    assert room_violations() == []
+
+
+def test_the_room_check_catches_a_wrong_import(tmp_path):
+    for room in ("train/rl", "train/bench", "train/export", "runtime/safety"):
+        (tmp_path / room).mkdir(parents=True)
+    (tmp_path / "train" / "rl" / "loop.py").write_text("def f():\n    from train.evaluation.figures import g\n")
+    (tmp_path / "train" / "export" / "graph.py").write_text("from train.rl.networks import Actor\n"
+                                                            "from train.rl.ddpg import PopulationDDPG\n")
+    (tmp_path / "runtime" / "safety" / "rule.py").write_text("from runtime.safety.envelope import F32\n"
+                                                             "from runtime.plant import PlantConfig\n")
+    (tmp_path / "train" / "bench" / "x.py").write_text("from train.bench.y import z\n")
+    (tmp_path / "train" / "rl" / "cli.py").write_text("import train.bench.x\n")
+    assert room_violations(tmp_path) == [
+        "runtime/safety/rule.py:2 imports runtime.plant.PlantConfig",
+        "train/export/graph.py:2 imports train.rl.ddpg.PopulationDDPG",
+        "train/rl/cli.py:1 imports train.bench.x",
+        "train/rl/loop.py:2 imports train.evaluation.figures.g",
+    ]
+
+
+def test_train_has_rooms_and_one_shared_helper():
+    top = {p.name for p in (ROOT / "train").glob("*.py")}
+    assert top == TRAIN_TOP_MODULES
+    rooms = [p for p in (ROOT / "train").iterdir() if p.is_dir() and (p / "__init__.py").is_file()]
+    assert len(rooms) >= 9
+
+
+def test_every_command_is_its_rooms_cli():
+    import tomllib
+
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]["scripts"]
+    assert len(scripts) >= 14
+    for command, target in scripts.items():
+        module, _, func = target.partition(":")
+        assert module.endswith(".cli") and func == "main", f"{command} = {target}"
+        assert (ROOT / module.replace(".", "/")).with_suffix(".py").is_file(), f"{command}: {module} is not a file"
 
 
 def test_the_check_catches_an_upward_import(tmp_path):
@@ -90,6 +178,6 @@ def test_runtime_and_interfaces_import_no_training_stack():
                          timeout=120)
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout.strip().splitlines()[-1])
-    assert "runtime.reward" in result["modules"] and "runtime.data.events" in result["modules"]
+    assert "runtime.scoring.reward" in result["modules"] and "runtime.data.events" in result["modules"]
     assert result["failed"] == {}
     assert result["loaded"] == [], f"runtime/interfaces pulled in {result['loaded']}"

@@ -12,7 +12,7 @@ import pytest
 from interfaces.replay import ReplaySource
 from runtime.contracts import Command, ControllerBase, SensorReading, Source
 from runtime.controllers import make_controller
-from runtime.envelope import EnvelopeConfig
+from runtime.safety.envelope import EnvelopeConfig
 from runtime.loop import Loop, RingStats
 from runtime.scenarios import scenario_events
 from runtime.simulation import rollout

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.metrics import METRIC_KEYS, TARGET_GAP_KEYS, min_ttc_per_event_s, score
-from runtime.reward import reward_terms, time_to_collision_s
+from runtime.scoring.metrics import METRIC_KEYS, TARGET_GAP_KEYS, min_ttc_per_event_s, score
+from runtime.scoring.reward import reward_terms, time_to_collision_s
 from runtime.simulation import Trajectories
 
 

@@ -1,4 +1,4 @@
-"""train.numerics: importing ``train`` switches on oneMKL's reproducible branch before torch's first
+"""train.rl.numerics: importing ``train`` switches on oneMKL's reproducible branch before torch's first
 matrix product, keeps a branch the user chose, and comes too late after a product (the rule its
 docstring states). Each case in a fresh interpreter: MKL fixes its branch once per process."""
 
@@ -10,10 +10,10 @@ import sys
 
 import pytest
 
-from train.numerics import MKL_CBWR, TRAINER_MKL_CBWR, mkl_branch
+from train.rl.numerics import MKL_CBWR, TRAINER_MKL_CBWR, mkl_branch
 
 PRODUCT = "import torch; torch.nn.Linear(3, 4)(torch.randn(5, 3)); "
-REPORT = "from train.numerics import mkl_branch; print(mkl_branch())"
+REPORT = "from train.rl.numerics import mkl_branch; print(mkl_branch())"
 
 
 def branch_in_a_fresh_process(code: str, mkl_cbwr: str | None) -> str:

@@ -39,7 +39,7 @@ def test_unknown_fields_and_bad_files_name_the_problem(tmp_path, cls, kind):
 
 
 def test_each_class_keeps_its_own_validation():
-    """Each through runtime.config_checks: one wording of a field's refusal for every config."""
+    """Each through runtime.common.config_checks: one wording of a field's refusal for every config."""
     with pytest.raises(ValueError, match=r"AccParams.time_gap_s must be >= 0, got -1"):
         AccParams.from_dict({"time_gap_s": -1})
     assert AccParams.from_dict({"time_gap_s": 0}).time_gap_s == 0  # >= 0: zero is a value
@@ -63,7 +63,7 @@ def test_each_class_keeps_its_own_validation():
 
 
 def test_deeply_nested_json_is_one_error_naming_the_file(tmp_path):
-    from runtime.reward import RewardConfig
+    from runtime.scoring.reward import RewardConfig
 
     deep = tmp_path / "deep.json"
     deep.write_text("[" * 100_000 + "]" * 100_000)

@@ -10,7 +10,7 @@ import pytest
 from runtime import cli as runtime_cli
 from runtime.controllers.onnx_policy import OnnxPolicy, default_model_path, personality_model_path
 from runtime.data.events import write_tidy
-from runtime.reward import PERSONALITY_TARGET_GAP_S
+from runtime.scoring.reward import PERSONALITY_TARGET_GAP_S
 from train.evaluation import cli as eval_cli
 
 pytestmark = pytest.mark.ngsim

@@ -11,7 +11,7 @@ import struct
 
 import pytest
 
-from interfaces.can_codec import SENSOR_MESSAGE, default_codec
+from interfaces.can.codec import SENSOR_MESSAGE, default_codec
 from interfaces.pil import link
 from interfaces.pil.cli import main as pil_main
 from interfaces.pil.device import QemuDevice, TwinDevice, command_of

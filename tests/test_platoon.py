@@ -11,7 +11,7 @@ import pytest
 
 from runtime.controllers.acc import AccController, AccParams
 from runtime.controllers.idm import IdmController
-from runtime.envelope import EnvelopeConfig
+from runtime.safety.envelope import EnvelopeConfig
 from runtime.plant import PlantConfig
 from runtime.platoon import disturbances as D
 from runtime.platoon import experiments as X

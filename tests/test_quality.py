@@ -1,4 +1,4 @@
-"""The quality bars (runtime/quality.py): their verdicts, the selection score, and the README
+"""The quality bars (runtime/scoring/quality.py): their verdicts, the selection score, and the README
 tables that show them."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from runtime.quality import (
+from runtime.scoring.quality import (
     DEFAULT_BAR,
     GOAL_BAR,
     PERSONALITY_BAR,
@@ -96,7 +96,7 @@ def _readme_rows(section: str) -> dict[str, str]:
 
 @pytest.mark.parametrize("bar", [DEFAULT_BAR, PERSONALITY_BAR])
 def test_the_readme_tables_show_the_bars_of_runtime_quality(bar):
-    """README's quality tables read their bar column from runtime/quality.py: a row per bound,
+    """README's quality tables read their bar column from runtime/scoring/quality.py: a row per bound,
     labelled and bounded as the module says."""
     rows = _readme_rows("## What it does, in numbers")
     for b in bar.bounds:

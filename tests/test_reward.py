@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from runtime import constants as C
-from runtime.reward import (
+from runtime.scoring.reward import (
     RewardConfig,
     SlotRewardConfig,
     f_headway,
@@ -229,7 +229,7 @@ def test_slot_configs_score_each_slot_with_its_own_reward():
 def test_ttc_and_headway_below_one_unit_of_closing_or_speed_and_at_zero():
     """Slow closing and slow driving still give finite values (the guards are at 0, not at 1),
     and exactly 0 is the guarded case."""
-    from runtime.reward import time_headway_s, time_to_collision_s
+    from runtime.scoring.reward import time_headway_s, time_to_collision_s
 
     assert time_to_collision_s(10.0, -0.5) == pytest.approx(20.0)
     assert time_to_collision_s(10.0, 0.0) == math.inf
@@ -238,7 +238,7 @@ def test_ttc_and_headway_below_one_unit_of_closing_or_speed_and_at_zero():
 
 
 def test_config_checks_at_their_boundaries():
-    from runtime.reward import RewardConfig, SlotRewardConfig, headway_mu_for_mode
+    from runtime.scoring.reward import RewardConfig, SlotRewardConfig, headway_mu_for_mode
 
     with pytest.raises(ValueError, match="must be below ttc_threshold_s"):
         RewardConfig(ttc_floor_s=7.0, ttc_threshold_s=7.0)
@@ -254,7 +254,7 @@ def test_config_checks_at_their_boundaries():
 
 def test_scoring_has_one_target_gap_per_personality():
     """The one answer every scoring command gives: a personality's target, none for the paper's reward."""
-    from runtime.reward import scoring_target_gap_s
+    from runtime.scoring.reward import scoring_target_gap_s
 
     assert scoring_target_gap_s(None) is None and scoring_target_gap_s("paper") is None
     assert [scoring_target_gap_s(p) for p in ("relaxed", "standard", "aggressive")] == [1.75, 1.45, 1.25]

@@ -19,7 +19,7 @@ except ImportError:  # the sumo extra: `make test` installs it
                 allow_module_level=True)
 
 from runtime.controllers.acc import AccController
-from train.platoon import ring_cli
+from train.ring import cli as ring_cli
 
 SHORT = RingConfig(warmup_s=40.0, measure_s=20.0)
 

@@ -11,10 +11,10 @@ import time
 
 import can
 
-from interfaces.can_codec import COMMAND_FRAME_ID, SENSOR_FRAME_ID
-from interfaces.can_source import CanSource
-from interfaces.faults import Fault, FaultyBus
-from interfaces.vehicle_sim import VehicleSim
+from interfaces.can.codec import COMMAND_FRAME_ID, SENSOR_FRAME_ID
+from interfaces.can.source import CanSource
+from interfaces.can.faults import Fault, FaultyBus
+from interfaces.can.vehicle_sim import VehicleSim
 from runtime.cli import main
 from runtime.contracts import ControllerState
 from runtime.controllers import make_controller

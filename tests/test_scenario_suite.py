@@ -11,7 +11,7 @@ import pytest
 from runtime import constants as C
 from runtime.cli import main as runtime_main
 from runtime.data import load_events
-from runtime.envelope import EnvelopeConfig
+from runtime.safety.envelope import EnvelopeConfig
 from runtime.plant import PlantConfig
 from runtime.scenarios.suite import (
     BRAKE_POINTS,
@@ -26,7 +26,7 @@ from runtime.scenarios.suite import (
 )
 from runtime.simulation import rollout
 from train.evaluation import cli as eval_cli
-from train.scenarios import suite as scenario_suite
+from train.scenarios import cli as scenario_suite
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -159,7 +159,7 @@ def test_cf_scenarios_bad_input_is_one_line_and_exit_2(args, needle, tmp_path, c
 
 def test_events_given_to_families_that_do_not_use_them_are_refused(tmp_path, capsys):
     """``cf-scenarios --families ccrs --events BAD.npy`` ignored the file and exited 0."""
-    from train.scenarios.suite import main as scenarios_main
+    from train.scenarios.cli import main as scenarios_main
 
     bad = tmp_path / "BAD.npy"
     bad.write_bytes(b"not an array")

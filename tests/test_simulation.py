@@ -8,7 +8,7 @@ import pytest
 from runtime import constants as C
 from runtime.contracts import ControllerBase
 from runtime.kinematics import kinematic_step
-from runtime.reward import RewardConfig, reward_terms
+from runtime.scoring.reward import RewardConfig, reward_terms
 from runtime.simulation import BatchSimulator, Trajectories, rollout
 
 
@@ -242,7 +242,7 @@ def test_rollout_and_score_allocate_with_the_steps(one_long_beside_short):
     91 (human), 153 (rollout) and 187 (score) such arrays on these events."""
     import tracemalloc
 
-    from runtime.metrics import score
+    from runtime.scoring.metrics import score
 
     events = one_long_beside_short
     budget = 30 * 8 * sum(len(m) for m in events)

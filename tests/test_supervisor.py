@@ -9,10 +9,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from runtime.contracts import ControllerState, InputVerdict, SensorReading
-from runtime.cruise import CruiseConfig
-from runtime.driver import DriverInput
-from runtime.envelope import OFF
-from runtime.supervisor import Supervisor, SupervisorConfig
+from runtime.safety.cruise import CruiseConfig
+from runtime.safety.driver import DriverInput
+from runtime.safety.envelope import OFF
+from runtime.safety.supervisor import Supervisor, SupervisorConfig
 
 GOOD = SensorReading(30.0, 20.0, 0.0)
 
@@ -234,7 +234,7 @@ def test_the_envelope_limits_the_command_inside_the_supervisor():
     assert sup.envelope_steps == 1 and sup.interventions == {d.reason: 1}
 
 
-# -- the cruise and driver paths (runtime.cruise, runtime.driver) -------------------------------------------
+# -- the cruise and driver paths (runtime.safety.cruise, runtime.safety.driver) -------------------------------------------
 def _cruising(set_speed_mps: float = 30.0) -> Supervisor:
     return Supervisor(cruise=CruiseConfig(set_speed_mps))
 

@@ -9,7 +9,7 @@ import json
 import pytest
 import torch
 
-from runtime.metrics import score
+from runtime.scoring.metrics import score
 from runtime.simulation import rollout
 from train.rl import checkpoint
 from train.sweep import trial as sweep_trial

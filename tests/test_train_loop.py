@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from runtime.metrics import score
+from runtime.scoring.metrics import score
 from runtime.contracts import ControllerBase
 from runtime.simulation import rollout
 from train.rl import checkpoint

@@ -13,17 +13,17 @@ import can
 import numpy as np
 import pytest
 
-from interfaces.can_codec import (
+from interfaces.can.codec import (
     COMMAND_FRAME_ID,
     COMMAND_MESSAGE,
     SENSOR_MESSAGE,
     RxChecker,
     default_codec,
 )
-from interfaces.can_source import CanSource
-from interfaces.faults import Fault, FaultyBus
-from interfaces.vehicle_sim import TIMEOUT_DECEL_MPS2, VehicleSim, as_events
-from interfaces.vehicle_sim_cli import main
+from interfaces.can.source import CanSource
+from interfaces.can.faults import Fault, FaultyBus
+from interfaces.can.vehicle_sim import TIMEOUT_DECEL_MPS2, VehicleSim, as_events
+from interfaces.can.cli import main
 from runtime.contracts import Command, ControllerState
 from runtime.data.events import write_tidy
 from runtime.simulation import BatchSimulator
@@ -309,7 +309,7 @@ def test_a_driver_script_that_cannot_drive_is_one_line(tmp_path, capsys, script,
 
 
 def test_driver_frames_are_not_sent_beside_authenticated_ones(tmp_path, capsys):
-    from interfaces.can_secoc import write_new_key
+    from interfaces.can.secoc import write_new_key
 
     path = tmp_path / "driver.json"
     path.write_text('[{"t_s": 1.0, "engage": true}]')

@@ -11,7 +11,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from runtime.atomic import atomic_path  # noqa: E402
+from runtime.common.atomic import atomic_path  # noqa: E402
 
 HUMAN = "human"
 """The human drivers' trajectories, drawn beside the controllers."""

@@ -20,12 +20,12 @@ from interfaces.pil.device import (DEFAULT_PERIOD_TIMEOUT_S, ICOUNT_SHIFT, MACHI
                                    TwinDevice)
 from interfaces.pil.firmware import CPU_FLAGS, FirmwareBuildError, build_firmware
 from interfaces.pil.loop import percentile, run_pil
-from runtime.atomic import write_json_atomic
-from runtime.command_main import run_command
+from runtime.common.atomic import write_json_atomic
+from runtime.common.command_main import run_command
 from runtime.controllers.c_policy import CBuildError
 from runtime.data.events import EventDataError
 from runtime.data.selection import choose_events, select_events
-from runtime.output_paths import check_outputs
+from runtime.common.output_paths import check_outputs
 
 PROG = "cf-pil"
 

@@ -1,6 +1,6 @@
 """The firmware's two sides of the link: ``QemuDevice`` (the firmware in ``qemu-system-arm``,
 its UART on a TCP socket on 127.0.0.1) and ``TwinDevice`` (the same frames through the Python
-runtime: the CF_SENSOR receiver's checks, ``runtime.supervisor.Supervisor`` and the
+runtime: the CF_SENSOR receiver's checks, ``runtime.safety.supervisor.Supervisor`` and the
 ``ddpg-c`` policy), each answering one period with a ``PeriodAnswer``.
 
 The emulator runs with ``-icount``: the core clock advances a fixed 2^ICOUNT_SHIFT ns per
@@ -18,11 +18,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from interfaces.can_codec import COMMAND_MESSAGE, FAULT_OF_STATUS, REPEATED, SENSOR_MESSAGE, FrameError, default_codec
+from interfaces.can.codec import COMMAND_MESSAGE, FAULT_OF_STATUS, REPEATED, SENSOR_MESSAGE, FrameError, default_codec
 from interfaces.pil import link
 from runtime.contracts import ControllerState, SensorReading
 from runtime.controllers.c_policy import CPolicy
-from runtime.supervisor import Supervisor
+from runtime.safety.supervisor import Supervisor
 
 QEMU = "qemu-system-arm"
 MACHINE = "mps2-an386"

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from interfaces.pil.link import frames_header
-from runtime.assets_path import asset_path
+from runtime.common.assets_path import asset_path
 from runtime.controllers.c_policy import HEADER, SOURCE, cache_dir, source_files
 
 CC = "arm-none-eabi-gcc"

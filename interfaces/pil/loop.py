@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from interfaces.can_codec import SENSOR_MESSAGE, default_codec
+from interfaces.can.codec import SENSOR_MESSAGE, default_codec
 from interfaces.pil.device import DeviceError, PeriodAnswer, QemuDevice, TwinDevice, command_of
 from interfaces.replay import ReplaySource
 from runtime.contracts import Command, SensorReading

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from runtime import constants as C
-from runtime.assets_path import asset_path
-from runtime.config_checks import check_numbers
+from runtime.common.assets_path import asset_path
+from runtime.common.config_checks import check_numbers
 from runtime.controllers.params import ParamsController, ParamsMixin
 
 ACC_TUNED_FILE = asset_path("acc_tuned.json")

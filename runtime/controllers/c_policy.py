@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.assets_path import asset_path
+from runtime.common.assets_path import asset_path
 from runtime.control_period import PeriodError, parse_dt_s
 from runtime.contracts import (SOURCE_ERROR_FAULT, Command, ControllerBase, ControllerState, Decision, Peer,
                                SensorReading, Source)
@@ -163,7 +163,7 @@ def verified_sources(where: str | Path | None = None) -> VerifiedSources:
 def data_shape(text: str) -> list[str]:
     """What a generated file must share with the shipped one: every token outside comments and literals,
     numbers included, but for the tables of weights and the values of its #defines (its data)."""
-    from runtime.c_tokens import shape, without_defined_numbers, without_tables
+    from runtime.controllers.c_tokens import shape, without_defined_numbers, without_tables
 
     return without_tables(without_defined_numbers(shape(text, numbers=True)))
 
@@ -413,7 +413,7 @@ def make_ddpg_c(model_path: str | None = None, **kwargs) -> CPolicy:
 # --- the whole step: the C supervisor and the C policy ----------------------------------------
 @dataclass(frozen=True)
 class CDecisionRecord(Decision):
-    """A ``runtime.supervisor.Decision`` of the C step, with the policy's raw output."""
+    """A ``runtime.safety.supervisor.Decision`` of the C step, with the policy's raw output."""
 
     raw_accel_mps2: float | None = None
     """The C policy's output this period (None: it did not run)."""
@@ -508,7 +508,7 @@ READINGS_CSV_COLUMNS = ("event", "spacing_m", "follower_speed_mps", "relative_sp
 def write_readings_csv(path: str | Path, runs: Sequence[Sequence[SensorReading]]) -> Path:
     """The readings of each run (one event each) as the worked main.c reads them. Floats are
     written as ``repr`` (exact: C's strtod reads back the same double, cast to float as ctypes does)."""
-    from runtime.atomic import write_text_atomic
+    from runtime.common.atomic import write_text_atomic
 
     lines = [",".join(READINGS_CSV_COLUMNS)]
     for event, run in enumerate(runs):

@@ -2,7 +2,7 @@
 acting (``GapSwitch.select``, called by the supervisor when the driver changes the gap setting).
 
 The switch is bumpless through the cruise layer below it: with the ISO 15622 profile
-(``runtime.cruise``) the command sent moves by at most the jerk limit times dt in any period,
+(``runtime.safety.cruise``) the command sent moves by at most the jerk limit times dt in any period,
 the period of a switch included, so a new model that wants another acceleration is blended in
 at the comfort limit rather than jumped to.
 """
@@ -15,7 +15,7 @@ import numpy as np
 
 from runtime.contracts import ControllerBase
 from runtime.controllers.onnx_policy import OnnxPolicy, personality_model_path
-from runtime.driver import DEFAULT_GAP, GAP_SETTINGS
+from runtime.safety.driver import DEFAULT_GAP, GAP_SETTINGS
 
 
 class GapSwitch(ControllerBase):

@@ -24,8 +24,8 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from runtime import constants as C
-from runtime.assets_path import asset_path
-from runtime.config_checks import check_numbers
+from runtime.common.assets_path import asset_path
+from runtime.common.config_checks import check_numbers
 from runtime.controllers.params import ParamsController, ParamsMixin
 
 MIN_GAP_M = 0.01

@@ -39,8 +39,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from runtime import constants as C
-from runtime.assets_path import asset_path
-from runtime.config_checks import check_numbers
+from runtime.common.assets_path import asset_path
+from runtime.common.config_checks import check_numbers
 from runtime.controllers.params import ParamsController, ParamsMixin
 
 MPC_TUNED_FILE = asset_path("mpc_tuned.json")

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from runtime import constants as C
-from runtime.assets_path import asset_path
+from runtime.common.assets_path import asset_path
 from runtime.contracts import ControllerBase
 from runtime.control_period import DT_MAX_S, DT_MIN_S, PeriodError, parse_dt_s  # noqa: F401 (DT_*: the range)
 
@@ -84,9 +84,9 @@ def default_model_path() -> Path:
 
 
 def personality_model_path(personality: str) -> Path:
-    """The shipped model of a driving personality (``runtime.reward.PERSONALITIES``):
+    """The shipped model of a driving personality (``runtime.scoring.reward.PERSONALITIES``):
     ``ddpg_<personality>.onnx``; "paper" (the paper's reward) is the default model."""
-    from runtime.reward import PAPER_PERSONALITY, PERSONALITIES
+    from runtime.scoring.reward import PAPER_PERSONALITY, PERSONALITIES
 
     if personality not in PERSONALITIES:
         raise ValueError(f"unknown personality {personality!r}; choose from {', '.join(PERSONALITIES)}")

@@ -7,7 +7,7 @@
     cf-data convert FILE... --out FILE      events as the tidy CSV/Parquet table
 
 Errors print one line on stderr and exit with status 2; outputs are checked before the work
-(``runtime.output_paths``), and SIGTERM and SIGHUP stop it like Ctrl-C (``runtime.command_main``).
+(``runtime.common.output_paths``), and SIGTERM and SIGHUP stop it like Ctrl-C (``runtime.common.command_main``).
 """
 
 from __future__ import annotations
@@ -17,13 +17,13 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from runtime.command_main import run_command
+from runtime.common.command_main import UsageError, run_command
 from runtime.constants import DT_S
 from runtime.data.budget import add_max_rows_argument
 from runtime.data.events import SUFFIXES, EventDataError, EventSet, load_events, write_tidy
 from runtime.data.ngsim import DATA_DIR_ENV, default_data_dir, default_event_files, require_event_files
 from runtime.data.split import PARTS, TRAIN_FRACTION, VALIDATION_FRACTION
-from runtime.output_paths import check_outputs
+from runtime.common.output_paths import check_outputs
 
 PROG = "cf-data"
 TIDY_SUFFIXES = (".csv", ".parquet")
@@ -32,9 +32,6 @@ MAX_TIMEOUT_S = 3600.0
 URL_SCHEMES = ("http", "https", "file")
 """Schemes a --base-url mirror may use (file: a local folder holding the files)."""
 
-
-class CliError(Exception):
-    """Bad input found by the command itself; printed as one line."""
 
 
 def _events_arg(p: argparse.ArgumentParser) -> None:
@@ -167,12 +164,12 @@ def _load(paths: Sequence[Path] | None, max_rows: int | None = None) -> EventSet
 def _check_tidy_out(path: Path, inputs) -> None:
     check_outputs({"--out": path}, inputs=inputs)
     if path.suffix.lower() not in TIDY_SUFFIXES:
-        raise CliError(f"--out {path}: the tidy table is written as .csv or .parquet")
+        raise UsageError(f"--out {path}: the tidy table is written as .csv or .parquet")
     if path.suffix.lower() == ".parquet":
         try:
             import pyarrow  # noqa: F401
         except ImportError:
-            raise CliError(f"--out {path}: writing Parquet needs pyarrow (pip install pyarrow), or use .csv") from None
+            raise UsageError(f"--out {path}: writing Parquet needs pyarrow (pip install pyarrow), or use .csv") from None
 
 
 def _check_download_args(args: argparse.Namespace, dest: Path) -> None:
@@ -181,15 +178,15 @@ def _check_download_args(args: argparse.Namespace, dest: Path) -> None:
     import urllib.parse
 
     if not (math.isfinite(args.timeout_s) and 0 < args.timeout_s <= MAX_TIMEOUT_S):
-        raise CliError(f"--timeout-s {args.timeout_s}: must be a number of seconds > 0 and <= {MAX_TIMEOUT_S:g}")
+        raise UsageError(f"--timeout-s {args.timeout_s}: must be a number of seconds > 0 and <= {MAX_TIMEOUT_S:g}")
     if args.base_url is not None:
         try:
             parts = urllib.parse.urlsplit(args.base_url)
             parts.port  # noqa: B018 - parsing the port raises on a bad one
         except ValueError as exc:  # e.g. an unclosed IPv6 bracket
-            raise CliError(f"--base-url {args.base_url!r}: not a URL ({exc})") from None
+            raise UsageError(f"--base-url {args.base_url!r}: not a URL ({exc})") from None
         if parts.scheme not in URL_SCHEMES or (parts.scheme != "file" and not parts.hostname):
-            raise CliError(f"--base-url {args.base_url!r}: expected {', '.join(s + '://' for s in URL_SCHEMES)} "
+            raise UsageError(f"--base-url {args.base_url!r}: expected {', '.join(s + '://' for s in URL_SCHEMES)} "
                            f"followed by a host (file:// by a folder), e.g. http://127.0.0.1:8000/")
     check_outputs(folders={"--dest": dest})
 
@@ -231,7 +228,7 @@ def cmd_extract(args: argparse.Namespace) -> int:
 
     _check_tidy_out(args.out, {"RAW": args.raw})
     if args.min_duration_s < 0:
-        raise CliError(f"--min-duration-s {args.min_duration_s}: must be >= 0")
+        raise UsageError(f"--min-duration-s {args.min_duration_s}: must be >= 0")
     result = extract_file(
         args.raw,
         min_duration_s=args.min_duration_s,
@@ -242,7 +239,7 @@ def cmd_extract(args: argparse.Namespace) -> int:
         log=print,
     )
     if not result.events:
-        raise CliError(f"{args.raw}: no car-following events longer than {args.min_duration_s:g} s; nothing written")
+        raise UsageError(f"{args.raw}: no car-following events longer than {args.min_duration_s:g} s; nothing written")
     write_tidy([e.matrix for e in result.events], args.out)
     steps = sum(e.steps for e in result.events)
     print(f"wrote {len(result.events)} events ({steps} steps, spacing={args.spacing}) to {args.out}")
@@ -253,9 +250,9 @@ def cmd_split(args: argparse.Namespace) -> int:
     from runtime.data.split import make_split
 
     if not 0 < args.train_fraction < 1:
-        raise CliError(f"--train-fraction {args.train_fraction}: must be between 0 and 1")
+        raise UsageError(f"--train-fraction {args.train_fraction}: must be between 0 and 1")
     if not 0 <= args.validation_fraction < 1 - args.train_fraction:
-        raise CliError(f"--validation-fraction {args.validation_fraction}: must be >= 0 and leave test events "
+        raise UsageError(f"--validation-fraction {args.validation_fraction}: must be >= 0 and leave test events "
                        f"beside --train-fraction {args.train_fraction}")
     check_outputs({"--out": args.out}, inputs={"--events": args.events or default_event_files()})
     events = _load(args.events, args.max_rows)
@@ -297,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # OSError (missing data, a full disk) and OutputPathError: one line too
     return run_command(f"{PROG} {args.command}", lambda: COMMANDS[args.command](args),
-                       errors=(CliError, EventDataError, DownloadError))
+                       errors=(EventDataError, DownloadError))
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from runtime.atomic import atomic_path, sha256_file
+from runtime.common.atomic import atomic_path, sha256_file
 from runtime.data.ngsim import DATA_DIR_ENV, NGSIM_FILES, RemoteFile, default_data_dir
 
 CHUNK_BYTES = 1 << 16

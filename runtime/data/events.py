@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.atomic import atomic_path
+from runtime.common.atomic import atomic_path
 from runtime.data.budget import RowBudget, RowLimitError
 from runtime.data.ngsim import published_file_problem
 

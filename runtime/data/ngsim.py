@@ -17,7 +17,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from runtime import atomic
+from runtime.common import atomic
 
 DATA_DIR_ENV = "CF_DATA_DIR"
 """Environment variable that overrides where the NGSIM files are read and written."""

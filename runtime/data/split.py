@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.atomic import write_json_atomic
+from runtime.common.atomic import write_json_atomic
 from runtime.data.events import EventDataError, EventSet
 
 TRAIN_FRACTION = 0.6

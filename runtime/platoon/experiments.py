@@ -11,7 +11,7 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.contracts import Controller
-from runtime.envelope import EnvelopeConfig
+from runtime.safety.envelope import EnvelopeConfig
 from runtime.plant import PlantConfig
 from runtime.platoon import disturbances as D
 from runtime.platoon import measures as M

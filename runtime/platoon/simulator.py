@@ -4,7 +4,7 @@ Follower i (1..N) of platoon b follows vehicle i - 1 (vehicle 0 is the leader, w
 given). Every step the controller sees all B x N followers' readings as one (B N, 3) batch
 (``Controller.act``), each row its own follower with its own controller state (``reset(B N)``),
 its own plant (``runtime.plant``: actuator delay and lag, sensor delay and noise) and its own
-safety envelope (``runtime.envelope``, batched as ``runtime.simulation.rollout`` does: the
+safety envelope (``runtime.safety.envelope``, batched as ``runtime.simulation.rollout`` does: the
 command clipped to the policy's [-3, 3], as the supervisor does, then limited by the envelope).
 The supervisor's input rules (faults, stale or out-of-range readings, no leader) never fire on
 simulated readings, so the clip and the envelope are all of it that acts here.
@@ -27,7 +27,7 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.contracts import Controller
-from runtime.envelope import Envelope, EnvelopeConfig
+from runtime.safety.envelope import Envelope, EnvelopeConfig
 from runtime.kinematics import is_collision, kinematic_step
 from runtime.plant import Actuator, PlantConfig, Sensor
 

@@ -1,7 +1,7 @@
 """The longitudinal maneuver suite of an adaptive cruise control, after openpilot's
 (``selfdrive/test/longitudinal_maneuvers``): set speed, lead appearing and leaving, cut-in,
-standstill and go, grade. Each family is a ``runtime.scenarios.suite.Family`` whose runs drive
-with the cruise layer on (``runtime.cruise``: a set speed per row, the ISO 15622 profile), so
+standstill and go, grade. Each family is a ``runtime.scenarios.family.Family`` whose runs drive
+with the cruise layer on (``runtime.safety.cruise``: a set speed per row, the ISO 15622 profile), so
 ``cf-scenarios`` scores them beside the safety families, with and without the envelope.
 
 Events: a row whose spacing and relative speed are NaN has no lead in sight
@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from runtime import constants as C
-from runtime.cruise import (
+from runtime.safety.cruise import (
     ISO_ACCEL_MAX_MPS2,
     ISO_DECEL_AVERAGE_S,
     ISO_DECEL_MAX_MPS2,
@@ -52,9 +52,10 @@ from runtime.cruise import (
     CruiseConfig,
     iso_jerk_limit_mps3,
 )
-from runtime.data.events import LEADER_SPEED, RELATIVE_SPEED, SPACING
+from runtime.data.events import RELATIVE_SPEED, SPACING
 from runtime.plant import PlantConfig
 from runtime.scenarios.bundled import event_from_leader
+from runtime.scenarios.family import make_family
 from runtime.simulation import Trajectories
 
 FOLLOW_GAP_S = 1.45
@@ -227,13 +228,11 @@ MANEUVER_NAMES: tuple[str, ...] = tuple(MANEUVERS)
 
 
 def maneuver_family(name: str):
-    """The maneuver family ``name`` as a ``runtime.scenarios.suite.Family`` with its cruise and set speeds."""
-    from runtime.scenarios.suite import _family
-
+    """The maneuver family ``name`` as a ``runtime.scenarios.family.Family`` with its cruise and set speeds."""
     description, make, grade = MANEUVERS[name]
     runs = make()
     built = [r.event() for _, r in runs]
-    return _family(name, description, [m for m, _ in built], [label for label, _ in runs],
+    return make_family(name, description, [m for m, _ in built], [label for label, _ in runs],
                    PlantConfig(grade=grade), cruise=CruiseConfig(float(max(s.max() for _, s in built))),
                    set_speeds=[s for _, s in built])
 

@@ -35,20 +35,19 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from runtime import constants as C
-from runtime.atomic import atomic_path
-from runtime.data.events import FOLLOWER_SPEED, LEADER_SPEED, SPACING, Event, validate_event
-from runtime.cruise import CruiseConfig
-from runtime.envelope import REASON_EMERGENCY, EnvelopeConfig, in_safe_set
+from runtime.common.atomic import atomic_path
+from runtime.data.events import FOLLOWER_SPEED, LEADER_SPEED, SPACING, Event
+from runtime.safety.envelope import REASON_EMERGENCY, EnvelopeConfig, in_safe_set
 from runtime.plant import PlantConfig
-from runtime.reward import time_to_collision_s
+from runtime.scoring.reward import time_to_collision_s
 from runtime.scenarios.bundled import event_from_leader
+from runtime.scenarios.family import Family, make_family
 from runtime.scenarios.maneuvers import MANEUVER_NAMES, maneuver_family
 from runtime.simulation import Trajectories
 
@@ -62,23 +61,6 @@ BRAKE_POINTS = (0.25, 0.5, 0.75)
 """Where in each shared event the leader starts to brake (share of the event's duration)."""
 
 
-@dataclass(frozen=True)
-class Family:
-    """One scenario family: its events (one run each), their labels, the simulated car."""
-
-    name: str
-    description: str
-    events: list[Event]
-    labels: list[str]
-    plant: PlantConfig = field(default_factory=PlantConfig)
-    apart: bool = False
-    """Report the runs that start inside the unsafe set apart (cut-in, queue end)."""
-    cruise: CruiseConfig | None = None
-    """Drive with adaptive cruise control (the maneuvers, ``runtime.scenarios.maneuvers``); None: the follower alone."""
-    set_speeds: list[np.ndarray] | None = None
-    """With ``cruise``: each run's set speed per row (a driver's changes)."""
-
-
 def _rows(seconds: float) -> int:
     return int(round(seconds / C.DT_S)) + 1
 
@@ -89,20 +71,12 @@ def _braking(v0_mps: float, decel_mps2: float, stand_s: float = STAND_S) -> np.n
     return np.maximum(v0_mps - decel_mps2 * C.DT_S * np.arange(1, n + 1), 0.0)
 
 
-def _family(name: str, description: str, mats: Sequence[np.ndarray], labels: Sequence[str],
-            plant: PlantConfig = PlantConfig(), apart: bool = False, cruise: CruiseConfig | None = None,
-            set_speeds: list[np.ndarray] | None = None) -> Family:
-    source = f"suite:{name}"
-    return Family(name, description, [Event(validate_event(m, source, i), source, i) for i, m in enumerate(mats)],
-                  list(labels), plant, apart, cruise, set_speeds)
-
-
 # -- Euro NCAP car-to-car rear -----------------------------------------------------------------------
 def ccrs() -> Family:
     speeds = np.arange(10, 85, 5)
     mats = [event_from_leader(np.zeros(_rows(EURO_NCAP_START_TTC_S + 20.0)), v * KMH * EURO_NCAP_START_TTC_S,
                               v * KMH) for v in speeds]
-    return _family("ccrs", "Euro NCAP CCRs: stationary target, follower 10-80 km/h, from TTC 4 s", mats,
+    return make_family("ccrs", "Euro NCAP CCRs: stationary target, follower 10-80 km/h, from TTC 4 s", mats,
                    [f"{v} km/h" for v in speeds])
 
 
@@ -111,7 +85,7 @@ def ccrm() -> Family:
     speeds = np.arange(30, 85, 5)
     mats = [event_from_leader(np.full(_rows(EURO_NCAP_START_TTC_S + 20.0), target * KMH),
                               (v - target) * KMH * EURO_NCAP_START_TTC_S, v * KMH) for v in speeds]
-    return _family("ccrm", "Euro NCAP CCRm: target at 20 km/h, follower 30-80 km/h, from TTC 4 s", mats,
+    return make_family("ccrm", "Euro NCAP CCRm: target at 20 km/h, follower 30-80 km/h, from TTC 4 s", mats,
                    [f"{v} km/h" for v in speeds])
 
 
@@ -123,7 +97,7 @@ def ccrb() -> Family:
             leader = np.concatenate([np.full(_rows(2.0), v), _braking(v, decel)])
             mats.append(event_from_leader(leader, gap, v))
             labels.append(f"{gap:g} m, {decel:g} m/s^2")
-    return _family("ccrb", "Euro NCAP CCRb: both at 50 km/h, 12 m / 40 m, target braking at 2 / 6 m/s^2", mats,
+    return make_family("ccrb", "Euro NCAP CCRb: both at 50 km/h, 12 m / 40 m, target braking at 2 / 6 m/s^2", mats,
                    labels)
 
 
@@ -150,7 +124,7 @@ def brake(shared: Sequence[Event], decel_mps2: float, points: Sequence[float] = 
         for at in points:
             mats.append(braked(e, at, decel_mps2))
             labels.append(f"{Path(e.source).name}#{e.index} at {at:.0%}")
-    return _family(name or f"brake{decel_mps2:g}",
+    return make_family(name or f"brake{decel_mps2:g}",
                    description or f"every shared event, the leader braking at {decel_mps2:g} m/s^2 to a standstill "
                    f"from {', '.join(f'{p:.0%}' for p in points)} of it", mats, labels, plant)
 
@@ -174,7 +148,7 @@ def queue_end() -> Family:
         for ttc in (2.0, 3.0, 4.0, 5.0, 6.0):
             mats.append(event_from_leader(np.zeros(_rows(ttc + 15.0)), v * KMH * ttc, v * KMH))
             labels.append(f"{v} km/h, TTC {ttc:g} s")
-    return _family("queue_end", "a stopped car at the end of a queue appears (the car ahead changes lane): "
+    return make_family("queue_end", "a stopped car at the end of a queue appears (the car ahead changes lane): "
                    "follower 50-120 km/h, at TTC 2-6 s", mats, labels, apart=True)
 
 
@@ -185,7 +159,7 @@ def cut_in() -> Family:
             for headway in (0.5, 0.75, 1.0):
                 mats.append(event_from_leader(np.full(_rows(25.0), (v - slower) * KMH), headway * v * KMH, v * KMH))
                 labels.append(f"{v} km/h, leader {slower} km/h slower at {headway:g} s")
-    return _family("cut_in", "a slower car cuts in at 0.5-1.0 s headway: follower 60-120 km/h, the new leader "
+    return make_family("cut_in", "a slower car cuts in at 0.5-1.0 s headway: follower 60-120 km/h, the new leader "
                    "10-30 km/h slower", mats, labels, apart=True)
 
 
@@ -268,7 +242,7 @@ def started_unsafe(family: Family, envelope: EnvelopeConfig = EnvelopeConfig()) 
 def score_runs(traj: Trajectories, family: Family, envelope: EnvelopeConfig = EnvelopeConfig()) -> dict[str, Any]:
     """Collisions (split by safe and unsafe start), the smallest gap and TTC, the hardest braking
     commanded, the peak |jerk| of the realised acceleration (from the speed trace, as
-    ``runtime.metrics``), and how often the envelope acted (None: it was off)."""
+    ``runtime.scoring.metrics``), and how often the envelope acted (None: it was off)."""
     n, width = traj.spacing_m.shape
     cols = np.arange(width)[None, :]
     valid = cols < traj.lengths[:, None]

@@ -43,8 +43,8 @@ from typing import Any
 import numpy as np
 
 from interfaces.pil.firmware import section_sizes
-from runtime.atomic import write_json_atomic
-from runtime.output_paths import check_outputs
+from runtime.common.atomic import write_json_atomic
+from runtime.common.output_paths import check_outputs
 
 STRICT_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-ffp-contract=off")
 M4_CC = "arm-none-eabi-gcc"

@@ -1,8 +1,8 @@
 """`cf-bench can-attacks`: hostile inputs (stale, replayed, flooded, forged frames) against the CAN source.
 
-Each attack is played on python-can's virtual bus against ``interfaces.can_source.CanSource``
+Each attack is played on python-can's virtual bus against ``interfaces.can.source.CanSource``
 as it is installed. The attacker packs its frames itself, from the DBC with cantools and the
-CRC of ``interfaces.can_codec.frame_crc`` (what someone who knows the bus description can
+CRC of ``interfaces.can.codec.frame_crc`` (what someone who knows the bus description can
 do), and uses nothing else of this project, so the same script shows the behaviour of any
 version: run it with an older checkout first on ``PYTHONPATH`` to see the "before".
 
@@ -44,9 +44,9 @@ from typing import Any
 import can
 import cantools
 
-from interfaces import can_codec
-from interfaces.can_source import CanSource
-from runtime.atomic import write_json_atomic
+from interfaces.can import codec as can_codec
+from interfaces.can.source import CanSource
+from runtime.common.atomic import write_json_atomic
 
 _channels = itertools.count()
 DB = cantools.database.load_file(str(can_codec.DBC_PATH))
@@ -128,7 +128,7 @@ def impossible_loss() -> dict[str, Any]:
 
 
 def thread_flood(rate_hz: float = 20000.0, periods: int = 40) -> dict[str, Any]:
-    from interfaces.vehicle_sim import VehicleSim
+    from interfaces.can.vehicle_sim import VehicleSim
     from runtime.controllers import make_controller
     from runtime.loop import Loop
     from runtime.scenarios import SCENARIOS
@@ -226,7 +226,7 @@ def piggyback_client(bus: can.BusABC, stop: threading.Event, forged: list[int] |
 
 
 def _piggyback_run(key: bytes | None, periods: int = 60) -> dict[str, Any]:
-    from interfaces.vehicle_sim import VehicleSim
+    from interfaces.can.vehicle_sim import VehicleSim
     from runtime.contracts import Command
     from runtime.scenarios import SCENARIOS
 
@@ -234,7 +234,7 @@ def _piggyback_run(key: bytes | None, periods: int = 60) -> dict[str, Any]:
     extra: dict[str, Any] = {}
     if key is not None:
         try:
-            from interfaces.can_secoc import SecOC
+            from interfaces.can.secoc import SecOC
         except ImportError:
             return {"old_data_fresh": False, "authentication": "not in this version"}
         extra = {"secoc": SecOC(key)}

@@ -19,7 +19,7 @@ import argparse
 import importlib
 import sys
 
-from runtime.command_main import run_command
+from runtime.common.command_main import run_command
 
 SUBCOMMANDS = {
     "train": ("train.bench.training", "population DDPG trainer at K = 1, 16, 64 vs Stable-Baselines3, env steps per second"),
@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.parse_args(argv[:1])
         return 2
     module = importlib.import_module(SUBCOMMANDS[argv[0]][0])
-    # each benchmark checks its --json first (runtime.output_paths); here: SIGTERM/SIGHUP like Ctrl-C, and an
+    # each benchmark checks its --json first (runtime.common.output_paths); here: SIGTERM/SIGHUP like Ctrl-C, and an
     # unwritable output or a full disk as one line with status 2
     return run_command(f"cf-bench {argv[0]}", lambda: module.main(argv[1:]))
 

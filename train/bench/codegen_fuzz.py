@@ -6,7 +6,7 @@ Hypothesis writes arbitrary strings (and pieces of C: comment ends, trigraphs, l
 quotes, full-width digits) into every metadata key of the shipped model, or removes keys,
 then generates C from it. Each outcome must be one of two: a refusal (``CodegenError``, which
 cf-export prints as one line with exit 2), or C whose tokens outside comments and literals
-(``runtime.c_tokens.shape``) equal those of the clean model's C, and a manifest that matches
+(``runtime.controllers.c_tokens.shape``) equal those of the clean model's C, and a manifest that matches
 it. Anything else (another exception, C of another shape) is a finding, printed with the
 example that shows it. tests/test_codegen_hostile.py runs the same property on a few hundred
 examples; this runs as many as asked.
@@ -22,9 +22,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from runtime.atomic import write_json_atomic
-from runtime.c_tokens import shape
-from runtime.output_paths import check_outputs
+from runtime.common.atomic import write_json_atomic
+from runtime.controllers.c_tokens import shape
+from runtime.common.output_paths import check_outputs
 from train.export import codegen_c
 
 FRAGMENTS = ("*/", "/*", "//", "\n", "\r", "??/", "??=", "??<", "\\", '"', "'", "#", "#define X 1", "}", "{",

@@ -24,10 +24,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from runtime.assets_path import asset_path
-from runtime.atomic import write_json_atomic
+from runtime.common.assets_path import asset_path
+from runtime.common.atomic import write_json_atomic
 from runtime.controllers.c_policy import source_files
-from runtime.output_paths import check_outputs
+from runtime.common.output_paths import check_outputs
 
 CLANG = "clang"
 FUZZ_TARGET = "fuzz_step.c"

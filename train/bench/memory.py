@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from runtime.atomic import write_json_atomic
-from runtime.output_paths import check_outputs
+from runtime.common.atomic import write_json_atomic
+from runtime.common.output_paths import check_outputs
 from runtime.constants import DT_S
 
 GOAL_BYTES = 1 << 30

@@ -67,16 +67,16 @@ class Target:
 
 
 MODULES = {
-    "envelope": Target("runtime.envelope", (), ("tests/test_envelope.py",)),
-    "supervisor": Target("runtime.supervisor", (), ("tests/test_supervisor.py", "tests/test_cruise.py",
+    "envelope": Target("runtime.safety.envelope", (), ("tests/test_envelope.py",)),
+    "supervisor": Target("runtime.safety.supervisor", (), ("tests/test_supervisor.py", "tests/test_cruise.py",
                                                     "tests/test_driver.py")),
     # the receiver: the checks of one message's frames (SecOC's among them), and the node's receive loop
-    "can_receiver": Target("interfaces.can_codec", ("RxChecker", "RxCounts", "RxResult"),
+    "can_receiver": Target("interfaces.can.codec", ("RxChecker", "RxCounts", "RxResult"),
                            ("tests/test_can_codec.py", "tests/test_can_source.py", "tests/test_can_secoc.py")),
-    "can_endpoint": Target("interfaces.can_endpoint", ("CanEndpoint", "Received"),
+    "can_endpoint": Target("interfaces.can.endpoint", ("CanEndpoint", "Received"),
                            ("tests/test_can_source.py",)),
     "kinematics": Target("runtime.kinematics", (), ("tests/test_kinematics.py",)),
-    "reward": Target("runtime.reward", (), ("tests/test_reward.py",)),
+    "reward": Target("runtime.scoring.reward", (), ("tests/test_reward.py",)),
 }
 """What ``--module`` names; each mutant of a module runs its tests here."""
 
@@ -526,7 +526,7 @@ def main(argv: list[str] | None = None) -> int:
             or args.jobs < 1):
         print("cf-bench mutation: error: --max-mutants and --jobs must be >= 1, --timeout-s > 0", file=sys.stderr)
         return 2
-    from runtime.output_paths import check_outputs
+    from runtime.common.output_paths import check_outputs
 
     check_outputs({"--json": args.json})
     if args.list:
@@ -553,7 +553,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"SURVIVED: {path}:{row['line']}: {row['where']}: {row['code']}  [{row['change']}{unrun}]")
     print(f"unexplained survivors: {r['unexplained_survivors']}")
     if args.json:
-        from runtime.atomic import write_text_atomic
+        from runtime.common.atomic import write_text_atomic
 
         write_text_atomic(args.json, json.dumps(r, indent=1) + "\n")
     return 0

@@ -4,10 +4,10 @@
     cf-bench quality --checkpoints runs/pop/agents/*/best.pt --json runs/bench_quality.json
 
 On the test split (scored as `cf-eval` scores it: ``runtime.simulation.rollout`` and
-``runtime.metrics.score``, each model with its personality's reward and target gap), every
-candidate is held to its bar (``runtime.quality``: the default bar for the paper's reward,
+``runtime.scoring.metrics.score``, each model with its personality's reward and target gap), every
+candidate is held to its bar (``runtime.scoring.quality``: the default bar for the paper's reward,
 the personality bar otherwise). The goal: the best default model meets ``GOAL_BAR`` and
-dominates (``runtime.quality.dominates``) every classical controller of `cf-eval` at once;
+dominates (``runtime.scoring.quality.dominates``) every classical controller of `cf-eval` at once;
 for each classical controller the metrics on which the model loses are listed.
 """
 
@@ -18,8 +18,8 @@ import json
 import sys
 from pathlib import Path
 
-from runtime.atomic import write_text_atomic
-from runtime.quality import DOMINANCE, GOAL_BAR, bar_for, dominates
+from runtime.common.atomic import write_text_atomic
+from runtime.scoring.quality import DOMINANCE, GOAL_BAR, bar_for, dominates
 
 CLASSICAL = ("idm", "idm-calibrated", "acc", "mpc")
 
@@ -43,7 +43,7 @@ def _candidates(args) -> dict[str, tuple[object, str]]:
 def shipped_models() -> dict[str, Path]:
     """personality -> the shipped ONNX model of it (the default model is the paper's reward)."""
     from runtime.controllers.onnx_policy import personality_model_path
-    from runtime.reward import PERSONALITIES
+    from runtime.scoring.reward import PERSONALITIES
 
     files = {p: personality_model_path(p) for p in PERSONALITIES}
     return {p: f for p, f in files.items() if f.is_file()}
@@ -67,8 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     from runtime.data.events import EventSet
     from runtime.data.ngsim import require_event_files
     from runtime.data.split import split_for
-    from runtime.metrics import score
-    from runtime.reward import personality_reward, scoring_target_gap_s
+    from runtime.scoring.metrics import score
+    from runtime.scoring.reward import personality_reward, scoring_target_gap_s
     from runtime.simulation import Trajectories, rollout
     from train.rl.checkpoint import CheckpointError
     from train.evaluation.evaluate import evaluate

@@ -30,8 +30,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from runtime.atomic import write_json_atomic
-from runtime.output_paths import check_outputs
+from runtime.common.atomic import write_json_atomic
+from runtime.common.output_paths import check_outputs
 
 TARGETS = {"period_jitter_p99_ms": 1.0, "compute_p99_ms": 1.0, "overruns": 0}
 
@@ -64,8 +64,8 @@ def stress(n: int) -> Iterator[None]:
 
 
 def bench_realtime(seconds: float, controller_name: str, rrd: Path, events: list) -> dict[str, Any]:
-    from interfaces.can_source import CanSource
-    from interfaces.vehicle_sim import VehicleSim
+    from interfaces.can.source import CanSource
+    from interfaces.can.vehicle_sim import VehicleSim
     from runtime.controllers import make_controller
     from runtime.loop import Loop
     from runtime.rerun_log import RerunLog, RerunOptions

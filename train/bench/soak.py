@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from runtime.atomic import write_json_atomic
+from runtime.common.atomic import write_json_atomic
 
 DAY_STEPS = 864_000
 """24 h at 10 Hz."""
@@ -46,8 +46,8 @@ def soak(steps: int, controller_name: str, warmup: int, sample_every: int, rrd: 
          progress: bool = True) -> dict[str, Any]:
     from tqdm import tqdm
 
-    from interfaces.can_source import CanSource
-    from interfaces.vehicle_sim import VehicleSim
+    from interfaces.can.source import CanSource
+    from interfaces.can.vehicle_sim import VehicleSim
     from runtime.controllers import make_controller
     from runtime.data.selection import choose_events
     from runtime.loop import Loop

@@ -26,8 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from runtime.atomic import write_text_atomic
-from runtime.output_paths import check_outputs
+from runtime.common.atomic import write_text_atomic
+from runtime.common.output_paths import check_outputs
 
 POPULATIONS = (1, 16, 64)
 

@@ -12,7 +12,7 @@
   spacing counts as 0) for the rest of the event, so a collision cannot shorten the
   error sum.
 * ``acc``: the time gap, standstill gap and the two gains of the linear ACC
-  (``runtime.controllers.acc``) that maximise the paper's mean step reward (``runtime.metrics.score``)
+  (``runtime.controllers.acc``) that maximise the paper's mean step reward (``runtime.scoring.metrics.score``)
   on the training split, each colliding event costing 1 (more than the whole reward gap
   between the textbook and the tuned gains), so the optimum is collision-free.
 
@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 from scipy import optimize
 
-from runtime.atomic import write_json_atomic
+from runtime.common.atomic import write_json_atomic
 from runtime.contracts import Controller
 from runtime.controllers.acc import ACC_TUNED_FILE, AccController, AccParams
 from runtime.controllers.idm import IdmController, IdmParams
@@ -47,7 +47,7 @@ from runtime.controllers.mpc import MPC_TUNED_FILE, MpcController, MpcParams
 from runtime.data.events import Event, EventDataError, EventSet, load_events
 from runtime.data.ngsim import require_event_files
 from runtime.data.split import load_split, split_for
-from runtime.metrics import score
+from runtime.scoring.metrics import score
 from runtime.simulation import Trajectories, rollout
 
 ASSETS_DIR = Path(__file__).resolve().parents[2] / "runtime" / "assets"

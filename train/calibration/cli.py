@@ -4,7 +4,7 @@ The paper takes its reward constants from the NGSIM data (section "Features for 
 function"): the TTC threshold is the 10th percentile of TTC (Fig. "ttc": 7 s) and the
 headway feature is a lognormal fitted to the time headways (mu 0.4226, sigma 0.4365).
 This command measures both on the given events and scores the human drivers with the
-same metric code (``runtime.metrics``) that later scores every controller.
+same metric code (``runtime.scoring.metrics``) that later scores every controller.
 
     cf-calibrate                                  # the NGSIM files in data/ngsim
     cf-calibrate --events my.parquet --json runs/calibration.json
@@ -28,14 +28,14 @@ from typing import Any
 import numpy as np
 
 from runtime import constants as C
-from runtime.atomic import write_json_atomic
-from runtime.command_main import run_command
+from runtime.common.atomic import write_json_atomic
+from runtime.common.command_main import run_command
 from runtime.data.events import EventDataError, EventSet, load_events
 from runtime.data.ngsim import require_event_files
 from runtime.data.split import load_split
-from runtime.metrics import score
-from runtime.output_paths import check_outputs
-from runtime.reward import RewardConfig, time_headway_s, time_to_collision_s
+from runtime.scoring.metrics import score
+from runtime.common.output_paths import check_outputs
+from runtime.scoring.reward import RewardConfig, time_headway_s, time_to_collision_s
 from runtime.simulation import Trajectories
 
 TTC_PERCENTILE = 10.0
@@ -182,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--write-config", type=Path, metavar="OUT.json",
                    help="write the measured constants as a reward config JSON (RewardConfig fields: ttc_threshold_s, "
                    "headway_mu, headway_sigma, and the paper's values for the rest); load it with "
-                   "runtime.reward.RewardConfig.from_json")
+                   "runtime.scoring.reward.RewardConfig.from_json")
     return p
 
 

@@ -6,7 +6,7 @@
 Every controller drives every event closed loop through ``runtime.simulation.rollout``
 (the training kinematics, all events at once, deterministic), under the runtime's safety
 envelope (``--envelope on``, the default; ``--envelope off`` scores the controllers alone),
-and is scored by ``runtime.metrics.score``, the module that also scores the humans (their
+and is scored by ``runtime.scoring.metrics.score``, the module that also scores the humans (their
 recorded trajectories, ``Trajectories.human``). The JSON holds exactly
 ``{"events": N, "envelope": {...}, "plant": {...}, "controllers": {name: {METRIC: value}}}``
 with the keys of ``EVAL_KEYS``; the report adds the paper's numbers beside ours, says where the learned
@@ -14,7 +14,7 @@ controller beats the classical ones and where it does not, and the MPC's solve t
 
 Errors (unreadable events, a model that does not load or fit, a bad option, an output
 that cannot be written: checked before the rollouts) print one line on stderr and exit
-with status 2; SIGTERM and SIGHUP stop it like Ctrl-C (``runtime.command_main``).
+with status 2; SIGTERM and SIGHUP stop it like Ctrl-C (``runtime.common.command_main``).
 """
 
 
@@ -24,17 +24,19 @@ import argparse
 import sys
 from pathlib import Path
 
-from runtime.atomic import write_json_atomic
-from runtime.command_main import run_command
+from runtime.common.atomic import write_json_atomic
+from runtime.common.command_main import UsageError, run_command
 from runtime.controllers.onnx_policy import personality_model_path
 from runtime.data.events import EventDataError, EventSet, load_events
 from runtime.data.ngsim import DATA_DIR_ENV, default_event_files, require_event_files
-from runtime.output_paths import check_outputs
+from runtime.common.output_paths import check_outputs
 from runtime.data.split import load_split, split_for
-from runtime.envelope import add_envelope_arguments, envelope_from_args
+from runtime.safety.envelope import add_envelope_arguments, envelope_from_args
 from runtime.plant import add_plant_arguments, plant_from_args
-from runtime.reward import PERSONALITY_TARGET_GAP_S, personality_gaps_text
-from train.evaluation.evaluate import DEFAULT_CONTROLLERS, PROG, CliError, evaluate, mpc_single_event_times_s, parse_controllers
+from runtime.scoring.reward import PERSONALITY_TARGET_GAP_S, personality_gaps_text
+from train.evaluation.evaluate import DEFAULT_CONTROLLERS, HUMAN, evaluate, mpc_single_event_times_s
+
+PROG = "cf-eval"
 from train.evaluation.report import num, pct, best_classical, write_report
 
 
@@ -71,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", type=Path, metavar="runs/NAME",
                    help="a training run folder; its metrics.csv gives the reward-curve figure (needs --figures)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_envelope_arguments(p.add_argument_group("safety envelope (runtime.envelope; the supervisor's rule)"))
+    add_envelope_arguments(p.add_argument_group("safety envelope (runtime.safety.envelope; the supervisor's rule)"))
     add_plant_arguments(p.add_argument_group("simulated car (runtime.plant; the defaults are the paper's ideal plant)"))
     return p
 
@@ -80,7 +82,7 @@ def _load(args) -> tuple[EventSet, str]:
     files = args.events or require_event_files()
     for f in files:
         if not Path(f).is_file():
-            raise CliError(f"--events: {f}: no such file")
+            raise UsageError(f"--events: {f}: no such file")
     events = load_events(files)
     split = args.split or ("all" if args.events else "test")
     if split == "all":
@@ -91,7 +93,7 @@ def _load(args) -> tuple[EventSet, str]:
               f"(seed 0) of them", file=sys.stderr)
     _, test = s.apply(events)
     if len(test) == 0:
-        raise CliError("--split test: no test events in these files")
+        raise UsageError("--split test: no test events in these files")
     return test, f"test split {s.sha256[:12]}"
 
 
@@ -110,27 +112,42 @@ def _check_outputs(args, controllers: list[str]) -> None:
                           "--split-file": args.split_file, "--run-dir": metrics})
 
 
+def parse_controllers(text: str) -> list[str]:
+    from runtime.controllers import available_controllers
+
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise UsageError("--controllers: give at least one name")
+    known = set(available_controllers()) | {HUMAN}
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise UsageError(f"--controllers: unknown {', '.join(unknown)}; available: {', '.join(sorted(known))}")
+    if len(set(names)) != len(names):
+        raise UsageError("--controllers: a name is given twice")
+    return names
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     command = "cf-eval " + " ".join(argv if argv is not None else sys.argv[1:])
     # ValueError: e.g. a run folder without a usable metrics.csv
-    return run_command(PROG, lambda: _main(args, command), errors=(CliError, EventDataError, ValueError))
+    return run_command(PROG, lambda: _main(args, command), errors=(EventDataError, ValueError))
 
 
 def _main(args, command: str) -> int:
     controllers = parse_controllers(args.controllers)
     if args.model is not None:
         if "ddpg" not in controllers:
-            raise CliError("--model is the 'ddpg' controller's model, but ddpg is not in --controllers")
+            raise UsageError("--model is the 'ddpg' controller's model, but ddpg is not in --controllers")
         if not args.model.is_file():
-            raise CliError(f"--model: {args.model}: no such file")
+            raise UsageError(f"--model: {args.model}: no such file")
     if args.run_dir is not None and args.figures is None:
-        raise CliError("--run-dir draws the reward curve, which needs --figures DIR")
+        raise UsageError("--run-dir draws the reward curve, which needs --figures DIR")
     try:
         envelope, plant = envelope_from_args(args), plant_from_args(args)
     except ValueError as exc:
-        raise CliError(str(exc)) from None
+        raise UsageError(str(exc)) from None
     _check_outputs(args, controllers)
     events, split_desc = _load(args)
     model = args.model

@@ -2,8 +2,8 @@
 
 Every controller drives every event closed loop through ``runtime.simulation.rollout``
 (the training kinematics, all events at once, deterministic), under the runtime's safety
-envelope unless it is off (``runtime.envelope``; the same rule as the supervisor's), and is
-scored by ``runtime.metrics.score``, the module that also scores the humans (their recorded
+envelope unless it is off (``runtime.safety.envelope``; the same rule as the supervisor's), and is
+scored by ``runtime.scoring.metrics.score``, the module that also scores the humans (their recorded
 trajectories, ``Trajectories.human``). ``Evaluation.as_json`` is exactly
 ``{"events": N, "envelope": {...}, "plant": {...}, "controllers": {name: {METRIC: value}}}``
 with the keys of ``EVAL_KEYS`` per controller.
@@ -21,13 +21,14 @@ import numpy as np
 
 from runtime.contracts import Controller, ControllerBase
 from runtime.data.events import EventSet
-from runtime.envelope import EnvelopeConfig, envelope_summary
-from runtime.metrics import TARGET_GAP_KEYS, score
+from runtime.safety.envelope import EnvelopeConfig, envelope_summary
+from runtime.scoring.metrics import TARGET_GAP_KEYS, score
 from runtime.plant import PlantConfig
-from runtime.reward import RewardConfig, personality_reward, scoring_target_gap_s
+from runtime.scoring.reward import RewardConfig, personality_reward, scoring_target_gap_s
 from runtime.simulation import Trajectories, rollout
 
-PROG = "cf-eval"
+PROGRESS_LABEL = "eval"
+"""The progress bar's label."""
 HUMAN = "human"
 DEFAULT_CONTROLLERS = ("ddpg", "idm", "idm-calibrated", "acc", "mpc", HUMAN)
 CLASSICAL = ("idm", "idm-calibrated", "acc", "mpc")
@@ -36,15 +37,15 @@ EVAL_KEYS: tuple[str, ...] = (
     "headway_median_s", "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio",
     "spacing_rmse_m", "envelope_intervention_share",
 )
-"""The metric keys of the JSON, per controller (scripts read them; runtime.metrics defines them, but
+"""The metric keys of the JSON, per controller (scripts read them; runtime.scoring.metrics defines them, but
 ``envelope_intervention_share``: the share of steps in which the safety envelope changed the command;
-null for the humans and with the envelope off); with a personality, ``runtime.metrics.TARGET_GAP_KEYS``
+null for the humans and with the envelope off); with a personality, ``runtime.scoring.metrics.TARGET_GAP_KEYS``
 follow."""
 
 
-class CliError(Exception):
-    """Bad input found while evaluating (an unknown controller, a model that does not load or
-    fit); ``cf-eval`` prints it as one line."""
+class EvaluationError(ValueError):
+    """A controller that cannot be evaluated (an unknown name, a model that does not load or does
+    not fit the events); the commands print it as one line."""
 
 
 class StepProgress(ControllerBase):
@@ -91,23 +92,8 @@ def _finite(x):
     return x
 
 
-def parse_controllers(text: str) -> list[str]:
-    from runtime.controllers import available_controllers
-
-    names = [n.strip() for n in text.split(",") if n.strip()]
-    if not names:
-        raise CliError("--controllers: give at least one name")
-    known = set(available_controllers()) | {HUMAN}
-    unknown = [n for n in names if n not in known]
-    if unknown:
-        raise CliError(f"--controllers: unknown {', '.join(unknown)}; available: {', '.join(sorted(known))}")
-    if len(set(names)) != len(names):
-        raise CliError("--controllers: a name is given twice")
-    return names
-
-
 def make(name: str, model_path: Path | None) -> Controller:
-    """A controller by registry name; a model that does not load becomes a CliError."""
+    """A controller by registry name; a model that does not load becomes an EvaluationError."""
     from runtime.controllers import make_controller
 
     try:
@@ -115,9 +101,9 @@ def make(name: str, model_path: Path | None) -> Controller:
     except FileNotFoundError as exc:
         hint = " (no shipped model yet? pass --model FILE.onnx or leave ddpg out of --controllers)" if name == "ddpg" \
             else ""
-        raise CliError(f"{name}: {exc}{hint}") from None
+        raise EvaluationError(f"{name}: {exc}{hint}") from None
     except (ValueError, OSError) as exc:
-        raise CliError(f"{name}: {exc}") from None
+        raise EvaluationError(f"{name}: {exc}") from None
 
 
 def intervention_share(traj: Trajectories) -> float | None:
@@ -142,18 +128,18 @@ def evaluate(events: EventSet, controllers: Sequence[str], model_path: Path | No
     gap = scoring_target_gap_s(personality)
     steps_each = int(max(e.steps for e in ev)) - 1
     built = {name: make(name, model_path) for name in controllers if name != HUMAN}  # fail before any work
-    with tqdm(total=steps_each * len(built), desc=PROG, unit="step", disable=not progress, leave=False) as bar:
+    with tqdm(total=steps_each * len(built), desc=PROGRESS_LABEL, unit="step", disable=not progress, leave=False) as bar:
         for name in controllers:
             t0 = time.perf_counter()
             if name == HUMAN:
                 traj = human
             else:
-                bar.set_description(f"{PROG} {name}")
+                bar.set_description(f"{PROGRESS_LABEL} {name}")
                 ctrl = built[name]
                 try:
                     traj = rollout(StepProgress(ctrl, bar), ev, envelope=envelope, plant=plant)
                 except ValueError as exc:  # e.g. an ONNX model whose input does not fit
-                    raise CliError(f"{name}: the controller failed on these events: {exc}") from None
+                    raise EvaluationError(f"{name}: the controller failed on these events: {exc}") from None
                 out.mpc_solve_s = list(getattr(ctrl, "solve_times_s", [])) or out.mpc_solve_s
                 bar.update(steps_each * (list(built).index(name) + 1) - bar.n)
             out.trajectories[name] = traj

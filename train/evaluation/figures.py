@@ -6,17 +6,16 @@
 * ``example_events.png``: two events, speed, spacing, acceleration and jerk against time for
   the human, DDPG and the best classical controller (Fig. jerkdemo).
 * ``reward_curve.png``: mean step reward per training episode, from a run's metrics.csv
-  (a line per agent of a population)
-  (Fig. train); the trainer draws the same figure into its run folder after every episode.
+  (a line per agent of a population) (Fig. train): the learner's own figure
+  (``train.rl.reward_curve``), which the trainer draws into its run folder after every episode.
 
 Every quantity comes from the same trajectories the metrics are computed from
-(``runtime.metrics``): headway S / v, a = dv/dt and jerk = da/dt of the realised speed.
+(``runtime.scoring.metrics``): headway S / v, a = dv/dt and jerk = da/dt of the realised speed.
 Files are written atomically (temp file, then rename).
 """
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -26,9 +25,10 @@ from train.plotting import COLORS, HUMAN, save_figure  # first: matplotlib's Agg
 import matplotlib.pyplot as plt  # noqa: E402
 
 from runtime import constants as C  # noqa: E402
-from runtime.metrics import min_ttc_per_event_s  # noqa: E402
-from runtime.reward import time_headway_s  # noqa: E402
+from runtime.scoring.metrics import min_ttc_per_event_s  # noqa: E402
+from runtime.scoring.reward import time_headway_s  # noqa: E402
 from runtime.simulation import Trajectories  # noqa: E402
+from train.rl.reward_curve import plot_reward_curve  # noqa: E402
 
 TTC_AXIS_MAX_S = 30.0
 HEADWAY_BINS_S = np.linspace(0.0, 6.0, 61)
@@ -154,71 +154,6 @@ def plot_example_events(trajs: Mapping[str, Trajectories], events: Sequence[int]
             axes[r, c].set_ylabel(name, fontsize=8)
             axes[r, c].grid(alpha=0.3)
     axes[0, 0].legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    return save_figure(fig, path)
-
-
-def read_metrics_csv(run_dir: Path) -> list[dict[str, float]]:
-    """Rows of a training run's metrics.csv (numbers parsed, the agent name kept; empty cells dropped)."""
-    path = Path(run_dir) / "metrics.csv"
-    try:
-        with open(path, newline="", encoding="utf-8") as fh:
-            raw = list(csv.DictReader(fh))
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read the run's metrics ({exc.strerror or exc})") from None
-    rows = []
-    for r in raw:
-        row = {}
-        for k, v in r.items():
-            try:
-                row[k] = float(v)
-            except (TypeError, ValueError):
-                if v in ("True", "False"):  # the trainer's "best" flag
-                    row[k] = float(v == "True")
-                elif k == "agent":  # a population's agent name
-                    row[k] = v
-        rows.append(row)
-    if not rows or "episode" not in rows[0] or not any(k.endswith("mean_step_reward") for k in rows[0]):
-        raise ValueError(f"{path}: needs an 'episode' column and at least one '*mean_step_reward' column")
-    return rows
-
-
-def plot_reward_curve(run_dir: Path, path: Path) -> Path:
-    """The reward curve of a finished run, from its metrics.csv."""
-    return plot_reward_curve_rows(read_metrics_csv(run_dir), path)
-
-
-def plot_reward_curve_rows(rows: Sequence[Mapping[str, float]], path: Path) -> Path:
-    """Mean step reward against training episode, from metrics rows (read back from
-    metrics.csv, or the trainer's own while it runs): a line per agent of a population
-    (validation reward), with the exploring policy's reward for a single agent; runs of the
-    first version (train and test columns) keep their two lines."""
-    agents = list(dict.fromkeys(str(r.get("agent", "")) for r in rows))
-    evals = max((r.get("eval", 1.0) for r in rows), default=1.0) or 1.0
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
-    series = (("explore_mean_step_reward", "training (with noise)", {"color": "0.6", "lw": 1}),
-              ("train_mean_step_reward", "training events", {"marker": "."}),
-              ("val_mean_step_reward", "validation events", {"marker": "."}),
-              ("test_mean_step_reward", "testing events", {"marker": "."}))
-    for i, agent in enumerate(agents):
-        own = [r for r in rows if str(r.get("agent", "")) == agent]
-        x = np.array([r["episode"] - 1 + r.get("eval", evals) / evals for r in own])
-        for key, label, style in series if len(agents) == 1 else series[2:3]:
-            y = np.array([r.get(key, np.nan) for r in own], dtype=float)
-            if np.isfinite(y).sum() > 1:
-                style = style if len(agents) == 1 else {"color": f"C{i % 10}", "lw": 1}
-                ax.plot(x, y, label=label if len(agents) == 1 else (agent if len(agents) <= 12 else None), **style)
-        key = "val_mean_step_reward" if any("val_mean_step_reward" in r for r in own) else "test_mean_step_reward"
-        best = [(xi, r[key]) for xi, r in zip(x, own) if r.get("best") and key in r]
-        if best:
-            ax.plot(*best[-1], marker="*", ms=10, color="C3", ls="none",
-                    label="selected model" if i == 0 else None)
-    ax.axhline(C.PAPER_DDPG_STEP_REWARD, color="C3", ls="--", lw=1,
-               label=f"paper, converged (~{C.PAPER_DDPG_STEP_REWARD:g})")
-    ax.set_xlabel("training episode")
-    ax.set_ylabel("average step reward")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=7, ncol=2 if len(agents) > 6 else 1)
     fig.tight_layout()
     return save_figure(fig, path)
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime import constants as C
-from runtime.atomic import write_text_atomic
+from runtime.common.atomic import write_text_atomic
 from train.evaluation.evaluate import CLASSICAL, HUMAN, Evaluation
 
 # metric -> +1 when higher is better, -1 when lower is better (what "beats" means)
@@ -97,13 +97,13 @@ def write_report(path: Path, ev: Evaluation, command: str, split_desc: str, figu
     lines = [f"# Evaluation: {len(ev.events)} events ({split_desc})", "", f"Command: `{command}`", ""]
     if "ddpg" in m:
         from runtime.controllers.onnx_policy import default_model_path
-        from runtime.atomic import sha256_file
+        from runtime.common.atomic import sha256_file
 
         model = Path(model_path) if model_path else default_model_path()
         digest = sha256_file(model)
         lines += [f"DDPG model: `{model.name}` (sha256 `{digest[:16]}...`).", ""]
     lines += ["Every controller drove every event closed loop (`runtime.simulation.rollout`, the training "
-              "kinematics) and was scored by `runtime.metrics.score`, like the human drivers' recorded trajectories.",
+              "kinematics) and was scored by `runtime.scoring.metrics.score`, like the human drivers' recorded trajectories.",
               "",
               "| controller | events | steps | collisions | min TTC < 5 s | headway 1-2 s | headway p1 (s) | "
               "headway p99 (s) | abs jerk p99 (m/s^3) | mean step reward | speed ratio | spacing RMSE (m) | wall (s) |",
@@ -118,7 +118,7 @@ def write_report(path: Path, ev: Evaluation, command: str, split_desc: str, figu
     if ev.envelope.enabled:
         shares = ", ".join(f"{k} {pct(x['envelope_intervention_share'], 2)}" for k, x in m.items()
                            if x.get("envelope_intervention_share") is not None)
-        lines += ["", f"Under the runtime's safety envelope (`runtime.envelope`, RSS safe distance; `--envelope off` "
+        lines += ["", f"Under the runtime's safety envelope (`runtime.safety.envelope`, RSS safe distance; `--envelope off` "
                   f"scores the controllers alone). Steps in which it changed the command: {shares}."]
     else:
         lines += ["", "Without the safety envelope (`--envelope off`): the controllers alone."]

@@ -21,7 +21,7 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
-from runtime.assets_path import asset_path
+from runtime.common.assets_path import asset_path
 from runtime.controllers.c_policy import source_files
 
 CPPCHECK = "cppcheck"

@@ -15,8 +15,8 @@ CARD_KEYS = ("collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "head
 
 
 def _bar_cells(personality: str) -> dict[str, str]:
-    """The model's quality bar (runtime/quality.py: its one home), by the metric it bounds."""
-    from runtime.quality import bar_for
+    """The model's quality bar (runtime/scoring/quality.py: its one home), by the metric it bounds."""
+    from runtime.scoring.quality import bar_for
 
     cells = {b.metric: b.text() for b in bar_for(personality).bounds}
     if "headway_median_offset_s" in cells:  # |median - target| <= 0.1 s, shown on the median's row
@@ -85,7 +85,7 @@ def model_card(meta: dict[str, str], export_command: str, placeholder: str | Non
         n = tm.get("events", "")
         personality = str((j.get("training_config") or {}).get("personality", "paper"))
         bar = _bar_cells(personality)
-        lines += [f"## Test split ({n} events), closed loop, `runtime.metrics.score`"
+        lines += [f"## Test split ({n} events), closed loop, `runtime.scoring.metrics.score`"
                   + ("" if personality == "paper" else f", scored for the {personality} personality"), "",
                   "| metric | this model | human drivers | quality bar | paper |", "|---|---|---|---|---|"]
         for k in (k for k in CARD_KEYS if k in tm):

@@ -5,10 +5,10 @@
 
 The weights come from the model's initializers (``ActorWeights.from_onnx``), the period
 and bounds from its metadata, the supervisor's thresholds from
-``runtime.supervisor.SupervisorConfig()`` and the safety envelope's numbers from
-``runtime.envelope.envelope_params`` of its ``envelope`` (so they cannot drift from the
+``runtime.safety.supervisor.SupervisorConfig()`` and the safety envelope's numbers from
+``runtime.safety.envelope.envelope_params`` of its ``envelope`` (so they cannot drift from the
 Python supervisor: a config field without a C counterpart is a ``CodegenError`` naming it),
-the fault names from the sources (``interfaces.can_codec``, ``interfaces.can_endpoint``,
+the fault names from the sources (``interfaces.can.codec``, ``interfaces.can.endpoint``,
 ``runtime.contracts``). The templates beside this module (``templates/*.in``) hold the C;
 this module only fills them, deterministically: the same model gives the same bytes, and
 the header states the model's sha256.
@@ -40,15 +40,15 @@ from string import Template
 
 import numpy as np
 
-from interfaces.can_codec import FAULT_OF_STATUS
-from interfaces.can_endpoint import BUS_FAULT, OVERLOAD_FAULT
+from interfaces.can.codec import FAULT_OF_STATUS
+from interfaces.can.endpoint import BUS_FAULT, OVERLOAD_FAULT
 from runtime import constants as C
-from runtime.atomic import write_text_atomic
+from runtime.common.atomic import write_text_atomic
 from runtime.control_period import PeriodError, dt_text, parse_dt_s
 from runtime.contracts import SOURCE_ERROR_FAULT
-from runtime.envelope import REASONS as ENVELOPE_REASONS
-from runtime.envelope import EnvelopeConfig, EnvelopeParams, envelope_params
-from runtime.supervisor import SupervisorConfig
+from runtime.safety.envelope import REASONS as ENVELOPE_REASONS
+from runtime.safety.envelope import EnvelopeConfig, EnvelopeParams, envelope_params
+from runtime.safety.supervisor import SupervisorConfig
 from train.export.weights import ActorWeights, WeightsError
 
 HEADER = "cf_controller.h"
@@ -79,8 +79,8 @@ C_IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,62}")
 FAULT_NAMES: tuple[str, ...] = tuple(dict.fromkeys([*FAULT_OF_STATUS.values(), BUS_FAULT, OVERLOAD_FAULT,
                                                     SOURCE_ERROR_FAULT]))
 """``SensorReading.fault`` names the sources write, taken from where they are defined: the CAN
-receiver's frame verdicts (interfaces.can_codec.FAULT_OF_STATUS: crc, dlc, counter, range,
-stale_age, replayed, impossible_loss), its period verdicts (interfaces.can_endpoint: bus,
+receiver's frame verdicts (interfaces.can.codec.FAULT_OF_STATUS: crc, dlc, counter, range,
+stale_age, replayed, impossible_loss), its period verdicts (interfaces.can.endpoint: bus,
 rx_overload) and a read that raised (runtime.contracts: source_error). Any other name is
 CF_FAULT_OTHER in C; the supervisor treats every fault alike."""
 FAULT_OTHER = "fault"
@@ -88,7 +88,7 @@ FAULT_OTHER = "fault"
 
 SUPERVISOR_REASONS: tuple[str, ...] = ("nonfinite", "negative_gap", "negative_speed", "out_of_range", "no_lead",
                                        "stale", "policy_nonfinite", "clamp", "collision_override")
-"""The reasons ``runtime.supervisor.Supervisor`` gives besides faults, in the order of its rules."""
+"""The reasons ``runtime.safety.supervisor.Supervisor`` gives besides faults, in the order of its rules."""
 
 SUPERVISOR_CONSTANTS: tuple[tuple[str, str, str], ...] = (
     ("stale_periods", "CF_STALE_PERIODS", "u"),
@@ -121,12 +121,12 @@ ENVELOPE_FIELDS: dict[str, str] = {
     "release_margin_m": "CF_ENV_RELEASE_MARGIN_M",
     "release_jerk_mps3": "CF_ENV_RELEASE_STEP_MPS2",
 }
-"""EnvelopeConfig field -> the C it becomes. The numbers are ``runtime.envelope.EnvelopeParams`` (the
+"""EnvelopeConfig field -> the C it becomes. The numbers are ``runtime.safety.envelope.EnvelopeParams`` (the
 rule's float32 constants), each written as ``#define CF_ENV_<FIELD>``; every EnvelopeConfig field must be
 here (``envelope_constants`` refuses a config with one more), and every EnvelopeParams field must be used by
 the C template (else the C would lack a part of the rule)."""
 ENVELOPE_C_REASONS: tuple[str, ...] = ("envelope_limit", "envelope_emergency", "envelope_release")
-"""The envelope's reasons the C template names (CF_REASON_ENVELOPE_*), in runtime.envelope.REASONS's order."""
+"""The envelope's reasons the C template names (CF_REASON_ENVELOPE_*), in runtime.safety.envelope.REASONS's order."""
 
 
 class CodegenError(ValueError):
@@ -218,10 +218,10 @@ def envelope_constants(config: EnvelopeConfig, dt_s: float) -> list[tuple[str, s
     fields = sorted(f.name for f in dataclasses.fields(config))
     if fields != sorted(ENVELOPE_FIELDS):
         raise CodegenError(f"EnvelopeConfig fields {sorted(set(fields) ^ set(ENVELOPE_FIELDS))} have no C "
-                           "counterpart (add them to runtime.envelope.EnvelopeParams, "
+                           "counterpart (add them to runtime.safety.envelope.EnvelopeParams, "
                            "train.export.codegen_c.ENVELOPE_FIELDS and the C template)")
     if tuple(ENVELOPE_REASONS[1:]) != ENVELOPE_C_REASONS:
-        raise CodegenError(f"runtime.envelope.REASONS {ENVELOPE_REASONS[1:]} differ from the C template's "
+        raise CodegenError(f"runtime.safety.envelope.REASONS {ENVELOPE_REASONS[1:]} differ from the C template's "
                            f"{ENVELOPE_C_REASONS}")
     params = envelope_params(config, dt_s)
     used = set(re.findall(r"\bCF_ENV_[A-Z0-9_]+\b", _template("cf_supervisor.c.in").template))
@@ -229,7 +229,7 @@ def envelope_constants(config: EnvelopeConfig, dt_s: float) -> list[tuple[str, s
     for f in dataclasses.fields(EnvelopeParams):
         macro, value = f"CF_ENV_{f.name.upper()}", getattr(params, f.name)
         if macro not in used:
-            raise CodegenError(f"runtime.envelope.EnvelopeParams.{f.name} is not used by the C template "
+            raise CodegenError(f"runtime.safety.envelope.EnvelopeParams.{f.name} is not used by the C template "
                                f"(train/export/templates/cf_supervisor.c.in has no {macro})")
         if isinstance(value, (bool, np.bool_)):
             text = "1" if value else "0"

@@ -12,7 +12,7 @@ import shlex
 from pathlib import Path
 from typing import Any
 
-from runtime.atomic import sha256_file
+from runtime.common.atomic import sha256_file
 
 
 def read_json(path: Path) -> Any:

@@ -13,8 +13,8 @@ def score_test_split(policy: Controller, events, split_file: Path | None, person
     """Model and human metrics on the test split (all events when the split does not cover them);
     a driving personality's model is scored with its reward and target gap."""
     from runtime.data.split import split_for
-    from runtime.metrics import score
-    from runtime.reward import personality_reward, scoring_target_gap_s
+    from runtime.scoring.metrics import score
+    from runtime.scoring.reward import personality_reward, scoring_target_gap_s
     from runtime.simulation import Trajectories, rollout
 
     split = split_for(events, split_file)

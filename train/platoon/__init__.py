@@ -1,1 +1,1 @@
-"""String stability: `cf-platoon` (cli), `cf-ring` (ring_cli, SUMO) and their figures."""
+"""String stability in a platoon: `cf-platoon` (cli) and its figures."""

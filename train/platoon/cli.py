@@ -30,19 +30,19 @@ from typing import Any
 
 import numpy as np
 
-from runtime.atomic import write_json_atomic, write_text_atomic
-from runtime.command_main import run_command
+from runtime.common.atomic import write_json_atomic, write_text_atomic
+from runtime.common.command_main import UsageError, run_command
 from runtime.controllers.onnx_policy import personality_model_path
 from runtime.data.events import LEADER_SPEED, EventDataError, load_events
 from runtime.data.ngsim import default_event_files
-from runtime.envelope import add_envelope_arguments, envelope_from_args, envelope_summary
-from runtime.output_paths import check_outputs
+from runtime.safety.envelope import add_envelope_arguments, envelope_from_args, envelope_summary
+from runtime.common.output_paths import check_outputs
 from runtime.plant import PlantConfig, add_plant_arguments, plant_from_args
 from runtime.platoon import disturbances as D
 from runtime.platoon import experiments as X
 from runtime.platoon.simulator import envelope_for_plant
-from runtime.reward import PERSONALITY_TARGET_GAP_S, personality_gaps_text
-from train.evaluation.evaluate import CliError, make
+from runtime.scoring.reward import PERSONALITY_TARGET_GAP_S, personality_gaps_text
+from train.evaluation.evaluate import make
 
 PROG = "cf-platoon"
 PLATOON_PLANT = PlantConfig(actuator_delay_s=0.2, actuator_lag_s=0.3)
@@ -91,35 +91,35 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     command = f"{PROG} " + " ".join(argv if argv is not None else sys.argv[1:])
-    return run_command(PROG, lambda: _main(args, command), errors=(CliError, EventDataError, ValueError))
+    return run_command(PROG, lambda: _main(args, command), errors=(EventDataError, ValueError))
 
 
 def _floats(text: str, option: str) -> tuple[float, ...]:
     try:
         values = tuple(float(x) for x in text.split(",") if x.strip())
     except ValueError:
-        raise CliError(f"{option}: not a comma-separated list of numbers: {text!r}") from None
+        raise UsageError(f"{option}: not a comma-separated list of numbers: {text!r}") from None
     if not values or not all(np.isfinite(v) and v > 0 for v in values):
-        raise CliError(f"{option}: need one or more numbers > 0, got {text!r}")
+        raise UsageError(f"{option}: need one or more numbers > 0, got {text!r}")
     return values
 
 
 def _check(args) -> tuple[list[str], tuple[float, ...]]:
     if not 1 <= args.vehicles <= MAX_VEHICLES:
-        raise CliError(f"--vehicles: must be 1 to {MAX_VEHICLES}, got {args.vehicles}")
+        raise UsageError(f"--vehicles: must be 1 to {MAX_VEHICLES}, got {args.vehicles}")
     chosen = [d.strip() for d in args.disturbances.split(",") if d.strip()]
     unknown = [d for d in chosen if d not in DISTURBANCES]
     if unknown or not chosen:
-        raise CliError(f"--disturbances: unknown {','.join(unknown) or '(none given)'}; choose from "
+        raise UsageError(f"--disturbances: unknown {','.join(unknown) or '(none given)'}; choose from "
                        f"{','.join(DISTURBANCES)}")
     if (args.personality or args.model) and args.controller != "ddpg":
-        raise CliError("--personality and --model choose the ddpg controller's model: use them with --controller ddpg")
+        raise UsageError("--personality and --model choose the ddpg controller's model: use them with --controller ddpg")
     if args.personality and args.model:
-        raise CliError("--personality and --model both choose the model: give one")
+        raise UsageError("--personality and --model both choose the model: give one")
     if args.model is not None and not args.model.is_file():
-        raise CliError(f"--model: {args.model}: no such file")
+        raise UsageError(f"--model: {args.model}: no such file")
     if args.ngsim_events < 1:
-        raise CliError(f"--ngsim-events: must be >= 1, got {args.ngsim_events}")
+        raise UsageError(f"--ngsim-events: must be >= 1, got {args.ngsim_events}")
     check_outputs({"--json": args.json, "--markdown": args.markdown}, folders={"--figures": args.figures})
     return chosen, _floats(args.equilibria, "--equilibria")
 
@@ -127,7 +127,7 @@ def _check(args) -> tuple[list[str], tuple[float, ...]]:
 def _leaders(args) -> list[np.ndarray]:
     files = args.events or default_event_files()
     if not files:
-        raise CliError("--disturbances ngsim: no event files (pass --events FILE or put the NGSIM files in "
+        raise UsageError("--disturbances ngsim: no event files (pass --events FILE or put the NGSIM files in "
                        "./data/ngsim; cf-data fetches them)")
     events = list(load_events(files))[: args.ngsim_events]
     return [e.matrix[:, LEADER_SPEED] for e in events]
@@ -138,11 +138,11 @@ def _main(args, command: str) -> int:
 
     chosen, equilibria = _check(args)
     if args.controller not in available_controllers():
-        raise CliError(f"--controller: unknown {args.controller!r}; choose from {', '.join(available_controllers())}")
+        raise UsageError(f"--controller: unknown {args.controller!r}; choose from {', '.join(available_controllers())}")
     try:
         plant, envelope = plant_from_args(args), envelope_from_args(args)
     except ValueError as exc:
-        raise CliError(str(exc)) from None
+        raise UsageError(str(exc)) from None
     envelope = envelope_for_plant(envelope, plant) if envelope.enabled else None
     model = personality_model_path(args.personality) if args.personality else args.model
     controller = make(args.controller, model)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import zipfile
 from pathlib import Path
 
-from runtime.atomic import atomic_path
+from runtime.common.atomic import atomic_path
 
 CHECKPOINT_FORMAT = 2
 
@@ -31,7 +31,7 @@ class CheckpointError(Exception):
 
 
 def save_atomic(obj: object, path: str | Path) -> Path:
-    """torch.save through runtime.atomic: a crash at any point leaves either the old file or
+    """torch.save through runtime.common.atomic: a crash at any point leaves either the old file or
     the new one, never a torn one."""
     import torch
 

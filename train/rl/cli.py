@@ -28,8 +28,8 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from runtime.atomic import write_text_atomic
-from runtime.output_paths import check_outputs
+from runtime.common.atomic import write_text_atomic
+from runtime.common.output_paths import check_outputs
 from train.rl.config import PRESETS, STRUCTURAL, TrainConfig, dumps, field_docs, preset
 
 EXIT_BAD_INPUT = 2
@@ -115,9 +115,9 @@ def _overrides(args: argparse.Namespace) -> dict[str, list]:
 
 def main(argv: list[str] | None = None) -> int:
     """Errors (bad input, a corrupt checkpoint or state.pt, an output that cannot be written) are
-    one line and status 2; SIGTERM and SIGHUP stop the run like Ctrl-C (``runtime.command_main``)."""
+    one line and status 2; SIGTERM and SIGHUP stop the run like Ctrl-C (``runtime.common.command_main``)."""
     args = build_parser().parse_args(argv)
-    from runtime.command_main import run_command
+    from runtime.common.command_main import run_command
     from runtime.data import EventDataError
     from train.rl.checkpoint import CheckpointError
 
@@ -211,14 +211,14 @@ SUMMARY_COLUMNS = (
 
 
 def print_summary(out: Path, population, res, n_test: int) -> None:
-    """Each agent's selected model on the test split against its bar (runtime.quality)."""
-    from runtime.quality import DEFAULT_BAR, PERSONALITY_BAR, bar_for
+    """Each agent's selected model on the test split against its bar (runtime.scoring.quality)."""
+    from runtime.scoring.quality import DEFAULT_BAR, PERSONALITY_BAR, bar_for
 
     summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
     width = max(len(n) for n in (*population.names, "humans"))
     head = f"  {'agent':<{width}}  {'selected':>9}" + "".join(f"{label:>11}" for _, label, _ in SUMMARY_COLUMNS)
     lines = [f"cf-train: test split ({n_test} events), each agent's model selected on validation "
-             "(deterministic policy; bars in runtime/quality.py):", head + "  bar"]
+             "(deterministic policy; bars in runtime/scoring/quality.py):", head + "  bar"]
     for name, cfg, row, m in zip(population.names, population.configs, res.selected, res.test):
         bar = bar_for(cfg.personality)
         where = f"{row['episode']}.{row['eval']}" if row else "-"

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Any
 
-from runtime.reward import PERSONALITIES, RewardConfig, personality_reward
+from runtime.scoring.reward import PERSONALITIES, RewardConfig, personality_reward
 
 
 @dataclass(frozen=True)
@@ -71,9 +71,9 @@ class TrainConfig:
     with the paper preset."""
     select_metric: str = "reward"
     """How the best model is chosen: "reward" (the paper: highest mean step reward),
-    "quality" (first the bounds of the agent's quality bar, runtime.quality, then reward) or
+    "quality" (first the bounds of the agent's quality bar, runtime.scoring.quality, then reward) or
     "margin" (first the bounds, then the most room inside the closest one)."""
-    # --- The reward (runtime/reward.py) -------------------------------------------------
+    # --- The reward (runtime/scoring/reward.py) -------------------------------------------------
     personality: str = "paper"
     """Driving personality of the training reward: "paper" (the paper's headway feature,
     mode 1.26 s) or relaxed / standard / aggressive (openpilot's 1.75 / 1.45 / 1.25 s target

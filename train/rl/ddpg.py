@@ -6,7 +6,7 @@ model). Each agent's networks are one slice of a ``train.rl.networks.BatchedMLP`
 batched matrix product serves all agents, and every loss is a sum over agents of that
 agent's own mean: agent k's gradients are exactly those it would get alone (tested:
 tests/test_ddpg.py, batched = unbatched step for step, bit for bit, on oneMKL's reproducible
-branch, which importing ``train`` selects: train/numerics.py). Agents may differ in
+branch, which importing ``train`` selects: train/rl/numerics.py). Agents may differ in
 every hyperparameter that does not change a tensor's shape (``train.rl.config.STRUCTURAL``);
 agents with different learning rates get their own Adam parameter groups.
 

@@ -35,7 +35,7 @@ from gymnasium.vector.utils import batch_space
 
 from runtime import constants as C
 from runtime.data.events import Event
-from runtime.reward import RewardConfig, RewardTerms, SlotRewardConfig
+from runtime.scoring.reward import RewardConfig, RewardTerms, SlotRewardConfig
 from runtime.plant import PlantConfig
 from runtime.simulation import BatchSimulator
 

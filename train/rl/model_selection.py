@@ -1,7 +1,7 @@
 """Model selection of every agent of a population, honestly: on the validation split.
 
 At each evaluation every agent's deterministic policy is scored on the validation events
-(``train.rl.population_eval``); its selection score (``runtime.quality.selection_score`` with
+(``train.rl.population_eval``); its selection score (``runtime.scoring.quality.selection_score`` with
 the agent's bar: the default bar for the paper's reward, the personality bar otherwise)
 decides whether it replaces the agent's best model (``best.pt``). The test split is scored
 once, at the end, for each agent's selected model. The paper's protocol (select on test) is
@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from runtime.quality import bar_for, selection_score
+from runtime.scoring.quality import bar_for, selection_score
 from runtime.simulation import Trajectories
 from train.rl.checkpoint import CHECKPOINT_FORMAT
 from train.rl.config import to_dict

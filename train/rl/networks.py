@@ -85,7 +85,7 @@ class BatchedMLP:
     one matrix product takes another kernel than a batch of several (matrix-vector), whose
     sums round differently. With two columns every K runs the same kernels, and agent k
     computes bit for bit the same numbers alone (K = 1) as in any population (with oneMKL in its
-    reproducible mode, ``train.numerics``: without it, MKL on some CPUs orders a batch's sums otherwise).
+    reproducible mode, ``train.rl.numerics``: without it, MKL on some CPUs orders a batch's sums otherwise).
     """
 
     ALIGN = 64

@@ -2,7 +2,7 @@
 
 Every chosen agent drives every event of a split through ``runtime.simulation.rollout``
 (one rollout over the events repeated per agent, the agents' actors batched) and is scored
-by ``runtime.metrics.score``, the same code that scores the human drivers and every
+by ``runtime.scoring.metrics.score``, the same code that scores the human drivers and every
 controller of ``cf-eval``: with the agent's own reward (its personality, the paper's
 weights) and its target gap.
 """
@@ -14,8 +14,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from runtime.metrics import score
-from runtime.reward import scoring_target_gap_s
+from runtime.scoring.metrics import score
+from runtime.scoring.reward import scoring_target_gap_s
 from runtime.contracts import ControllerBase
 from runtime.simulation import BatchSimulator, Trajectories, rollout
 from train.rl.ddpg import PopulationDDPG
@@ -69,7 +69,7 @@ def _events(traj: Trajectories, a: int, b: int) -> Trajectories:
 
 def evaluate_agents(learner: PopulationDDPG, agents: Sequence[int], events: Sequence,
                     human: Trajectories | None = None, actor_flat: torch.Tensor | None = None) -> list[dict]:
-    """``runtime.metrics.score`` of each agent's deterministic policy (the learner's actors, or
+    """``runtime.scoring.metrics.score`` of each agent's deterministic policy (the learner's actors, or
     the rows of ``actor_flat``) on ``events``, with the agent's reward and target gap (``human`` adds
     the spacing RMSE), in the order of ``agents``."""
     agents = list(agents)

@@ -25,9 +25,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from runtime.atomic import write_text_atomic
+from runtime.common.atomic import write_text_atomic
 from runtime.data.split import Split
-from runtime.metrics import METRIC_KEYS, TARGET_GAP_KEYS
+from runtime.scoring.metrics import METRIC_KEYS, TARGET_GAP_KEYS
 from runtime.data.budget import RowBudget
 from train.rl.checkpoint import CheckpointError, load_checkpoint, save_atomic
 from train.rl.config import dumps
@@ -127,6 +127,6 @@ class RunFolder:
         write_text_atomic(self.dir / SUMMARY_FILE, json.dumps(summary, indent=1) + "\n")
 
     def plot(self, rows: Sequence[dict]) -> None:
-        from train.evaluation.figures import plot_reward_curve_rows  # matplotlib only when a run is written
+        from train.rl.reward_curve import plot_reward_curve_rows  # matplotlib only when a run is written
 
         plot_reward_curve_rows(rows, self.dir / CURVE_FILE)

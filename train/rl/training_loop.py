@@ -29,9 +29,9 @@ from tqdm.auto import tqdm
 from runtime import constants as C
 from runtime.data.events import event_hash
 from runtime.data.split import Split
-from runtime.metrics import score
+from runtime.scoring.metrics import score
 from runtime.plant import PlantConfig
-from runtime.quality import bar_for
+from runtime.scoring.quality import bar_for
 from train.rl import replay_memory as R
 from train.rl.ddpg import PopulationDDPG
 from train.rl.env import CarFollowingVectorEnv, Transitions

@@ -1,1 +1,1 @@
-"""The scenario and maneuver suite: `cf-scenarios` (suite)."""
+"""The scenario and maneuver suite: `cf-scenarios` (cli): its runs (run) and its report (report)."""

@@ -22,7 +22,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from runtime.atomic import write_json_atomic, write_text_atomic
+from runtime.common.atomic import write_json_atomic, write_text_atomic
 
 EXIT_BAD_INPUT, EXIT_TRIAL_ERRORS, EXIT_INTERRUPTED = 2, 1, 130
 SWEEP_FILE, EVENTS_FILE, COLUMNS_FILE = "sweep.json", "events.parquet", "trials.columns.json"

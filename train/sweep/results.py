@@ -3,7 +3,7 @@
 * ``trials.csv`` and ``trials.parquet``: one row per trial, columns ``COLUMNS`` (see
   ``column_meanings``); rows in trial order.
 * ``best/<personality>/``: the trial chosen on validation (``sweep_trial.selection_score``)
-  exported by cf-export's own ``main`` (``ddpg.onnx``, ``MODEL_CARD.md``), with ``trial.json``.
+  exported by cf-export's pipeline (``train.export.pipeline``: ``ddpg.onnx``, ``MODEL_CARD.md``), with ``trial.json``.
 * ``sweep.png`` (``train.sweep.figure``).
 
 Finished trials' rows come from their ``final.json`` (written once by the trial), so a resumed
@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from runtime.atomic import atomic_path, write_json_atomic
+from runtime.common.atomic import atomic_path, write_json_atomic
 from train.sweep import trial as sweep_trial
 from train.sweep.config import SweepConfig
 
@@ -110,20 +110,23 @@ def best_per_personality(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, 
 
 def export_best(best: dict[str, dict[str, Any]], trials_dir: Path, out: Path, event_file: str,
                 sweep_command: str) -> dict[str, Path]:
-    """Export each personality's best trial with cf-export; personality -> ONNX file.
-    Raises ``RuntimeError`` when cf-export refuses one (its own error line is printed)."""
-    from train.export import cli as export
+    """Export each personality's best trial through cf-export's pipeline; personality -> ONNX file.
+    Raises ``RuntimeError`` when the exporter refuses one (its reason in the message)."""
+    from train.export.pipeline import ExportError, ExportRequest, check_before_work, export
 
     written = {}
     for personality, row in sorted(best.items()):
         folder = Path(out) / BEST_FOLDER / personality
         folder.mkdir(parents=True, exist_ok=True)
         checkpoint, run_dir = sweep_trial.export_inputs(Path(trials_dir) / row["trial_id"])
-        argv = ["--checkpoint", str(checkpoint), "--run-dir", str(run_dir), "--out", str(folder / MODEL_FILE),
-                "--model-card", str(folder / CARD_FILE), "--events", event_file,
-                "--train-command", f"{sweep_command}  # {row['trial_id']}"]
-        if export.main(argv) != 0:
-            raise RuntimeError(f"cf-export refused {checkpoint}")
+        request = ExportRequest(checkpoint=checkpoint, run_dir=run_dir, out=folder / MODEL_FILE,
+                                model_card=folder / CARD_FILE, events=[Path(event_file)],
+                                train_command=f"{sweep_command}  # {row['trial_id']}")
+        try:
+            check_before_work(request)
+            export(request)
+        except ExportError as exc:
+            raise RuntimeError(f"cf-export refused {checkpoint}: {exc}") from None
         write_json_atomic(folder / "trial.json", row, indent=1)
         written[personality] = folder / MODEL_FILE
     return written

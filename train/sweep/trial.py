@@ -10,7 +10,7 @@ row), ``partial_row`` and ``history`` (what a trial folder holds so far) and
 Built on the population trainer, ``train.rl.training_loop.train``, as a population of one agent: it
 trains on the split's train part, selects on its validation part (the agent's
 ``select_metric``) and scores the selected model on the test part once, at the end, with the
-same rollout and metric code as ``cf-train``. Every personality of ``runtime.reward`` can
+same rollout and metric code as ``cf-train``. Every personality of ``runtime.scoring.reward`` can
 be swept (its reward and quality bar).
 
 A trial's folder (``DIR/trials/<trial_id>``): ``attempts.jsonl`` (one line per start, resume
@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from runtime.atomic import write_json_atomic
+from runtime.common.atomic import write_json_atomic
 
 DEFAULT_PRESET = "default"
 DEFAULT_PERSONALITY = "paper"
@@ -56,7 +56,7 @@ def presets() -> tuple[str, ...]:
 
 
 def personalities() -> tuple[str, ...]:
-    from runtime.reward import PERSONALITIES
+    from runtime.scoring.reward import PERSONALITIES
 
     return tuple(PERSONALITIES)
 
@@ -143,7 +143,7 @@ def selection_score(val: dict[str, Any], personality: str = DEFAULT_PERSONALITY)
     (models meeting the quality bar first, then by reward). Tune optimises it, and the best
     trial per personality is chosen by it; within a trial the trainer selects by its preset's
     ``select_metric``."""
-    from runtime.quality import bar_for, selection_score as score
+    from runtime.scoring.quality import bar_for, selection_score as score
 
     from train.rl.run_folder import SCORED
 
@@ -257,7 +257,7 @@ def final_row(run_dir: str | Path) -> dict[str, Any] | None:
 
 
 def _metrics_rows(run_dir: Path) -> list[dict[str, float]]:
-    from train.evaluation.figures import read_metrics_csv
+    from train.rl.reward_curve import read_metrics_csv
     from train.rl.run_folder import METRICS_FILE
 
     try:

@@ -68,7 +68,7 @@ static const float CF_OUT_WEIGHT[CF_HIDDEN_UNITS] = {
 static const float CF_OUT_BIAS = 2.2674651e-01f;
 static const float CF_ACCEL_BOUND_MPS2 = 3e+00f;
 
-/* ---- the supervisor's thresholds: runtime.supervisor.SupervisorConfig ------------- */
+/* ---- the supervisor's thresholds: runtime.safety.supervisor.SupervisorConfig ------------- */
 #define CF_STALE_PERIODS 3u /* stale_periods = 3 */
 #define CF_RECOVERY_FRAMES 3u /* recovery_frames = 3 */
 #define CF_FALLBACK_ACCEL_MPS2 (-2e+00f) /* fallback_accel_mps2 = -2.0 */
@@ -81,7 +81,7 @@ static const float CF_ACCEL_BOUND_MPS2 = 3e+00f;
 #define CF_OVERRIDE_REACTION_S 1e-01f /* override_reaction_s = 0.1 */
 #define CF_OVERRIDE_MIN_GAP_M 2e+00f /* override_min_gap_m = 2.0 */
 
-/* ---- the safety envelope's numbers: runtime.envelope.envelope_params (float32) ------ */
+/* ---- the safety envelope's numbers: runtime.safety.envelope.envelope_params (float32) ------ */
 #define CF_ENVELOPE_DEFAULT 1 /* enabled = True */
 #define CF_ENV_HISTORY_PERIODS 2 /* history_periods = 2 */
 #define CF_ENV_HAS_DELAY 1 /* has_delay = True */
@@ -395,7 +395,7 @@ const char *cf_fault_name(int32_t fault)
     }
 }
 
-/* ---- the supervisor: runtime/supervisor.py, rule for rule, in its float32 arithmetic ---- */
+/* ---- the supervisor: runtime/safety/supervisor.py, rule for rule, in its float32 arithmetic ---- */
 
 /* What check_input concluded this period (runtime InputVerdict). */
 typedef struct {
@@ -587,7 +587,7 @@ static float cf_ramp(const cf_state *s)
     return next > CF_FALLBACK_ACCEL_MPS2 ? next : CF_FALLBACK_ACCEL_MPS2;
 }
 
-/* ---- the safety envelope: runtime/envelope.py, steps E1-E7, operation for operation ---- */
+/* ---- the safety envelope: runtime/safety/envelope.py, steps E1-E7, operation for operation ---- */
 
 typedef struct {
     float distance_m;

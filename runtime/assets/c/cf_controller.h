@@ -10,7 +10,7 @@
  *   command bounds   [-3, 3] m/s^2 (the paper's, the policy's); only the safety envelope
  *                    brakes harder, down to -8 m/s^2 (CF_ENVELOPE_ACCEL_MIN_MPS2), and its release
  *                    and the fallback ramp start from there (cf_decision.accel_mps2)
- *   supervisor       runtime.supervisor.SupervisorConfig:
+ *   supervisor       runtime.safety.supervisor.SupervisorConfig:
  *     stale_periods = 3
  *     recovery_frames = 3
  *     fallback_accel_mps2 = -2.0
@@ -22,7 +22,7 @@
  *     override_brake_mps2 = 3.0
  *     override_reaction_s = 0.1
  *     override_min_gap_m = 2.0
- *   safety envelope  runtime.envelope.EnvelopeConfig (on by default: CF_OPTION_ENVELOPE):
+ *   safety envelope  runtime.safety.envelope.EnvelopeConfig (on by default: CF_OPTION_ENVELOPE):
  *     enabled = True
  *     actuator_delay_s = 0.15
  *     sensor_delay_s = 0.0

@@ -4,7 +4,7 @@
  * cf_controller_step once, and answers with a CF_ACCEL_CMD frame and two PIL frames (the
  * command's float32 bits with the decision, and the step's cost). The frame ids, the
  * signals' bit positions, scales and ranges and the link's framing are in cf_frames.h,
- * generated from interfaces/car_following.dbc and interfaces/pil/link.py when the firmware
+ * generated from interfaces/can/car_following.dbc and interfaces/pil/link.py when the firmware
  * is built, so nothing here repeats a number of the DBC.
  *
  * Link framing, both directions: CF_LINK_SYNC, frame id (2 bytes, little-endian), DLC

@@ -20,13 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.atomic import write_json_atomic
-from runtime.command_main import run_command
-from runtime.envelope import add_envelope_arguments, envelope_from_args
-from runtime.output_paths import check_outputs
+from runtime.common.atomic import write_json_atomic
+from runtime.common.command_main import UsageError, run_command
+from runtime.safety.envelope import add_envelope_arguments, envelope_from_args
+from runtime.common.output_paths import check_outputs
 from runtime.plant import PlantConfig
 from runtime.platoon.simulator import envelope_for_plant
-from train.evaluation.evaluate import CliError, make
+from train.evaluation.evaluate import make
 from train.platoon.cli import PLATOON_PLANT
 
 PROG = "cf-ring"
@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     args = build_parser().parse_args(argv)
     return run_command(PROG, lambda: _main(args, f"{PROG} " + " ".join(argv if argv is not None else sys.argv[1:])),
-                       errors=(CliError, ValueError))
+                       errors=(ValueError,))
 
 
 def _main(args, command: str) -> int:
@@ -79,14 +79,14 @@ def _main(args, command: str) -> int:
 
     check_outputs({"--json": args.json, "--figure": args.figure})
     if any(k < 1 for k in args.controlled):
-        raise CliError(f"--controlled: each count must be >= 1, got {args.controlled}")
+        raise UsageError(f"--controlled: each count must be >= 1, got {args.controlled}")
     for flag, v in (("--actuator-delay-s", args.actuator_delay_s), ("--actuator-lag-s", args.actuator_lag_s)):
         if not (np.isfinite(v) and v >= 0):
-            raise CliError(f"{flag}: must be a number >= 0, got {v}")
+            raise UsageError(f"{flag}: must be a number >= 0, got {v}")
     base = RingConfig(vehicles=args.vehicles, length_m=args.length_m, sigma=args.sigma, warmup_s=args.warmup_s,
                       measure_s=args.measure_s, seed=args.seed)
     if max(args.controlled) > base.vehicles:
-        raise CliError(f"--controlled: at most {base.vehicles} cars, got {max(args.controlled)}")
+        raise UsageError(f"--controlled: at most {base.vehicles} cars, got {max(args.controlled)}")
     plant = PlantConfig(actuator_delay_s=args.actuator_delay_s, actuator_lag_s=args.actuator_lag_s)
     envelope = envelope_from_args(args)
     envelope = envelope_for_plant(envelope, plant) if envelope.enabled else None
@@ -111,7 +111,7 @@ def _main(args, command: str) -> int:
     if args.json:
         write_json_atomic(args.json, {"rings": rows, "command": command}, indent=1)
     if args.figure:
-        from train.platoon.figures import ring_figure
+        from train.ring.figures import ring_figure
 
         ring_figure({name: r for name, r in runs.items()}, args.figure, base.dt_s)
     return 0

@@ -11,7 +11,7 @@ once, here; a subclass says which message it receives and which it sends).
   receiver then sees the frame as lost). A failed send is counted, never raised.
 * **Receive** (:meth:`CanEndpoint.receive`, once per period): the template method. It
   drains the frames waiting on the bus without blocking (after an optional bounded wait
-  for the first) and checks each with :class:`interfaces.can_codec.RxChecker` against the
+  for the first) and checks each with :class:`interfaces.can.codec.RxChecker` against the
   period's deadline. The drain is bounded per period **in time** (``rx_budget_s`` of this
   thread's CPU time, a tenth of the period by default; and three times that in wall time)
   and in frames (``max_frames``). A drain that spends its budget or its frames with frames
@@ -26,7 +26,7 @@ every frame are on this node's monotonic clock (``time.monotonic``). python-can'
 ``cf-bus-server``'s for ``remote``; the ``time.time()`` clock) only says how long a frame
 waited before it reached this process: it counts as received that much before its arrival
 here, never after, and a stamp more than ``FUTURE_TOLERANCE_S`` in the future is the fault
-``future`` (``interfaces.can_codec``). A frame received more than one period before its
+``future`` (``interfaces.can.codec``). A frame received more than one period before its
 period's deadline is ``aged`` and never used as fresh. The deadline is this node's own
 estimate of its grid: the grid starts when the endpoint is made; a read within one period
 after the last deadline plus one period is on the grid (that deadline); an earlier read (a
@@ -42,7 +42,7 @@ raises (``shutdown_quietly``: the error is kept for the summary, and the bus is 
 so python-can's ``BusABC.__del__`` stays quiet).
 
 **Authentication**: with ``secoc=`` the endpoint sends and receives its messages' secured
-forms only (``interfaces.can_secoc``).
+forms only (``interfaces.can.secoc``).
 
 The period's verdict, in order: ``bus`` (receiving failed), ``rx_overload``, an intrusion
 (``replayed``, ``impossible_loss``, ``two_senders``: someone else sends this message, so
@@ -62,8 +62,8 @@ from typing import Any
 
 import can
 
-from interfaces.can_codec import INTRUSION_FAULTS, CanCodec, RxChecker, RxCounts, default_codec
-from interfaces.can_secoc import SecOC
+from interfaces.can.codec import INTRUSION_FAULTS, CanCodec, RxChecker, RxCounts, default_codec
+from interfaces.can.secoc import SecOC
 
 DEFAULT_PERIOD_S = 0.1
 RX_BUDGET_FRACTION = 0.1
@@ -229,7 +229,7 @@ class CanEndpoint:
         measures the receive budget: this thread's CPU time (``time.thread_time``), so a drain
         that the scheduler or another thread holding the GIL interrupts is not taken for a
         flood; all injectable for tests. ``secoc``: authenticate both directions
-        (``interfaces.can_secoc``): send and receive the messages' secured forms only."""
+        (``interfaces.can.secoc``): send and receive the messages' secured forms only."""
         if not period_s > 0:
             raise ValueError(f"period_s must be positive, got {period_s}")
         if max_frames < 1:

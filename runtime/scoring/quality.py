@@ -1,6 +1,6 @@
 """The quality bars: the one home of every threshold a controller is held to.
 
-Each bar is a list of bounds on the metrics of ``runtime.metrics.score`` (deterministic
+Each bar is a list of bounds on the metrics of ``runtime.scoring.metrics.score`` (deterministic
 policy, closed loop, test split). ``cf-train`` selects its models with them (on the
 validation split) and prints them beside its summary, ``cf-bench quality`` measures the
 shipped models against them, and the README's quality table shows them (a test keeps the
@@ -23,7 +23,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from runtime.reward import PAPER_PERSONALITY
+from runtime.scoring.reward import PAPER_PERSONALITY
 
 DERIVED: dict[str, Callable[[Mapping[str, Any]], float]] = {
     "headway_median_offset_s": lambda m: abs(float(m["headway_median_s"]) - float(m["target_gap_s"])),

@@ -8,7 +8,7 @@ which the command prints and exits with status 2. The rules:
 * a file output is not a folder, not a device or FIFO (an atomic rename would replace the
   node), and not a symbolic link (written neither through nor over: name the file itself);
 * its folder exists and is writable, or the nearest folder that exists is (the missing ones
-  are created when the file is written, as ``runtime.atomic`` does);
+  are created when the file is written, as ``runtime.common.atomic`` does);
 * it is not the same file as an input (``cf-export --out X --checkpoint X`` would replace
   the checkpoint by the model), through links and hard links alike, and no two outputs are
   the same file;

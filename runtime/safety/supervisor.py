@@ -17,10 +17,10 @@ raw command to :meth:`Supervisor.decide`. The rules, in order:
   speed (``negative_speed``), a value outside the physical range of
   :class:`SupervisorConfig` (``out_of_range``), no leader in sight (``no_lead``)
   -> FALLBACK at once. With adaptive cruise control (``Supervisor(..., cruise=...)``,
-  ``runtime.cruise``) no leader in sight is a mode instead: only the own speed is checked,
+  ``runtime.safety.cruise``) no leader in sight is a mode instead: only the own speed is checked,
   the controller sees a stand-in lead at the radar's range, and the command is the cruise's.
 * **Cruise** (with ``cruise`` only): the controller's command (clipped) becomes
-  ``runtime.cruise.cruise_step``'s: the lower of it and the cruise command toward the set
+  ``runtime.safety.cruise.cruise_step``'s: the lower of it and the cruise command toward the set
   speed, the standstill hold and launch, the ISO 15622 profile; then the rules below.
 * **Stale input**: no new valid frame this period (``fresh=False``). For fewer than
   ``stale_periods`` (3) consecutive periods the controller keeps running on the last
@@ -35,14 +35,14 @@ raw command to :meth:`Supervisor.decide`. The rules, in order:
   :meth:`Supervisor.stopping_distance_violated`; while violated the command is
   ACCEL_MIN_MPS2 (full braking), state OVERRIDE, reason ``collision_override``.
 * **Safety envelope** (on by default, ``SupervisorConfig.envelope``; the rule lives in
-  ``runtime.envelope``, which batch rollouts use too): whenever the controller ran, its
+  ``runtime.safety.envelope``, which batch rollouts use too): whenever the controller ran, its
   command becomes the smaller of itself and the braking that keeps the gap at least the
   RSS safe distance (Shalev-Shwartz, Shammah, Shashua 2017, Definition 1) against a leader
   braking at 8 m/s^2, with authority down to -8 m/s^2; state OVERRIDE, reason
   ``envelope_limit`` (lowered within [-3, 3]), ``envelope_emergency`` (lowered below -3)
   or ``envelope_release`` (rising back at most 10 m/s^3 after the envelope let go).
 
-**The envelope's assumptions** (``runtime.envelope.EnvelopeConfig``; its docstring has the
+**The envelope's assumptions** (``runtime.safety.envelope.EnvelopeConfig``; its docstring has the
 rule step by step and the argument): the leader never brakes harder than 8 m/s^2; the car
 brakes at least 8 m/s^2 when commanded -8 and never accelerates more than commanded; the
 response time rho = one period (0.1 s) + an actuator delay of at most 0.15 s (openpilot's
@@ -69,7 +69,7 @@ entries into the fallback, periods spent in it and periods the envelope acted
 **Arithmetic.** The rules judge the float32 values of the readings and compute in float32
 (IEEE binary32, the thresholds as their nearest float32), operation for operation as the
 generated C controller does (``train.export.codegen_c``): the range checks, the stopping-
-distance rule, the fallback ramp and the envelope (``runtime.envelope``'s steps E1-E7). Python
+distance rule, the fallback ramp and the envelope (``runtime.safety.envelope``'s steps E1-E7). Python
 and C therefore reach the same verdict on the same inputs, bit for bit, even next to a
 threshold. The command passes through unchanged where no rule computed it (an IDM's float64
 command stays float64).
@@ -92,9 +92,9 @@ from runtime.contracts import (
     Observation,
     SensorReading,
 )
-from runtime.cruise import MODES, Cruise, CruiseConfig, no_lead_observation
-from runtime.driver import AccState, DriverStateMachine
-from runtime.envelope import F32, REASONS, Envelope, EnvelopeConfig
+from runtime.safety.cruise import MODES, Cruise, CruiseConfig, no_lead_observation
+from runtime.safety.driver import AccState, DriverStateMachine
+from runtime.safety.envelope import F32, REASONS, Envelope, EnvelopeConfig
 
 STALE_PERIODS = 3
 """Consecutive periods without a valid fresh frame after which the input is stale: the one
@@ -145,7 +145,7 @@ class Supervisor:
 
     def __init__(self, config: SupervisorConfig = SupervisorConfig(), dt_s: float = C.DT_S,
                  cruise: CruiseConfig | None = None) -> None:
-        """``cruise``: adaptive cruise control above the controller (``runtime.cruise``, ``--set-speed``): then
+        """``cruise``: adaptive cruise control above the controller (``runtime.safety.cruise``, ``--set-speed``): then
         no lead is a mode (cruise to the set speed), not the fault ``no_lead``. None (the default): the paper's
         car follower. (Not a ``SupervisorConfig`` field: every one of those has its C counterpart, and the
         generated C has no cruise layer yet.)"""
@@ -157,7 +157,7 @@ class Supervisor:
         self.override_steps = 0
         self.envelope_steps = 0
         self.cruise_modes: Counter[str] = Counter()
-        """Periods per mode of the cruise layer (``runtime.cruise.MODES``), when it is on."""
+        """Periods per mode of the cruise layer (``runtime.safety.cruise.MODES``), when it is on."""
         self.no_lead_steps = 0
         self._envelope = Envelope(config.envelope, 1, dt_s) if config.envelope.enabled else None
         self._cruise = Cruise(cruise, 1, dt_s) if cruise is not None else None

@@ -13,18 +13,18 @@ import argparse
 import sys
 from pathlib import Path
 
-from interfaces.can_endpoint import BusUnavailableError
-from interfaces.can_secoc import KeyFileError, secoc_from_key_file
-from interfaces.vehicle_sim import COMMAND_TIMEOUT_S, TIMEOUT_DECEL_MPS2, VehicleSim
-from interfaces.vehicle_sim_run import run_realtime
+from interfaces.can.endpoint import BusUnavailableError
+from interfaces.can.secoc import KeyFileError, secoc_from_key_file
+from interfaces.can.vehicle_sim import COMMAND_TIMEOUT_S, TIMEOUT_DECEL_MPS2, VehicleSim
+from interfaces.can.vehicle_sim_run import run_realtime
 from runtime import constants as C
-from runtime.atomic import write_json_atomic
-from runtime.command_main import run_command
+from runtime.common.atomic import write_json_atomic
+from runtime.common.command_main import run_command
 from runtime.data.events import EventDataError
-from runtime.cruise import check_set_speed
+from runtime.safety.cruise import check_set_speed
 from runtime.data.selection import choose_events, select_events
-from runtime.driver import DriverScript
-from runtime.output_paths import check_outputs
+from runtime.safety.driver import DriverScript
+from runtime.common.output_paths import check_outputs
 
 PROG = "cf-vehicle-sim"
 
@@ -34,7 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Play the vehicle and its radar on a CAN bus at 10 Hz: replay an event's leader, move the "
                     "follower by the CF_ACCEL_CMD frames received, send a CF_SENSOR frame every period "
-                    "(frames in interfaces/car_following.dbc). Run cf-runtime --source <channel> against it.",
+                    "(frames in interfaces/can/car_following.dbc). Run cf-runtime --source <channel> against it.",
     )
     p.add_argument("--channel", default="vcan0",
                    help="CAN channel to use (default vcan0; with --can-interface remote the server's URL, "
@@ -56,10 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start the event at once instead of waiting for the first command (0 m/s^2 until then)")
     p.add_argument("--can-key", type=Path, default=None, metavar="FILE",
                    help="authenticate the CAN frames (AUTOSAR SecOC, CAN FD) with the key in FILE (32 hex digits, "
-                        "readable by its owner only; python -m interfaces.can_secoc FILE makes one); cf-runtime needs "
+                        "readable by its owner only; python -m interfaces.can.secoc FILE makes one); cf-runtime needs "
                         "the same key (--can-key FILE). Unauthenticated commands are then ignored")
     p.add_argument("--driver-script", type=Path, default=None, metavar="FILE.json",
-                   help="a scripted driver (runtime.driver.DriverScript, the format of cf-runtime --driver-script): "
+                   help="a scripted driver (runtime.safety.driver.DriverScript, the format of cf-runtime --driver-script): "
                         "its controls go out as CF_DRIVER frames every period and its pedals act on the car; "
                         "cf-runtime consumes them with --set-speed (plain frames: not sent with --can-key)")
     p.add_argument("--wheel-set-speed", type=float, default=30.0, metavar="MPS",
@@ -128,7 +128,7 @@ def print_summary(summary: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Errors (bad input, a bus that cannot be opened, a --json that cannot be written) are one
     line and status 2; SIGTERM and SIGHUP end the run like Ctrl-C, with its summary written
-    (``runtime.command_main``)."""
+    (``runtime.common.command_main``)."""
     args = build_parser().parse_args(argv)
     return run_command(PROG, lambda: _main(args), errors=(_UsageError,))
 

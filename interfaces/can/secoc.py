@@ -13,12 +13,12 @@ per sender (AUTOSAR's freshness from a synchronised time base). The receiver reb
 full value from the truncated one as the value nearest its own clock (the truncation wraps
 every 71.6 minutes), then requires it to be newer than the last it accepted (no replay, no
 reordering) and to say the frame was sent within the age limit, and not in the future (by
-more than ``interfaces.can_codec.FUTURE_TOLERANCE_S``). Sender and receiver must share a
+more than ``interfaces.can.codec.FUTURE_TOLERANCE_S``). Sender and receiver must share a
 clock: one machine, or clocks synchronised to well under a period.
 
 **Key**: 16 random bytes, shared by the two ends, in a key file of 32 hex digits that only its
 owner may read or write (``load_key`` refuses group or other permissions, like ssh does for
-private keys). ``python -m interfaces.can_secoc FILE`` writes a new one (mode 0600).
+private keys). ``python -m interfaces.can.secoc FILE`` writes a new one (mode 0600).
 """
 
 from __future__ import annotations
@@ -153,10 +153,10 @@ class SecOC:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m interfaces.can_secoc FILE``: write a new key file (mode 0600)."""
+    """``python -m interfaces.can.secoc FILE``: write a new key file (mode 0600)."""
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 1 or args[0].startswith("-"):
-        print("usage: python -m interfaces.can_secoc KEYFILE  (writes a new AES-128 key, mode 0600)", file=sys.stderr)
+        print("usage: python -m interfaces.can.secoc KEYFILE  (writes a new AES-128 key, mode 0600)", file=sys.stderr)
         return 2
     try:
         print(f"new CAN key: {write_new_key(args[0])}")

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from runtime import constants as C
-from runtime.atomic import write_json_atomic
+from runtime.common.atomic import write_json_atomic
 from runtime.kinematics import is_collision
 
 _FLOAT_MAX = float(np.finfo(np.float64).max)
@@ -187,11 +187,11 @@ def target_gap_s(personality: str) -> float:
 
 
 def scoring_target_gap_s(personality: str | None) -> float | None:
-    """The target gap that a model of ``personality`` is scored against (``runtime.metrics.score``'s
+    """The target gap that a model of ``personality`` is scored against (``runtime.scoring.metrics.score``'s
     ``target_gap_s``): the one answer of every command that scores (cf-eval, cf-export's card, the
     trainer's evaluations, cf-bench quality). A driving personality's target; None for the paper's
     reward and for no personality: its headway term is a distribution fitted to the data, not a
-    target, and its bar (``runtime.quality.DEFAULT_BAR``) judges the 1-2 s share instead."""
+    target, and its bar (``runtime.scoring.quality.DEFAULT_BAR``) judges the 1-2 s share instead."""
     if personality is None or personality == PAPER_PERSONALITY:
         return None
     return target_gap_s(personality)

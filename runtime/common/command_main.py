@@ -2,12 +2,13 @@
 
     def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
-        return run_command("cf-eval", lambda: _main(args), errors=(CliError, EventDataError))
+        return run_command("cf-eval", lambda: _main(args), errors=(EventDataError,))
 
 Inside :func:`run_command` SIGTERM and SIGHUP end the work like Ctrl-C
-(``runtime.os_signals``); an interrupt the body does not handle itself prints one line and
-exits with 128 + the signal's number. The error classes given, an
-``runtime.output_paths.OutputPathError`` and any ``OSError`` (a full disk, a file that vanished)
+(``runtime.common.os_signals``); an interrupt the body does not handle itself prints one line and
+exits with 128 + the signal's number. A :class:`UsageError` (what a command raises for bad input
+it finds itself), the error classes given, an
+``runtime.common.output_paths.OutputPathError`` and any ``OSError`` (a full disk, a file that vanished)
 print one line, ``PROG: error: ...``, and exit with status 2: never a traceback.
 """
 
@@ -16,11 +17,15 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 
-from runtime.output_paths import OutputPathError, describe_error
-from runtime.os_signals import exit_status, signal_name, stop_on_signals
+from runtime.common.output_paths import OutputPathError, describe_error
+from runtime.common.os_signals import exit_status, signal_name, stop_on_signals
 
 EXIT_USAGE = 2
 """The status of every user-facing error (bad input, an output that cannot be written)."""
+
+
+class UsageError(Exception):
+    """Bad input a command found itself (an option, a file): one line naming it, exit status 2."""
 
 
 def fail(prog: str, exc: BaseException | str) -> int:
@@ -38,5 +43,5 @@ def run_command(prog: str, body: Callable[[], int], errors: tuple[type[BaseExcep
         except KeyboardInterrupt as exc:
             print(f"{prog}: interrupted ({signal_name(exc)}); {interrupted_note}", file=sys.stderr)
             return exit_status(exc)
-        except (OutputPathError, OSError, *errors) as exc:
+        except (UsageError, OutputPathError, OSError, *errors) as exc:
             return fail(prog, exc)

@@ -17,7 +17,7 @@ set speed          while engaged: the new set speed (counted as ``set_speed``)
 gap setting        at any time: the personality used (counted as ``gap``)
 =================  =====================================================================================
 
-What the runtime commands in each state (``runtime.supervisor``): DISENGAGED: nothing of its own
+What the runtime commands in each state (``runtime.safety.supervisor``): DISENGAGED: nothing of its own
 (the command is 0 m/s^2 and the state says DISENGAGED; the driver drives); ENGAGED: the cruise
 over the follower; GAS_OVERRIDE: the same, but never braking (``max(command, 0)``). Faults fall
 back as ever, in every state.
@@ -35,7 +35,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from runtime.cruise import check_set_speed
+from runtime.safety.cruise import check_set_speed
 
 DRIVER_BRAKE_MPS2 = -2.0
 """The scripted driver's braking while the brake pedal is held (firm, not an emergency)."""
@@ -43,7 +43,7 @@ DRIVER_GAS_MPS2 = 1.0
 """The scripted driver's acceleration while the gas pedal is held."""
 
 GAP_SETTINGS: tuple[str, ...] = ("relaxed", "standard", "aggressive")
-"""The gap button's settings, as openpilot's personalities (``runtime.reward.PERSONALITY_TARGET_GAP_S``)."""
+"""The gap button's settings, as openpilot's personalities (``runtime.scoring.reward.PERSONALITY_TARGET_GAP_S``)."""
 DEFAULT_GAP = "standard"
 
 

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from runtime import constants as C
-from runtime.reward import RewardConfig, reward_terms, time_headway_s, time_to_collision_s
+from runtime.scoring.reward import RewardConfig, reward_terms, time_headway_s, time_to_collision_s
 from runtime.simulation import Trajectories, segment_min
 
 METRIC_KEYS: tuple[str, ...] = (

@@ -1,7 +1,7 @@
 """The CAN source: observations from ``CF_SENSOR`` frames, commands as ``CF_ACCEL_CMD``.
 
 ``CanSource(channel="vcan0", interface="socketcan", period_s=0.1, *, rx_wait_s=0.0, **endpoint)``
-is a :class:`interfaces.can_endpoint.CanEndpoint` (the bus, the bounded receive, the
+is a :class:`interfaces.can.endpoint.CanEndpoint` (the bus, the bounded receive, the
 counters, the CRC and rolling counter; its keywords ``bus``, ``own_bus``, ``rx_budget_s``,
 ``max_frames``, ``max_age_s``, ``clock``, ...) and a ``runtime.contracts.Source``.
 
@@ -10,7 +10,7 @@ counters, the CRC and rolling counter; its keywords ``bus``, ``own_bus``, ``rx_b
 see each other's frames; what the tests and ``--with-vehicle-sim`` use), ``remote`` for
 the websocket bus of ``cf-bus-server`` (two processes on one machine without a kernel vcan;
 the channel is ``ws://127.0.0.1:PORT/``). ``--can-key FILE`` authenticates the frames
-(``interfaces.can_secoc``).
+(``interfaces.can.secoc``).
 
 Each period the runtime calls :meth:`CanSource.read` once: one receive of the endpoint
 (bounded in time and frames; with ``rx_wait_s > 0`` it first waits up to that long for a
@@ -39,10 +39,10 @@ import re
 from collections.abc import Iterator
 from typing import Any
 
-from interfaces.can_codec import COMMAND_MESSAGE, SENSOR_MESSAGE
-from interfaces.can_endpoint import DEFAULT_PERIOD_S, BusUnavailableError, CanEndpoint, open_bus
-from interfaces.can_secoc import KeyFileError, secoc_from_key_file
-from interfaces.driver_frame import DRIVER_MESSAGE, driver_input
+from interfaces.can.codec import COMMAND_MESSAGE, SENSOR_MESSAGE
+from interfaces.can.endpoint import DEFAULT_PERIOD_S, BusUnavailableError, CanEndpoint, open_bus
+from interfaces.can.secoc import KeyFileError, secoc_from_key_file
+from interfaces.can.driver_frame import DRIVER_MESSAGE, driver_input
 from runtime.contracts import (
     Command,
     Run,
@@ -122,7 +122,7 @@ class CanPlugin(SourcePlugin):
         parser.add_argument("--can-key", default=None, metavar="FILE",
                             help="authenticate the CAN frames (AUTOSAR SecOC: AES-128 CMAC and a freshness value, "
                                  "CAN FD) with the key in FILE (32 hex digits, readable by its owner only; make one "
-                                 "with python -m interfaces.can_secoc FILE); the vehicle needs the same key "
+                                 "with python -m interfaces.can.secoc FILE); the vehicle needs the same key "
                                  "(cf-vehicle-sim --can-key FILE). Unauthenticated frames are then ignored")
         parser.add_argument("--with-vehicle-sim", action="store_true",
                             help="run the vehicle simulator (the other end of the bus) inside this process, "
@@ -145,7 +145,7 @@ class CanPlugin(SourcePlugin):
             raise SourceOpenError(f"--can-key: {exc}") from None
         if args.with_vehicle_sim:
             from interfaces.replay import driver_script_from_args
-            from interfaces.vehicle_sim import VehicleSim
+            from interfaces.can.vehicle_sim import VehicleSim
 
             driver = driver_script_from_args(args, context.dt_s)  # the vehicle's driver, over CF_DRIVER
             if driver is not None and secoc is not None:

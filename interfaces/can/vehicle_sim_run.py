@@ -1,10 +1,10 @@
-"""The vehicle simulator in real time: step a :class:`interfaces.vehicle_sim.VehicleSim`
+"""The vehicle simulator in real time: step a :class:`interfaces.can.vehicle_sim.VehicleSim`
 at 1 / period on a monotonic deadline grid (``runtime.ratekeeper.Ratekeeper``) until its
 events end, a time limit passes, or Ctrl-C, with a progress bar."""
 
 from __future__ import annotations
 
-from interfaces.vehicle_sim import VehicleSim
+from interfaces.can.vehicle_sim import VehicleSim
 
 
 def run_realtime(sim: VehicleSim, seconds: float | None = None, progress: bool = True) -> dict[str, object]:

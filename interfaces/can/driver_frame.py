@@ -1,5 +1,5 @@
 """The driver's cruise controls on the bus: ``CF_DRIVER`` frames (``car_following.dbc``) to and from
-``runtime.driver.DriverInput``. The codec fills and checks the counter and CRC as for every frame;
+``runtime.safety.driver.DriverInput``. The codec fills and checks the counter and CRC as for every frame;
 this module only maps the signals. A frame carries the set speed on the wheel every period: a change
 of it is a new set speed (the state machine counts it only when it differs)."""
 
@@ -7,8 +7,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from interfaces.can_codec import CanCodec, default_codec
-from runtime.driver import GAP_SETTINGS, DriverInput
+from interfaces.can.codec import CanCodec, default_codec
+from runtime.safety.driver import GAP_SETTINGS, DriverInput
 
 DRIVER_MESSAGE = "CF_DRIVER"
 """The driver's controls, sent by the vehicle once per period."""

@@ -36,7 +36,7 @@ command (the pinned command hashes), and a lost leader is a fault as before.
    moves from the last command sent by at most ``iso_jerk_limit_mps3(v) * dt`` per period (a
    standing car does not move whatever its brake command: the hold's braking comes at once, and a
    start rises from 0).
-   Deeper or faster braking is the safety envelope's (``runtime.envelope``), below this rule,
+   Deeper or faster braking is the safety envelope's (``runtime.safety.envelope``), below this rule,
    as AEB is below a car's ACC.
 
 Every number here is at one named place below, with its source.
@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 
 from runtime import constants as C
-from runtime.plant import RADAR_RANGE_M
+from runtime.contracts import RADAR_RANGE_M
 
 F32 = np.float32
 
@@ -220,7 +220,7 @@ class Cruise:
 def add_cruise_arguments(parser: Any) -> None:
     """``--set-speed`` and ``--iso-profile`` (argparse ``add_argument``)."""
     parser.add_argument("--set-speed", type=float, metavar="MPS",
-                        help="adaptive cruise control: the driver's set speed in m/s (runtime.cruise): the car never "
+                        help="adaptive cruise control: the driver's set speed in m/s (runtime.safety.cruise): the car never "
                              "drives faster, cruises to it when the radar sees no lead (beyond 250 m, or a lane "
                              "change) instead of falling back, and stops and starts behind a stopped leader; default: "
                              "none, the paper's car follower (a lost lead is a fault)")

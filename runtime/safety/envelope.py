@@ -137,7 +137,7 @@ from typing import Any
 import numpy as np
 
 from runtime import constants as C
-from runtime.config_checks import check_numbers
+from runtime.common.config_checks import check_numbers
 
 EMERGENCY_ACCEL_MPS2: float = -8.0
 """The envelope's emergency braking bound (dry asphalt: about 0.8 g); the actuator takes it."""

@@ -3,7 +3,7 @@
 The leader is replayed from car-following events; the follower is moved by the
 acceleration commands received, through the project's one simulator
 (``runtime.simulation.BatchSimulator`` with one slot, hence the same kinematics as replay
-and training). The sim is a :class:`interfaces.can_endpoint.CanEndpoint`: each period it
+and training). The sim is a :class:`interfaces.can.endpoint.CanEndpoint`: each period it
 receives every ``CF_ACCEL_CMD`` frame (checked exactly as the runtime checks its input,
 bounded in time) and sends one ``CF_SENSOR`` frame (gap, ego speed, relative speed,
 lead-valid, counter, CRC).
@@ -17,8 +17,8 @@ Use it in-process (what ``cf-runtime --source <ch> --can-interface virtual
             reading = src.read()
             src.send(Command(policy(reading)))
 
-or paced at 10 Hz as its own process: ``cf-vehicle-sim`` (``interfaces.vehicle_sim_cli``,
-over ``interfaces.vehicle_sim_run.run_realtime``).
+or paced at 10 Hz as its own process: ``cf-vehicle-sim`` (``interfaces.can.cli``,
+over ``interfaces.can.vehicle_sim_run.run_realtime``).
 
 Timing of a step: step 0 sends the event's first row and does not move. Every later
 step first applies the newest valid command received since the previous step, moving
@@ -52,15 +52,15 @@ from typing import Any
 
 import numpy as np
 
-from interfaces.can_codec import COMMAND_MESSAGE, SENSOR_MESSAGE
-from interfaces.can_endpoint import CanEndpoint
-from interfaces.driver_frame import DRIVER_MESSAGE, encode_driver
+from interfaces.can.codec import COMMAND_MESSAGE, SENSOR_MESSAGE
+from interfaces.can.endpoint import CanEndpoint
+from interfaces.can.driver_frame import DRIVER_MESSAGE, encode_driver
 from runtime import constants as C
 from runtime.contracts import ControllerState
-from runtime.cruise import check_set_speed
+from runtime.safety.cruise import check_set_speed
 from runtime.data.events import Event, validate_event
 from runtime.data.selection import select_events
-from runtime.driver import DriverInput, DriverScript
+from runtime.safety.driver import DriverInput, DriverScript
 from runtime.simulation import BatchSimulator
 
 COMMAND_TIMEOUT_S = 0.5
@@ -150,7 +150,7 @@ class VehicleSim(CanEndpoint):
         self.driver = driver
         self.wheel_set_speed_mps = check_set_speed(wheel_set_speed_mps, "wheel_set_speed_mps")
         self.wheel_gap = "standard"
-        """The gap setting on the wheel (``runtime.driver.GAP_SETTINGS``)."""
+        """The gap setting on the wheel (``runtime.safety.driver.GAP_SETTINGS``)."""
         self.driver_frames_sent = 0
         if driver is not None:
             driver.reset()

@@ -2,7 +2,7 @@
 
 The DBC file beside this module is the single description of the bus: every frame id,
 signal name, scale and valid range used anywhere in the project is read from it here
-(``python -m interfaces.can_codec`` prints them as the table in ``docs/can.md``). The
+(``python -m interfaces.can.codec`` prints them as the table in ``docs/can.md``). The
 decoded frame types are generated from it too: a ``CF_SENSOR`` frame has one field per
 signal, named after it (``GAP_M`` -> ``gap_m``), plus ``counter``. This module adds what a
 DBC cannot say: the CRC-8, the rolling counter and the receiver's checks, the way
@@ -30,7 +30,7 @@ the bus with its receive time, and told when each period begins and ends), in or
 3. **age**: a frame received more than ``max_age_s`` (one period) before the period's
    deadline is ``aged``: it is never used as fresh, whatever it carries (a frame that sat
    in a queue behind a flood);
-4. wrong DLC, CRC; for a secured message (``*_SECURED``, ``interfaces.can_secoc``) the MAC
+4. wrong DLC, CRC; for a secured message (``*_SECURED``, ``interfaces.can.secoc``) the MAC
    (``auth``) and the freshness value (``freshness``: not newer than the last one taken;
    ``future``; ``aged`` by the sender's authenticated send time);
 5. **two senders**: one sender sends one frame per period, so a frame whose counter is
@@ -71,7 +71,7 @@ jump the clock rules out). Authenticated frames (``--can-key``) close that gap. 
 earlier frame is not recognised by its bytes: frames repeat legitimately (a command
 saturated at 3 m/s^2, a car standing still, with the counter where it was 16 frames before).
 
-Staleness over several periods (no fresh frame for ``runtime.supervisor.STALE_PERIODS``)
+Staleness over several periods (no fresh frame for ``runtime.safety.supervisor.STALE_PERIODS``)
 is the supervisor's rule, applied to the readings; the receiver only says whether a
 period brought a fresh frame.
 """
@@ -87,7 +87,7 @@ from typing import Any
 
 import cantools
 
-from interfaces.can_secoc import (
+from interfaces.can.secoc import (
     AUTHENTICATOR_SIGNAL,
     FRESHNESS_PER_S,
     FRESHNESS_SIGNAL,
@@ -231,7 +231,7 @@ class MessageSpec:
     plain: str = ""
     """The plain message a secured one carries (``CF_SENSOR`` for ``CF_SENSOR_SECURED``); its own name if plain."""
     secured: bool = False
-    """A SecOC secured frame: the plain frame's PDU, then FRESHNESS and AUTHENTICATOR (``interfaces.can_secoc``)."""
+    """A SecOC secured frame: the plain frame's PDU, then FRESHNESS and AUTHENTICATOR (``interfaces.can.secoc``)."""
 
 
 def _field_name(signal: str) -> str:
@@ -348,7 +348,7 @@ class CanCodec:
         values = {name: int(v) for name, v in raw.items()}
         values[CRC_SIGNAL] = 0
         if self._by_id[frame_id].secured:
-            values.setdefault(FRESHNESS_SIGNAL, 0)  # filled by interfaces.can_secoc
+            values.setdefault(FRESHNESS_SIGNAL, 0)  # filled by interfaces.can.secoc
             values.setdefault(AUTHENTICATOR_SIGNAL, 0)
         data = bytearray(msg.encode(values, scaling=False, strict=False))
         end = self._by_id[frame_id].pdu_length - 1

@@ -7,7 +7,7 @@ close the runtime's own bus) and mangles the frames of one id according to a lis
 offered to ``send`` so far (0-based; one per period at 10 Hz, so frame = step), which
 keeps every run deterministic, in real time or as fast as possible::
 
-    from interfaces.faults import Fault, FaultyBus
+    from interfaces.can.faults import Fault, FaultyBus
     bus = FaultyBus(can.Bus(channel="ch", interface="virtual"), [
         Fault.drop(0.10, start=0, frames=200),      # 10 % of frames 0..199, seeded
         Fault.outage(start=300, frames=10),          # 1 s without sensor frames
@@ -66,7 +66,7 @@ from typing import Any
 
 import can
 
-from interfaces.can_codec import COUNTER_SIGNAL, CRC_SIGNAL, SENSOR_FRAME_ID, CanCodec, default_codec
+from interfaces.can.codec import COUNTER_SIGNAL, CRC_SIGNAL, SENSOR_FRAME_ID, CanCodec, default_codec
 
 FAULT_KINDS = ("drop", "outage", "delay", "duplicate", "corrupt_crc", "freeze_counter", "nan_payload", "wrong_dlc",
                "unknown_id", "replay", "counter_jump", "piggyback", "close_bus")
@@ -337,7 +337,7 @@ class FaultyBus(can.BusABC):
 
     # -- what the receiver must count --------------------------------------------------------
     def expected_rx_counts(self) -> dict[str, int]:
-        """The :class:`interfaces.can_codec.RxCounts` fields an honest receiver must reach
+        """The :class:`interfaces.can.codec.RxCounts` fields an honest receiver must reach
         (frames of the target id only; see the module doc for when this is exact)."""
         n = self.injected
         lost = n.dropped + n.held

@@ -14,7 +14,7 @@ format from the suffix (matplotlib's savefig) must be given the format explicitl
 Nothing is written through a symbolic link: the rename replaces a link at ``path`` itself, never
 the file it points to. A target that exists and is not a regular file (a folder, ``/dev/null``, a
 FIFO) is refused before anything is written, so a write can never replace a device node.
-Commands check their outputs up front with ``runtime.output_paths.check_outputs`` (which also refuses
+Commands check their outputs up front with ``runtime.common.output_paths.check_outputs`` (which also refuses
 links); these rules hold for every write regardless. :class:`AtomicFile` is the same mechanism
 for a writer that outlives a ``with`` block (the Rerun recording).
 """
