@@ -26,7 +26,6 @@ from typing import Any
 import numpy as np
 
 from runtime import constants as C
-from runtime.control_period import check_same_period
 from runtime.contracts import (
     Command,
     Run,
@@ -36,9 +35,10 @@ from runtime.contracts import (
     SourceOpenError,
     SourcePlugin,
 )
+from runtime.control_period import check_same_period
 from runtime.data.events import Event
-from runtime.safety.driver import DriverScript
 from runtime.plant import PlantConfig, add_plant_arguments, plant_from_args
+from runtime.safety.driver import DriverScript
 from runtime.simulation import BatchSimulator
 
 

@@ -38,8 +38,8 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.contracts import Controller
-from runtime.safety.envelope import Envelope, EnvelopeConfig
 from runtime.plant import Actuator, PlantConfig
+from runtime.safety.envelope import Envelope, EnvelopeConfig
 
 RING_LENGTH_M: float = 260.0
 """Stern et al. (2018)'s ring."""

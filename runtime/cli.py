@@ -25,11 +25,11 @@ from typing import Any
 from runtime import plugins
 from runtime.common.atomic import write_json_atomic
 from runtime.common.command_main import UsageError, fail, run_command
+from runtime.common.os_signals import exit_status, finishing, signal_name
+from runtime.common.output_paths import OutputPathError, check_outputs, describe_error
 from runtime.contracts import Run, RunContext, SourceOpenError, SourcePlugin
 from runtime.loop import CONTROLLER_BUDGET_S
-from runtime.common.output_paths import OutputPathError, check_outputs, describe_error
 from runtime.scoring.reward import PERSONALITY_TARGET_GAP_S, personality_gaps_text
-from runtime.common.os_signals import exit_status, finishing, signal_name
 
 PROG = "cf-runtime"
 
@@ -271,10 +271,9 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
     """One cf-runtime run; its summary. A recording that could not be saved whole is no result:
     the summary's ``rrd`` is then None and ``rrd_error`` says why."""
     from runtime.loop import Loop
-    from runtime.safety.supervisor import Supervisor, SupervisorConfig
-
     from runtime.safety.cruise import cruise_from_args
     from runtime.safety.envelope import envelope_from_args, envelope_summary
+    from runtime.safety.supervisor import Supervisor, SupervisorConfig
 
     plugin = resolve_source(args.source, args)
     _check_options(args, plugin, own)

@@ -10,7 +10,7 @@ One period of the runtime loop (``runtime.loop.Loop``) moves these values, in th
         -> StepRecord -> StepLogger.log_step(record)
 
 Everything here is plain data or an interface; nothing imports a concrete source,
-controller or logger, so ``runtime/`` depends on no other folder (``tests/test_layering.py``).
+controller or logger, so ``runtime/`` depends on no other folder (``tests/project/test_layering.py``).
 Like python-can's ``BusABC``, the base classes declare the whole surface the loop uses and
 give every optional part a default, so a new source or controller implements only what it has.
 """

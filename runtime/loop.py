@@ -47,7 +47,6 @@ from typing import Any
 
 import numpy as np
 
-from runtime.controller_call import ControllerCall
 from runtime.contracts import (
     SOURCE_ERROR_FAULT,
     Command,
@@ -59,6 +58,7 @@ from runtime.contracts import (
     StepLogger,
     StepRecord,
 )
+from runtime.controller_call import ControllerCall
 from runtime.kinematics import is_collision
 from runtime.ratekeeper import Ratekeeper
 from runtime.safety.supervisor import Supervisor

@@ -52,10 +52,10 @@ from runtime.data.events import (
     Event,
     no_lead_rows,
 )
-from runtime.safety.cruise import Cruise, CruiseConfig, no_lead_observation
-from runtime.safety.envelope import Envelope, EnvelopeConfig
 from runtime.kinematics import is_collision, kinematic_step
 from runtime.plant import Actuator, PlantConfig, Sensor
+from runtime.safety.cruise import Cruise, CruiseConfig, no_lead_observation
+from runtime.safety.envelope import Envelope, EnvelopeConfig
 from runtime.scoring.reward import RewardConfig, RewardTerms, reward_terms
 
 

@@ -14,7 +14,6 @@ import train  # noqa: F401  (first: MKL's reproducible branch is set before any 
 from runtime.data import EventSet, load_events
 from runtime.data.ngsim import NGSIM_FILES, default_data_dir, default_event_files
 
-
 IN_CI = os.environ.get("CI", "").lower() == "true"
 """True under .ci/run: a missing tool or data set is then a failure, never a skip."""
 
@@ -22,7 +21,7 @@ IN_CI = os.environ.get("CI", "").lower() == "true"
 def pytest_configure(config):
     """Under CI: failures, slow tests and a changed checkout said as they happen (tests/ci_watch.py)."""
     if IN_CI:
-        import ci_watch
+        from tests import ci_watch
 
         ci_watch.register(config)
 

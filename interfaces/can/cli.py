@@ -20,11 +20,11 @@ from interfaces.can.vehicle_sim_run import run_realtime
 from runtime import constants as C
 from runtime.common.atomic import write_json_atomic
 from runtime.common.command_main import run_command
-from runtime.data.events import EventDataError
-from runtime.safety.cruise import check_set_speed
-from runtime.data.selection import choose_events, select_events
-from runtime.safety.driver import DriverScript
 from runtime.common.output_paths import check_outputs
+from runtime.data.events import EventDataError
+from runtime.data.selection import choose_events, select_events
+from runtime.safety.cruise import check_set_speed
+from runtime.safety.driver import DriverScript
 
 PROG = "cf-vehicle-sim"
 

@@ -40,9 +40,9 @@ from collections.abc import Iterator
 from typing import Any
 
 from interfaces.can.codec import COMMAND_MESSAGE, SENSOR_MESSAGE
+from interfaces.can.driver_frame import DRIVER_MESSAGE, driver_input
 from interfaces.can.endpoint import DEFAULT_PERIOD_S, BusUnavailableError, CanEndpoint, open_bus
 from interfaces.can.secoc import KeyFileError, secoc_from_key_file
-from interfaces.can.driver_frame import DRIVER_MESSAGE, driver_input
 from runtime.contracts import (
     Command,
     Run,
@@ -144,8 +144,8 @@ class CanPlugin(SourcePlugin):
         except KeyFileError as exc:
             raise SourceOpenError(f"--can-key: {exc}") from None
         if args.with_vehicle_sim:
-            from interfaces.replay import driver_script_from_args
             from interfaces.can.vehicle_sim import VehicleSim
+            from interfaces.replay import driver_script_from_args
 
             driver = driver_script_from_args(args, context.dt_s)  # the vehicle's driver, over CF_DRIVER
             if driver is not None and secoc is not None:

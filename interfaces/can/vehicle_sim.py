@@ -53,13 +53,13 @@ from typing import Any
 import numpy as np
 
 from interfaces.can.codec import COMMAND_MESSAGE, SENSOR_MESSAGE
-from interfaces.can.endpoint import CanEndpoint
 from interfaces.can.driver_frame import DRIVER_MESSAGE, encode_driver
+from interfaces.can.endpoint import CanEndpoint
 from runtime import constants as C
 from runtime.contracts import ControllerState
-from runtime.safety.cruise import check_set_speed
 from runtime.data.events import Event, validate_event
 from runtime.data.selection import select_events
+from runtime.safety.cruise import check_set_speed
 from runtime.safety.driver import DriverInput, DriverScript
 from runtime.simulation import BatchSimulator
 

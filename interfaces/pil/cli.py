@@ -16,16 +16,15 @@ import sys
 import time
 from typing import Any
 
-from interfaces.pil.device import (DEFAULT_PERIOD_TIMEOUT_S, ICOUNT_SHIFT, MACHINE, DeviceError, QemuDevice,
-                                   TwinDevice)
+from interfaces.pil.device import DEFAULT_PERIOD_TIMEOUT_S, ICOUNT_SHIFT, MACHINE, DeviceError, QemuDevice, TwinDevice
 from interfaces.pil.firmware import CPU_FLAGS, FirmwareBuildError, build_firmware
 from interfaces.pil.loop import percentile, run_pil
 from runtime.common.atomic import write_json_atomic
 from runtime.common.command_main import run_command
+from runtime.common.output_paths import check_outputs
 from runtime.controllers.c_policy import CBuildError
 from runtime.data.events import EventDataError
 from runtime.data.selection import choose_events, select_events
-from runtime.common.output_paths import check_outputs
 
 PROG = "cf-pil"
 

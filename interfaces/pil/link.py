@@ -30,8 +30,15 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
-from interfaces.can.codec import (COMMAND_MESSAGE, CRC8H2F_INIT, CRC8H2F_POLY, CRC8H2F_XOROUT, SENSOR_MESSAGE,
-                                  CanCodec, default_codec)
+from interfaces.can.codec import (
+    COMMAND_MESSAGE,
+    CRC8H2F_INIT,
+    CRC8H2F_POLY,
+    CRC8H2F_XOROUT,
+    SENSOR_MESSAGE,
+    CanCodec,
+    default_codec,
+)
 
 SYNC = 0xA5
 MAX_DLC = 8

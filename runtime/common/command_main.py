@@ -17,8 +17,8 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 
-from runtime.common.output_paths import OutputPathError, describe_error
 from runtime.common.os_signals import exit_status, signal_name, stop_on_signals
+from runtime.common.output_paths import OutputPathError, describe_error
 
 EXIT_USAGE = 2
 """The status of every user-facing error (bad input, an output that cannot be written)."""

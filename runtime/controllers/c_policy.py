@@ -50,9 +50,17 @@ from typing import Any
 import numpy as np
 
 from runtime.common.assets_path import asset_path
+from runtime.contracts import (
+    SOURCE_ERROR_FAULT,
+    Command,
+    ControllerBase,
+    ControllerState,
+    Decision,
+    Peer,
+    SensorReading,
+    Source,
+)
 from runtime.control_period import PeriodError, parse_dt_s
-from runtime.contracts import (SOURCE_ERROR_FAULT, Command, ControllerBase, ControllerState, Decision, Peer,
-                               SensorReading, Source)
 
 HEADER = "cf_controller.h"
 SOURCE = "cf_controller.c"

@@ -18,12 +18,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from runtime.common.command_main import UsageError, run_command
+from runtime.common.output_paths import check_outputs
 from runtime.constants import DT_S
 from runtime.data.budget import add_max_rows_argument
 from runtime.data.events import SUFFIXES, EventDataError, EventSet, load_events, write_tidy
 from runtime.data.ngsim import DATA_DIR_ENV, default_data_dir, default_event_files, require_event_files
 from runtime.data.split import PARTS, TRAIN_FRACTION, VALIDATION_FRACTION
-from runtime.common.output_paths import check_outputs
 
 PROG = "cf-data"
 TIDY_SUFFIXES = (".csv", ".parquet")

@@ -11,11 +11,11 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.contracts import Controller
-from runtime.safety.envelope import EnvelopeConfig
 from runtime.plant import PlantConfig
 from runtime.platoon import disturbances as D
 from runtime.platoon import measures as M
 from runtime.platoon.simulator import PlatoonRun, equilibrium_gap_m, simulate_platoon
+from runtime.safety.envelope import EnvelopeConfig
 
 WAVE_BAND_RADPS: float = 1.0
 """The frequencies of traffic waves lie below this (periods above 6 s; stop-and-go waves have periods of

@@ -14,7 +14,7 @@ at the step ``start`` given (the last step before the disturbance):
   response of speed from car to car; string stable in the frequency domain when <= 1 at every w.
 * :func:`ctg_gain` (continuous time) and :func:`ctg_gain_sampled` (exactly as simulated): the
   |Gamma(j w)| of the linear constant-time-gap law behind a delayed, lagged actuator, which
-  validates the instrument (``tests/test_platoon.py``).
+  validates the instrument (``tests/runtime/platoon/test_simulator.py``).
 """
 
 from __future__ import annotations

@@ -27,9 +27,9 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.contracts import Controller
-from runtime.safety.envelope import Envelope, EnvelopeConfig
 from runtime.kinematics import is_collision, kinematic_step
 from runtime.plant import Actuator, PlantConfig, Sensor
+from runtime.safety.envelope import Envelope, EnvelopeConfig
 
 
 @dataclass(frozen=True)

@@ -101,11 +101,11 @@ the params as #defines, ``cf_envelope_*`` in the template, a correctly rounded `
 built with ``-ffp-contract=off`` so no fused multiply-add) performs the same operations in the
 same order, so it gives the same bits on the same inputs: the envelope's discrete state
 (engaged, the hysteresis, the reason) never parts ways between Python and C on a rounding
-difference (``tests/test_c_controller.py`` checks it bit for bit). Against exact (float64)
+difference (``tests/runtime/controllers/test_c_policy.py`` checks it bit for bit). Against exact (float64)
 arithmetic the float32 rule's c* is off by at most a few 1e-5 m/s^2 and its distances by a few
-1e-5 m (``tests/test_envelope.py`` measures it), far inside ``min_gap_m``.
+1e-5 m (``tests/runtime/safety/test_envelope.py`` measures it), far inside ``min_gap_m``.
 
-**Why this never collides** (the property ``tests/test_envelope.py`` checks). Each period
+**Why this never collides** (the property ``tests/runtime/safety/test_envelope.py`` checks). Each period
 in which c* >= the emergency bound *certifies* a plan: "at most max(R, command) during the
 delay, at most the command during the next period, then b_f to a stop" keeps the gap >= min_gap
 against a leader braking at b_l. Every later period either certifies a new plan or sends
@@ -432,7 +432,7 @@ class Envelope:
     """The envelope's state for ``n`` cars: the commands sent in the last k periods, the last one,
     the slack of the plan the last command certified, and whether the envelope lowered the last
     command (then the release is held back and ramped); all float32, as the rule computes. One car
-    runs the rule on numpy scalars, several on arrays: the same bits (``tests/test_envelope.py``)."""
+    runs the rule on numpy scalars, several on arrays: the same bits (``tests/runtime/safety/test_envelope.py``)."""
 
     def __init__(self, config: EnvelopeConfig = EnvelopeConfig(), n: int = 1, dt_s: float = C.DT_S) -> None:
         self.config = config

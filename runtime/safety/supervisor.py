@@ -49,7 +49,7 @@ response time rho = one period (0.1 s) + an actuator delay of at most 0.15 s (op
 default) covers the car's real delay; during rho the follower accelerates at most 3 m/s^2;
 the readings are exact and fresh; the drive starts with a gap of at least the RSS distance
 plus 1 m. Then no controller, not even one that always asks for +3 m/s^2, makes the
-follower collide (``tests/test_envelope.py`` property-tests it). The envelope acts only on
+follower collide (``tests/runtime/safety/test_envelope.py`` property-tests it). The envelope acts only on
 periods in which the controller ran on a trusted observation; the fallback ramp holds
 braking harder than -2 m/s^2 (an emergency stop is not released when the input fails).
 

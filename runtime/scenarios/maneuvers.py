@@ -44,6 +44,8 @@ from typing import Any
 import numpy as np
 
 from runtime import constants as C
+from runtime.data.events import RELATIVE_SPEED, SPACING
+from runtime.plant import PlantConfig
 from runtime.safety.cruise import (
     ISO_ACCEL_MAX_MPS2,
     ISO_DECEL_AVERAGE_S,
@@ -52,8 +54,6 @@ from runtime.safety.cruise import (
     CruiseConfig,
     iso_jerk_limit_mps3,
 )
-from runtime.data.events import RELATIVE_SPEED, SPACING
-from runtime.plant import PlantConfig
 from runtime.scenarios.bundled import event_from_leader
 from runtime.scenarios.family import make_family
 from runtime.simulation import Trajectories

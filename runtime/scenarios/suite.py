@@ -43,12 +43,12 @@ import numpy as np
 from runtime import constants as C
 from runtime.common.atomic import atomic_path
 from runtime.data.events import FOLLOWER_SPEED, LEADER_SPEED, SPACING, Event
-from runtime.safety.envelope import REASON_EMERGENCY, EnvelopeConfig, in_safe_set
 from runtime.plant import PlantConfig
-from runtime.scoring.reward import time_to_collision_s
+from runtime.safety.envelope import REASON_EMERGENCY, EnvelopeConfig, in_safe_set
 from runtime.scenarios.bundled import event_from_leader
 from runtime.scenarios.family import Family, make_family
 from runtime.scenarios.maneuvers import MANEUVER_NAMES, maneuver_family
+from runtime.scoring.reward import time_to_collision_s
 from runtime.simulation import Trajectories
 
 KMH = 1.0 / 3.6

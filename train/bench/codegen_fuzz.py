@@ -8,7 +8,7 @@ then generates C from it. Each outcome must be one of two: a refusal (``CodegenE
 cf-export prints as one line with exit 2), or C whose tokens outside comments and literals
 (``runtime.controllers.c_tokens.shape``) equal those of the clean model's C, and a manifest that matches
 it. Anything else (another exception, C of another shape) is a finding, printed with the
-example that shows it. tests/test_codegen_hostile.py runs the same property on a few hundred
+example that shows it. tests/train/export/test_codegen_c_hostile.py runs the same property on a few hundred
 examples; this runs as many as asked.
 """
 
@@ -23,8 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from runtime.common.atomic import write_json_atomic
-from runtime.controllers.c_tokens import shape
 from runtime.common.output_paths import check_outputs
+from runtime.controllers.c_tokens import shape
 from train.export import codegen_c
 
 FRAGMENTS = ("*/", "/*", "//", "\n", "\r", "??/", "??=", "??<", "\\", '"', "'", "#", "#define X 1", "}", "{",
@@ -122,8 +122,9 @@ class Checker:
 
 def run(examples: int, seed: int = 0) -> dict[str, Any]:
     """The property over ``examples`` hypothesis examples; raises Finding on the first finding."""
-    from hypothesis import HealthCheck, given, settings
+    from hypothesis import HealthCheck, given
     from hypothesis import seed as hseed
+    from hypothesis import settings
 
     checker = Checker()
 

@@ -26,8 +26,8 @@ from typing import Any
 
 from runtime.common.assets_path import asset_path
 from runtime.common.atomic import write_json_atomic
-from runtime.controllers.c_policy import source_files
 from runtime.common.output_paths import check_outputs
+from runtime.controllers.c_policy import source_files
 
 CLANG = "clang"
 FUZZ_TARGET = "fuzz_step.c"

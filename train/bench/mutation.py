@@ -67,16 +67,18 @@ class Target:
 
 
 MODULES = {
-    "envelope": Target("runtime.safety.envelope", (), ("tests/test_envelope.py",)),
-    "supervisor": Target("runtime.safety.supervisor", (), ("tests/test_supervisor.py", "tests/test_cruise.py",
-                                                    "tests/test_driver.py")),
+    "envelope": Target("runtime.safety.envelope", (), ("tests/runtime/safety/test_envelope.py",)),
+    "supervisor": Target("runtime.safety.supervisor", (), ("tests/runtime/safety/test_supervisor.py",
+                                                           "tests/runtime/safety/test_cruise.py",
+                                                           "tests/runtime/safety/test_driver.py")),
     # the receiver: the checks of one message's frames (SecOC's among them), and the node's receive loop
     "can_receiver": Target("interfaces.can.codec", ("RxChecker", "RxCounts", "RxResult"),
-                           ("tests/test_can_codec.py", "tests/test_can_source.py", "tests/test_can_secoc.py")),
+                           ("tests/interfaces/can/test_codec.py", "tests/interfaces/can/test_source.py",
+                            "tests/interfaces/can/test_secoc.py")),
     "can_endpoint": Target("interfaces.can.endpoint", ("CanEndpoint", "Received"),
-                           ("tests/test_can_source.py",)),
-    "kinematics": Target("runtime.kinematics", (), ("tests/test_kinematics.py",)),
-    "reward": Target("runtime.scoring.reward", (), ("tests/test_reward.py",)),
+                           ("tests/interfaces/can/test_source.py",)),
+    "kinematics": Target("runtime.kinematics", (), ("tests/runtime/test_kinematics.py",)),
+    "reward": Target("runtime.scoring.reward", (), ("tests/runtime/scoring/test_reward.py",)),
 }
 """What ``--module`` names; each mutant of a module runs its tests here."""
 
@@ -151,7 +153,7 @@ EQUIVALENT: dict[str, str] = {
         "-inf (or, at v = 0, keeps_moving), never that quotient",
 }
 """Surviving mutants that change no behaviour, by :attr:`Mutant.key`, each with the reason
-(docs/testing.md lists them). Every key must still name a mutant (tests/test_bench_mutation.py)."""
+(docs/testing.md lists them). Every key must still name a mutant (tests/train/bench/test_mutation.py)."""
 
 PRELOAD = ("numpy", "scipy", "pytest", "hypothesis", "can", "cantools", "onnxruntime")
 """Imported once before the first fork, so that a child starts its tests at once."""

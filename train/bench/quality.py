@@ -70,8 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     from runtime.scoring.metrics import score
     from runtime.scoring.reward import personality_reward, scoring_target_gap_s
     from runtime.simulation import Trajectories, rollout
-    from train.rl.checkpoint import CheckpointError
     from train.evaluation.evaluate import evaluate
+    from train.rl.checkpoint import CheckpointError
 
     torch.set_num_threads(1)
     try:

@@ -34,8 +34,8 @@ POPULATIONS = (1, 16, 64)
 
 def _population(k: int, events, validation, test, seed: int, device: str) -> float:
     from train.rl.config import preset
-    from train.rl.training_loop import SplitEvents, train
     from train.rl.population import Population
+    from train.rl.training_loop import SplitEvents, train
 
     pop = Population.grid(preset("paper", episodes=1), {"seed": [seed * 1000 + i for i in range(k)]})
     with tempfile.TemporaryDirectory() as d:

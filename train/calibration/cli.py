@@ -30,11 +30,11 @@ import numpy as np
 from runtime import constants as C
 from runtime.common.atomic import write_json_atomic
 from runtime.common.command_main import run_command
+from runtime.common.output_paths import check_outputs
 from runtime.data.events import EventDataError, EventSet, load_events
 from runtime.data.ngsim import require_event_files
 from runtime.data.split import load_split
 from runtime.scoring.metrics import score
-from runtime.common.output_paths import check_outputs
 from runtime.scoring.reward import RewardConfig, time_headway_s, time_to_collision_s
 from runtime.simulation import Trajectories
 

@@ -26,18 +26,18 @@ from pathlib import Path
 
 from runtime.common.atomic import write_json_atomic
 from runtime.common.command_main import UsageError, run_command
+from runtime.common.output_paths import check_outputs
 from runtime.controllers.onnx_policy import personality_model_path
 from runtime.data.events import EventDataError, EventSet, load_events
 from runtime.data.ngsim import DATA_DIR_ENV, default_event_files, require_event_files
-from runtime.common.output_paths import check_outputs
 from runtime.data.split import load_split, split_for
-from runtime.safety.envelope import add_envelope_arguments, envelope_from_args
 from runtime.plant import add_plant_arguments, plant_from_args
+from runtime.safety.envelope import add_envelope_arguments, envelope_from_args
 from runtime.scoring.reward import PERSONALITY_TARGET_GAP_S, personality_gaps_text
 from train.evaluation.evaluate import DEFAULT_CONTROLLERS, HUMAN, evaluate, mpc_single_event_times_s
 
 PROG = "cf-eval"
-from train.evaluation.report import num, pct, best_classical, write_report
+from train.evaluation.report import best_classical, num, pct, write_report
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -21,9 +21,9 @@ import numpy as np
 
 from runtime.contracts import Controller, ControllerBase
 from runtime.data.events import EventSet
+from runtime.plant import PlantConfig
 from runtime.safety.envelope import EnvelopeConfig, envelope_summary
 from runtime.scoring.metrics import TARGET_GAP_KEYS, score
-from runtime.plant import PlantConfig
 from runtime.scoring.reward import RewardConfig, personality_reward, scoring_target_gap_s
 from runtime.simulation import Trajectories, rollout
 

@@ -96,8 +96,8 @@ def write_report(path: Path, ev: Evaluation, command: str, split_desc: str, figu
     m = ev.metrics
     lines = [f"# Evaluation: {len(ev.events)} events ({split_desc})", "", f"Command: `{command}`", ""]
     if "ddpg" in m:
-        from runtime.controllers.onnx_policy import default_model_path
         from runtime.common.atomic import sha256_file
+        from runtime.controllers.onnx_policy import default_model_path
 
         model = Path(model_path) if model_path else default_model_path()
         digest = sha256_file(model)

@@ -8,7 +8,6 @@ from typing import Any
 from runtime.controllers.onnx_policy import INPUT_NAME, OUTPUT_NAME
 from train.export.graph import IR_VERSION
 
-
 CARD_KEYS = ("collisions", "min_ttc_below_5s_share", "headway_1_2s_share", "headway_p1_s", "headway_median_s",
              "headway_p99_s", "jerk_abs_p99_mps3", "mean_step_reward", "mean_speed_ratio", "spacing_rmse_m",
              "target_gap_s", "headway_within_0_5s_of_target_share")

@@ -44,8 +44,8 @@ from interfaces.can.codec import FAULT_OF_STATUS
 from interfaces.can.endpoint import BUS_FAULT, OVERLOAD_FAULT
 from runtime import constants as C
 from runtime.common.atomic import write_text_atomic
-from runtime.control_period import PeriodError, dt_text, parse_dt_s
 from runtime.contracts import SOURCE_ERROR_FAULT
+from runtime.control_period import PeriodError, dt_text, parse_dt_s
 from runtime.safety.envelope import REASONS as ENVELOPE_REASONS
 from runtime.safety.envelope import EnvelopeConfig, EnvelopeParams, envelope_params
 from runtime.safety.supervisor import SupervisorConfig

@@ -21,7 +21,14 @@ import numpy as np
 from runtime import __version__
 from runtime import constants as C
 from runtime.common.atomic import write_bytes_atomic
-from runtime.controllers.onnx_policy import FORMAT_VERSION, INPUT_NAME, OUTPUT_NAME, OUTPUT_UNITS, STATE_COLUMNS, STATE_UNITS
+from runtime.controllers.onnx_policy import (
+    FORMAT_VERSION,
+    INPUT_NAME,
+    OUTPUT_NAME,
+    OUTPUT_UNITS,
+    STATE_COLUMNS,
+    STATE_UNITS,
+)
 from train.export import weights as W
 from train.export.weights import ActorWeights
 

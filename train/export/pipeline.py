@@ -21,12 +21,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from runtime.common.atomic import atomic_path, write_text_atomic
+from runtime.common.atomic import atomic_path, sha256_file, write_text_atomic
 from runtime.common.output_paths import check_outputs
-from runtime.common.atomic import sha256_file
 from runtime.controllers.onnx_policy import OnnxPolicy, PolicyLoadError
 from runtime.scoring.reward import RewardConfig, personality_reward
-from train.rl.checkpoint import CheckpointError, load_actor, load_checkpoint
 from train.export.graph import OPSET, GraphError, build_model, contract_metadata
 from train.export.parity import (
     PARITY_RANDOM_STATES,
@@ -37,6 +35,7 @@ from train.export.parity import (
     torch_reference,
 )
 from train.export.provenance import RUN_FILES, read_json, run_provenance
+from train.rl.checkpoint import CheckpointError, load_actor, load_checkpoint
 
 PROVENANCE_KEYS = ("training_preset", "training_seed", "train_wall_time_s", "split_sha256", "best_episode",
                    "training_config", "train_command", "data_sha256", "checkpoint_sha256", "checkpoint_name",

@@ -32,15 +32,15 @@ import numpy as np
 
 from runtime.common.atomic import write_json_atomic, write_text_atomic
 from runtime.common.command_main import UsageError, run_command
+from runtime.common.output_paths import check_outputs
 from runtime.controllers.onnx_policy import personality_model_path
 from runtime.data.events import LEADER_SPEED, EventDataError, load_events
 from runtime.data.ngsim import default_event_files
-from runtime.safety.envelope import add_envelope_arguments, envelope_from_args, envelope_summary
-from runtime.common.output_paths import check_outputs
 from runtime.plant import PlantConfig, add_plant_arguments, plant_from_args
 from runtime.platoon import disturbances as D
 from runtime.platoon import experiments as X
 from runtime.platoon.simulator import envelope_for_plant
+from runtime.safety.envelope import add_envelope_arguments, envelope_from_args, envelope_summary
 from runtime.scoring.reward import PERSONALITY_TARGET_GAP_S, personality_gaps_text
 from train.evaluation.evaluate import make
 

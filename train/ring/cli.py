@@ -22,10 +22,10 @@ import numpy as np
 
 from runtime.common.atomic import write_json_atomic
 from runtime.common.command_main import UsageError, run_command
-from runtime.safety.envelope import add_envelope_arguments, envelope_from_args
 from runtime.common.output_paths import check_outputs
 from runtime.plant import PlantConfig
 from runtime.platoon.simulator import envelope_for_plant
+from runtime.safety.envelope import add_envelope_arguments, envelope_from_args
 from train.evaluation.evaluate import make
 from train.platoon.cli import PLATOON_PLANT
 

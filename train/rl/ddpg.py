@@ -5,7 +5,7 @@ PyTorch does the learning: the losses are written once, autograd differentiates 
 model). Each agent's networks are one slice of a ``train.rl.networks.BatchedMLP``, so one
 batched matrix product serves all agents, and every loss is a sum over agents of that
 agent's own mean: agent k's gradients are exactly those it would get alone (tested:
-tests/test_ddpg.py, batched = unbatched step for step, bit for bit, on oneMKL's reproducible
+tests/train/rl/test_ddpg.py, batched = unbatched step for step, bit for bit, on oneMKL's reproducible
 branch, which importing ``train`` selects: train/rl/numerics.py). Agents may differ in
 every hyperparameter that does not change a tensor's shape (``train.rl.config.STRUCTURAL``);
 agents with different learning rates get their own Adam parameter groups.
@@ -323,7 +323,7 @@ def adam_step(opt: torch.optim.Adam) -> None:
     """``opt.step()``, through ``torch.optim.adam.adam``, torch.optim's functional Adam, on the
     optimizer's own state: the same fused kernel and state, without the per-call profiler and
     hook bookkeeping of ``Optimizer.step``, which on networks this small costs ten times the
-    kernel (tests/test_ddpg.py checks the two bit for bit). The first step, which creates the
+    kernel (tests/train/rl/test_ddpg.py checks the two bit for bit). The first step, which creates the
     state, is ``opt.step()`` itself."""
     group0 = opt.param_groups[0]
     if not opt.state.get(group0["params"][0]):

@@ -35,8 +35,8 @@ from gymnasium.vector.utils import batch_space
 
 from runtime import constants as C
 from runtime.data.events import Event
-from runtime.scoring.reward import RewardConfig, RewardTerms, SlotRewardConfig
 from runtime.plant import PlantConfig
+from runtime.scoring.reward import RewardConfig, RewardTerms, SlotRewardConfig
 from runtime.simulation import BatchSimulator
 
 ENV_ID = "CarFollowing-v0"

@@ -3,8 +3,8 @@
 torch's CPU wheel does its matrix products in oneMKL. With ``MKL_CBWR`` unset, MKL chooses its
 kernels per call by its own dispatch; on an AMD EPYC (measured) it then sums a batch of K products
 [K, in, out] in another order than the same product alone (K = 1), so a population of agents
-trained together no longer equals its agents trained alone (tests/test_ddpg.py,
-tests/test_train_loop.py). In CNR mode (any branch: AUTO, AVX2, COMPATIBLE) the two agree.
+trained together no longer equals its agents trained alone (tests/train/rl/test_ddpg.py,
+tests/train/rl/test_training_loop.py). In CNR mode (any branch: AUTO, AVX2, COMPATIBLE) the two agree.
 
 MKL reads ``MKL_CBWR`` once, at its first call, not when torch is imported: set after
 ``import torch`` but before the first matrix product it takes effect, set after one it is ignored
@@ -31,7 +31,7 @@ pick. On an AVX-512 Intel Xeon it computes bit for bit what MKL_CBWR unset does 
 300 population updates of the fast and paper presets) at the same speed, so the figures measured before
 this setting still reproduce; AVX2 and COMPATIBLE give other weights there (other kernels) and
 COMPATIBLE runs slower. On an AMD EPYC, AUTO, AVX2 and COMPATIBLE each make batched = alone hold; on the
-Intel Xeon AVX2 breaks it (tests/test_ddpg.py::test_batched_equals_unbatched_step_for_step[paper], step 1),
+Intel Xeon AVX2 breaks it (tests/train/rl/test_ddpg.py::test_batched_equals_unbatched_step_for_step[paper], step 1),
 so AVX2 is no branch to pin for every CPU."""
 
 _BRANCH_NAMES = {0: "OFF", 1: "BRANCH_OFF", 2: "AUTO", 3: "COMPATIBLE", 4: "SSE2", 6: "SSSE3", 7: "SSE4_1",

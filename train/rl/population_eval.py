@@ -14,9 +14,9 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from runtime.contracts import ControllerBase
 from runtime.scoring.metrics import score
 from runtime.scoring.reward import scoring_target_gap_s
-from runtime.contracts import ControllerBase
 from runtime.simulation import BatchSimulator, Trajectories, rollout
 from train.rl.ddpg import PopulationDDPG
 

@@ -26,9 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from runtime.common.atomic import write_text_atomic
+from runtime.data.budget import RowBudget
 from runtime.data.split import Split
 from runtime.scoring.metrics import METRIC_KEYS, TARGET_GAP_KEYS
-from runtime.data.budget import RowBudget
 from train.rl.checkpoint import CheckpointError, load_checkpoint, save_atomic
 from train.rl.config import dumps
 from train.rl.population import Population

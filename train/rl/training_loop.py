@@ -29,19 +29,19 @@ from tqdm.auto import tqdm
 from runtime import constants as C
 from runtime.data.events import event_hash
 from runtime.data.split import Split
-from runtime.scoring.metrics import score
 from runtime.plant import PlantConfig
+from runtime.scoring.metrics import score
 from runtime.scoring.quality import bar_for
 from train.rl import replay_memory as R
+from train.rl.checkpoint import CheckpointError
 from train.rl.ddpg import PopulationDDPG
 from train.rl.env import CarFollowingVectorEnv, Transitions
+from train.rl.model_selection import ExploreStats, Selector
 from train.rl.noise import OUNoise
 from train.rl.population import Population
 from train.rl.replay_memory import PopulationReplay
-from train.rl.checkpoint import CheckpointError
-from train.rl.run_folder import BEST_FILE, INTERRUPTED_FILE, LAST_FILE, STATE_FILE, RunFolder
-from train.rl.model_selection import ExploreStats, Selector
 from train.rl.rng_streams import AgentStreams
+from train.rl.run_folder import BEST_FILE, INTERRUPTED_FILE, LAST_FILE, STATE_FILE, RunFolder
 
 STATE_FORMAT = 2
 

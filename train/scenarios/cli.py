@@ -30,17 +30,23 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-
 from runtime.common.atomic import write_json_atomic
 from runtime.common.command_main import UsageError, run_command
+from runtime.common.output_paths import check_outputs
 from runtime.data.events import EventDataError, load_events
 from runtime.data.ngsim import DATA_DIR_ENV, default_event_files
-from runtime.safety.envelope import add_envelope_arguments, envelope_from_args, envelope_summary
-from runtime.common.output_paths import check_outputs
 from runtime.plant import add_plant_arguments, plant_from_args
+from runtime.safety.envelope import add_envelope_arguments, envelope_from_args, envelope_summary
 from runtime.scenarios.maneuvers import MANEUVER_SCORE_KEYS
 from runtime.scenarios.suite import BUILDERS, FAMILY_NAMES, SCORE_KEYS, build, envelope_for, write_events
-from train.scenarios.report import maneuver_lines, manifest, table_lines, unsafe_start_lines, write_figure, write_markdown
+from train.scenarios.report import (
+    maneuver_lines,
+    manifest,
+    table_lines,
+    unsafe_start_lines,
+    write_figure,
+    write_markdown,
+)
 from train.scenarios.run import (
     DEFAULT_CONTROLLERS,
     PERSONALITY_CONTROLLERS,
@@ -50,6 +56,7 @@ from train.scenarios.run import (
     family_plant,
     run_suite,
 )
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -11,10 +11,11 @@ from typing import Any
 import numpy as np
 
 from runtime.common.atomic import write_text_atomic
-from runtime.safety.envelope import EnvelopeConfig, envelope_options
 from runtime.plant import PlantConfig, plant_options
+from runtime.safety.envelope import EnvelopeConfig, envelope_options
 from runtime.scenarios.suite import NOISE_BOUND_SIGMAS, Family, envelope_for
 from train.scenarios.run import SETTINGS, family_plant
+
 
 def _f(x: Any, digits: int = 2) -> str:
     return "-" if x is None else (f"{x:.{digits}f}" if isinstance(x, float) else str(x))

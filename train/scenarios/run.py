@@ -9,9 +9,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-
-from runtime.safety.envelope import OPENPILOT_ACTUATOR_DELAY_S, EnvelopeConfig
 from runtime.plant import PlantConfig
+from runtime.safety.envelope import OPENPILOT_ACTUATOR_DELAY_S, EnvelopeConfig
 from runtime.scenarios.maneuvers import maneuver_scores
 from runtime.scenarios.suite import Family, envelope_for, score_runs
 from runtime.scoring.reward import PERSONALITY_TARGET_GAP_S

@@ -143,8 +143,8 @@ def selection_score(val: dict[str, Any], personality: str = DEFAULT_PERSONALITY)
     (models meeting the quality bar first, then by reward). Tune optimises it, and the best
     trial per personality is chosen by it; within a trial the trainer selects by its preset's
     ``select_metric``."""
-    from runtime.scoring.quality import bar_for, selection_score as score
-
+    from runtime.scoring.quality import bar_for
+    from runtime.scoring.quality import selection_score as score
     from train.rl.run_folder import SCORED
 
     m = {k: float(val[f"val_{k}"]) for k in SCORED if f"val_{k}" in val}

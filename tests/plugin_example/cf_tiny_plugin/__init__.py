@@ -1,6 +1,6 @@
 """A third-party plugin, as another package would ship it: one source and one controller,
 registered only through its own entry points (``cf_tiny_plugin-0.1.dist-info``), never by
-editing cf-velocity-control. ``tests/test_plugins.py`` puts this folder on the path."""
+editing cf-velocity-control. ``tests/runtime/test_plugins.py`` puts this folder on the path."""
 
 from __future__ import annotations
 
