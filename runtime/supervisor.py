@@ -147,8 +147,8 @@ class Supervisor:
                  cruise: CruiseConfig | None = None) -> None:
         """``cruise``: adaptive cruise control above the controller (``runtime.cruise``, ``--set-speed``): then
         no lead is a mode (cruise to the set speed), not the fault ``no_lead``. None (the default): the paper's
-        car follower. (Not a ``SupervisorConfig`` field: every one of those has its C counterpart, and the
-        generated C has no cruise layer yet.)"""
+        car follower. (Not a ``SupervisorConfig`` field: the generated C carries the cruise layer too, but the
+        caller turns it on at run time, ``cf_controller_set_cruise``, as here.)"""
         self.config = config
         self.dt_s = dt_s
         self.interventions: Counter[str] = Counter()

@@ -27,7 +27,9 @@ Two things use it:
   and its Python supervisor, or by ``rollout`` in evaluation, exactly like ``ddpg``;
 * ``CController``: the whole C step (``cf_controller_step``: the C supervisor and the C
   policy), reading a ``SensorReading`` and giving a ``Decision``, as firmware runs it.
-  ``drive(source)`` runs a source through it, the firmware's loop in five lines.
+  ``drive(source)`` runs a source through it, the firmware's loop in five lines. With
+  ``cruise`` (a ``runtime.cruise.CruiseConfig``) the C's cruise layer is on, as
+  ``Supervisor(cruise=...)``'s: a reading's ``driver`` controls go to ``cf_controller_step_driver``.
 """
 
 from __future__ import annotations
@@ -53,6 +55,8 @@ from runtime.assets_path import asset_path
 from runtime.control_period import PeriodError, parse_dt_s
 from runtime.contracts import (SOURCE_ERROR_FAULT, Command, ControllerBase, ControllerState, Decision, Peer,
                                SensorReading, Source)
+from runtime.cruise import MODES, CruiseConfig
+from runtime.driver import DEFAULT_GAP, GAP_SETTINGS, AccState
 
 HEADER = "cf_controller.h"
 SOURCE = "cf_controller.c"
@@ -292,9 +296,17 @@ class CReading(ctypes.Structure):
                 ("fault", ctypes.c_int32)]
 
 
+class CDriver(ctypes.Structure):
+    _fields_ = [("engage", ctypes.c_int32), ("cancel", ctypes.c_int32), ("resume", ctypes.c_int32),
+                ("brake", ctypes.c_int32), ("gas", ctypes.c_int32), ("set_speed_mps", ctypes.c_float),
+                ("gap", ctypes.c_int32)]
+
+
 class CDecision(ctypes.Structure):
     _fields_ = [("accel_mps2", ctypes.c_float), ("policy_accel_mps2", ctypes.c_float),
-                ("policy_ran", ctypes.c_int32), ("mode", ctypes.c_int32), ("reason", ctypes.c_int32)]
+                ("policy_ran", ctypes.c_int32), ("mode", ctypes.c_int32), ("reason", ctypes.c_int32),
+                ("cruise_mode", ctypes.c_int32), ("acc_state", ctypes.c_int32), ("gap", ctypes.c_int32),
+                ("set_speed_mps", ctypes.c_float)]
 
 
 class CLibrary:
@@ -321,6 +333,15 @@ class CLibrary:
             getattr(lib, name).restype = ctypes.c_int
         lib.cf_controller_step.argtypes = [ctypes.c_void_p, ctypes.POINTER(CReading), ctypes.POINTER(CDecision)]
         lib.cf_controller_step.restype = ctypes.c_int
+        lib.cf_controller_step_driver.argtypes = [ctypes.c_void_p, ctypes.POINTER(CReading), ctypes.POINTER(CDriver),
+                                                  ctypes.POINTER(CDecision)]
+        lib.cf_controller_step_driver.restype = ctypes.c_int
+        lib.cf_controller_set_cruise.argtypes = [ctypes.c_void_p, ctypes.c_int32, ctypes.c_float, ctypes.c_int32]
+        lib.cf_controller_set_cruise.restype = ctypes.c_int
+        lib.cf_controller_set_speed.argtypes = [ctypes.c_void_p, ctypes.c_float]
+        lib.cf_controller_set_speed.restype = ctypes.c_int
+        self.step_driver = lib.cf_controller_step_driver
+        self.set_cruise, self.set_speed = lib.cf_controller_set_cruise, lib.cf_controller_set_speed
         self.policy_one = lib.cf_policy_accel_mps2
         self.policy_batch = lib.cf_policy_accel_batch
         self.reasons = self._names(lib.cf_reason_name)
@@ -417,14 +438,23 @@ class CDecisionRecord(Decision):
 
     raw_accel_mps2: float | None = None
     """The C policy's output this period (None: it did not run)."""
+    cruise_mode: str | None = None
+    """What the C's cruise layer did (``runtime.cruise.MODES``; None: it did not run this period)."""
+    acc_state: AccState | None = None
+    """The driver's engagement after this period's controls (None: no driver's controls seen yet)."""
+    gap: str = DEFAULT_GAP
+    """The driver's gap setting (``runtime.driver.GAP_SETTINGS``)."""
+    set_speed_mps: float = 0.0
+    """The cruise's set speed now (0 without cruise control)."""
 
 
 class CController:
     """``cf_controller_step`` over a caller-owned ``cf_state``: one vehicle, as firmware runs it.
-    ``envelope``: the safety envelope on (True), off (False), or as generated (None: on by default)."""
+    ``envelope``: the safety envelope on (True), off (False), or as generated (None: on by default);
+    ``cruise``: the C's cruise layer and the driver's controls, as ``Supervisor(cruise=cruise)``'s (None: off)."""
 
     def __init__(self, where: str | Path | None = None, collision_override: bool = False,
-                 envelope: bool | None = None) -> None:
+                 envelope: bool | None = None, cruise: CruiseConfig | None = None) -> None:
         self.lib = load_library(where)
         self.dt_s = self.lib.dt_s()
         self._state = ctypes.create_string_buffer(self.lib.state_size)
@@ -437,6 +467,17 @@ class CController:
         for name, (option, value) in options.items():
             if value is not None and self.lib.set_option(self._state, option, int(value)) != 0:
                 raise CBuildError(f"{self.lib.source}: cf_controller_set_option refused {name}")
+        self.cruise = cruise
+        self._driver = CDriver()
+        self._driver_p = ctypes.byref(self._driver)
+        if cruise is not None and self.lib.set_cruise(self._state, 1, cruise.set_speed_mps, int(cruise.iso_profile)):
+            raise CBuildError(f"{self.lib.source}: cf_controller_set_cruise refused {cruise}")
+
+    def set_speed(self, set_speed_mps: float) -> None:
+        """A new set speed while driving (``Supervisor.cruise.set_speed_mps``); ValueError when the C refuses it."""
+        if self.lib.set_speed(self._state, float(set_speed_mps)) != 0:
+            raise ValueError(f"cf_controller_set_speed refused {set_speed_mps} (cruise control "
+                             f"{'on' if self.cruise is not None else 'off'})")
 
     def reset(self) -> None:
         """A new drive (counters kept), like ``Supervisor.reset``."""
@@ -453,13 +494,24 @@ class CController:
         r.spacing_m, r.follower_speed_mps, r.relative_speed_mps = _floats(reading)
         r.lead_valid, r.fresh = int(bool(reading.lead_valid)), int(bool(reading.fresh))
         r.fault = self.fault_code(reading.fault)
-        self.lib.step(self._state, self._reading_p, self._decision_p)
+        if reading.driver is None:
+            self.lib.step(self._state, self._reading_p, self._decision_p)
+        else:
+            inp, c = reading.driver, self._driver
+            c.engage, c.cancel, c.resume = int(bool(inp.engage)), int(bool(inp.cancel)), int(bool(inp.resume))
+            c.brake, c.gas = int(bool(inp.brake)), int(bool(inp.gas))
+            c.set_speed_mps = math.nan if inp.set_speed_mps is None else float(inp.set_speed_mps)
+            c.gap = -1 if inp.gap is None else GAP_SETTINGS.index(inp.gap)
+            self.lib.step_driver(self._state, self._reading_p, self._driver_p, self._decision_p)
         d = self._decision
         reason = self.lib.reasons[d.reason] or None
         if d.reason and r.fault and reason == self.lib.faults[-1]:
             reason = str(reading.fault)  # a fault the C does not name: the reading's own name
         return CDecisionRecord(float(d.accel_mps2), ControllerState(d.mode), reason,
-                               float(d.policy_accel_mps2) if d.policy_ran else None)
+                               float(d.policy_accel_mps2) if d.policy_ran else None,
+                               MODES[d.cruise_mode] if d.cruise_mode >= 0 else None,
+                               AccState(d.acc_state) if d.acc_state >= 0 else None, GAP_SETTINGS[d.gap],
+                               float(d.set_speed_mps))
 
 
 def _floats(reading: SensorReading) -> tuple[float, float, float]:

@@ -45,7 +45,9 @@ from interfaces.can_endpoint import BUS_FAULT, OVERLOAD_FAULT
 from runtime import constants as C
 from runtime.atomic import write_text_atomic
 from runtime.control_period import PeriodError, dt_text, parse_dt_s
-from runtime.contracts import SOURCE_ERROR_FAULT
+from runtime import cruise as K
+from runtime.contracts import SOURCE_ERROR_FAULT, ControllerState
+from runtime.driver import DEFAULT_GAP, GAP_SETTINGS, AccState
 from runtime.envelope import REASONS as ENVELOPE_REASONS
 from runtime.envelope import EnvelopeConfig, EnvelopeParams, envelope_params
 from runtime.supervisor import SupervisorConfig
@@ -127,6 +129,33 @@ here (``envelope_constants`` refuses a config with one more), and every Envelope
 the C template (else the C would lack a part of the rule)."""
 ENVELOPE_C_REASONS: tuple[str, ...] = ("envelope_limit", "envelope_emergency", "envelope_release")
 """The envelope's reasons the C template names (CF_REASON_ENVELOPE_*), in runtime.envelope.REASONS's order."""
+
+
+CRUISE_CONSTANTS: tuple[tuple[str, str, float], ...] = (
+    ("CF_CRUISE_GAIN_PER_S", "CRUISE_GAIN_PER_S", K.CRUISE_GAIN_PER_S),
+    ("CF_CRUISE_DECEL_MIN_MPS2", "-CRUISE_DECEL_MPS2", -K.CRUISE_DECEL_MPS2),
+    ("CF_CRUISE_MAX_SET_SPEED_MPS", "MAX_SET_SPEED_MPS", K.MAX_SET_SPEED_MPS),
+    ("CF_CRUISE_NO_LEAD_GAP_M", "NO_LEAD_GAP_M", K.NO_LEAD_GAP_M),
+    ("CF_CRUISE_STANDSTILL_MPS", "STANDSTILL_MPS", K.STANDSTILL_MPS),
+    ("CF_CRUISE_LEAD_STOPPED_MPS", "LEAD_STOPPED_MPS", K.LEAD_STOPPED_MPS),
+    ("CF_CRUISE_STOP_SPEED_MPS", "STOP_SPEED_MPS", K.STOP_SPEED_MPS),
+    ("CF_CRUISE_STOP_GAP_M", "STOP_GAP_M", K.STOP_GAP_M),
+    ("CF_CRUISE_STOP_ACCEL_MPS2", "STOP_ACCEL_MPS2", K.STOP_ACCEL_MPS2),
+    ("CF_CRUISE_HOLD_GAP_M", "HOLD_GAP_M", K.HOLD_GAP_M),
+    ("CF_CRUISE_HOLD_ACCEL_MPS2", "HOLD_ACCEL_MPS2", K.HOLD_ACCEL_MPS2),
+    ("CF_CRUISE_LAUNCH_ACCEL_MPS2", "LAUNCH_ACCEL_MPS2", K.LAUNCH_ACCEL_MPS2),
+    ("CF_ISO_ACCEL_MAX_MPS2", "ISO_ACCEL_MAX_MPS2", K.ISO_ACCEL_MAX_MPS2),
+    ("CF_ISO_DECEL_MIN_MPS2", "-ISO_DECEL_MAX_MPS2", -K.ISO_DECEL_MAX_MPS2),
+    ("CF_ISO_JERK_LOW_SPEED_MPS3", "ISO_JERK_LOW_SPEED_MPS3", K.ISO_JERK_LOW_SPEED_MPS3),
+    ("CF_ISO_JERK_FROM_MPS", "ISO_JERK_SPEEDS_MPS[0]", K.ISO_JERK_SPEEDS_MPS[0]),
+    ("CF_ISO_JERK_SPAN_MPS", "ISO_JERK_SPEEDS_MPS[1] - ISO_JERK_SPEEDS_MPS[0]",
+     K.ISO_JERK_SPEEDS_MPS[1] - K.ISO_JERK_SPEEDS_MPS[0]),
+    ("CF_ISO_JERK_DROP_MPS3", "ISO_JERK_HIGH_SPEED_MPS3 - ISO_JERK_LOW_SPEED_MPS3",
+     K.ISO_JERK_HIGH_SPEED_MPS3 - K.ISO_JERK_LOW_SPEED_MPS3),
+)
+"""C macro, its expression over ``runtime.cruise`` and its value: the cruise layer's numbers, each the float32
+``cruise_step`` computes with (a difference worked out in float64 first, as there); every one must be used by
+the C template (``cruise_constants`` checks it)."""
 
 
 class CodegenError(ValueError):
@@ -241,6 +270,21 @@ def envelope_constants(config: EnvelopeConfig, dt_s: float) -> list[tuple[str, s
     return out
 
 
+def cruise_constants() -> list[tuple[str, str, str]]:
+    """(C macro, C value, runtime.cruise name = value) of the cruise layer (``CRUISE_CONSTANTS``)."""
+    used = set(re.findall(r"\bCF_(?:CRUISE|ISO)_[A-Z0-9_]+\b", _template("cf_supervisor.c.in").template))
+    missing = [m for m, _, _ in CRUISE_CONSTANTS if m not in used]
+    if missing:
+        raise CodegenError(f"cruise constants {missing} are not used by the C template (cf_supervisor.c.in)")
+    if tuple(K.MODES) != ("follow", "cruise", "stop", "hold", "launch") or \
+            (K.MODE_FOLLOW, K.MODE_CRUISE, K.MODE_STOP, K.MODE_HOLD, K.MODE_LAUNCH) != tuple(range(5)):
+        raise CodegenError(f"runtime.cruise.MODES {K.MODES} differ from the C template's CF_CRUISE_MODE_*")
+    if [s.name for s in AccState] != ["DISENGAGED", "ENGAGED", "GAS_OVERRIDE"] or \
+            ControllerState.DISENGAGED != 3:
+        raise CodegenError("runtime.driver.AccState or ControllerState.DISENGAGED differ from the C template's")
+    return [(m, c_macro_float(value), f"{name} = {value!r}") for m, name, value in CRUISE_CONSTANTS]
+
+
 def _enum(prefix: str, names: list[str], count: str) -> str:
     lines = [f"    {_identifier(prefix + n.upper())}," for n in names] + [f"    {count}"]
     return "\n".join(lines)
@@ -329,9 +373,14 @@ def generate_from_bytes(blob: bytes, file_name: str, where: str,
         history_slots=max(int(params.history_periods), 1),
         fault_enum=_enum("CF_FAULT_", faults, "CF_FAULT_COUNT"),
         reason_enum=_enum("CF_REASON_", reasons, "CF_REASON_COUNT"),
+        cruise_mode_enum="\n".join(f"    {_identifier('CF_CRUISE_MODE_' + m.upper())} = {i},"
+                                    for i, m in enumerate(K.MODES)),
+        gap_enum="\n".join(f"    {_identifier('CF_GAP_' + g.upper())} = {i}," for i, g in enumerate(GAP_SETTINGS)),
+        gap_default=_identifier("CF_GAP_" + DEFAULT_GAP.upper()),
     )
     supervisor = _template("cf_supervisor.c.in").substitute(
-        zero_interventions="\n".join(f"    s->interventions[{i}] = 0u;" for i in range(len(reasons) + 1)))
+        zero_interventions="\n".join(f"    s->interventions[{i}] = 0u;" for i in range(len(reasons) + 1)),
+        zero_cruise_modes="\n".join(f"    s->cruise_mode_steps[{i}] = 0u;" for i in range(len(K.MODES))))
     source = _template(SOURCE + ".in").substitute(
         common,
         hidden_units=w.hidden_units,
@@ -346,6 +395,8 @@ def generate_from_bytes(blob: bytes, file_name: str, where: str,
                                        for m, v, doc in consts),
         envelope_constants="\n".join(f"#define {_identifier(m)} {v} /* {comment_text(doc, m)} */"
                                      for m, v, doc in env_consts),
+        cruise_constants="\n".join(f"#define {_identifier(m)} {v} /* {comment_text(doc, m)} */"
+                                   for m, v, doc in cruise_constants()),
         reason_cases=_cases("CF_REASON_", list(zip(reasons, list(FAULT_NAMES) + [FAULT_OTHER]
                                                        + list(SUPERVISOR_REASONS) + list(ENVELOPE_C_REASONS)))),
         fault_cases=_cases("CF_FAULT_", list(zip(faults, list(FAULT_NAMES) + [FAULT_OTHER]))),

@@ -107,6 +107,26 @@ static const float CF_ACCEL_BOUND_MPS2 = 3e+00f;
 #define CF_ENV_KEEP_SHARE 7e-01f /* keep_share = 0.699999988079071 */
 #define CF_ENV_RELEASE_STEP_MPS2 1e+00f /* release_step_mps2 = 1.0 */
 
+/* ---- the cruise layer's numbers: runtime.cruise (float32) ---------------------------- */
+#define CF_CRUISE_GAIN_PER_S 4e-01f /* CRUISE_GAIN_PER_S = 0.4 */
+#define CF_CRUISE_DECEL_MIN_MPS2 (-1.5e+00f) /* -CRUISE_DECEL_MPS2 = -1.5 */
+#define CF_CRUISE_MAX_SET_SPEED_MPS 7e+01f /* MAX_SET_SPEED_MPS = 70.0 */
+#define CF_CRUISE_NO_LEAD_GAP_M 2.5e+02f /* NO_LEAD_GAP_M = 250.0 */
+#define CF_CRUISE_STANDSTILL_MPS 5e-02f /* STANDSTILL_MPS = 0.05 */
+#define CF_CRUISE_LEAD_STOPPED_MPS 5e-02f /* LEAD_STOPPED_MPS = 0.05 */
+#define CF_CRUISE_STOP_SPEED_MPS 1e+00f /* STOP_SPEED_MPS = 1.0 */
+#define CF_CRUISE_STOP_GAP_M 8e+00f /* STOP_GAP_M = 8.0 */
+#define CF_CRUISE_STOP_ACCEL_MPS2 (-1e+00f) /* STOP_ACCEL_MPS2 = -1.0 */
+#define CF_CRUISE_HOLD_GAP_M 1.5e+01f /* HOLD_GAP_M = 15.0 */
+#define CF_CRUISE_HOLD_ACCEL_MPS2 (-1e+00f) /* HOLD_ACCEL_MPS2 = -1.0 */
+#define CF_CRUISE_LAUNCH_ACCEL_MPS2 1e+00f /* LAUNCH_ACCEL_MPS2 = 1.0 */
+#define CF_ISO_ACCEL_MAX_MPS2 2e+00f /* ISO_ACCEL_MAX_MPS2 = 2.0 */
+#define CF_ISO_DECEL_MIN_MPS2 (-3.5e+00f) /* -ISO_DECEL_MAX_MPS2 = -3.5 */
+#define CF_ISO_JERK_LOW_SPEED_MPS3 5e+00f /* ISO_JERK_LOW_SPEED_MPS3 = 5.0 */
+#define CF_ISO_JERK_FROM_MPS 5e+00f /* ISO_JERK_SPEEDS_MPS[0] = 5.0 */
+#define CF_ISO_JERK_SPAN_MPS 1.5e+01f /* ISO_JERK_SPEEDS_MPS[1] - ISO_JERK_SPEEDS_MPS[0] = 15.0 */
+#define CF_ISO_JERK_DROP_MPS3 (-2.5e+00f) /* ISO_JERK_HIGH_SPEED_MPS3 - ISO_JERK_LOW_SPEED_MPS3 = -2.5 */
+
 /* ---- float helpers (no libm, so results do not depend on the C library) ---------- */
 static int cf_isfinite(float x)
 {
@@ -150,6 +170,7 @@ static float cf_float_of_bits(uint32_t bits)
 
 #define CF_INF_BITS 0x7f800000u     /* +inf */
 #define CF_NEG_INF_BITS 0xff800000u /* -inf */
+#define CF_NAN_BITS 0x7fc00000u     /* a quiet NaN */
 
 /* sqrt of a positive normal float (its bits): the digit-by-digit square root of the
  * significand in 32-bit integers (the method of fdlibm's e_sqrtf.c, rounding to nearest
@@ -401,6 +422,7 @@ const char *cf_fault_name(int32_t fault)
 typedef struct {
     int32_t reason; /* the input rule that fired (CF_REASON_NONE: none) */
     int32_t usable; /* nonzero: run the policy on obs */
+    int32_t lead_valid; /* the observation has a lead (else, with cruise control: a stand-in at the radar's range) */
     float spacing_m;
     float follower_speed_mps;
     float relative_speed_mps;
@@ -423,6 +445,20 @@ static void cf_envelope_reset(cf_state *s)
     s->envelope_engaged = 0;
 }
 
+/* The cruise layer's memory at the start of a drive (Cruise.reset): the configured set speed, no command
+ * sent yet. */
+static void cf_cruise_reset(cf_state *s)
+{
+    s->set_speed_mps = s->cruise_config_set_speed_mps;
+    s->cruise_last_sent_mps2 = cf_float_of_bits(CF_NAN_BITS);
+}
+
+/* A set speed the runtime accepts (runtime.cruise.check_set_speed): 0 <= v <= the highest; NaN is not. */
+static int cf_set_speed_ok(float v)
+{
+    return (v >= 0.0f) && (v <= CF_CRUISE_MAX_SET_SPEED_MPS);
+}
+
 uint32_t cf_state_size(void)
 {
     return (uint32_t)sizeof(cf_state);
@@ -439,9 +475,11 @@ cf_status cf_controller_reset(cf_state *s)
     s->last_valid_follower_speed_mps = 0.0f;
     s->last_valid_relative_speed_mps = 0.0f;
     s->has_last_valid = 0;
+    s->last_lead_valid = 1;
     s->periods_without_valid = 0u;
     s->valid_streak = 0u;
     cf_envelope_reset(s);
+    cf_cruise_reset(s); /* the driver's engagement is kept, as the Python supervisor's */
     return CF_OK;
 }
 
@@ -486,6 +524,18 @@ cf_status cf_controller_init(cf_state *s)
     s->envelope_steps = 0u;
     s->collision_override = CF_COLLISION_OVERRIDE_DEFAULT;
     s->envelope = CF_ENVELOPE_DEFAULT;
+    s->cruise_mode_steps[0] = 0u;
+    s->cruise_mode_steps[1] = 0u;
+    s->cruise_mode_steps[2] = 0u;
+    s->cruise_mode_steps[3] = 0u;
+    s->cruise_mode_steps[4] = 0u;
+    s->no_lead_steps = 0u;
+    s->cruise = 0;
+    s->iso_profile = 1;
+    s->cruise_config_set_speed_mps = 0.0f;
+    s->acc_state = CF_ACC_NONE;
+    s->driver_set_speed_mps = 0.0f;
+    s->gap = CF_GAP_DEFAULT;
     return cf_controller_reset(s);
 }
 
@@ -506,9 +556,93 @@ cf_status cf_controller_set_option(cf_state *s, int32_t option, int32_t value)
     return CF_ERROR_OPTION;
 }
 
-/* Bad input: the first rule that a fresh reading breaks. */
-static int32_t cf_bad_input(const cf_reading *in)
+cf_status cf_controller_set_cruise(cf_state *s, int32_t enabled, float set_speed_mps, int32_t iso_profile)
 {
+    if (s == 0) {
+        return CF_ERROR_NULL;
+    }
+    if (enabled && !cf_set_speed_ok(set_speed_mps)) {
+        return CF_ERROR_OPTION;
+    }
+    s->cruise = enabled != 0;
+    s->iso_profile = iso_profile != 0;
+    s->cruise_config_set_speed_mps = enabled ? set_speed_mps : 0.0f;
+    s->acc_state = CF_ACC_NONE;
+    s->gap = CF_GAP_DEFAULT;
+    cf_cruise_reset(s);
+    return CF_OK;
+}
+
+cf_status cf_controller_set_speed(cf_state *s, float set_speed_mps)
+{
+    if (s == 0) {
+        return CF_ERROR_NULL;
+    }
+    if (!s->cruise || !cf_set_speed_ok(set_speed_mps)) {
+        return CF_ERROR_OPTION;
+    }
+    s->set_speed_mps = set_speed_mps;
+    return CF_OK;
+}
+
+/* The driver's controls of this period into the engagement state machine (Supervisor._drive and
+ * DriverStateMachine.step, in their order: the brake first, the driver's foot always wins). */
+static void cf_drive(cf_state *s, const cf_reading *in, const cf_driver *d)
+{
+    _Bool engaged; /* C99's boolean type for a flag kept in a variable (MISRA's essentially boolean) */
+    if ((d == 0) || (s->cruise == 0)) {
+        return;
+    }
+    if (s->acc_state == CF_ACC_NONE) { /* the first controls: disengaged, at the cruise's set speed */
+        s->acc_state = CF_ACC_DISENGAGED;
+        s->driver_set_speed_mps = s->set_speed_mps;
+    }
+    engaged = s->acc_state != CF_ACC_DISENGAGED;
+    if ((d->gap > CF_GAP_UNCHANGED) && (d->gap < CF_GAP_COUNT)) {
+        s->gap = d->gap;
+    }
+    if ((d->brake != 0) && engaged) {
+        s->acc_state = CF_ACC_DISENGAGED;
+    } else if ((d->cancel != 0) && engaged) {
+        s->acc_state = CF_ACC_DISENGAGED;
+    } else if (!engaged && (d->brake == 0) && (d->engage != 0)) {
+        /* at the set speed given, else at the car's own speed (0 for a reading that is not a number) */
+        float v = d->set_speed_mps;
+        if (v != v) {
+            v = (cf_isfinite(in->follower_speed_mps) != 0) ? in->follower_speed_mps : 0.0f;
+            v = (0.0f > v) ? 0.0f : v;
+        }
+        if (cf_set_speed_ok(v) != 0) {
+            s->driver_set_speed_mps = v;
+            s->acc_state = CF_ACC_ENGAGED;
+        }
+    } else if (!engaged && (d->brake == 0) && (d->resume != 0)) {
+        s->acc_state = CF_ACC_ENGAGED; /* at the last set speed */
+    } else if (engaged) {
+        if (cf_set_speed_ok(d->set_speed_mps) != 0) {
+            s->driver_set_speed_mps = d->set_speed_mps;
+        }
+        /* the gas pedal held overrides (from ENGAGED), released it hands back (from GAS_OVERRIDE) */
+        s->acc_state = (d->gas != 0) ? CF_ACC_GAS_OVERRIDE : CF_ACC_ENGAGED;
+    } else {
+        /* disengaged, and no engage or resume without the brake: nothing changes */
+    }
+    s->set_speed_mps = s->driver_set_speed_mps;
+}
+
+/* Bad input: the first rule that a fresh reading breaks. With cruise control no lead is a mode: only
+ * the own speed is a measurement then. */
+static int32_t cf_bad_input(const cf_state *s, const cf_reading *in)
+{
+    if ((s->cruise != 0) && (in->lead_valid == 0)) {
+        if (!cf_isfinite(in->follower_speed_mps)) {
+            return CF_REASON_NONFINITE;
+        }
+        if (in->follower_speed_mps < 0.0f) {
+            return CF_REASON_NEGATIVE_SPEED;
+        }
+        return (in->follower_speed_mps > CF_MAX_SPEED_MPS) ? CF_REASON_OUT_OF_RANGE : CF_REASON_NONE;
+    }
     if (!cf_isfinite(in->spacing_m) || !cf_isfinite(in->follower_speed_mps) || !cf_isfinite(in->relative_speed_mps)) {
         return CF_REASON_NONFINITE;
     }
@@ -529,20 +663,23 @@ static int32_t cf_bad_input(const cf_reading *in)
 }
 
 /* Faults, bad input, stale input and recovery (Supervisor.check_input). */
-static cf_verdict cf_check_input(cf_state *s, const cf_reading *in)
+static cf_verdict cf_check_input(cf_state *s, const cf_reading *in, const cf_driver *driver)
 {
     cf_verdict v;
+    cf_drive(s, in, driver);
     v.reason = CF_REASON_NONE;
     if (in->fault != CF_FAULT_NONE) {
         /* the reason of fault f is f itself: the two enums share their first values */
         v.reason = (in->fault > CF_FAULT_NONE && in->fault < CF_FAULT_COUNT) ? in->fault : CF_REASON_FAULT_OTHER;
     } else if (in->fresh) {
-        v.reason = cf_bad_input(in);
+        v.reason = cf_bad_input(s, in);
     }
     if (v.reason == CF_REASON_NONE && in->fresh) {
-        s->last_valid_spacing_m = in->spacing_m;
+        /* no lead (cruise control only): the policy sees one at the radar's range, at the own speed */
+        s->last_lead_valid = in->lead_valid != 0;
+        s->last_valid_spacing_m = s->last_lead_valid ? in->spacing_m : CF_CRUISE_NO_LEAD_GAP_M;
         s->last_valid_follower_speed_mps = in->follower_speed_mps;
-        s->last_valid_relative_speed_mps = in->relative_speed_mps;
+        s->last_valid_relative_speed_mps = s->last_lead_valid ? in->relative_speed_mps : 0.0f;
         s->has_last_valid = 1;
         s->periods_without_valid = 0u;
         s->valid_streak = cf_inc(s->valid_streak);
@@ -556,6 +693,7 @@ static cf_verdict cf_check_input(cf_state *s, const cf_reading *in)
     /* recovering from a fallback: valid, but not yet trusted */
     v.usable = v.reason == CF_REASON_NONE
                && !(s->mode == CF_MODE_FALLBACK && s->valid_streak < CF_RECOVERY_FRAMES);
+    v.lead_valid = v.usable ? s->last_lead_valid : 1;
     v.spacing_m = s->last_valid_spacing_m;
     v.follower_speed_mps = s->last_valid_follower_speed_mps;
     v.relative_speed_mps = s->last_valid_relative_speed_mps;
@@ -753,6 +891,84 @@ static void cf_envelope_sent(cf_state *s, const cf_envelope_verdict *judged, flo
 #endif
 }
 
+/* ---- the cruise layer: runtime/cruise.py's cruise_step for one car, operation for operation ---- */
+
+/* numpy's minimum and maximum, which cruise_step uses: NaN propagates, and of equals the second
+ * (np.minimum(0.0, -0.0) is -0.0), unlike Python's min and max (cf_minf, cf_maxf). np.clip is cf_clampf. */
+static float cf_np_minf(float a, float b)
+{
+    return ((a < b) || (a != a)) ? a : b;
+}
+
+static float cf_np_maxf(float a, float b)
+{
+    return ((a > b) || (a != a)) ? a : b;
+}
+
+/* ISO 15622's jerk limit at speed v (iso_jerk_limit_mps3). */
+static float cf_iso_jerk_limit_mps3(float v)
+{
+    const float share = cf_clampf((v - CF_ISO_JERK_FROM_MPS) / CF_ISO_JERK_SPAN_MPS, 0.0f, 1.0f);
+    return CF_ISO_JERK_LOW_SPEED_MPS3 + (share * CF_ISO_JERK_DROP_MPS3);
+}
+
+/* Steps 1-4 of runtime.cruise: the cruise command, the arbitration with the policy's command follow,
+ * standstill and go, the ISO 15622 profile; the command, and the mode in *mode. */
+static float cf_cruise_step(const cf_state *s, const cf_verdict *in, float follow, int32_t *mode)
+{
+    const float gap = in->spacing_m;
+    const float rel = in->relative_speed_mps;
+    const float v = cf_np_maxf(in->follower_speed_mps, 0.0f);
+    const float v_l = cf_np_maxf(v + rel, 0.0f);
+    const _Bool lead = in->lead_valid != 0;
+    const float cruise = cf_clampf(CF_CRUISE_GAIN_PER_S * (s->set_speed_mps - v), CF_CRUISE_DECEL_MIN_MPS2,
+                                   CF_ISO_ACCEL_MAX_MPS2); /* 1 */
+    const _Bool leader_stands = lead && (v_l <= CF_CRUISE_LEAD_STOPPED_MPS);
+    const _Bool stop = leader_stands && (v < CF_CRUISE_STOP_SPEED_MPS) && (gap <= CF_CRUISE_STOP_GAP_M)
+                       && (v > CF_CRUISE_STANDSTILL_MPS);
+    const _Bool hold = leader_stands && (v <= CF_CRUISE_STANDSTILL_MPS) && (gap <= CF_CRUISE_HOLD_GAP_M);
+    const _Bool launch = lead && !leader_stands && (v <= CF_CRUISE_STANDSTILL_MPS) && (gap <= CF_CRUISE_HOLD_GAP_M)
+                         && (rel > 0.0f) && (cruise > 0.0f);
+    float a = lead ? cf_np_minf(cruise, follow) : cruise; /* 2 */
+    *mode = (lead && (follow < cruise)) ? CF_CRUISE_MODE_FOLLOW : CF_CRUISE_MODE_CRUISE;
+    if (stop) { /* 3 */
+        a = cf_np_minf(a, CF_CRUISE_STOP_ACCEL_MPS2);
+    }
+    if (hold) {
+        a = cf_np_minf(a, CF_CRUISE_HOLD_ACCEL_MPS2);
+    }
+    if (launch) {
+        a = cf_np_maxf(a, cf_np_minf(CF_CRUISE_LAUNCH_ACCEL_MPS2, cruise));
+    }
+    /* stop (moving) and hold (standing) need a standing leader, a launch one that moves: at most one holds */
+    if (launch && (a > follow)) {
+        *mode = CF_CRUISE_MODE_LAUNCH;
+    }
+    if (hold) {
+        *mode = CF_CRUISE_MODE_HOLD;
+    }
+    if (stop) {
+        *mode = CF_CRUISE_MODE_STOP;
+    }
+    if (s->iso_profile != 0) { /* 4 */
+        const float step = cf_iso_jerk_limit_mps3(v) * CF_DT_S;
+        const _Bool stands = v <= CF_CRUISE_STANDSTILL_MPS;
+        float prev = s->cruise_last_sent_mps2;
+        float low;
+        float high;
+        a = cf_clampf(a, CF_ISO_DECEL_MIN_MPS2, CF_ISO_ACCEL_MAX_MPS2);
+        if (prev != prev) {
+            prev = a; /* no command sent yet: nothing to limit the change from */
+        }
+        /* a standing car does not move whatever its brake command: braking may grow at once (the hold),
+         * and a start rises from 0, not from the hold's braking */
+        low = stands ? cf_float_of_bits(CF_NEG_INF_BITS) : (prev - step);
+        high = (stands ? cf_np_maxf(prev, 0.0f) : prev) + step;
+        a = cf_np_minf(cf_np_maxf(a, low), high);
+    }
+    return a;
+}
+
 /* Bad command, clamp, override, the envelope, the fallback ramp and the final bound (Supervisor.decide). */
 static void cf_decide(cf_state *s, const cf_verdict *v, int32_t policy_ran, float raw_mps2, cf_decision *out)
 {
@@ -760,6 +976,7 @@ static void cf_decide(cf_state *s, const cf_verdict *v, int32_t policy_ran, floa
     float accel;
     cf_envelope_verdict env = {0.0f, CF_REASON_NONE, 0, 0.0f, 0.0f, 0.0f};
     int32_t judged = 0;
+    int32_t cruise_mode = CF_CRUISE_MODE_NONE;
     if (reason == CF_REASON_NONE && policy_ran && !cf_isfinite(raw_mps2)) {
         reason = CF_REASON_POLICY_NONFINITE;
     }
@@ -777,13 +994,20 @@ static void cf_decide(cf_state *s, const cf_verdict *v, int32_t policy_ran, floa
             accel = cf_clampf(accel, CF_ACCEL_MIN_MPS2, CF_ACCEL_MAX_MPS2);
         }
         s->mode = CF_MODE_ACTIVE;
-        if (s->collision_override && cf_stopping_distance_violated(v)) {
+        if (s->cruise != 0) {
+            accel = cf_cruise_step(s, v, accel, &cruise_mode);
+            s->cruise_mode_steps[cruise_mode] = cf_inc(s->cruise_mode_steps[cruise_mode]);
+        }
+        if (v->lead_valid == 0) {
+            s->no_lead_steps = cf_inc(s->no_lead_steps); /* nothing ahead: the collision rules have nothing to judge */
+        }
+        if ((v->lead_valid != 0) && s->collision_override && cf_stopping_distance_violated(v)) {
             reason = CF_REASON_COLLISION_OVERRIDE;
             accel = CF_ACCEL_MIN_MPS2;
             s->mode = CF_MODE_OVERRIDE;
             s->override_steps = cf_inc(s->override_steps);
         }
-        if (s->envelope) {
+        if ((v->lead_valid != 0) && s->envelope) {
             env = cf_envelope_limit(s, v, accel);
             judged = 1;
             s->envelope_engaged = env.engaged;
@@ -795,6 +1019,14 @@ static void cf_decide(cf_state *s, const cf_verdict *v, int32_t policy_ran, floa
             }
         }
     }
+    if ((s->acc_state == CF_ACC_GAS_OVERRIDE) && (accel < 0.0f)) {
+        accel = 0.0f; /* the driver's foot on the gas overrides any braking, the envelope's too */
+    }
+    if (s->acc_state == CF_ACC_DISENGAGED) {
+        accel = 0.0f; /* the driver drives */
+        s->mode = CF_MODE_DISENGAGED;
+        reason = CF_REASON_NONE;
+    }
     /* belt and braces: whatever happened above, the actuator gets a bounded finite number */
     if (!cf_isfinite(accel)) {
         accel = CF_FALLBACK_ACCEL_MPS2;
@@ -805,23 +1037,37 @@ static void cf_decide(cf_state *s, const cf_verdict *v, int32_t policy_ran, floa
     }
     if (s->envelope) {
         cf_envelope_sent(s, judged ? &env : 0, accel);
+        if (v->lead_valid == 0) { /* no lead: the release hysteresis ends, no plan's slack is known (lost_lead) */
+            s->envelope_engaged = 0;
+            s->envelope_slack_m = cf_float_of_bits(CF_INF_BITS);
+        }
     }
+    s->cruise_last_sent_mps2 = accel;
     s->last_command_mps2 = accel;
     out->accel_mps2 = accel;
     out->policy_accel_mps2 = policy_ran ? raw_mps2 : 0.0f;
     out->policy_ran = policy_ran;
     out->mode = s->mode;
     out->reason = reason;
+    out->cruise_mode = cruise_mode;
+    out->acc_state = s->acc_state;
+    out->gap = s->gap;
+    out->set_speed_mps = s->set_speed_mps;
 }
 
 cf_status cf_controller_step(cf_state *s, const cf_reading *in, cf_decision *out)
+{
+    return cf_controller_step_driver(s, in, 0, out);
+}
+
+cf_status cf_controller_step_driver(cf_state *s, const cf_reading *in, const cf_driver *driver, cf_decision *out)
 {
     cf_verdict v;
     float raw = 0.0f;
     if (s == 0 || in == 0 || out == 0) {
         return CF_ERROR_NULL;
     }
-    v = cf_check_input(s, in);
+    v = cf_check_input(s, in, driver);
     if (v.usable) {
         raw = cf_policy_accel_mps2(v.spacing_m, v.follower_speed_mps, v.relative_speed_mps);
     }

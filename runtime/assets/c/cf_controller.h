@@ -36,6 +36,9 @@
  *     slack_rate = 0.3
  *     release_margin_m = 0.5
  *     release_jerk_mps3 = 10.0
+ *   cruise control   runtime.cruise and runtime.driver (off by default: cf_controller_set_cruise): the
+ *                    set speed above the policy, no lead as a mode, standstill and go, the ISO 15622
+ *                    profile, and the driver's engagement (cf_controller_step_driver)
  *
  * No malloc, no mutable globals, no recursion, no VLAs, no I/O and no libm (tanh and sqrt
  * are in cf_controller.c): all state lives in a cf_state that the caller owns, so one cf_state
@@ -61,8 +64,38 @@ extern "C" {
 enum cf_mode {
     CF_MODE_ACTIVE = 0,   /* the policy's command passed through */
     CF_MODE_FALLBACK = 1, /* bad, stale or faulty input: bounded deceleration ramp */
-    CF_MODE_OVERRIDE = 2  /* the supervisor's own command replaced the policy's */
+    CF_MODE_OVERRIDE = 2, /* the supervisor's own command replaced the policy's */
+    CF_MODE_DISENGAGED = 3 /* cruise control only: the driver disengaged it; the command is 0, the driver drives */
 };
+
+/* What the cruise layer did this period (runtime.cruise.MODES); CF_CRUISE_MODE_NONE: it did not run. */
+enum cf_cruise_mode {
+    CF_CRUISE_MODE_NONE = -1,
+    CF_CRUISE_MODE_FOLLOW = 0,
+    CF_CRUISE_MODE_CRUISE = 1,
+    CF_CRUISE_MODE_STOP = 2,
+    CF_CRUISE_MODE_HOLD = 3,
+    CF_CRUISE_MODE_LAUNCH = 4,
+    CF_CRUISE_MODE_COUNT
+};
+
+/* The driver's engagement (runtime.driver.AccState); CF_ACC_NONE: no driver's controls seen yet (engaged). */
+enum cf_acc_state {
+    CF_ACC_NONE = -1,
+    CF_ACC_DISENGAGED = 0,   /* no command of its own (CF_MODE_DISENGAGED) */
+    CF_ACC_ENGAGED = 1,      /* the cruise over the policy */
+    CF_ACC_GAS_OVERRIDE = 2  /* the same, but never braking: the driver's foot on the gas */
+};
+
+/* The gap button's settings (runtime.driver.GAP_SETTINGS); CF_GAP_UNCHANGED in cf_driver: none chosen. */
+enum cf_gap {
+    CF_GAP_UNCHANGED = -1,
+    CF_GAP_RELAXED = 0,
+    CF_GAP_STANDARD = 1,
+    CF_GAP_AGGRESSIVE = 2,
+    CF_GAP_COUNT
+};
+#define CF_GAP_DEFAULT CF_GAP_STANDARD
 
 /* Why the source rejected this period's frame (SensorReading.fault). */
 enum cf_fault {
@@ -138,6 +171,19 @@ typedef struct {
     int32_t fault;            /* enum cf_fault: why this period's frame was rejected */
 } cf_reading;
 
+/* One period of the driver's controls (runtime.driver.DriverInput), for cf_controller_step_driver. A
+ * value the Python runtime refuses (a set speed outside [0, CF_CRUISE_MAX_SET_SPEED_MPS], an unknown gap)
+ * is ignored here: an engage at such a speed leaves the cruise disengaged. */
+typedef struct {
+    int32_t engage;      /* buttons, nonzero: pressed this period */
+    int32_t cancel;
+    int32_t resume;      /* re-engage at the last set speed */
+    int32_t brake;       /* pedals, nonzero: held */
+    int32_t gas;
+    float set_speed_mps; /* a set speed chosen this period, m/s; NaN: unchanged (an engage takes the own speed) */
+    int32_t gap;         /* enum cf_gap chosen this period; CF_GAP_UNCHANGED: none */
+} cf_driver;
+
 /* What to send this period, and why. */
 typedef struct {
     float accel_mps2;        /* the command: always finite, within [CF_ACCEL_MIN_MPS2, CF_ACCEL_MAX_MPS2], or down
@@ -149,6 +195,10 @@ typedef struct {
     int32_t policy_ran;      /* nonzero: the input was usable and the policy ran */
     int32_t mode;            /* enum cf_mode */
     int32_t reason;          /* enum cf_reason */
+    int32_t cruise_mode;     /* enum cf_cruise_mode (CF_CRUISE_MODE_NONE without cruise control) */
+    int32_t acc_state;       /* enum cf_acc_state after this period's controls */
+    int32_t gap;             /* enum cf_gap: the driver's gap setting (the caller picks the model for it) */
+    float set_speed_mps;     /* the set speed now, m/s (0 without cruise control) */
 } cf_decision;
 
 /* The caller-owned state of one vehicle's controller. Set it up with cf_controller_init;
@@ -173,6 +223,17 @@ typedef struct {
     uint32_t fallback_steps;        /* periods spent in it */
     uint32_t override_steps;        /* periods of the stopping-distance override */
     uint32_t envelope_steps;        /* periods in which the envelope changed the command */
+    int32_t cruise;                 /* cruise control on (cf_controller_set_cruise) */
+    int32_t iso_profile;            /* the ISO 15622 profile on */
+    float cruise_config_set_speed_mps; /* the set speed a drive starts at */
+    float set_speed_mps;            /* the set speed now */
+    float cruise_last_sent_mps2;    /* the last command sent (the profile's jerk limit starts there; NaN: none yet) */
+    int32_t last_lead_valid;        /* the last valid reading saw a lead */
+    int32_t acc_state;              /* enum cf_acc_state */
+    float driver_set_speed_mps;     /* the driver's set speed (a resume returns to it) */
+    int32_t gap;                    /* enum cf_gap */
+    uint32_t cruise_mode_steps[CF_CRUISE_MODE_COUNT]; /* periods per cruise mode, over all drives */
+    uint32_t no_lead_steps;         /* periods the cruise drove without a lead */
 } cf_state;
 
 /* Zero the counters, set the options to their defaults and start a drive. */
@@ -187,6 +248,22 @@ cf_status cf_controller_step(cf_state *s, const cf_reading *in, cf_decision *out
 
 /* Set an option (CF_OPTION_*) after cf_controller_init; kept across cf_controller_reset. */
 cf_status cf_controller_set_option(cf_state *s, int32_t option, int32_t value);
+
+/* Cruise control on (enabled nonzero: at set_speed_mps, in [0, CF_CRUISE_MAX_SET_SPEED_MPS]; iso_profile
+ * nonzero: ISO 15622's limits) or off (the paper's car follower: no lead is then the fault it always was),
+ * after cf_controller_init; as a new runtime.supervisor.Supervisor(cruise=CruiseConfig(...)): the cruise's
+ * memory and the driver's engagement start afresh. CF_ERROR_OPTION for a set speed out of range. Kept
+ * across cf_controller_reset, which takes the set speed back to set_speed_mps. */
+cf_status cf_controller_set_cruise(cf_state *s, int32_t enabled, float set_speed_mps, int32_t iso_profile);
+
+/* A new set speed while driving, without the driver's controls (runtime.cruise.Cruise.set_speed_mps):
+ * CF_ERROR_OPTION without cruise control or out of range. */
+cf_status cf_controller_set_speed(cf_state *s, float set_speed_mps);
+
+/* cf_controller_step with the driver's controls of this period (NULL: none this period; before the first
+ * controls the cruise is engaged, from them on it starts DISENGAGED and follows the driver). */
+cf_status cf_controller_step_driver(cf_state *s, const cf_reading *in, const cf_driver *driver,
+                                    cf_decision *out);
 
 /* The policy alone (no supervisor): the ONNX model's output for one state, m/s^2. */
 float cf_policy_accel_mps2(float spacing_m, float follower_speed_mps, float relative_speed_mps);
