@@ -20,6 +20,7 @@ from runtime.safety.supervisor import Supervisor, SupervisorConfig
 from runtime.simulation import BatchSimulator
 from tests.conftest import assert_sequences_equal, skip_or_fail_in_ci
 from train.bench import c_controller as bench_c
+from train.export import codegen_c
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -155,3 +156,42 @@ def shared_runs(ngsim_events):
     ctls = [CController() for _ in ngsim_events]
     c, readings = lockstep(ngsim_events, [c.step for c in ctls])
     return py, c, readings
+
+
+def random_readings(n: int, seed: int) -> list[SensorReading]:
+    """Readings that hit every input rule: faults (known and unknown names), NaN and inf, negative
+    gap and speed, out of range, no leader, lost frames in runs (stale), and long clean stretches
+    (recovery, and states where the stopping-distance override fires)."""
+    rng = np.random.default_rng(seed)
+    out, last = [], (30.0, 15.0, 0.0)
+    for _ in range(n):
+        kind = rng.choice(["ok"] * 14 + ["lost"] * 4 + [*codegen_c.FAULT_NAMES, "weird_fault", "nan", "inf",
+                                                          "neg_gap", "neg_speed", "far", "fast", "no_lead", "close"])
+        gap, v, rel = float(rng.uniform(2, 120)), float(rng.uniform(0, 35)), float(rng.uniform(-12, 12))
+        fresh, lead, fault = True, True, None
+        if kind == "lost":
+            (gap, v, rel), fresh = last, False
+        elif kind in (*codegen_c.FAULT_NAMES, "weird_fault"):
+            (gap, v, rel), fresh, fault = last, False, kind
+        elif kind == "nan":
+            gap = math.nan
+        elif kind == "inf":
+            rel = -math.inf
+        elif kind == "neg_gap":
+            gap = -0.5
+        elif kind == "neg_speed":
+            v = -0.1
+        elif kind == "far":
+            gap = 250.5
+        elif kind == "fast":
+            rel = 50.25
+        elif kind == "no_lead":
+            lead = False
+        elif kind == "close":
+            gap, v, rel = float(rng.uniform(1, 8)), float(rng.uniform(15, 30)), float(rng.uniform(-8, 0))
+        if kind == "ok" and rng.random() < 0.5:  # clean stretches: recovery happens
+            gap, v, rel = last[0] + float(rng.normal(0, 0.3)), max(0.0, last[1] + float(rng.normal(0, 0.1))), last[2]
+        if fresh and fault is None and kind in ("ok", "close"):
+            last = (gap, v, rel)
+        out.append(SensorReading(gap, v, rel, lead_valid=lead, fresh=fresh, fault=fault))
+    return out

@@ -33,6 +33,7 @@ from tests.c_lockstep import (  # noqa: F401 (fixtures)
     lockstep,
     main_c,
     python_step,
+    random_readings,
     run_main,
     shared_runs,
 )
@@ -55,45 +56,6 @@ def test_c_policy_matches_onnxruntime_on_the_parity_states(ngsim_events):
 
 
 # --- the supervisor, rule by rule -------------------------------------------------------------------
-def random_readings(n: int, seed: int) -> list[SensorReading]:
-    """Readings that hit every input rule: faults (known and unknown names), NaN and inf, negative
-    gap and speed, out of range, no leader, lost frames in runs (stale), and long clean stretches
-    (recovery, and states where the stopping-distance override fires)."""
-    rng = np.random.default_rng(seed)
-    out, last = [], (30.0, 15.0, 0.0)
-    for _ in range(n):
-        kind = rng.choice(["ok"] * 14 + ["lost"] * 4 + [*codegen_c.FAULT_NAMES, "weird_fault", "nan", "inf",
-                                                          "neg_gap", "neg_speed", "far", "fast", "no_lead", "close"])
-        gap, v, rel = float(rng.uniform(2, 120)), float(rng.uniform(0, 35)), float(rng.uniform(-12, 12))
-        fresh, lead, fault = True, True, None
-        if kind == "lost":
-            (gap, v, rel), fresh = last, False
-        elif kind in (*codegen_c.FAULT_NAMES, "weird_fault"):
-            (gap, v, rel), fresh, fault = last, False, kind
-        elif kind == "nan":
-            gap = math.nan
-        elif kind == "inf":
-            rel = -math.inf
-        elif kind == "neg_gap":
-            gap = -0.5
-        elif kind == "neg_speed":
-            v = -0.1
-        elif kind == "far":
-            gap = 250.5
-        elif kind == "fast":
-            rel = 50.25
-        elif kind == "no_lead":
-            lead = False
-        elif kind == "close":
-            gap, v, rel = float(rng.uniform(1, 8)), float(rng.uniform(15, 30)), float(rng.uniform(-8, 0))
-        if kind == "ok" and rng.random() < 0.5:  # clean stretches: recovery happens
-            gap, v, rel = last[0] + float(rng.normal(0, 0.3)), max(0.0, last[1] + float(rng.normal(0, 0.1))), last[2]
-        if fresh and fault is None and kind in ("ok", "close"):
-            last = (gap, v, rel)
-        out.append(SensorReading(gap, v, rel, lead_valid=lead, fresh=fresh, fault=fault))
-    return out
-
-
 @pytest.mark.parametrize("override", [False, True])
 @pytest.mark.parametrize("envelope", [True, False])
 def test_every_supervisor_rule_matches_the_python_supervisor(override, envelope):
