@@ -35,6 +35,20 @@ PROG = "cf-runtime"
 
 
 
+def _gap_switch(args: argparse.Namespace) -> bool:
+    """Whether the driver's gap button switches the personality models (``--gap-button``; by itself
+    with a scripted driver and the ddpg controller's default model)."""
+    if args.gap_button:
+        if args.controller != "ddpg" or args.model or args.personality:
+            raise UsageError("--gap-button switches the shipped personality models: use it with --controller ddpg, "
+                             "without --model or --personality")
+        if args.set_speed is None:
+            raise UsageError("--gap-button: needs --set-speed (the gap setting comes with the cruise control)")
+        return True
+    return bool(getattr(args, "driver_script", None)) and args.controller == "ddpg" and not args.model \
+        and not args.personality
+
+
 @cache
 def source_plugins() -> dict[str, SourcePlugin]:
     """Every registered source plugin, by name (loads their modules)."""
@@ -92,6 +106,12 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, list[argparse.Act
                      help=f"drive the shipped model of a driving personality (target time gaps: "
                           f"{personality_gaps_text()}; runtime/assets/ddpg_<personality>.onnx) instead of the "
                           "default model (the paper's reward); with --controller ddpg")
+    ctl.add_argument("--gap-button", action="store_true",
+                     help="load the three personality models and let the driver's gap setting switch between them "
+                          "while driving (bumpless, through the ISO profile's jerk limit): on by itself with "
+                          "--driver-script; give it on CAN when the vehicle (cf-vehicle-sim --driver-script, or a car) "
+                          "sends the driver's CF_DRIVER frames. With --controller ddpg and --set-speed, without "
+                          "--model or --personality")
     ctl.add_argument("--controller-budget-ms", type=float, metavar="MS",
                      help="deadline of one controller call: a call that takes longer makes that period fall back "
                           "(counted as 'controller_deadline' in interventions); 'inf': none (default: "
@@ -295,8 +315,7 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
         except (ValueError, OSError) as exc:
             raise UsageError(f"--rt-priority: {exc}") from None
     controller = make_controller(args)
-    gap_switch = getattr(args, "driver_script", None) and args.controller == "ddpg" and not args.model \
-        and not args.personality
+    gap_switch = _gap_switch(args)
     if gap_switch:  # the driver's gap button switches between the three personality models
         from runtime.controllers.gap_switch import GapSwitch
 

@@ -151,6 +151,7 @@ class Loop:
         self.overruns = 0
         self.wall_s = 0.0
         self._driver_logged = 0
+        self._settings_logged = 0
         self.transitions: list[tuple[int, str, str | None]] = []
         """(step, new state name, reason) of every state change (rare; bounded by faults)."""
 
@@ -191,6 +192,7 @@ class Loop:
         pack = struct.Struct("<f").pack
         prev_cmd = math.nan
         prev_state = ControllerState.ACTIVE
+        prev_mode: str | None = None
         prev_wake = math.nan
         collided = False
         n = 0
@@ -268,6 +270,14 @@ class Loop:
                 for _, old, new, why in driver.transitions[self._driver_logged:]:
                     log.text(self.steps, "driver/events", f"{old} -> {new} ({why})")
                 self._driver_logged = len(driver.transitions)
+                for _, what, value in driver.settings[self._settings_logged:]:
+                    log.text(self.steps, "driver/settings",
+                             f"gap {value}" if what == "gap" else f"set speed {value:g} m/s")
+                self._settings_logged = len(driver.settings)
+            mode = getattr(sup, "cruise_mode", None)
+            if log is not None and mode != prev_mode and mode is not None and prev_mode is not None:
+                log.text(self.steps, "cruise/events", f"{prev_mode} -> {mode}")
+            prev_mode = mode
             if log is not None:
                 leader = reading.leader_speed_mps
                 if leader is None:

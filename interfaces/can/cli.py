@@ -60,8 +60,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "the same key (--can-key FILE). Unauthenticated commands are then ignored")
     p.add_argument("--driver-script", type=Path, default=None, metavar="FILE.json",
                    help="a scripted driver (runtime.safety.driver.DriverScript, the format of cf-runtime --driver-script): "
-                        "its controls go out as CF_DRIVER frames every period and its pedals act on the car; "
-                        "cf-runtime consumes them with --set-speed (plain frames: not sent with --can-key)")
+                        "its controls go out as CF_DRIVER frames every period and its pedals act on the car; its "
+                        "times are seconds of the drive (from the event's first row, as in replay; while the "
+                        "vehicle waits for the first command nothing is pressed); cf-runtime consumes them with "
+                        "--set-speed, and --gap-button lets the gap setting switch models (plain frames: not sent "
+                        "with --can-key)")
     p.add_argument("--wheel-set-speed", type=float, default=30.0, metavar="MPS",
                    help="with --driver-script: the set speed on the driver's wheel until the script chooses "
                         "another (default 30 m/s; every CF_DRIVER frame carries it)")

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 import re
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -71,13 +72,32 @@ class CanSource(CanEndpoint, Source):
         self.rx_wait_s = min(max(rx_wait_s, 0.0), period_s)
         self.name = f"can:{channel}"
         self._last: Any = None
+        self._pending: Any = None
+        """What ``wait_for_first_frame`` received: the first period's frame."""
 
     @property
     def label(self) -> str:
         return f"{self.interface}:{self.channel}"
 
+    def wait_for_first_frame(self, timeout_s: float) -> bool:
+        """Before the first period: wait up to ``timeout_s`` for the vehicle's first valid sensor frame, which
+        the first ``read`` then returns (so a run whose vehicle is already sending starts with data, not with a
+        period of none), and return half a period after it. The run's periods then begin midway between the
+        vehicle's frames, as far from both as they can be: begun right at a frame, the two 10 Hz grids would
+        share their phase, and jitter would put two frames in one period (a second sender) and none in the
+        next. False: none came."""
+        end = time.monotonic() + timeout_s
+        while (left := end - time.monotonic()) > 0:
+            got = self.receive(min(left, self.period_s))
+            if got.fresh:
+                self._pending = got
+                time.sleep(HALF_PERIOD * self.period_s)
+                return True
+        return False
+
     def read(self) -> SensorReading:
-        got = self.receive(self.rx_wait_s)
+        got = self._pending if self._pending is not None else self.receive(self.rx_wait_s)
+        self._pending = None
         if got.frame is not None:
             self._last = got.frame
         f = self._last
@@ -97,6 +117,8 @@ class CanSource(CanEndpoint, Source):
 
 
 DEFAULT_INTERFACE = "socketcan"
+HALF_PERIOD = 0.5
+"""Where in the vehicle's frame period ``wait_for_first_frame`` starts the run: midway."""
 CHANNEL_NAME = re.compile(r"^(v|vx|sl)?can\d+$|^[a-z][a-z0-9+.-]*://", re.IGNORECASE)
 """Names taken as CAN channels without --can-interface: can0, vcan0, vxcan1, slcan0, or a URL
 (a network interface such as python-can-remote's ws://host:port/)."""
@@ -124,6 +146,11 @@ class CanPlugin(SourcePlugin):
                                  "CAN FD) with the key in FILE (32 hex digits, readable by its owner only; make one "
                                  "with python -m interfaces.can.secoc FILE); the vehicle needs the same key "
                                  "(cf-vehicle-sim --can-key FILE). Unauthenticated frames are then ignored")
+        parser.add_argument("--wait-for-vehicle", type=float, default=0.0, metavar="S",
+                            help="before the first period, wait up to S seconds for the vehicle's first valid "
+                                 "sensor frame and start the run with it, half a period later (midway between the "
+                                 "vehicle's frames); none in that time: an error (default 0: start at once, falling "
+                                 "back until frames come)")
         parser.add_argument("--with-vehicle-sim", action="store_true",
                             help="run the vehicle simulator (the other end of the bus) inside this process, "
                                  "stepped once per period by the loop, over --events / --event; use with "
@@ -138,6 +165,8 @@ class CanPlugin(SourcePlugin):
     def runs(self, name: str, args: Any, context: RunContext) -> Iterator[Run]:
         channel = "vcan0" if name == self.name else name
         interface = args.can_interface or DEFAULT_INTERFACE
+        if not (math.isfinite(args.wait_for_vehicle) and args.wait_for_vehicle >= 0.0):
+            raise SourceOpenError(f"--wait-for-vehicle: must be a number of seconds >= 0, got {args.wait_for_vehicle}")
         peers: dict[str, Any] = {}
         try:
             secoc = secoc_from_key_file(args.can_key)
@@ -164,6 +193,11 @@ class CanPlugin(SourcePlugin):
                 peer.close()
             raise SourceOpenError(f"--source {channel}: {exc}") from None
         sim = peers.get("vehicle_sim")
+        wait_s = args.wait_for_vehicle
+        if wait_s > 0.0 and sim is None and not source.wait_for_first_frame(wait_s):
+            source.close()
+            raise SourceOpenError(f"--wait-for-vehicle {wait_s:g}: no valid sensor frame from the vehicle on {channel} "
+                                  "in that time (is cf-vehicle-sim running on the same bus?)")
         yield Run(source, peers, stop=(lambda: sim.finished) if sim is not None else None)
 
 

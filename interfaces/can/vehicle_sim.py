@@ -152,8 +152,6 @@ class VehicleSim(CanEndpoint):
         self.wheel_gap = "standard"
         """The gap setting on the wheel (``runtime.safety.driver.GAP_SETTINGS``)."""
         self.driver_frames_sent = 0
-        if driver is not None:
-            driver.reset()
         gap = self.codec.spec(SENSOR_MESSAGE, "GAP_M")
         accel = self.codec.spec(COMMAND_MESSAGE, "ACCEL_CMD_MPS2")
         self.gap_max_m = gap.maximum
@@ -183,6 +181,12 @@ class VehicleSim(CanEndpoint):
         self.collided = False
         """The current event ended in a collision."""
         self._event_fresh = True  # its first row is sent before anything moves
+        self._event_rows = 0
+        """Rows of this event driven so far: the scripted driver's clock (replay's step of the event)."""
+        self._driver_row = -1
+        """The last row of this event whose driver controls went out."""
+        if self.driver is not None:
+            self.driver.reset()
 
     @property
     def event_over(self) -> bool:
@@ -217,9 +221,10 @@ class VehicleSim(CanEndpoint):
             moved = True
             self.moved_steps += 1
             self.rows_driven += 1
+            self._event_rows += 1
             self.timeout_periods += timed_out
         if self.driver is not None:
-            self._send_driver(self.driver.input(self.steps))
+            self._send_driver(self._driver_input())
         s = self._sim
         gap = float(s.spacing_m[0])
         sent = self.transmit(gap_m=gap, ego_speed_mps=float(s.follower_speed_mps[0]),
@@ -228,6 +233,16 @@ class VehicleSim(CanEndpoint):
         self.state = self._state(self.steps, accel, moved, got.fresh, timed_out, sent)
         self.steps += 1
         return self.state
+
+    def _driver_input(self) -> DriverInput:
+        """The script's controls at this row of the event, once per row, on the drive's clock (as replay's):
+        while the event waits for the first command the car stands at its first row, and the wheel goes
+        out with nothing pressed (a press before the runtime listens would be lost)."""
+        row = self._event_rows
+        if row == self._driver_row:
+            return DriverInput()
+        self._driver_row = row
+        return self.driver.input(row)
 
     def _send_driver(self, inp: DriverInput) -> None:
         """The wheel holds its set speed and gap setting until the script chooses others; every frame carries both."""

@@ -77,6 +77,8 @@ class DriverStateMachine:
         self.gap = gap
         self.counts: Counter[str] = Counter()
         self.transitions: list[tuple[int, str, str, str]] = []
+        self.settings: list[tuple[int, str, Any]] = []
+        """Every change of a setting (step, ``gap`` or ``set_speed``, the new value), in order."""
 
     def _go(self, step: int, to: AccState, why: str) -> None:
         if to != self.state:
@@ -92,6 +94,7 @@ class DriverStateMachine:
                 raise ValueError(f"gap setting {inp.gap!r}: choose from {', '.join(GAP_SETTINGS)}")
             self.gap = inp.gap
             self.counts["gap"] += 1
+            self.settings.append((step, "gap", inp.gap))
         if inp.brake and engaged:
             self._go(step, AccState.DISENGAGED, "brake")
         elif inp.cancel and engaged:
@@ -106,6 +109,7 @@ class DriverStateMachine:
             if inp.set_speed_mps is not None and inp.set_speed_mps != self.set_speed_mps:
                 self.set_speed_mps = check_set_speed(inp.set_speed_mps)
                 self.counts["set_speed"] += 1
+                self.settings.append((step, "set_speed", self.set_speed_mps))
             if inp.gas and self.state == AccState.ENGAGED:
                 self._go(step, AccState.GAS_OVERRIDE, "gas")
             elif not inp.gas and self.state == AccState.GAS_OVERRIDE:

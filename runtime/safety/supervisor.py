@@ -158,6 +158,10 @@ class Supervisor:
         self.envelope_steps = 0
         self.cruise_modes: Counter[str] = Counter()
         """Periods per mode of the cruise layer (``runtime.safety.cruise.MODES``), when it is on."""
+        self.cruise_mode: str | None = None
+        """The cruise layer's mode in the latest period it ran (None: not yet, or off)."""
+        self.cruise_mode_changes = 0
+        """Periods whose mode differs from the one before (a lead lost or seen again, a stop, a start)."""
         self.no_lead_steps = 0
         self._envelope = Envelope(config.envelope, 1, dt_s) if config.envelope.enabled else None
         self._cruise = Cruise(cruise, 1, dt_s) if cruise is not None else None
@@ -190,6 +194,7 @@ class Supervisor:
             self._envelope.reset(1)
         if self._cruise is not None:
             self._cruise.reset(1)
+        self.cruise_mode = None
 
     @property
     def cruise(self) -> Cruise | None:
@@ -201,6 +206,7 @@ class Supervisor:
         if self._cruise is None:
             return None
         return self._cruise.config.as_dict() | {"modes": dict(sorted(self.cruise_modes.items())),
+                                                "mode_changes": self.cruise_mode_changes,
                                                 "no_lead_steps": self.no_lead_steps,
                                                 "driver": None if self.driver is None else self.driver.summary()}
 
@@ -324,7 +330,10 @@ class Supervisor:
                 self._lead[0] = lead
                 out, mode = self._cruise.command(self._obs, self._lead, self._cmd)
                 accel = float(out[0])
-                self.cruise_modes[MODES[mode[0]]] += 1
+                name = MODES[mode[0]]
+                self.cruise_modes[name] += 1
+                self.cruise_mode_changes += int(self.cruise_mode is not None and name != self.cruise_mode)
+                self.cruise_mode = name
             if not lead:
                 self.no_lead_steps += 1
                 obs = None  # nothing ahead: the collision rules have nothing to judge

@@ -76,11 +76,12 @@ def _rows(seconds: float) -> int:
     return int(round(seconds / C.DT_S))
 
 
-def _hold(v_mps: float, seconds: float) -> np.ndarray:
+def hold_speeds(v_mps: float, seconds: float) -> np.ndarray:
+    """A car holding ``v_mps`` for ``seconds`` (its speed per row)."""
     return np.full(_rows(seconds), float(v_mps))
 
 
-def _ramp(v0_mps: float, v1_mps: float, accel_mps2: float) -> np.ndarray:
+def ramp_speeds(v0_mps: float, v1_mps: float, accel_mps2: float) -> np.ndarray:
     """Speeds after v0 of a car changing speed at |accel| until v1 (v1 included)."""
     n = max(int(math.ceil(abs(v1_mps - v0_mps) / (abs(accel_mps2) * C.DT_S))), 1)
     step = math.copysign(abs(accel_mps2) * C.DT_S, v1_mps - v0_mps)
@@ -104,13 +105,13 @@ class Run:
         return self
 
     def hold(self, seconds: float, **kw: Any) -> Run:
-        return self.drive(_hold(self.leader[-1], seconds), **kw)
+        return self.drive(hold_speeds(self.leader[-1], seconds), **kw)
 
     def new_lead(self, gap_m: float, speed_mps: float, seconds: float) -> Run:
         """One period without a lead (the radar changes target), then a car at ``gap_m`` driving ``speed_mps``."""
         self.drive(np.array([speed_mps]), lead=False)
         self.gaps[len(self.leader)] = gap_m
-        return self.drive(_hold(speed_mps, seconds))
+        return self.drive(hold_speeds(speed_mps, seconds))
 
     def event(self) -> tuple[np.ndarray, np.ndarray]:
         """(the (T, 4) event, the set speed per row)."""
@@ -130,12 +131,12 @@ def _following(v_mps: float, set_speed_mps: float | None = None) -> Run:
 
 def _stop_and_go_run(v_mps: float, pull_away_mps2: float) -> Run:
     r = _following(v_mps).hold(SETTLE_S)
-    r.drive(_ramp(v_mps, 0.0, 2.5)).hold(STAND_S)
-    return r.drive(_ramp(0.0, v_mps, pull_away_mps2)).hold(15.0)
+    r.drive(ramp_speeds(v_mps, 0.0, 2.5)).hold(STAND_S)
+    return r.drive(ramp_speeds(0.0, v_mps, pull_away_mps2)).hold(15.0)
 
 
 def _brake_run(v_mps: float, decel_mps2: float) -> Run:
-    return _following(v_mps).hold(SETTLE_S).drive(_ramp(v_mps, 0.0, decel_mps2)).hold(STAND_S)
+    return _following(v_mps).hold(SETTLE_S).drive(ramp_speeds(v_mps, 0.0, decel_mps2)).hold(STAND_S)
 
 
 def set_speed_runs() -> list[tuple[str, Run]]:
@@ -168,7 +169,7 @@ def cut_in_runs() -> list[tuple[str, Run]]:
 def cut_out_runs() -> list[tuple[str, Run]]:
     out = []
     for v in (20.0, 30.0):
-        r = _following(v).hold(SETTLE_S).hold(1.0, lead=False).drive(_hold(v, 30.0), lead=False)
+        r = _following(v).hold(SETTLE_S).hold(1.0, lead=False).drive(hold_speeds(v, 30.0), lead=False)
         out.append((f"{v:g} m/s, nothing behind", r))
         gap = 3.0 * v * v / (2.0 * REVEAL_BRAKE_MPS2)
         r = _following(v).hold(SETTLE_S).new_lead(gap, 0.0, 25.0)

@@ -442,3 +442,30 @@ def test_the_period_grid_is_on_the_receivers_monotonic_clock():
             CanSource(ch, "virtual", wall_clock=lambda: time.time() + 3600.0) as ahead:
         sender.send(sensor_msg(30.0))
         assert behind.read().fault == "future_stamp" and ahead.read().fault == "stale_age"
+
+
+def test_waiting_for_the_vehicle_starts_the_run_with_its_first_frame():
+    """--wait-for-vehicle: the source waits for the first valid sensor frame before the first period, and the
+    first read returns it fresh (a run against a vehicle that is already sending starts with data); nothing
+    in the time given is an error of the plugin, before any period."""
+    import argparse
+    import threading
+
+    from interfaces.can.source import PLUGIN
+    from runtime.contracts import RunContext, SourceOpenError
+
+    ch = channel()
+    with can.Bus(channel=ch, interface="virtual") as sender, CanSource(ch, "virtual") as src:
+        timer = threading.Timer(0.3, lambda: sender.send(sensor_msg(31.5, counter=0)))
+        timer.start()
+        assert src.wait_for_first_frame(2.0)
+        r = src.read()
+        assert r.fresh and r.spacing_m == 31.5
+        assert not src.read().fresh  # taken once
+        assert not src.wait_for_first_frame(0.2)  # nothing more on the bus
+    args = argparse.Namespace(can_interface="virtual", can_key=None, with_vehicle_sim=False, wait_for_vehicle=0.3)
+    with pytest.raises(SourceOpenError, match="--wait-for-vehicle 0.3: no valid sensor frame"):
+        next(PLUGIN.runs(channel(), args, RunContext(dt_s=0.1, events=lambda: [])))
+    args.wait_for_vehicle = -1.0
+    with pytest.raises(SourceOpenError, match="must be a number of seconds >= 0"):
+        next(PLUGIN.runs(channel(), args, RunContext(dt_s=0.1, events=lambda: [])))

@@ -161,6 +161,43 @@ def test_sim_waits_for_the_first_command_then_holds_and_times_out():
         assert sim.timeout_periods == 6
 
 
+def test_the_scripted_driver_runs_on_the_drives_clock_not_before_the_runtime_listens():
+    """The vehicle waits for the first command, maybe for seconds (another process starts later): the
+    script's engage at 1 s goes out at the drive's 1 s, row 10, once, not at the vehicle's tenth period
+    while nobody listens (over two processes that lost the demo's engage: the car never engaged)."""
+    from interfaces.can.driver_frame import DRIVER_MESSAGE, driver_input
+    from runtime.safety.driver import DriverScript
+
+    ch = channel()
+    script = DriverScript([{"t_s": 1.0, "engage": True, "set_speed_mps": 25.0}, {"t_s": 1.5, "gap": "relaxed"}], 0.1)
+    with VehicleSim(ch, "virtual", [wave_event()], driver=script, max_age_s=NO_AGE) as sim, \
+            can.Bus(channel=ch, interface="virtual") as ctl:
+        driver_id = codec.frame_id(DRIVER_MESSAGE)
+
+        def pressed() -> list[tuple[int, bool, float, str]]:
+            out = []
+            while (msg := ctl.recv(timeout=0.0)) is not None:
+                if msg.arbitration_id == driver_id:
+                    d = driver_input(codec.decode(driver_id, msg.data))
+                    out.append((sim.state.row, d.engage, d.set_speed_mps, d.gap))
+            return out
+
+        for _ in range(30):  # three seconds without a command: the car stands at its first row
+            sim.step()
+        waiting = pressed()
+        assert len(waiting) == 30 and not any(e for _, e, _, _ in waiting)
+        assert {(s, g) for _, _, s, g in waiting} == {(30.0, "standard")}  # the wheel as it is
+        frames = []
+        for k in range(20):
+            ctl.send(can.Message(arbitration_id=COMMAND_FRAME_ID, is_extended_id=False,
+                                 data=codec.encode(COMMAND_MESSAGE, k, accel_cmd_mps2=0.0,
+                                                   controller_state=int(ControllerState.ACTIVE))))
+            sim.step()
+            frames += pressed()
+        assert [row for row, engage, _, _ in frames if engage] == [10]
+        assert [(s, g) for row, _, s, g in frames if row == 15] == [(25.0, "relaxed")]
+
+
 def test_sim_rejects_corrupt_commands_and_keeps_the_last_valid_one():
     ch = channel()
     ctl = FaultyBus(can.Bus(channel=ch, interface="virtual"), [Fault.corrupt_crc(start=5), Fault.nan_payload(start=8),

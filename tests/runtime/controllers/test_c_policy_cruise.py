@@ -1,9 +1,10 @@
 """The generated C's cruise layer (cf_controller_set_cruise, cf_controller_step_driver): the set speed,
 no lead as a mode, standstill and go, the ISO 15622 profile and the driver's state machine, against the
-Python runtime's (runtime.safety.cruise, runtime.safety.driver, runtime.safety.supervisor) bit for bit: on the maneuver suite
-closed loop, on readings and driver presses that hit every rule, on a scripted driver's drive, and on
-32-bit ARM under qemu-arm. Real compilers throughout, as tests/runtime/controllers/test_c_policy.py (whose helpers these
-reuse); without cruise control the C is the paper's follower, which that file's pins keep."""
+Python runtime's (runtime.safety.cruise, runtime.safety.driver, runtime.safety.supervisor) bit for bit: on
+the maneuver suite closed loop, on readings and driver presses that hit every rule, on a scripted driver's
+drive, and on 32-bit ARM under qemu-arm. Real compilers throughout, with the helpers of the C's other tests
+(tests/c_lockstep.py); without cruise control the C is the paper's follower, which
+tests/runtime/controllers/test_c_policy.py and the command-hash pins keep."""
 
 from __future__ import annotations
 
