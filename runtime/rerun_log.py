@@ -17,7 +17,8 @@ Timelines: ``step`` (the loop's step count, global over the events of a run) and
     safety/ttc_s (capped at TTC_PLOT_CAP_S), safety/headway_s (capped at HEADWAY_PLOT_CAP_S)
     comfort/jerk_mps3                                            of the sent command
     reward/f_ttc, reward/f_headway, reward/f_jerk, reward/total  the paper's features
-    supervisor/state (0 active, 1 fallback, 2 override), supervisor/events (text log)
+    supervisor/state (0 active, 1 fallback, 2 override, 3 disengaged), supervisor/events (text log)
+    driver/events, driver/settings, cruise/events                 text: the driver's controls, the cruise's modes
     timing/compute_ms, timing/controller_ms, timing/period_ms    real time
     road/follower, road/leader                                   2D boxes, follower frame
     run/events                                                   text: event starts, summary
@@ -332,7 +333,7 @@ class RerunLog:
         rr = self._rr
         lanes = [[[-50.0, y], [200.0, y]] for y in (-LANE_WIDTH_M / 2, LANE_WIDTH_M / 2)]
         self.rec.log("road/lane", rr.LineStrips2D(lanes, colors=[[160, 160, 160]]), static=True)
-        self.rec.log("supervisor/state", rr.SeriesLines(names="state (0 active, 1 fallback, 2 override)"),
+        self.rec.log("supervisor/state", rr.SeriesLines(names="state (0 active, 1 fallback, 2 override, 3 disengaged)"),
                      static=True)
         for name in SERIES:
             if name != "supervisor/state":
