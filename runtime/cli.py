@@ -34,19 +34,18 @@ from runtime.scoring.reward import PERSONALITY_TARGET_GAP_S, personality_gaps_te
 PROG = "cf-runtime"
 
 
-
 def _gap_switch(args: argparse.Namespace) -> bool:
     """Whether the driver's gap button switches the personality models (``--gap-button``; by itself
     with a scripted driver and the ddpg controller's default model)."""
+    shipped_ddpg = args.controller == "ddpg" and not args.model and not args.personality
     if args.gap_button:
-        if args.controller != "ddpg" or args.model or args.personality:
+        if not shipped_ddpg:
             raise UsageError("--gap-button switches the shipped personality models: use it with --controller ddpg, "
                              "without --model or --personality")
         if args.set_speed is None:
             raise UsageError("--gap-button: needs --set-speed (the gap setting comes with the cruise control)")
         return True
-    return bool(getattr(args, "driver_script", None)) and args.controller == "ddpg" and not args.model \
-        and not args.personality
+    return shipped_ddpg and bool(getattr(args, "driver_script", None))
 
 
 @cache
@@ -166,7 +165,7 @@ def resolve_source(name: str, args: argparse.Namespace) -> SourcePlugin:
         if plugin.accepts_name(name, args):
             return plugin
     raise UsageError(f"--source {name}: not a registered source ({', '.join(sources) or 'none installed'}) and not a "
-                   f"CAN channel name (can0, vcan0, slcan0, a URL, or any name with --can-interface)")
+                     f"CAN channel name (can0, vcan0, slcan0, a URL, or any name with --can-interface)")
 
 
 def make_controller(args: argparse.Namespace):
@@ -178,7 +177,7 @@ def make_controller(args: argparse.Namespace):
     if args.personality:
         if args.controller != "ddpg" or args.model:
             raise UsageError("--personality chooses the ddpg controller's model: use it with --controller ddpg and "
-                           "without --model")
+                             "without --model")
         from runtime.controllers.onnx_policy import personality_model_path
 
         model = str(personality_model_path(args.personality))
@@ -253,14 +252,14 @@ def _check_options(args: argparse.Namespace, plugin: SourcePlugin, own: dict[str
         for action in actions:
             if getattr(args, action.dest) != action.default and action.option_strings[0] not in plugin.borrowed_options:
                 raise UsageError(f"{action.option_strings[0]}: an option of the '{name}' source, not of "
-                               f"'{plugin.name}' (--source {args.source})")
+                                 f"'{plugin.name}' (--source {args.source})")
     if (args.events or args.event != "all") and not plugin.uses_events(args):
         raise UsageError(f"--events/--event: the '{plugin.name}' source drives no events here")
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
         raise UsageError(f"--seconds: must be a positive number, got {args.seconds}")
     if args.controller_budget_ms is not None and not args.controller_budget_ms > 0:
         raise UsageError(f"--controller-budget-ms: must be a positive number of milliseconds (or inf), "
-                       f"got {args.controller_budget_ms}")
+                         f"got {args.controller_budget_ms}")
     if args.no_rerun and (args.rrd or args.spawn or args.connect):
         raise UsageError("--no-rerun: cannot be combined with --rrd, --spawn or --connect")
 
@@ -349,7 +348,7 @@ def run(args: argparse.Namespace, own: dict[str, list[argparse.Action]]) -> dict
     extra: dict[str, Any] = {}
     try:
         extra = _drive(plugin, args, context, loop, max_steps, progress=not args.no_progress)
-    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP (runtime.common.os_signals): finish like the end of a run
+    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP (runtime.common.os_signals): end like a finished run
         interrupted = signal_name(exc)
     except (UsageError, SourceOpenError):
         if log is not None:  # the run did not happen: leave no recording (an older file stays as it was)

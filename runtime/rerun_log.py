@@ -446,26 +446,38 @@ def derived_series(columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         }
 
 
-def read_series(rrd_path: str | Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
-    """(steps, values) of one scalar series of a saved recording, sorted by step.
-
-    Uses Rerun's own reader (``rerun.chunk.RrdReader``), so it reads what a viewer would.
-    """
+def _entity_columns(rrd_path: str | Path, entity: str, component: str):
+    """(steps, the component's values flattened) of every chunk of ``entity`` that logs ``component`` on the
+    step timeline, read with Rerun's own reader (``rerun.chunk.RrdReader``), so as a viewer would."""
     from rerun.chunk import RrdReader
 
     want = "/" + entity.strip("/")
-    steps: list[np.ndarray] = []
-    values: list[np.ndarray] = []
     for chunk in RrdReader(str(rrd_path)).stream().to_chunks():
         batch = chunk.to_record_batch()
         path = (batch.schema.metadata or {}).get(b"rerun:entity_path", b"").decode()
-        if path != want or "Scalars:scalars" not in batch.schema.names or "step" not in batch.schema.names:
-            continue
-        steps.append(np.asarray(batch.column("step").to_numpy(zero_copy_only=False), dtype=np.int64))
-        col = batch.column("Scalars:scalars")  # list<float64> per row: one scalar each
-        values.append(np.asarray(col.flatten().to_numpy(zero_copy_only=False), dtype=np.float64))
+        if path == want and component in batch.schema.names and "step" in batch.schema.names:
+            # list<...> per row: one value each
+            yield (np.asarray(batch.column("step").to_numpy(zero_copy_only=False), dtype=np.int64),
+                   batch.column(component).flatten())
+
+
+def read_series(rrd_path: str | Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, values) of one scalar series of a saved recording, sorted by step."""
+    steps: list[np.ndarray] = []
+    values: list[np.ndarray] = []
+    for s, col in _entity_columns(rrd_path, entity, "Scalars:scalars"):
+        steps.append(s)
+        values.append(np.asarray(col.to_numpy(zero_copy_only=False), dtype=np.float64))
     if not steps:
         return np.zeros(0, dtype=np.int64), np.zeros(0)
     s, v = np.concatenate(steps), np.concatenate(values)
     order = np.argsort(s, kind="stable")
     return s[order], v[order]
+
+
+def read_texts(rrd_path: str | Path, entity: str) -> list[str]:
+    """The text log of one entity of a saved recording (``supervisor/events``, ``driver/events``, ...), in
+    step order."""
+    rows = [(int(k), str(text)) for s, col in _entity_columns(rrd_path, entity, "TextLog:text")
+            for k, text in zip(s, col.to_pylist())]
+    return [text for _, text in sorted(rows, key=lambda r: r[0])]

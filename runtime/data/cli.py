@@ -169,7 +169,8 @@ def _check_tidy_out(path: Path, inputs) -> None:
         try:
             import pyarrow  # noqa: F401
         except ImportError:
-            raise UsageError(f"--out {path}: writing Parquet needs pyarrow (pip install pyarrow), or use .csv") from None
+            raise UsageError(f"--out {path}: writing Parquet needs pyarrow (pip install pyarrow), or use .csv") \
+                from None
 
 
 def _check_download_args(args: argparse.Namespace, dest: Path) -> None:
@@ -187,7 +188,7 @@ def _check_download_args(args: argparse.Namespace, dest: Path) -> None:
             raise UsageError(f"--base-url {args.base_url!r}: not a URL ({exc})") from None
         if parts.scheme not in URL_SCHEMES or (parts.scheme != "file" and not parts.hostname):
             raise UsageError(f"--base-url {args.base_url!r}: expected {', '.join(s + '://' for s in URL_SCHEMES)} "
-                           f"followed by a host (file:// by a folder), e.g. http://127.0.0.1:8000/")
+                             f"followed by a host (file:// by a folder), e.g. http://127.0.0.1:8000/")
     check_outputs(folders={"--dest": dest})
 
 
@@ -253,7 +254,7 @@ def cmd_split(args: argparse.Namespace) -> int:
         raise UsageError(f"--train-fraction {args.train_fraction}: must be between 0 and 1")
     if not 0 <= args.validation_fraction < 1 - args.train_fraction:
         raise UsageError(f"--validation-fraction {args.validation_fraction}: must be >= 0 and leave test events "
-                       f"beside --train-fraction {args.train_fraction}")
+                         f"beside --train-fraction {args.train_fraction}")
     check_outputs({"--out": args.out}, inputs={"--events": args.events or default_event_files()})
     events = _load(args.events, args.max_rows)
     split = make_split(events.hashes, seed=args.seed, train_fraction=args.train_fraction,

@@ -30,6 +30,7 @@ import json
 import sys
 from pathlib import Path
 
+from runtime import constants as C
 from runtime.common.atomic import write_text_atomic
 from runtime.data.events import write_tidy
 from runtime.scenarios.maneuvers import FOLLOW_GAP_S, Run, hold_speeds, ramp_speeds
@@ -59,11 +60,11 @@ def drive() -> Run:
     """The road of the demo: the leader's speeds and which rows see a lead."""
     r = Run(START_MPS, FOLLOW_GAP_S * START_MPS, START_MPS, FIRST_SET_SPEED_MPS).hold(60.0)
     r.drive(hold_speeds(START_MPS, 90.0), lead=False)  # the lead changes lane at 60 s: nobody ahead until 150 s
-    r.new_lead(100.0, 27.0, 150.0 - 0.1)  # a slower car in range at 150 s, followed to 300 s
-    r.new_lead(0.5 * FOLLOW_GAP_S * 27.0, 26.0, 40.0 - 0.1)  # a cut-in at 300 s
+    r.new_lead(100.0, 27.0, 150.0 - C.DT_S)  # a slower car in range at 150 s (after its one no-lead row), to 300 s
+    r.new_lead(0.5 * FOLLOW_GAP_S * 27.0, 26.0, 40.0 - C.DT_S)  # a cut-in at 300 s
     r.drive(ramp_speeds(26.0, 0.0, 2.5)).hold(15.0)  # stop ...
-    r.drive(ramp_speeds(0.0, 22.0, 1.5)).hold(470.0 - len(r.leader) * 0.1)  # ... and go, to 470 s
-    r.drive(ramp_speeds(22.0, 30.0, 0.5)).hold(560.0 - len(r.leader) * 0.1)  # faster than the driver's 25 m/s
+    r.drive(ramp_speeds(0.0, 22.0, 1.5)).hold(470.0 - len(r.leader) * C.DT_S)  # ... and go, to 470 s
+    r.drive(ramp_speeds(22.0, 30.0, 0.5)).hold(560.0 - len(r.leader) * C.DT_S)  # faster than the driver's 25 m/s
     return r.drive(hold_speeds(30.0, 60.0), lead=False)  # a lane change again: no lead to the end
 
 

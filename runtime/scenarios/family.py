@@ -32,8 +32,8 @@ class Family:
 
 
 def make_family(name: str, description: str, mats: Sequence[np.ndarray], labels: Sequence[str],
-            plant: PlantConfig = PlantConfig(), apart: bool = False, cruise: CruiseConfig | None = None,
-            set_speeds: list[np.ndarray] | None = None) -> Family:
+                plant: PlantConfig = PlantConfig(), apart: bool = False, cruise: CruiseConfig | None = None,
+                set_speeds: list[np.ndarray] | None = None) -> Family:
     """A family of the runs ``mats`` (event matrices), each checked as an event file's row would be."""
     source = f"suite:{name}"
     return Family(name, description, [Event(validate_event(m, source, i), source, i) for i, m in enumerate(mats)],

@@ -234,8 +234,8 @@ def maneuver_family(name: str):
     runs = make()
     built = [r.event() for _, r in runs]
     return make_family(name, description, [m for m, _ in built], [label for label, _ in runs],
-                   PlantConfig(grade=grade), cruise=CruiseConfig(float(max(s.max() for _, s in built))),
-                   set_speeds=[s for _, s in built])
+                       PlantConfig(grade=grade), cruise=CruiseConfig(float(max(s.max() for _, s in built))),
+                       set_speeds=[s for _, s in built])
 
 
 # -- scores --------------------------------------------------------------------------------------------

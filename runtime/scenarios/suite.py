@@ -77,7 +77,7 @@ def ccrs() -> Family:
     mats = [event_from_leader(np.zeros(_rows(EURO_NCAP_START_TTC_S + 20.0)), v * KMH * EURO_NCAP_START_TTC_S,
                               v * KMH) for v in speeds]
     return make_family("ccrs", "Euro NCAP CCRs: stationary target, follower 10-80 km/h, from TTC 4 s", mats,
-                   [f"{v} km/h" for v in speeds])
+                       [f"{v} km/h" for v in speeds])
 
 
 def ccrm() -> Family:
@@ -86,7 +86,7 @@ def ccrm() -> Family:
     mats = [event_from_leader(np.full(_rows(EURO_NCAP_START_TTC_S + 20.0), target * KMH),
                               (v - target) * KMH * EURO_NCAP_START_TTC_S, v * KMH) for v in speeds]
     return make_family("ccrm", "Euro NCAP CCRm: target at 20 km/h, follower 30-80 km/h, from TTC 4 s", mats,
-                   [f"{v} km/h" for v in speeds])
+                       [f"{v} km/h" for v in speeds])
 
 
 def ccrb() -> Family:
@@ -98,7 +98,7 @@ def ccrb() -> Family:
             mats.append(event_from_leader(leader, gap, v))
             labels.append(f"{gap:g} m, {decel:g} m/s^2")
     return make_family("ccrb", "Euro NCAP CCRb: both at 50 km/h, 12 m / 40 m, target braking at 2 / 6 m/s^2", mats,
-                   labels)
+                       labels)
 
 
 # -- from every shared event ---------------------------------------------------------------------------
@@ -125,8 +125,8 @@ def brake(shared: Sequence[Event], decel_mps2: float, points: Sequence[float] = 
             mats.append(braked(e, at, decel_mps2))
             labels.append(f"{Path(e.source).name}#{e.index} at {at:.0%}")
     return make_family(name or f"brake{decel_mps2:g}",
-                   description or f"every shared event, the leader braking at {decel_mps2:g} m/s^2 to a standstill "
-                   f"from {', '.join(f'{p:.0%}' for p in points)} of it", mats, labels, plant)
+                       description or f"every shared event, the leader braking at {decel_mps2:g} m/s^2 to a standstill "
+                       f"from {', '.join(f'{p:.0%}' for p in points)} of it", mats, labels, plant)
 
 
 def sensor_delay(shared: Sequence[Event], delay_s: float) -> Family:
@@ -149,7 +149,7 @@ def queue_end() -> Family:
             mats.append(event_from_leader(np.zeros(_rows(ttc + 15.0)), v * KMH * ttc, v * KMH))
             labels.append(f"{v} km/h, TTC {ttc:g} s")
     return make_family("queue_end", "a stopped car at the end of a queue appears (the car ahead changes lane): "
-                   "follower 50-120 km/h, at TTC 2-6 s", mats, labels, apart=True)
+                       "follower 50-120 km/h, at TTC 2-6 s", mats, labels, apart=True)
 
 
 def cut_in() -> Family:
@@ -160,7 +160,7 @@ def cut_in() -> Family:
                 mats.append(event_from_leader(np.full(_rows(25.0), (v - slower) * KMH), headway * v * KMH, v * KMH))
                 labels.append(f"{v} km/h, leader {slower} km/h slower at {headway:g} s")
     return make_family("cut_in", "a slower car cuts in at 0.5-1.0 s headway: follower 60-120 km/h, the new leader "
-                   "10-30 km/h slower", mats, labels, apart=True)
+                       "10-30 km/h slower", mats, labels, apart=True)
 
 
 BUILDERS: dict[str, tuple[Callable[..., Family], bool]] = {

@@ -77,14 +77,13 @@ def room_violations(root: Path = ROOT) -> list[str]:
     for path in sorted(p for layer in LAYERS for p in (root / layer).rglob("*.py")):
         me = _module(path, root)
         for line, name in imported_names(path):
-            layer = name.split(".")[0]
-            for room, allowed in ROOM_MAY_IMPORT.items():
-                if _within(me, [room]) and name.startswith(room.split(".")[0] + ".") and not _within(name, allowed):
-                    bad.append(f"{path.relative_to(root)}:{line} imports {name}")
-            for room in TOP_ROOMS:
-                if _within(name, [room]) and not _within(me, [room]) and layer in LAYERS:
-                    bad.append(f"{path.relative_to(root)}:{line} imports {name}")
-    return sorted(set(bad))
+            same_layer = name.split(".")[0] == me.split(".")[0]
+            wrong_room = any(_within(me, [room]) and same_layer and not _within(name, allowed)
+                             for room, allowed in ROOM_MAY_IMPORT.items())
+            below_top = any(_within(name, [room]) and not _within(me, [room]) for room in TOP_ROOMS)
+            if wrong_room or below_top:
+                bad.append(f"{path.relative_to(root)}:{line} imports {name}")
+    return bad
 
 
 def violations(layer: str, root: Path = ROOT) -> list[str]:

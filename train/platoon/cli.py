@@ -111,9 +111,10 @@ def _check(args) -> tuple[list[str], tuple[float, ...]]:
     unknown = [d for d in chosen if d not in DISTURBANCES]
     if unknown or not chosen:
         raise UsageError(f"--disturbances: unknown {','.join(unknown) or '(none given)'}; choose from "
-                       f"{','.join(DISTURBANCES)}")
+                         f"{','.join(DISTURBANCES)}")
     if (args.personality or args.model) and args.controller != "ddpg":
-        raise UsageError("--personality and --model choose the ddpg controller's model: use them with --controller ddpg")
+        raise UsageError("--personality and --model choose the ddpg controller's model: use them with "
+                         "--controller ddpg")
     if args.personality and args.model:
         raise UsageError("--personality and --model both choose the model: give one")
     if args.model is not None and not args.model.is_file():
@@ -128,7 +129,7 @@ def _leaders(args) -> list[np.ndarray]:
     files = args.events or default_event_files()
     if not files:
         raise UsageError("--disturbances ngsim: no event files (pass --events FILE or put the NGSIM files in "
-                       "./data/ngsim; cf-data fetches them)")
+                         "./data/ngsim; cf-data fetches them)")
     events = list(load_events(files))[: args.ngsim_events]
     return [e.matrix[:, LEADER_SPEED] for e in events]
 

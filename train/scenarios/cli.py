@@ -8,8 +8,8 @@ the leader braking at 4, 6 and 8 m/s^2 to a standstill from several points of ev
 event, sensor delay and noise, queue end, cut-in; and the adaptive cruise control maneuvers
 (``runtime.scenarios.maneuvers``: set speed, lead appearing and leaving, cut-in, stopped car,
 lead braking, stop-and-go, steady following, grade), driven with the cruise layer
-(``runtime.safety.cruise``) and scored also for speed, standstill, start delay and ISO 15622. Every controller drives every scenario
-closed loop (``runtime.simulation.rollout``, the simulated car of ``runtime.plant``: by
+(``runtime.safety.cruise``) and scored also for speed, standstill, start delay and ISO 15622. Every
+controller drives every scenario closed loop (``runtime.simulation.rollout``, the simulated car of ``runtime.plant``: by
 default with openpilot's 0.15 s actuator delay, the delay the envelope covers), once with
 the envelope and once without. Scores per family, controller and setting: collisions
 (split by runs that start inside and outside the safe set), the smallest gap and TTC, the
@@ -88,7 +88,7 @@ def _names(text: str, known: Sequence[str], option: str) -> list[str]:
     unknown = [n for n in names if n not in known]
     if not names or unknown or len(set(names)) != len(names):
         raise UsageError(f"{option}: give distinct names out of {', '.join(known)}"
-                       + (f" (unknown: {', '.join(unknown)})" if unknown else ""))
+                         + (f" (unknown: {', '.join(unknown)})" if unknown else ""))
     return names
 
 
@@ -99,7 +99,7 @@ def _shared(args, families: list[str], explicit: bool) -> tuple[list | None, lis
         if args.events:  # a file given for nothing is a mistake, not something to skip in silence
             users = [f for f in BUILDERS if BUILDERS[f][1]]
             raise UsageError(f"--events: none of --families {','.join(families)} starts from shared events; only "
-                           f"{', '.join(users)} do")
+                             f"{', '.join(users)} do")
         return None, families, None
     if args.max_shared is not None and args.max_shared < 1:
         raise UsageError(f"--max-shared: must be >= 1, got {args.max_shared}")
@@ -107,7 +107,7 @@ def _shared(args, families: list[str], explicit: bool) -> tuple[list | None, lis
     if not args.events and len(files) < 2:
         if explicit:
             raise UsageError(f"--families {','.join(needs)}: built from the shared events; give --events FILE or put "
-                           f"the NGSIM files in the data folder (cf-data download)")
+                             f"the NGSIM files in the data folder (cf-data download)")
         return None, [f for f in families if f not in needs], (
             f"the NGSIM files are not there: left out {', '.join(needs)} (cf-data download, or --events FILE)")
     for f in files:

@@ -86,16 +86,10 @@ def test_cf_runtime_drives_a_scripted_driver(tmp_path):
     s = json.loads(out.read_text())
     assert s["model"]["controller"] == "ddpg-gap" and s["model"]["switches"] == 2
     assert s["cruise"]["driver"]["transitions"] == 5 and s["collisions"] == 0
-    from rerun.chunk import RrdReader
+    from runtime.rerun_log import read_series, read_texts
 
-    from runtime.rerun_log import read_series
-
-    texts = []
-    for chunk in RrdReader(str(rrd)).stream().to_chunks():
-        b = chunk.to_record_batch()
-        if (b.schema.metadata or {}).get(b"rerun:entity_path", b"").decode() == "/driver/events":
-            texts += [str(x) for x in b.column("TextLog:text").to_pylist()]
-    assert [t.split("(")[-1].rstrip(")']") for t in texts] == ["engage", "gas", "gas_released", "brake", "resume"]
+    texts = read_texts(rrd, "driver/events")
+    assert [t.split("(")[-1].rstrip(")") for t in texts] == ["engage", "gas", "gas_released", "brake", "resume"]
     _, state = read_series(rrd, "supervisor/state")
     assert (state == ControllerState.DISENGAGED).sum() == 10 + 50  # before the engage, and brake to resume
     assert main(["--source", "replay", "--events", str(events), "--driver-script", str(script), "--no-rerun"]) == 2

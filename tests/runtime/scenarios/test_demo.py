@@ -1,31 +1,25 @@
 """The ten-minute ACC demo (runtime.scenarios.demo): its files, and its drive through cf-runtime with the
 scripted driver: no collision, no fallback, every control of the driver counted in the summary and
 logged in the recording, the lead lost, re-acquired and cut in, a stop and go. (The README runs the
-same pair across two processes on CAN; the closing figures of that run are in docs/acc.md.)"""
+same pair across two processes on CAN, with the figures of that run.)"""
 
 from __future__ import annotations
 
 import json
 
 import numpy as np
-from rerun.chunk import RrdReader
 
 from runtime.cli import main as runtime_main
 from runtime.contracts import ControllerState
 from runtime.data.events import load_events, no_lead_rows
-from runtime.rerun_log import read_series
+from runtime.rerun_log import read_series, read_texts
 from runtime.safety.driver import DriverScript
 from runtime.scenarios import demo
 
 
 def _texts(rrd, entity: str) -> list[str]:
     """The text log of ``entity`` in the recording, in order (a transition: the reason in brackets)."""
-    texts = []
-    for chunk in RrdReader(str(rrd)).stream().to_chunks():
-        b = chunk.to_record_batch()
-        if (b.schema.metadata or {}).get(b"rerun:entity_path", b"").decode() == entity:
-            texts += [str(x).strip("[]'") for x in b.column("TextLog:text").to_pylist()]
-    return [t.split("(")[-1].rstrip(")") if "(" in t else t for t in texts]
+    return [t.split("(")[-1].rstrip(")") if "(" in t else t for t in read_texts(rrd, entity)]
 
 
 def test_the_demo_drive_is_ten_minutes_with_every_situation(tmp_path):
