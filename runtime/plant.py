@@ -193,7 +193,7 @@ _OPTIONS: tuple[tuple[str, str, str], ...] = (
      "the simulated car's actuator delay in seconds: a command acts this long after it is sent (default 0; "
      "openpilot's default is 0.15)"),
     ("--actuator-lag-s", "actuator_lag_s",
-     "time constant in seconds of a first-order lag of the simulated actuator, after the delay (default 0: none)"),
+     "time constant in seconds of a first-order lag of the simulated actuator, after the delay (default 0, none)"),
     ("--sensor-delay-s", "sensor_delay_s",
      "age of every simulated reading in seconds, a whole number of periods (default 0)"),
     ("--gap-noise-m", "gap_noise_m", "standard deviation of white noise on the simulated gap reading (default 0)"),
@@ -208,7 +208,7 @@ def add_plant_arguments(parser: Any, defaults: PlantConfig = PlantConfig()) -> N
     for flag, dest, help_text in _OPTIONS:
         value = getattr(defaults, dest)
         if value != getattr(PlantConfig(), dest):
-            help_text = help_text.replace("(default 0", f"(default {value:g}", 1)
+            help_text = help_text.replace("(default 0, none)", "(default 0)").replace("(default 0", f"(default {value:g}", 1)
         parser.add_argument(flag, dest=dest, type=float, default=value, metavar="X", help=help_text)
     parser.add_argument("--noise-seed", dest="noise_seed", type=int, default=0, metavar="N",
                         help="seed of the simulated sensor noise (default 0)")

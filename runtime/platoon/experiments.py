@@ -78,6 +78,38 @@ def dip(controller: Controller, n_vehicles: int, plant: PlantConfig, envelope: E
     }, run)
 
 
+LINEARISE_STEPS: tuple[float, float, float] = (0.5, 0.2, 0.2)
+"""Central-difference half steps in (m, m/s, m/s) of ``linearised``: the slopes a small oscillation sees."""
+LINEARISED_FREQUENCIES_RADPS: np.ndarray = np.linspace(0.01, 3.2, 320)
+
+
+def linearised(controller: Controller, equilibria_mps: tuple[float, ...], gaps_m: np.ndarray,
+               plant: PlantConfig, dt_s: float = C.DT_S) -> dict[str, Any]:
+    """The linear prediction of the sweep: at each equilibrium the controller's slopes (k_p, k_v, k_d) in
+    (gap, speed, relative speed) by central differences, and the peak over 0.01-3.2 rad/s of the sampled
+    |Gamma| of the constant-time-gap law with those gains (k_p h = -k_v) behind the plant's delay and lag
+    (``measures.ctg_gain_sampled``; what ``train.rl.string_penalty`` charges in training). None where the
+    gap gain is not positive, or where the delay is not whole periods."""
+    base = np.stack([np.asarray(gaps_m, dtype=np.float64), np.asarray(equilibria_mps, dtype=np.float64),
+                     np.zeros(len(gaps_m))], 1)
+    steps = np.diag(LINEARISE_STEPS)
+    obs = (base[:, None, :] + np.concatenate([steps, -steps])[None]).reshape(-1, 3).astype(np.float32)
+    controller.reset(len(obs))
+    accel = np.asarray(controller.act(obs), dtype=np.float64).reshape(len(base), 6)
+    slopes = (accel[:, :3] - accel[:, 3:]) / (2.0 * np.asarray(LINEARISE_STEPS))
+    peaks: list[float | None] = []
+    for kp, kv, kd in slopes:
+        try:
+            peaks.append(float(M.ctg_gain_sampled(LINEARISED_FREQUENCIES_RADPS, kp, kd, -kv / kp, plant.actuator_delay_s,
+                                                  plant.actuator_lag_s, dt_s).max()) if kp > 0 else None)
+        except ValueError:  # a delay of no whole number of periods
+            peaks.append(None)
+    known = [p for p in peaks if p is not None]
+    return {"peak_gain": _round(max(known)) if known else None, "peak_gain_per_equilibrium": _round(
+        [np.nan if p is None else p for p in peaks]),
+            "slopes": {f"{v:g}": _round(row) for v, row in zip(equilibria_mps, slopes)}}
+
+
 def sweep(controller: Controller, n_vehicles: int, plant: PlantConfig, envelope: EnvelopeConfig | None,
           equilibria_mps: tuple[float, ...] = D.SWEEP_EQUILIBRIA_MPS,
           frequencies_radps: tuple[float, ...] = D.SWEEP_FREQUENCIES_RADPS, dt_s: float = C.DT_S) -> Experiment:
@@ -116,6 +148,7 @@ def sweep(controller: Controller, n_vehicles: int, plant: PlantConfig, envelope:
         "max_vehicle_gain_wave_band": _round(np.nanmax(gains[:, np.asarray(frequencies_radps) <= WAVE_BAND_RADPS])
                                              if (np.asarray(frequencies_radps) <= WAVE_BAND_RADPS).any() else None),
         "peak_gain_per_equilibrium": _round(per_eq),
+        "linearised": linearised(controller, eqs, gap0[kept], plant, dt_s),
         "gain_per_frequency": {f"{v:g}": _round(np.nanmax(gains[k], axis=1)) for k, v in enumerate(eqs)},
     }, None, {"gains": gains, "equilibria_mps": eqs, "frequencies_radps": frequencies_radps})
 

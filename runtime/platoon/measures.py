@@ -82,23 +82,29 @@ def ctg_gain(omega_radps: np.ndarray, gap_gain_per_s2: float, speed_gain_per_s: 
     return np.abs((kd * s + kp) / (s ** 2 * (lag_s * s + 1) * np.exp(delay_s * s) + (kd + kp * h) * s + kp))
 
 
-def ctg_gain_sampled(omega_radps: np.ndarray, gap_gain_per_s2: float, speed_gain_per_s: float, time_gap_s: float,
-                     delay_s: float, lag_s: float, dt_s: float) -> np.ndarray:
-    """|Gamma(e^(j w dt))| of the same law as this project's simulator computes it, exactly: the command
-    held over each period, a delay of whole periods, the lag's sampled step response and the
-    kinematic update's trapezoidal gap (``runtime.plant``, ``runtime.kinematics``). With z = e^(j w dt),
-    P(z) = dt alpha z^-m / ((z - 1)(1 - (1 - alpha) z^-1)) from command to speed (alpha = 1 - e^(-dt/tau)),
-    Q(z) = (dt / 2)(z + 1) / (z - 1) from relative speed to gap, and
-
-        Gamma(z) = P (k_p Q + k_d) / (1 + P (k_p Q + k_d + k_p h))."""
+def sampled_car_and_gap(omega_radps: np.ndarray, delay_s: float, lag_s: float, dt_s: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """(P, Q) at z = e^(j w dt): the simulator's command-to-speed response (the command held over each
+    period, a delay of whole periods, the lag's sampled step response), P(z) = dt alpha z^-m / ((z - 1)
+    (1 - (1 - alpha) z^-1)) with alpha = 1 - e^(-dt/tau), and the kinematic update's trapezoidal gap,
+    Q(z) = (dt / 2)(z + 1) / (z - 1), from relative speed to gap (``runtime.plant``, ``runtime.kinematics``)."""
     m = round(delay_s / dt_s)
     if abs(m * dt_s - delay_s) > 1e-9:
         raise ValueError(f"the sampled gain needs a delay of whole periods, got {delay_s} s at {dt_s} s")
     z = np.exp(1j * np.asarray(omega_radps, dtype=np.float64) * dt_s)
     alpha = 1.0 - math.exp(-dt_s / lag_s) if lag_s > 0.0 else 1.0
-    kp, kd, h = gap_gain_per_s2, speed_gain_per_s, time_gap_s
     p = dt_s * alpha * z ** (-m) / ((z - 1.0) * (1.0 - (1.0 - alpha) / z))
-    q = 0.5 * dt_s * (z + 1.0) / (z - 1.0)
+    return p, 0.5 * dt_s * (z + 1.0) / (z - 1.0)
+
+
+def ctg_gain_sampled(omega_radps: np.ndarray, gap_gain_per_s2: float, speed_gain_per_s: float, time_gap_s: float,
+                     delay_s: float, lag_s: float, dt_s: float) -> np.ndarray:
+    """|Gamma(e^(j w dt))| of the same law as this project's simulator computes it, exactly: with P and Q of
+    ``sampled_car_and_gap``,
+
+        Gamma(z) = P (k_p Q + k_d) / (1 + P (k_p Q + k_d + k_p h))."""
+    p, q = sampled_car_and_gap(omega_radps, delay_s, lag_s, dt_s)
+    kp, kd, h = gap_gain_per_s2, speed_gain_per_s, time_gap_s
     return np.abs(p * (kp * q + kd) / (1.0 + p * (kp * q + kd + kp * h)))
 
 

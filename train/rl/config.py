@@ -138,6 +138,16 @@ class TrainConfig:
     readings, the command acts this much later). Paper: 0, the ideal plant."""
     train_actuator_lag_s: float = 0.0
     """The training car's first-order actuator lag in seconds, after the delay. Paper: 0."""
+    string_weight: float = 0.0
+    """Weight of the string-stability term of the actor's loss (train/rl/string_penalty.py): the
+    mean of relu(|Gamma| - 1)^2 over frequencies and probe states near the policy's equilibria,
+    |Gamma| the car-to-car speed gain of the policy's linearisation behind the string car's
+    delay and lag. Paper: none (0)."""
+    string_delay_s: float = 0.2
+    """Actuator delay of the car the string term assumes, in seconds (whole periods; cf-platoon's
+    default)."""
+    string_lag_s: float = 0.3
+    """First-order actuator lag of the car the string term assumes, in seconds (cf-platoon's default)."""
     seed: int = 1
     """Seeds the agent's network initialisation (torch) and its own random streams (numpy):
     noise, replay sampling, event order."""
@@ -162,8 +172,11 @@ class TrainConfig:
             (self.accel_scale_mps2 > 0 and all(s > 0 for s in self.obs_scale) and self.delta_accel_max_mps2 > 0,
              "accel_scale_mps2, obs_scale and delta_accel_max_mps2 must be > 0"),
             (self.seed >= 0, "seed must be >= 0"),
-            (min(self.train_actuator_delay_s, self.train_actuator_lag_s) >= 0,
-             "train_actuator_delay_s and train_actuator_lag_s must be >= 0"),
+            (min(self.train_actuator_delay_s, self.train_actuator_lag_s, self.string_weight, self.string_delay_s,
+                 self.string_lag_s) >= 0,
+             "train_actuator_delay_s, train_actuator_lag_s, string_weight, string_delay_s and string_lag_s must "
+             "be >= 0"),
+            (self.string_weight == 0 or self.action == "accel", "string_weight needs action 'accel'"),
         )
         for ok, message in checks:
             if not ok:
@@ -184,6 +197,7 @@ STRUCTURAL: tuple[str, ...] = (
     "batch_size", "replay_size", "hidden_units", "episodes", "updates_per_step", "n_envs", "evals_per_episode",
     "select_on", "obs_offset", "obs_scale", "accel_scale_mps2", "warmup_steps", "critic_prev_accel", "action",
     "twin_critics", "policy_delay", "shuffle_events", "train_actuator_delay_s", "train_actuator_lag_s",
+    "string_delay_s", "string_lag_s",
 )
 """Fields every agent of a population shares: they fix tensor shapes and the common schedule."""
 
@@ -255,9 +269,23 @@ DEFAULT = dataclasses.replace(
 )
 """The shipped recipe: ``fast`` with the changes above, each measured in docs/training.md."""
 
+STRING_STABLE = dataclasses.replace(
+    DEFAULT,
+    # Nothing in the paper's reward sees what a car passes on to the one behind it: the default recipe's
+    # models amplify a 6 mph dip 1.5-2.1 times over eight cars with a 0.2 s delay and a 0.3 s lag. The
+    # string term charges the car-to-car gain of the policy's own linearisation above 1 (train/rl/string_penalty.py)
+    string_weight=10.0,
+    # ... and a policy held to it reacts more gently near its equilibrium, so more events dip below a
+    # minimum TTC of 5 s (0.101-0.129 for the short time gaps): a heavier TTC term in training keeps some distance.
+    ttc_weight=30.0,
+)
+"""The string-stable recipe under test (docs/string-stability.md): ``default`` with the string term.
+Its models damp the dip and keep their linearised gain near 1, but most of those with the short time gaps
+(the paper's reward, aggressive) miss the minimum-TTC bar on the test split: not yet the shipped recipe."""
+
 PRESETS: dict[str, TrainConfig] = {
-    "paper": PAPER, "fast": FAST, "default": DEFAULT, "jerk-critic": JERK_CRITIC, "delta-accel": DELTA_ACCEL,
-    "long-horizon": LONG_HORIZON, "td3": TD3,
+    "paper": PAPER, "fast": FAST, "default": DEFAULT, "string-stable": STRING_STABLE, "jerk-critic": JERK_CRITIC,
+    "delta-accel": DELTA_ACCEL, "long-horizon": LONG_HORIZON, "td3": TD3,
 }
 
 

@@ -37,6 +37,7 @@ from runtime import constants as C
 from train.rl import replay_memory as R
 from train.rl.config import TrainConfig
 from train.rl.networks import OBS_DIM, Actor, BatchedMLP, Critic, mlp
+from train.rl.string_penalty import StringPenalty
 
 
 def actor_inputs(cfg: TrainConfig) -> int:
@@ -145,6 +146,10 @@ class PopulationDDPG:
         self._accel_scale = const(self.accel_scale)
         self._accel_max, self._accel_min = const(C.ACCEL_MAX_MPS2 / self.accel_scale), \
             const(C.ACCEL_MIN_MPS2 / self.accel_scale)
+        self._obs_offset_t = torch.tensor(self.obs_offset, dtype=dtype, device=self.device)
+        self._obs_scale_t = torch.tensor(self.obs_scale, dtype=dtype, device=self.device)
+        self.string = StringPenalty(field("string_weight"), cfg.string_delay_s, cfg.string_lag_s, dtype,
+                                    self.device) if any(w > 0 for w in field("string_weight")) else None
         self.updates = 0
 
     def _train_views(self) -> None:
@@ -175,6 +180,24 @@ class PopulationDDPG:
                ) -> torch.Tensor:
         """mu(s) in m/s^2 [K, B, 1] (see ``_mu``)."""
         return self._mu(x, prev, weights) * self._accel_scale
+
+    def physical_policy(self, weights: Sequence[torch.Tensor] | None = None):
+        """mu as a function of physical states [K, M, 3] (m, m/s, m/s) to m/s^2 [K, M, 1] (an
+        "accel" actor), differentiable in ``weights`` (default: the online actor)."""
+        return lambda obs: self.policy((obs - self._obs_offset_t) / self._obs_scale_t, None, weights)
+
+    def physical_jacobian(self, weights: Sequence[torch.Tensor] | None = None):
+        """d mu / d state of an "accel" actor at physical states [K, M, 3], exactly: the one-hidden-layer
+        network's a = a_max tanh(u), u = w2 . relu(w1 x + b1) + b2 with x the scaled state, so
+        da/ds_i = a_max (1 - tanh^2 u) sum_j w2_j [hidden j active] w1_ij / obs_scale_i, differentiable in
+        ``weights`` (default: the online actor). [K, M, 3] in (1/s^2, 1/s, 1/s)."""
+        def jacobian(obs: torch.Tensor) -> torch.Tensor:
+            w1, b1, w2, b2 = self.actor.weights() if weights is None else weights
+            pre = torch.baddbmm(b1, (obs - self._obs_offset_t) / self._obs_scale_t, w1)
+            u = torch.baddbmm(b2, torch.relu(pre), w2)[..., :1]
+            du_dx = torch.bmm((pre > 0).to(pre.dtype) * w2[:, None, :, 0], w1.transpose(1, 2))
+            return self._accel_max * self._accel_scale * (1.0 - torch.tanh(u).square()) * du_dx / self._obs_scale_t
+        return jacobian
 
     def _q(self, x: torch.Tensor, accel: torch.Tensor, prev: torch.Tensor, weights) -> torch.Tensor:
         """Q(s, a) (a scaled) of the critic(s) in ``weights``; twin critics: both, stacked
@@ -234,8 +257,12 @@ class PopulationDDPG:
             if self.use_smooth_free:  # only the jerk above the free part is charged
                 change = torch.relu(change.abs() - self.smooth_free)
             actor_loss = (self.smooth * change.square()).sum() + actor_loss
+        actor_loss = actor_loss * self._inv_batch
+        if self.string is not None:  # the car-to-car gain of mu's linearisation (train/rl/string_penalty.py)
+            actor_loss = actor_loss + self.string.loss(self.physical_policy(actor_w), self.updates,
+                                                       self.physical_jacobian(actor_w))
         _zero_grad(self.actor)
-        (actor_loss * self._inv_batch).backward()
+        actor_loss.backward()
         if self.use_clip:
             _clip_per_agent(self.actor, self.clip_actor)
         adam_step(self.actor_opt)

@@ -59,6 +59,19 @@ class ExploreStats:
         self.sums[:], self.steps[:], self.collisions[:] = state["sums"], state["steps"], state["collisions"]
 
 
+STRING_SELECT_TOLERANCE = 1e-3
+"""How far above 1 an agent's linearised peak gain may lie and still count as string stable at selection."""
+
+
+def string_gated_score(score: float, peak_gain: float, string_weight: float) -> float:
+    """An agent trained with the string term (``string_weight`` > 0) is selected string stable first: a model
+    whose linearised peak gain exceeds 1 (+ ``STRING_SELECT_TOLERANCE``) ranks below every model that does
+    not, then by how far it amplifies. Agents without the term keep their score."""
+    if string_weight <= 0 or not math.isfinite(peak_gain) or peak_gain <= 1.0 + STRING_SELECT_TOLERANCE:
+        return score
+    return min(score, 0.0) - 10.0 - (peak_gain - 1.0)
+
+
 class Selector:
     """Each agent's best model so far, by its selection score on the selection split."""
 
@@ -86,6 +99,7 @@ class Selector:
         agents = range(self.population.k)
         val = evaluate_agents(self.learner, agents, self.validation, self.human_validation)
         test = evaluate_agents(self.learner, agents, self.test, self.human_test) if self.on_test else [None] * len(val)
+        peaks = self.string_peaks()
         improved = []
         for k, (cfg, name) in enumerate(zip(self.population.configs, self.population.names)):
             chosen_on = test[k] if self.on_test else val[k]
@@ -94,6 +108,9 @@ class Selector:
             row = {"agent": name, **label, **explore[k], **{f"val_{m}": v for m, v in val[k].items()}}
             if test[k] is not None:
                 row.update({f"test_{m}": v for m, v in test[k].items()})
+            if peaks is not None:
+                row["string_peak_gain"] = float(peaks[k])
+                score = string_gated_score(score, float(peaks[k]), cfg.string_weight)
             row.update(passes_bar=int(bar.passes(chosen_on)), selection_score=score,
                        best=int(score > self.best_score[k]))
             if score > self.best_score[k]:
@@ -103,6 +120,15 @@ class Selector:
                 improved.append(k)
             self.rows.append(row)
         return improved
+
+    def string_peaks(self) -> np.ndarray | None:
+        """Per agent, the largest |Gamma| of its policy's linearisation (``train.rl.string_penalty``),
+        where the population trains with the string term; else None."""
+        string, learner = self.learner.string, self.learner
+        if string is None:
+            return None
+        weights = learner.actor.weights(learner.actor.flat().detach())
+        return string.peak_gain(learner.physical_policy(weights), learner.physical_jacobian(weights))
 
     def score_test(self) -> list[dict]:
         """The test metrics of each agent's selected model, scored once; written into its row."""

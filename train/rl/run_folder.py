@@ -43,7 +43,7 @@ METRIC_ROW_KEYS: tuple[str, ...] = (
     "explore_mean_step_reward", "explore_mean_f_ttc", "explore_mean_f_headway", "explore_mean_f_jerk",
     "explore_collisions",
     *(f"val_{k}" for k in SCORED), *(f"test_{k}" for k in SCORED),
-    "passes_bar", "selection_score", "best",
+    "string_peak_gain", "passes_bar", "selection_score", "best",
 )
 TIMING_KEYS: tuple[str, ...] = ("episode", "eval", "env_steps", "loop_wall_s", "eval_wall_s", "train_wall_s",
                                 "env_steps_per_s")

@@ -91,6 +91,17 @@ def test_the_bound_two_delay_plus_lag_below_no_gains_are_string_stable():
     assert M.ctg_gain(omegas, 0.5, 1.0, 1.5 * bound, DELAY_S, LAG_S).max() <= 1.0
 
 
+def test_linearised_prediction_is_the_ctg_laws_own():
+    """The slopes of the constant-time-gap law are its gains, and the predicted peak its exact sampled |Gamma|."""
+    out = X.sweep(ctg(1.3, kp=0.5, kd=0.8), 2, PLANT, None, (10.0, 25.0), FEW_FREQUENCIES).summary["linearised"]
+    for v in ("10", "25"):
+        np.testing.assert_allclose(out["slopes"][v], [0.5, -0.65, 0.8], atol=1e-3)
+    expected = M.ctg_gain_sampled(X.LINEARISED_FREQUENCIES_RADPS, 0.5, 0.8, 1.3, DELAY_S, LAG_S, DT_S).max()
+    assert out["peak_gain"] == pytest.approx(expected, abs=2e-3) and len(out["peak_gain_per_equilibrium"]) == 2
+    odd = X.linearised(ctg(1.3), (10.0,), np.array([15.0]), PlantConfig(actuator_delay_s=0.15, actuator_lag_s=0.3))
+    assert odd["peak_gain"] is None
+
+
 def test_instrument_finds_the_ctg_law_stable_above_the_bound_and_unstable_below():
     bound = M.ctg_min_time_gap_s(DELAY_S, LAG_S)
     below = X.sweep(ctg(0.5 * bound), 3, PLANT, None, (25.0,), FEW_FREQUENCIES).summary

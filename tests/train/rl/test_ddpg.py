@@ -123,16 +123,19 @@ def test_one_agent_is_plain_torch_ddpg(name):
 
 
 @pytest.mark.bitexact
-@pytest.mark.parametrize("name", ["paper", "fast", "td3", "jerk-critic", "delta-accel", "long-horizon"])
+@pytest.mark.parametrize("name", ["paper", "fast", "td3", "jerk-critic", "delta-accel", "long-horizon", "string-stable"])
 def test_batched_equals_unbatched_step_for_step(name):
     """Three agents with different seeds, personalities, learning rates (two Adam groups),
-    gamma, tau, clipping and smoothing, trained together, are bit for bit the same at every
-    step as each trained alone."""
+    gamma, tau, clipping, smoothing and string terms, trained together, are bit for bit the same at
+    every step as each trained alone."""
     base = preset(name, seed=1)
+    # with the string term, seeds whose first actors amplify (the term charged from the first update)
+    seeds, string = ((5, 4, 1), {"string_weight": 3.0}) if base.string_weight else ((1, 2, 3), {})
+    base = dataclasses.replace(base, seed=seeds[0])
     cfgs = [base,
-            dataclasses.replace(base, seed=2, personality="relaxed", gamma=0.98, tau=0.01, smooth_weight=5.0,
-                                grad_clip_norm=0.5),
-            dataclasses.replace(base, seed=3, actor_lr=3e-4, critic_lr=2e-3, smooth_free_jerk_mps3=1.5)]
+            dataclasses.replace(base, seed=seeds[1], personality="relaxed", gamma=0.98, tau=0.01, smooth_weight=5.0,
+                                grad_clip_norm=0.5, **string),
+            dataclasses.replace(base, seed=seeds[2], actor_lr=3e-4, critic_lr=2e-3, smooth_free_jerk_mps3=1.5)]
     pop = PopulationDDPG(cfgs)
     alone = [PopulationDDPG([c]) for c in cfgs]
     assert len(pop.actor.groups) == 2 and len(alone[0].actor.groups) == 1

@@ -1,0 +1,178 @@
+"""A string-stability term for the actor's loss: the car-to-car gain |Gamma(j w)| of the policy's
+own linearisation, charged where it exceeds 1.
+
+Zhu et al. train one car behind a recorded leader, and nothing in their reward sees what the car
+passes on to the one behind it: the shipped models amplified a 6 mph dip 1.5-2.1 times over eight
+cars (docs/string-stability.md). This term makes the certificate a training objective.
+
+Near an equilibrium (gap s*, speed v, relative speed 0) the policy is locally the constant-time-gap
+law a = k_p (s - s*) + k_v (v - v*) + k_d dv, with k_p, k_v, k_d its partial derivatives. Behind an
+actuator delay and lag, the speed of the car over that of its leader is then exactly
+(``runtime.platoon.measures.ctg_gain_sampled``, with k_p h = -k_v)
+
+    Gamma(z) = P (k_p Q + k_d) / (1 + P (k_p Q + k_d - k_v)),
+
+P the sampled command-to-speed response of the delayed, lagged car and Q the gap's integrator. At
+``PROBE_SPEEDS_MPS`` the term finds each agent's equilibrium gap (on a grid, without gradient,
+refreshed every ``REFRESH_UPDATES`` updates), takes the derivatives by central differences of the
+actor itself (differentiable in its weights; the learner gives its exact Jacobian) at the equilibrium and at
+points around it (``PROBE_GAP_OFFSETS_M``, ``PROBE_RELATIVE_SPEEDS_MPS``: the states a small disturbance
+passes through), and
+charges
+
+    string_weight * mean over probes and ``FREQUENCIES_RADPS`` of relu(|Gamma| - bound(w))^2,
+
+bound 1, and 1 - ``MARGIN`` from ``MARGIN_FROM_RADPS`` up,
+
+plus the same weight on any probe whose gap gain k_p or damping k_d - k_v falls below
+``MIN_GAIN`` (the formula's |Gamma| means nothing for a loop that is not stable). A speed with no
+equilibrium on the grid is left out for that agent. This is not in the paper (docs/deviations.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from runtime import constants as C
+from runtime.platoon.measures import sampled_car_and_gap
+
+PROBE_SPEEDS_MPS: tuple[float, ...] = (4.0, 5.0, 7.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0)
+"""Where the gain is charged: cf-platoon's sweep equilibria (5-35 m/s; its dip is at 25 m/s) and
+two speeds between them where the gains of city traffic change fastest."""
+PROBE_GAP_OFFSETS_M: tuple[float, ...] = (-3.0, 0.0, 3.0)
+PROBE_RELATIVE_SPEEDS_MPS: tuple[float, ...] = (-1.0, 0.0, 1.0)
+"""Around each equilibrium, the probes' gap and relative-speed offsets: the states a small disturbance passes
+through (the dip at 25 m/s takes the cars about a metre per second off their leaders)."""
+DIFF_STEPS: tuple[float, float, float] = (0.5, 0.25, 0.25)
+"""Central-difference half steps in (m, m/s, m/s): the slope of the ReLU network over a few
+decimetres, what a small oscillation sees."""
+FREQUENCIES_RADPS: tuple[float, ...] = tuple(float(w) for w in np.geomspace(0.05, 6.0, 24))
+GRID_GAPS_M: tuple[float, float, float] = (1.0, 150.0, 0.5)
+"""The equilibrium search: gaps from, to, step (m)."""
+MARGIN: float = 0.02
+"""From ``MARGIN_FROM_RADPS`` up, the gain is charged above 1 - MARGIN: the instrument's sines of
+0.5 m/s see a few tenths of a metre more of the network than the probes' slopes. (Below it every
+string-stable law's |Gamma| tends to 1 as w -> 0, so no margin can be asked there.)"""
+MARGIN_FROM_RADPS: float = 0.5
+REFRESH_UPDATES: int = 50
+MIN_GAIN: float = 0.02
+"""Smallest gap gain (1/s^2) and damping (1/s) a probe may have before it is charged."""
+
+
+def sampled_responses(delay_s: float, lag_s: float, dt_s: float = C.DT_S,
+                      frequencies_radps: Sequence[float] = FREQUENCIES_RADPS) -> tuple[np.ndarray, np.ndarray]:
+    """(P, Q) on the unit circle at each frequency: the car's sampled command-to-speed response and the
+    gap's trapezoidal integrator, as the platoon instrument has them (``runtime.platoon.measures``)."""
+    return sampled_car_and_gap(np.asarray(frequencies_radps, dtype=np.float64), delay_s, lag_s, dt_s)
+
+
+def gain_magnitude(kp: torch.Tensor, kv: torch.Tensor, kd: torch.Tensor, p: torch.Tensor,
+                   q: torch.Tensor) -> torch.Tensor:
+    """|Gamma| [..., W] for gains [..., 1] and responses P, Q [W] (complex)."""
+    ctrl = kp * q + kd
+    return (p * ctrl / (1.0 + p * (ctrl - kv))).abs()
+
+
+def gain_squared(kp: torch.Tensor, kv: torch.Tensor, kd: torch.Tensor, pr: torch.Tensor, pi: torch.Tensor,
+                 qi: torch.Tensor) -> torch.Tensor:
+    """|Gamma|^2 [..., W] as ``gain_magnitude`` squared, in real arithmetic (a third of the operations on
+    the CPU): Q is imaginary on the unit circle, Q = i qi, so C = k_d + i k_p qi, and
+    |Gamma|^2 = |P|^2 |C|^2 / |1 + P C - k_v P|^2 with P = pr + i pi."""
+    ci = kp * qi
+    pc_r, pc_i = pr * kd - pi * ci, pr * ci + pi * kd
+    den = (1.0 + pc_r - kv * pr).square() + (pc_i - kv * pi).square()
+    return (pr.square() + pi.square()) * (kd.square() + ci.square()) / den
+
+
+class StringPenalty:
+    """The term for K agents. ``policy(obs)`` maps physical states [K, M, 3] to accelerations
+    [K, M, 1] in m/s^2, differentiably in the actor's weights."""
+
+    def __init__(self, weights: Sequence[float], delay_s: float, lag_s: float, dtype: torch.dtype,
+                 device: torch.device) -> None:
+        self.k = len(weights)
+        self.weights = torch.tensor(list(weights), dtype=dtype, device=device).view(-1, 1)
+        p, q = sampled_responses(delay_s, lag_s)
+        cdtype = torch.complex64 if dtype == torch.float32 else torch.complex128
+        self.p, self.q = (torch.tensor(a, dtype=cdtype, device=device) for a in (p, q))
+        if np.abs(q.real).max() > 1e-9:
+            raise AssertionError("the gap's integrator is imaginary on the unit circle")
+        self.pr, self.pi, self.qi = (torch.tensor(a, dtype=dtype, device=device) for a in (p.real, p.imag, q.imag))
+        bound = [1.0 - MARGIN if w >= MARGIN_FROM_RADPS else 1.0 for w in FREQUENCIES_RADPS]
+        self.bound = torch.tensor(bound, dtype=dtype, device=device)
+        self.dtype, self.device = dtype, device
+        self.speeds = torch.tensor(PROBE_SPEEDS_MPS, dtype=dtype, device=device)
+        lo, hi, step = GRID_GAPS_M
+        self.grid = torch.arange(lo, hi + step / 2, step, dtype=dtype, device=device)
+        offsets = [(dg, dv) for dg in PROBE_GAP_OFFSETS_M for dv in PROBE_RELATIVE_SPEEDS_MPS]
+        self.offsets = torch.tensor(offsets, dtype=dtype, device=device)  # [O, 2]
+        steps = torch.diag(torch.tensor(DIFF_STEPS, dtype=dtype, device=device))
+        self.steps = torch.cat([steps, -steps])  # [6, 3]: +e_i then -e_i
+        self.half = torch.tensor(DIFF_STEPS, dtype=dtype, device=device) * 2.0
+        self.equilibria: torch.Tensor | None = None  # [K, S], NaN where none
+        self._probes: tuple[torch.Tensor, torch.Tensor] | None = None  # probes() of the equilibria
+
+    @torch.no_grad()
+    def equilibrium_gaps(self, policy: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+        """[K, S] each agent's gap where its command crosses 0 from below at each probe speed
+        (linear between grid points; NaN where it never does), as ``runtime.platoon.simulator.
+        equilibrium_gap_m`` finds it."""
+        s, g = len(self.speeds), len(self.grid)
+        obs = torch.stack([self.grid.repeat(s), self.speeds.repeat_interleave(g),
+                           torch.zeros(s * g, dtype=self.dtype, device=self.device)], 1)
+        accel = policy(obs.expand(self.k, -1, -1))[..., 0].view(self.k, s, g)
+        up = (accel[..., :-1] < 0) & (accel[..., 1:] >= 0)
+        first = torch.where(up.any(-1), up.float().argmax(-1), torch.full_like(up[..., 0], -1, dtype=torch.long))
+        j = first.clamp(min=0)
+        a0, a1 = accel.gather(-1, j[..., None])[..., 0], accel.gather(-1, j[..., None] + 1)[..., 0]
+        gap = self.grid[j] + (self.grid[j + 1] - self.grid[j]) * (-a0) / (a1 - a0)
+        return torch.where(first >= 0, gap, torch.full_like(gap, float("nan")))
+
+    def gains(self, policy: Callable[[torch.Tensor], torch.Tensor], states: torch.Tensor) -> torch.Tensor:
+        """[K, M, 3] the partial derivatives (k_p, k_v, k_d) of the policy at states [K, M, 3], by central
+        differences over ``DIFF_STEPS`` (any policy; the learner gives its actor's exact Jacobian instead)."""
+        k, m = states.shape[:2]
+        shifted = (states[:, :, None, :] + self.steps).reshape(k, m * 6, 3)
+        accel = policy(shifted)[..., 0].view(k, m, 6)
+        return (accel[..., :3] - accel[..., 3:]) / self.half
+
+    def probes(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """States [K, S O, 3] around each equilibrium, and which are valid [K, S O]."""
+        eq = self.equilibria
+        gap = (eq[:, :, None] + self.offsets[:, 0]).reshape(self.k, -1)
+        speed = self.speeds[:, None].expand(-1, len(self.offsets)).reshape(-1).expand(self.k, -1)
+        rel = self.offsets[:, 1].repeat(len(self.speeds)).expand(self.k, -1)
+        valid = torch.isfinite(gap) & (gap > 0.5)
+        return torch.stack([torch.where(valid, gap, torch.ones_like(gap)), speed, rel], -1), valid
+
+    def loss(self, policy: Callable[[torch.Tensor], torch.Tensor], update: int = 0,
+             jacobian: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
+        """The term summed over agents (each agent's own weighted mean) at the learner's ``update``:
+        the equilibria are found again every ``REFRESH_UPDATES`` updates, and after ``peak_gain``
+        (which evaluations call) or a resume, from the same weights either way. ``jacobian(states)``
+        gives the gains [K, M, 3] (default: ``gains``'s differences of ``policy``)."""
+        if self.equilibria is None or update % REFRESH_UPDATES == 0:
+            self.equilibria = self.equilibrium_gaps(policy)
+            self._probes = self.probes()
+        states, valid = self._probes
+        kp, kv, kd = (jacobian(states) if jacobian is not None else self.gains(policy, states)).unbind(-1)
+        gain = gain_squared(kp[..., None], kv[..., None], kd[..., None], self.pr, self.pi, self.qi).clamp(min=1e-12).sqrt()
+        excess = torch.relu(gain - self.bound).square().mean(-1)
+        weak = torch.relu(MIN_GAIN - kp).square() + torch.relu(MIN_GAIN - (kd - kv)).square()
+        per_probe = torch.where(valid, excess + weak, torch.zeros_like(excess))
+        per_agent = per_probe.sum(-1, keepdim=True) / valid.sum(-1, keepdim=True).clamp(min=1)
+        return (self.weights * per_agent).sum()
+
+    @torch.no_grad()
+    def peak_gain(self, policy: Callable[[torch.Tensor], torch.Tensor],
+                  jacobian: Callable[[torch.Tensor], torch.Tensor] | None = None) -> np.ndarray:
+        """[K] each agent's largest |Gamma| over its valid probes and the frequencies (NaN: none)."""
+        self.equilibria = self.equilibrium_gaps(policy)
+        self._probes = states, valid = self.probes()
+        kp, kv, kd = (jacobian(states) if jacobian is not None else self.gains(policy, states)).unbind(-1)
+        gain = gain_magnitude(kp[..., None], kv[..., None], kd[..., None], self.p, self.q).amax(-1)
+        gain = torch.where(valid, gain, torch.full_like(gain, float("nan")))
+        return np.nanmax(gain.cpu().numpy(), axis=1) if valid.any() else np.full(self.k, np.nan)
