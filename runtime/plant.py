@@ -190,15 +190,17 @@ class Sensor:
 # -- command line ------------------------------------------------------------------------------------
 _OPTIONS: tuple[tuple[str, str, str], ...] = (
     ("--actuator-delay-s", "actuator_delay_s",
-     "the simulated car's actuator delay in seconds: a command acts this long after it is sent (default 0; "
+     "the simulated car's actuator delay in seconds: a command acts this long after it is sent (default {default}; "
      "openpilot's default is 0.15)"),
     ("--actuator-lag-s", "actuator_lag_s",
-     "time constant in seconds of a first-order lag of the simulated actuator, after the delay (default 0, none)"),
+     "time constant in seconds of a first-order lag of the simulated actuator, after the delay, 0 for none "
+     "(default {default})"),
     ("--sensor-delay-s", "sensor_delay_s",
-     "age of every simulated reading in seconds, a whole number of periods (default 0)"),
-    ("--gap-noise-m", "gap_noise_m", "standard deviation of white noise on the simulated gap reading (default 0)"),
+     "age of every simulated reading in seconds, a whole number of periods (default {default})"),
+    ("--gap-noise-m", "gap_noise_m",
+     "standard deviation of white noise on the simulated gap reading (default {default})"),
     ("--relative-speed-noise-mps", "relative_speed_noise_mps",
-     "standard deviation of white noise on the simulated relative-speed reading (default 0)"),
+     "standard deviation of white noise on the simulated relative-speed reading (default {default})"),
 )
 
 
@@ -207,9 +209,8 @@ def add_plant_arguments(parser: Any, defaults: PlantConfig = PlantConfig()) -> N
     (the paper's ideal plant unless given)."""
     for flag, dest, help_text in _OPTIONS:
         value = getattr(defaults, dest)
-        if value != getattr(PlantConfig(), dest):
-            help_text = help_text.replace("(default 0, none)", "(default 0)").replace("(default 0", f"(default {value:g}", 1)
-        parser.add_argument(flag, dest=dest, type=float, default=value, metavar="X", help=help_text)
+        parser.add_argument(flag, dest=dest, type=float, default=value, metavar="X",
+                            help=help_text.format(default=f"{value:g}"))
     parser.add_argument("--noise-seed", dest="noise_seed", type=int, default=0, metavar="N",
                         help="seed of the simulated sensor noise (default 0)")
     parser.add_argument("--road-grade", dest="grade", type=float, default=defaults.grade, metavar="X",

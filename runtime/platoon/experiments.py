@@ -97,16 +97,15 @@ def linearised(controller: Controller, equilibria_mps: tuple[float, ...], gaps_m
     controller.reset(len(obs))
     accel = np.asarray(controller.act(obs), dtype=np.float64).reshape(len(base), 6)
     slopes = (accel[:, :3] - accel[:, 3:]) / (2.0 * np.asarray(LINEARISE_STEPS))
-    peaks: list[float | None] = []
-    for kp, kv, kd in slopes:
-        try:
-            peaks.append(float(M.ctg_gain_sampled(LINEARISED_FREQUENCIES_RADPS, kp, kd, -kv / kp, plant.actuator_delay_s,
-                                                  plant.actuator_lag_s, dt_s).max()) if kp > 0 else None)
-        except ValueError:  # a delay of no whole number of periods
-            peaks.append(None)
+    delay_s, lag_s = plant.actuator_delay_s, plant.actuator_lag_s
+    try:
+        peaks = [float(M.ctg_gain_sampled(LINEARISED_FREQUENCIES_RADPS, kp, kd, -kv / kp, delay_s, lag_s, dt_s).max())
+                 if kp > 0 else None for kp, kv, kd in slopes]
+    except ValueError:  # a delay of no whole number of periods: no sampled gain
+        peaks = [None] * len(slopes)
     known = [p for p in peaks if p is not None]
-    return {"peak_gain": _round(max(known)) if known else None, "peak_gain_per_equilibrium": _round(
-        [np.nan if p is None else p for p in peaks]),
+    return {"peak_gain": _round(max(known)) if known else None,
+            "peak_gain_per_equilibrium": _round([np.nan if p is None else p for p in peaks]),
             "slopes": {f"{v:g}": _round(row) for v, row in zip(equilibria_mps, slopes)}}
 
 

@@ -259,8 +259,8 @@ class PopulationDDPG:
             actor_loss = (self.smooth * change.square()).sum() + actor_loss
         actor_loss = actor_loss * self._inv_batch
         if self.string is not None:  # the car-to-car gain of mu's linearisation (train/rl/string_penalty.py)
-            actor_loss = actor_loss + self.string.loss(self.physical_policy(actor_w), self.updates,
-                                                       self.physical_jacobian(actor_w))
+            actor_loss = actor_loss + self.string.loss(self.physical_policy(actor_w), self.physical_jacobian(actor_w),
+                                                       self.updates)
         _zero_grad(self.actor)
         actor_loss.backward()
         if self.use_clip:

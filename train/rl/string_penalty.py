@@ -14,11 +14,9 @@ actuator delay and lag, the speed of the car over that of its leader is then exa
 
 P the sampled command-to-speed response of the delayed, lagged car and Q the gap's integrator. At
 ``PROBE_SPEEDS_MPS`` the term finds each agent's equilibrium gap (on a grid, without gradient,
-refreshed every ``REFRESH_UPDATES`` updates), takes the derivatives by central differences of the
-actor itself (differentiable in its weights; the learner gives its exact Jacobian) at the equilibrium and at
-points around it (``PROBE_GAP_OFFSETS_M``, ``PROBE_RELATIVE_SPEEDS_MPS``: the states a small disturbance
-passes through), and
-charges
+refreshed every ``REFRESH_UPDATES`` updates), takes the actor's Jacobian (the learner's exact one,
+differentiable in its weights) at the equilibrium and at points around it (``PROBE_GAP_OFFSETS_M``,
+``PROBE_RELATIVE_SPEEDS_MPS``: the states a small disturbance passes through), and charges
 
     string_weight * mean over probes and ``FREQUENCIES_RADPS`` of relu(|Gamma| - bound(w))^2,
 
@@ -46,9 +44,6 @@ PROBE_GAP_OFFSETS_M: tuple[float, ...] = (-3.0, 0.0, 3.0)
 PROBE_RELATIVE_SPEEDS_MPS: tuple[float, ...] = (-1.0, 0.0, 1.0)
 """Around each equilibrium, the probes' gap and relative-speed offsets: the states a small disturbance passes
 through (the dip at 25 m/s takes the cars about a metre per second off their leaders)."""
-DIFF_STEPS: tuple[float, float, float] = (0.5, 0.25, 0.25)
-"""Central-difference half steps in (m, m/s, m/s): the slope of the ReLU network over a few
-decimetres, what a small oscillation sees."""
 FREQUENCIES_RADPS: tuple[float, ...] = tuple(float(w) for w in np.geomspace(0.05, 6.0, 24))
 GRID_GAPS_M: tuple[float, float, float] = (1.0, 150.0, 0.5)
 """The equilibrium search: gaps from, to, step (m)."""
@@ -69,17 +64,10 @@ def sampled_responses(delay_s: float, lag_s: float, dt_s: float = C.DT_S,
     return sampled_car_and_gap(np.asarray(frequencies_radps, dtype=np.float64), delay_s, lag_s, dt_s)
 
 
-def gain_magnitude(kp: torch.Tensor, kv: torch.Tensor, kd: torch.Tensor, p: torch.Tensor,
-                   q: torch.Tensor) -> torch.Tensor:
-    """|Gamma| [..., W] for gains [..., 1] and responses P, Q [W] (complex)."""
-    ctrl = kp * q + kd
-    return (p * ctrl / (1.0 + p * (ctrl - kv))).abs()
-
-
 def gain_squared(kp: torch.Tensor, kv: torch.Tensor, kd: torch.Tensor, pr: torch.Tensor, pi: torch.Tensor,
                  qi: torch.Tensor) -> torch.Tensor:
-    """|Gamma|^2 [..., W] as ``gain_magnitude`` squared, in real arithmetic (a third of the operations on
-    the CPU): Q is imaginary on the unit circle, Q = i qi, so C = k_d + i k_p qi, and
+    """|Gamma|^2 [..., W] for gains [..., 1] and the responses' parts [W], in real arithmetic (a third of the
+    operations of complex tensors on the CPU): Q is imaginary on the unit circle, Q = i qi, so C = k_d + i k_p qi, and
     |Gamma|^2 = |P|^2 |C|^2 / |1 + P C - k_v P|^2 with P = pr + i pi."""
     ci = kp * qi
     pc_r, pc_i = pr * kd - pi * ci, pr * ci + pi * kd
@@ -88,16 +76,15 @@ def gain_squared(kp: torch.Tensor, kv: torch.Tensor, kd: torch.Tensor, pr: torch
 
 
 class StringPenalty:
-    """The term for K agents. ``policy(obs)`` maps physical states [K, M, 3] to accelerations
-    [K, M, 1] in m/s^2, differentiably in the actor's weights."""
+    """The term for K agents. ``policy(obs)`` maps physical states [K, M, 3] to accelerations [K, M, 1] in
+    m/s^2 (for the equilibria), ``jacobian(obs)`` to the partial derivatives (k_p, k_v, k_d) [K, M, 3],
+    differentiably in the actor's weights (``train.rl.ddpg.PopulationDDPG.physical_jacobian``)."""
 
     def __init__(self, weights: Sequence[float], delay_s: float, lag_s: float, dtype: torch.dtype,
                  device: torch.device) -> None:
         self.k = len(weights)
         self.weights = torch.tensor(list(weights), dtype=dtype, device=device).view(-1, 1)
         p, q = sampled_responses(delay_s, lag_s)
-        cdtype = torch.complex64 if dtype == torch.float32 else torch.complex128
-        self.p, self.q = (torch.tensor(a, dtype=cdtype, device=device) for a in (p, q))
         if np.abs(q.real).max() > 1e-9:
             raise AssertionError("the gap's integrator is imaginary on the unit circle")
         self.pr, self.pi, self.qi = (torch.tensor(a, dtype=dtype, device=device) for a in (p.real, p.imag, q.imag))
@@ -109,9 +96,6 @@ class StringPenalty:
         self.grid = torch.arange(lo, hi + step / 2, step, dtype=dtype, device=device)
         offsets = [(dg, dv) for dg in PROBE_GAP_OFFSETS_M for dv in PROBE_RELATIVE_SPEEDS_MPS]
         self.offsets = torch.tensor(offsets, dtype=dtype, device=device)  # [O, 2]
-        steps = torch.diag(torch.tensor(DIFF_STEPS, dtype=dtype, device=device))
-        self.steps = torch.cat([steps, -steps])  # [6, 3]: +e_i then -e_i
-        self.half = torch.tensor(DIFF_STEPS, dtype=dtype, device=device) * 2.0
         self.equilibria: torch.Tensor | None = None  # [K, S], NaN where none
         self._probes: tuple[torch.Tensor, torch.Tensor] | None = None  # probes() of the equilibria
 
@@ -131,14 +115,6 @@ class StringPenalty:
         gap = self.grid[j] + (self.grid[j + 1] - self.grid[j]) * (-a0) / (a1 - a0)
         return torch.where(first >= 0, gap, torch.full_like(gap, float("nan")))
 
-    def gains(self, policy: Callable[[torch.Tensor], torch.Tensor], states: torch.Tensor) -> torch.Tensor:
-        """[K, M, 3] the partial derivatives (k_p, k_v, k_d) of the policy at states [K, M, 3], by central
-        differences over ``DIFF_STEPS`` (any policy; the learner gives its actor's exact Jacobian instead)."""
-        k, m = states.shape[:2]
-        shifted = (states[:, :, None, :] + self.steps).reshape(k, m * 6, 3)
-        accel = policy(shifted)[..., 0].view(k, m, 6)
-        return (accel[..., :3] - accel[..., 3:]) / self.half
-
     def probes(self) -> tuple[torch.Tensor, torch.Tensor]:
         """States [K, S O, 3] around each equilibrium, and which are valid [K, S O]."""
         eq = self.equilibria
@@ -148,18 +124,23 @@ class StringPenalty:
         valid = torch.isfinite(gap) & (gap > 0.5)
         return torch.stack([torch.where(valid, gap, torch.ones_like(gap)), speed, rel], -1), valid
 
-    def loss(self, policy: Callable[[torch.Tensor], torch.Tensor], update: int = 0,
-             jacobian: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
+    def gain(self, jacobian: Callable[[torch.Tensor], torch.Tensor], states: torch.Tensor
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """|Gamma| [K, M, W] of the policy's linearisation at ``states`` [K, M, 3], with its k_p, k_v, k_d [K, M]."""
+        kp, kv, kd = jacobian(states).unbind(-1)
+        squared = gain_squared(kp[..., None], kv[..., None], kd[..., None], self.pr, self.pi, self.qi)
+        return squared.clamp(min=1e-12).sqrt(), kp, kv, kd
+
+    def loss(self, policy: Callable[[torch.Tensor], torch.Tensor], jacobian: Callable[[torch.Tensor], torch.Tensor],
+             update: int = 0) -> torch.Tensor:
         """The term summed over agents (each agent's own weighted mean) at the learner's ``update``:
         the equilibria are found again every ``REFRESH_UPDATES`` updates, and after ``peak_gain``
-        (which evaluations call) or a resume, from the same weights either way. ``jacobian(states)``
-        gives the gains [K, M, 3] (default: ``gains``'s differences of ``policy``)."""
+        (which evaluations call) or a resume, from the same weights either way."""
         if self.equilibria is None or update % REFRESH_UPDATES == 0:
             self.equilibria = self.equilibrium_gaps(policy)
             self._probes = self.probes()
         states, valid = self._probes
-        kp, kv, kd = (jacobian(states) if jacobian is not None else self.gains(policy, states)).unbind(-1)
-        gain = gain_squared(kp[..., None], kv[..., None], kd[..., None], self.pr, self.pi, self.qi).clamp(min=1e-12).sqrt()
+        gain, kp, kv, kd = self.gain(jacobian, states)
         excess = torch.relu(gain - self.bound).square().mean(-1)
         weak = torch.relu(MIN_GAIN - kp).square() + torch.relu(MIN_GAIN - (kd - kv)).square()
         per_probe = torch.where(valid, excess + weak, torch.zeros_like(excess))
@@ -168,11 +149,10 @@ class StringPenalty:
 
     @torch.no_grad()
     def peak_gain(self, policy: Callable[[torch.Tensor], torch.Tensor],
-                  jacobian: Callable[[torch.Tensor], torch.Tensor] | None = None) -> np.ndarray:
+                  jacobian: Callable[[torch.Tensor], torch.Tensor]) -> np.ndarray:
         """[K] each agent's largest |Gamma| over its valid probes and the frequencies (NaN: none)."""
         self.equilibria = self.equilibrium_gaps(policy)
         self._probes = states, valid = self.probes()
-        kp, kv, kd = (jacobian(states) if jacobian is not None else self.gains(policy, states)).unbind(-1)
-        gain = gain_magnitude(kp[..., None], kv[..., None], kd[..., None], self.p, self.q).amax(-1)
+        gain = self.gain(jacobian, states)[0].amax(-1)
         gain = torch.where(valid, gain, torch.full_like(gain, float("nan")))
         return np.nanmax(gain.cpu().numpy(), axis=1) if valid.any() else np.full(self.k, np.nan)

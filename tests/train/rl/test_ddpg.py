@@ -123,7 +123,8 @@ def test_one_agent_is_plain_torch_ddpg(name):
 
 
 @pytest.mark.bitexact
-@pytest.mark.parametrize("name", ["paper", "fast", "td3", "jerk-critic", "delta-accel", "long-horizon", "string-stable"])
+@pytest.mark.parametrize("name", ["paper", "fast", "td3", "jerk-critic", "delta-accel", "long-horizon",
+                                  "string-stable"])
 def test_batched_equals_unbatched_step_for_step(name):
     """Three agents with different seeds, personalities, learning rates (two Adam groups),
     gamma, tau, clipping, smoothing and string terms, trained together, are bit for bit the same at

@@ -28,6 +28,18 @@ def ctg_policy(kp: torch.Tensor, kd: torch.Tensor, h: torch.Tensor, s0_m: float 
     return policy
 
 
+def ctg_jacobian(kp: torch.Tensor, kd: torch.Tensor, h: torch.Tensor):
+    """The same law's partial derivatives (k_p, -k_p h, k_d) at every state."""
+    def jacobian(obs: torch.Tensor) -> torch.Tensor:
+        return torch.stack([kp, -kp * h, kd], -1)[:, None, :].expand(*obs.shape[:2], 3)
+    return jacobian
+
+
+def ctg(*params: torch.Tensor) -> tuple:
+    """(policy, jacobian) of the law, as the term takes them."""
+    return ctg_policy(*params), ctg_jacobian(*params)
+
+
 def f64(*values: float) -> torch.Tensor:
     return torch.tensor(values, dtype=torch.float64)
 
@@ -36,20 +48,14 @@ def penalty(k: int = 2) -> S.StringPenalty:
     return S.StringPenalty([1.0] * k, 0.2, 0.3, torch.float64, torch.device("cpu"))
 
 
-@pytest.mark.parametrize("kp,kd,h", [(0.5, 0.8, 1.3), (1.0, 1.5, 1.3), (0.2, 0.3, 1.9)])
+@pytest.mark.parametrize("kp,kd,h", [(0.5, 0.8, 1.3), (1.0, 1.5, 1.3), (0.2, 0.3, 1.9), (0.0, 0.3, 1.9)])
 def test_gain_is_the_instruments_sampled_gain(kp, kd, h):
-    p, q = (torch.tensor(a) for a in S.sampled_responses(0.2, 0.3))
-    ours = S.gain_magnitude(f64(kp)[:, None], f64(-kp * h)[:, None], f64(kd)[:, None], p, q)[0].numpy()
-    np.testing.assert_allclose(ours, M.ctg_gain_sampled(np.array(S.FREQUENCIES_RADPS), kp, kd, h, 0.2, 0.3, 0.1),
-                               rtol=1e-12)
-
-
-@pytest.mark.parametrize("kp,kd,h", [(0.5, 0.8, 1.3), (1.0, 1.5, 1.3), (0.0, 0.3, 1.9)])
-def test_real_arithmetic_is_the_complex_gain(kp, kd, h):
+    """The real arithmetic of the term is the instrument's complex formula."""
     p, q = S.sampled_responses(0.2, 0.3)
     args = (f64(kp)[:, None], f64(-kp * h)[:, None], f64(kd)[:, None])
-    squared = S.gain_squared(*args, *(torch.tensor(a) for a in (p.real, p.imag, q.imag)))
-    np.testing.assert_allclose(squared.sqrt(), S.gain_magnitude(*args, torch.tensor(p), torch.tensor(q)), rtol=1e-12)
+    ours = S.gain_squared(*args, *(torch.tensor(a) for a in (p.real, p.imag, q.imag)))[0].sqrt().numpy()
+    np.testing.assert_allclose(ours, M.ctg_gain_sampled(np.array(S.FREQUENCIES_RADPS), kp, kd, h, 0.2, 0.3, 0.1),
+                               rtol=1e-12)
 
 
 def test_the_learners_jacobian_is_its_actors_slope():
@@ -70,7 +76,7 @@ def test_whole_periods_of_delay_only():
         S.sampled_responses(0.15, 0.3)
 
 
-def test_equilibria_and_gains_are_the_policys():
+def test_equilibria_and_probes_are_the_policys():
     term = penalty()
     policy = ctg_policy(f64(0.5, 1.0), f64(0.8, 1.5), f64(1.3, 1.6))
     eq = term.equilibrium_gaps(policy).numpy()
@@ -78,9 +84,8 @@ def test_equilibria_and_gains_are_the_policys():
     term.equilibria = torch.tensor(eq)
     states, valid = term.probes()
     assert valid.all() and states.shape == (2, len(S.PROBE_SPEEDS_MPS) * 9, 3)
-    gains = term.gains(policy, states).numpy()
-    np.testing.assert_allclose(gains[0], np.broadcast_to([0.5, -0.65, 0.8], gains[0].shape), atol=1e-9)
-    np.testing.assert_allclose(gains[1], np.broadcast_to([1.0, -1.6, 1.5], gains[1].shape), atol=1e-9)
+    np.testing.assert_allclose(states[0, :9, 0].numpy(), eq[0, 0] + np.repeat(S.PROBE_GAP_OFFSETS_M, 3))
+    np.testing.assert_allclose(states[0, :9, 2].numpy(), np.tile(S.PROBE_RELATIVE_SPEEDS_MPS, 3))
 
 
 def test_no_equilibrium_is_left_out():
@@ -89,12 +94,12 @@ def test_no_equilibrium_is_left_out():
     eq = term.equilibrium_gaps(ctg_policy(f64(0.5), f64(0.8), f64(7.0))).numpy()[0]
     speeds = np.array(S.PROBE_SPEEDS_MPS)
     assert np.isnan(eq[4.0 + 7.0 * speeds > S.GRID_GAPS_M[1]]).all() and np.isfinite(eq[speeds <= 20]).all()
-    assert term.peak_gain(ctg_policy(f64(0.5), f64(0.8), f64(7.0))).shape == (1,)
+    assert term.peak_gain(*ctg(f64(0.5), f64(0.8), f64(7.0))).shape == (1,)
 
 
 def test_peak_gain_is_the_laws_peak():
     term = penalty()
-    peaks = term.peak_gain(ctg_policy(f64(0.5, 1.0), f64(0.8, 1.5), f64(1.3, 1.3)))
+    peaks = term.peak_gain(*ctg(f64(0.5, 1.0), f64(0.8, 1.5), f64(1.3, 1.3)))
     w = np.array(S.FREQUENCIES_RADPS)
     expected = [M.ctg_gain_sampled(w, kp, kd, 1.3, 0.2, 0.3, 0.1).max() for kp, kd in [(0.5, 0.8), (1.0, 1.5)]]
     np.testing.assert_allclose(peaks, expected, rtol=1e-9)
@@ -105,16 +110,16 @@ def test_its_gradient_makes_an_amplifying_law_string_stable():
     """Gradient descent on the term alone moves an amplifying law's gains (peak 1.5) to |Gamma| <= 1."""
     params = [torch.tensor([v], dtype=torch.float64, requires_grad=True) for v in (1.0, 1.5, 1.3)]
     term = S.StringPenalty([1.0], 0.2, 0.3, torch.float64, torch.device("cpu"))
-    before = term.peak_gain(ctg_policy(*params))[0]
+    before = term.peak_gain(*ctg(*params))[0]
     opt = torch.optim.Adam(params, lr=0.01)
     for update in range(300):
         opt.zero_grad()
-        loss = term.loss(ctg_policy(*params), update)
+        loss = term.loss(*ctg(*params), update)
         loss.backward()
         opt.step()
-    after = term.peak_gain(ctg_policy(*params))[0]
+    after = term.peak_gain(*ctg(*params))[0]
     assert before > 1.4 and after <= 1.001, (before, after)
-    assert float(term.loss(ctg_policy(*params)).detach()) < 1e-5
+    assert float(term.loss(*ctg(*params)).detach()) < 1e-5
 
 
 def test_the_learner_charges_only_the_agents_that_ask():
