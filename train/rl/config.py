@@ -140,7 +140,7 @@ class TrainConfig:
     """The training car's first-order actuator lag in seconds, after the delay. Paper: 0."""
     string_weight: float = 0.0
     """Weight of the string-stability term of the actor's loss (train/rl/string_penalty.py): the
-    mean of relu(|Gamma| - 1)^2 over frequencies and probe states near the policy's equilibria,
+    mean over probe states near the policy's equilibria of relu(peak over frequency of |Gamma| - 1),
     |Gamma| the car-to-car speed gain of the policy's linearisation behind the string car's
     delay and lag. Paper: none (0)."""
     string_delay_s: float = 0.2
@@ -273,8 +273,9 @@ STRING_STABLE = dataclasses.replace(
     DEFAULT,
     # Nothing in the paper's reward sees what a car passes on to the one behind it: the default recipe's
     # models amplify a 6 mph dip 1.5-2.1 times over eight cars with a 0.2 s delay and a 0.3 s lag. The
-    # string term charges the car-to-car gain of the policy's own linearisation above 1 (train/rl/string_penalty.py)
-    string_weight=10.0,
+    # string term charges the car-to-car gain of the policy's own linearisation above 1 (train/rl/string_penalty.py);
+    # its hinge is linear, an exact penalty: weights 30-1000 all hold the gain at 1 (docs/string-stability.md)
+    string_weight=30.0,
     # ... and a policy held to it reacts more gently near its equilibrium, so more events dip below a
     # minimum TTC of 5 s (0.101-0.129 for the short time gaps): a heavier TTC term in training keeps some distance.
     ttc_weight=30.0,

@@ -18,9 +18,13 @@ refreshed every ``REFRESH_UPDATES`` updates), takes the actor's Jacobian (the le
 differentiable in its weights) at the equilibrium and at points around it (``PROBE_GAP_OFFSETS_M``,
 ``PROBE_RELATIVE_SPEEDS_MPS``: the states a small disturbance passes through), and charges
 
-    string_weight * mean over probes and ``FREQUENCIES_RADPS`` of relu(|Gamma| - bound(w))^2,
+    string_weight * mean over probes of relu(max over ``FREQUENCIES_RADPS`` of |Gamma| - bound(w)),
 
-bound 1, and 1 - ``MARGIN`` from ``MARGIN_FROM_RADPS`` up,
+bound 1, and 1 - ``MARGIN`` from ``MARGIN_FROM_RADPS`` up. The hinge is linear, not squared: a
+squared hinge's gradient vanishes at the bound, so against the reward's gradient it settles
+wherever the two balance, above the bound (with weight 10 the selected models' peaks were
+1.03-1.7); a linear one is an exact penalty, whose minimum keeps the bound once the weight
+exceeds the constraint's Lagrange multiplier,
 
 plus the same weight on any probe whose gap gain k_p or damping k_d - k_v falls below
 ``MIN_GAIN`` (the formula's |Gamma| means nothing for a loop that is not stable). A speed with no
@@ -29,6 +33,7 @@ equilibrium on the grid is left out for that agent. This is not in the paper (do
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -141,7 +146,7 @@ class StringPenalty:
             self._probes = self.probes()
         states, valid = self._probes
         gain, kp, kv, kd = self.gain(jacobian, states)
-        excess = torch.relu(gain - self.bound).square().mean(-1)
+        excess = torch.relu((gain - self.bound).amax(-1))
         weak = torch.relu(MIN_GAIN - kp).square() + torch.relu(MIN_GAIN - (kd - kv)).square()
         per_probe = torch.where(valid, excess + weak, torch.zeros_like(excess))
         per_agent = per_probe.sum(-1, keepdim=True) / valid.sum(-1, keepdim=True).clamp(min=1)
@@ -154,5 +159,5 @@ class StringPenalty:
         self.equilibria = self.equilibrium_gaps(policy)
         self._probes = states, valid = self.probes()
         gain = self.gain(jacobian, states)[0].amax(-1)
-        gain = torch.where(valid, gain, torch.full_like(gain, float("nan")))
-        return np.nanmax(gain.cpu().numpy(), axis=1) if valid.any() else np.full(self.k, np.nan)
+        peak = torch.where(valid, gain, torch.full_like(gain, -math.inf)).amax(-1)
+        return torch.where(valid.any(-1), peak, torch.full_like(peak, math.nan)).cpu().numpy()

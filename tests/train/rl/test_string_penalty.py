@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -122,6 +123,40 @@ def test_its_gradient_makes_an_amplifying_law_string_stable():
     assert float(term.loss(*ctg(*params)).detach()) < 1e-5
 
 
+def test_its_linear_hinge_holds_the_bound_against_a_pull():
+    """The hinge is an exact penalty: against a pull towards an amplifying law (the reward's part), the linear
+    hinge keeps |Gamma| <= 1, where a squared hinge of the same weight settles where the two gradients balance."""
+    target = f64(1.0, 1.5, 1.3)  # the amplifying law of the test above (peak 1.5)
+
+    def descend(hinge) -> float:
+        params = [torch.tensor([v], dtype=torch.float64, requires_grad=True) for v in (0.5, 0.8, 1.3)]
+        term = S.StringPenalty([1.0], 0.2, 0.3, torch.float64, torch.device("cpu"))
+        opt = torch.optim.Adam(params, lr=0.01)
+        for update in range(600):
+            opt.zero_grad()
+            (0.1 * (torch.cat(params) - target).square().sum() + hinge(term, params, update)).backward()
+            opt.step()
+        return float(term.peak_gain(*ctg(*(p.detach() for p in params)))[0])
+
+    def squared(term: S.StringPenalty, params: list, update: int) -> torch.Tensor:
+        if update % S.REFRESH_UPDATES == 0:
+            term.equilibria = term.equilibrium_gaps(ctg_policy(*params))
+        gain = term.gain(ctg_jacobian(*params), term.probes()[0])[0]
+        return torch.relu(gain - term.bound).square().mean()
+
+    assert descend(lambda term, params, update: term.loss(*ctg(*params), update)) <= 1.001
+    assert descend(squared) > 1.1
+
+
+def test_an_agent_without_equilibria_has_no_peak():
+    """Its peak is NaN, the other agent's is its law's, and no all-NaN warning is raised."""
+    term = penalty()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        peaks = term.peak_gain(*ctg(f64(0.5, 0.5), f64(0.8, 0.8), f64(1.3, 100.0)))
+    assert np.isfinite(peaks[0]) and np.isnan(peaks[1])
+
+
 def test_the_learner_charges_only_the_agents_that_ask():
     """Agent 0 (weight 0) learns bit for bit as alone; agent 1's actor moves otherwise than without the term."""
     base = dataclasses.replace(preset("default"), seed=5, string_weight=0.0)  # its first actor amplifies (peak ~100)
@@ -166,10 +201,13 @@ def test_a_run_with_the_term_logs_its_gain_and_resumes_exactly(ngsim_events, tmp
     with open(tmp_path / "whole" / "metrics.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 4 and all(r["string_peak_gain"] for r in rows)
-    for r in rows:  # NaN: no equilibrium at any probe speed yet, so nothing to gate on
-        peak = float(r["string_peak_gain"])
-        if np.isfinite(peak):
-            assert peak > 0 and (float(r["selection_score"]) < -10.0) == (peak > 1.0 + STRING_SELECT_TOLERANCE)
+    peaks = [float(r["string_peak_gain"]) for r in rows]  # NaN: no equilibrium at any probe speed yet
+    assert any(np.isfinite(p) for p in peaks)
+    for r, peak in zip(rows, peaks):
+        if np.isfinite(peak):  # an amplifying model ranks below -10, by how far it amplifies
+            assert peak > 0
+            if peak > 1.0 + STRING_SELECT_TOLERANCE:
+                assert float(r["selection_score"]) <= -10.0 - (peak - 1.0) + 1e-9
     whole, cut = (torch.load(tmp_path / run / "last.pt", weights_only=True) for run in ("whole", "cut"))
     for key, value in whole["actor"].items():
         assert torch.equal(value, cut["actor"][key]), key
