@@ -51,10 +51,12 @@ test-kernel-paths: $(DEV_STAMP)
 data: $(BASE_STAMP)
 	$(BIN)/cf-data download
 
-# Train the shipped models' recipe: the default preset, 5 seeds x (the paper's reward + 3 personalities),
-# one population in lockstep (see docs/training.md for its wall time on 2 cores).
+# Train the shipped models' recipes: the default preset, 5 seeds x (the paper's reward + 3 personalities),
+# one population in lockstep (the default, standard and aggressive models; docs/training.md has its wall
+# time on 2 cores), then the string-stable preset's 10 relaxed agents (the relaxed model; docs/string-stability.md).
 train: $(DEV_STAMP)
 	$(BIN)/cf-train --preset default --out runs/final --seed 1 2 3 4 5 --personality paper relaxed standard aggressive
+	$(BIN)/cf-train --preset string-stable --out runs/relaxed-string --seed 31 32 33 34 35 36 37 38 39 40 --personality relaxed
 
 # The paper's comparison on the test split: DDPG, classical controllers, humans.
 eval: $(DEV_STAMP)

@@ -280,9 +280,9 @@ STRING_STABLE = dataclasses.replace(
     # minimum TTC of 5 s (0.101-0.129 for the short time gaps): a heavier TTC term in training keeps some distance.
     ttc_weight=30.0,
 )
-"""The string-stable recipe under test (docs/string-stability.md): ``default`` with the string term.
-Its models damp the dip and keep their linearised gain near 1, but most of those with the short time gaps
-(the paper's reward, aggressive) miss the minimum-TTC bar on the test split: not yet the shipped recipe."""
+"""The string-stable recipe (docs/string-stability.md): ``default`` with the string term. Its models earn the
+platoon certificate; it trains the shipped relaxed model (9 of 10 new seeds meet the bar), but its models with
+the short time gaps (the paper's reward, standard, aggressive) miss the minimum-TTC bar on the test split."""
 
 PRESETS: dict[str, TrainConfig] = {
     "paper": PAPER, "fast": FAST, "default": DEFAULT, "string-stable": STRING_STABLE, "jerk-critic": JERK_CRITIC,
