@@ -277,7 +277,7 @@ STRING_STABLE = dataclasses.replace(
     # its hinge is linear, an exact penalty: weights 30-1000 all hold the gain at 1 (docs/string-stability.md)
     string_weight=30.0,
     # ... and a policy held to it reacts more gently near its equilibrium, so more events dip below a
-    # minimum TTC of 5 s (0.101-0.129 for the short time gaps): a heavier TTC term in training keeps some distance.
+    # minimum TTC of 5 s (0.101-0.137 for the short time gaps): a heavier TTC term in training keeps some distance.
     ttc_weight=30.0,
 )
 """The string-stable recipe (docs/string-stability.md): ``default`` with the string term. Its models earn the
