@@ -184,7 +184,11 @@ class PopulationDDPG:
     def physical_policy(self, weights: Sequence[torch.Tensor] | None = None):
         """mu as a function of physical states [K, M, 3] (m, m/s, m/s) to m/s^2 [K, M, 1] (an
         "accel" actor), differentiable in ``weights`` (default: the online actor)."""
-        return lambda obs: self.policy((obs - self._obs_offset_t) / self._obs_scale_t, None, weights)
+        return lambda obs: self.policy(self._physical_inputs(obs), None, weights)
+
+    def _physical_inputs(self, obs: torch.Tensor) -> torch.Tensor:
+        """The network inputs x = (obs - obs_offset) / obs_scale of physical states, as tensors."""
+        return (obs - self._obs_offset_t) / self._obs_scale_t
 
     def physical_jacobian(self, weights: Sequence[torch.Tensor] | None = None):
         """d mu / d state of an "accel" actor at physical states [K, M, 3], exactly: the one-hidden-layer
@@ -193,7 +197,7 @@ class PopulationDDPG:
         ``weights`` (default: the online actor). [K, M, 3] in (1/s^2, 1/s, 1/s)."""
         def jacobian(obs: torch.Tensor) -> torch.Tensor:
             w1, b1, w2, b2 = self.actor.weights() if weights is None else weights
-            pre = torch.baddbmm(b1, (obs - self._obs_offset_t) / self._obs_scale_t, w1)
+            pre = torch.baddbmm(b1, self._physical_inputs(obs), w1)
             u = torch.baddbmm(b2, torch.relu(pre), w2)[..., :1]
             du_dx = torch.bmm((pre > 0).to(pre.dtype) * w2[:, None, :, 0], w1.transpose(1, 2))
             return self._accel_max * self._accel_scale * (1.0 - torch.tanh(u).square()) * du_dx / self._obs_scale_t

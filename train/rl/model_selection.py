@@ -124,11 +124,10 @@ class Selector:
     def string_peaks(self) -> np.ndarray | None:
         """Per agent, the largest |Gamma| of its policy's linearisation (``train.rl.string_penalty``),
         where the population trains with the string term; else None."""
-        string, learner = self.learner.string, self.learner
-        if string is None:
-            return None
-        weights = learner.actor.weights(learner.actor.flat().detach())
-        return string.peak_gain(learner.physical_policy(weights), learner.physical_jacobian(weights))
+        learner = self.learner
+        if learner.string is None:
+            return None  # peak_gain runs without gradient, on the online actor
+        return learner.string.peak_gain(learner.physical_policy(), learner.physical_jacobian())
 
     def score_test(self) -> list[dict]:
         """The test metrics of each agent's selected model, scored once; written into its row."""
