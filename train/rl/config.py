@@ -148,6 +148,10 @@ class TrainConfig:
     default)."""
     string_lag_s: float = 0.3
     """First-order actuator lag of the car the string term assumes, in seconds (cf-platoon's default)."""
+    ttc_guard_weight: float = 0.0
+    """Weight of the TTC guard of the actor's loss (train/rl/ttc_guard.py): the mean over the minibatch of
+    relu(mu(s) + c^2 / g) at the replayed states closing in with a TTC in (0, 7 s], g the gap and c the
+    closing speed, -c^2 / g the braking that stops the TTC from falling. Paper: none (0)."""
     seed: int = 1
     """Seeds the agent's network initialisation (torch) and its own random streams (numpy):
     noise, replay sampling, event order."""
@@ -173,9 +177,9 @@ class TrainConfig:
              "accel_scale_mps2, obs_scale and delta_accel_max_mps2 must be > 0"),
             (self.seed >= 0, "seed must be >= 0"),
             (min(self.train_actuator_delay_s, self.train_actuator_lag_s, self.string_weight, self.string_delay_s,
-                 self.string_lag_s) >= 0,
-             "train_actuator_delay_s, train_actuator_lag_s, string_weight, string_delay_s and string_lag_s must "
-             "be >= 0"),
+                 self.string_lag_s, self.ttc_guard_weight) >= 0,
+             "train_actuator_delay_s, train_actuator_lag_s, string_weight, string_delay_s, string_lag_s and "
+             "ttc_guard_weight must be >= 0"),
             (self.string_weight == 0 or self.action == "accel", "string_weight needs action 'accel'"),
         )
         for ok, message in checks:

@@ -38,6 +38,7 @@ from train.rl import replay_memory as R
 from train.rl.config import TrainConfig
 from train.rl.networks import OBS_DIM, Actor, BatchedMLP, Critic, mlp
 from train.rl.string_penalty import StringPenalty
+from train.rl.ttc_guard import excess_mps2
 
 
 def actor_inputs(cfg: TrainConfig) -> int:
@@ -150,6 +151,8 @@ class PopulationDDPG:
         self._obs_scale_t = torch.tensor(self.obs_scale, dtype=dtype, device=self.device)
         self.string = StringPenalty(field("string_weight"), cfg.string_delay_s, cfg.string_lag_s, dtype,
                                     self.device) if any(w > 0 for w in field("string_weight")) else None
+        self.ttc_guard = per_agent(field("ttc_guard_weight"))
+        self.use_ttc_guard = any(w > 0 for w in field("ttc_guard_weight"))
         self.updates = 0
 
     def _train_views(self) -> None:
@@ -261,6 +264,10 @@ class PopulationDDPG:
             if self.use_smooth_free:  # only the jerk above the free part is charged
                 change = torch.relu(change.abs() - self.smooth_free)
             actor_loss = (self.smooth * change.square()).sum() + actor_loss
+        if self.use_ttc_guard:  # braking where the TTC falls under 7 s (train/rl/ttc_guard.py)
+            obs = x * self._obs_scale_t + self._obs_offset_t
+            excess = excess_mps2(obs[..., :1], obs[..., 2:3], mu * self._accel_scale)
+            actor_loss = (self.ttc_guard * excess).sum() + actor_loss
         actor_loss = actor_loss * self._inv_batch
         if self.string is not None:  # the car-to-car gain of mu's linearisation (train/rl/string_penalty.py)
             actor_loss = actor_loss + self.string.loss(self.physical_policy(actor_w), self.physical_jacobian(actor_w),

@@ -87,6 +87,11 @@ class _PlainDDPG:
         if cfg.smooth_weight:
             jerk = torch.relu(((self.actor(s2) - mu) / 0.1).abs() - cfg.smooth_free_jerk_mps3)
             loss_a = loss_a + cfg.smooth_weight * (jerk ** 2 / 3600.0).mean()
+        if cfg.ttc_guard_weight:  # closing in with a TTC of at most 7 s: brake at least c^2 / g
+            gap, closing = s[:, :1], torch.relu(-s[:, 2:3])
+            inside = (closing > 0) & (gap <= 7.0 * closing)
+            charge = torch.where(inside, torch.relu(mu + closing ** 2 / gap), torch.zeros_like(mu))
+            loss_a = loss_a + cfg.ttc_guard_weight * charge.mean()
         self.opt_a.zero_grad()
         loss_a.backward()
         if cfg.grad_clip_norm:
@@ -98,11 +103,14 @@ class _PlainDDPG:
                     pt.lerp_(p, cfg.tau)
 
 
-@pytest.mark.parametrize("name", ["paper", "fast", "td3", "fast-hinge"])
+VARIANTS = {"fast-hinge": dict(smooth_free_jerk_mps3=1.0), "fast-ttc-guard": dict(ttc_guard_weight=10.0)}
+
+
+@pytest.mark.parametrize("name", ["paper", "fast", "td3", *VARIANTS])
 def test_one_agent_is_plain_torch_ddpg(name):
     """20 updates of the batched learner (K = 1, float64) equal the same updates on Actor /
     Critic modules with torch.optim.Adam and clip_grad_norm_, to rounding."""
-    cfg = preset("fast", smooth_free_jerk_mps3=1.0, seed=4) if name == "fast-hinge" else preset(name, seed=4)
+    cfg = preset("fast", seed=4, **VARIANTS[name]) if name in VARIANTS else preset(name, seed=4)
     ours, plain = PopulationDDPG([cfg], dtype=torch.float64), _PlainDDPG(cfg)
     rng = np.random.default_rng(1)
     for _ in range(20):
@@ -127,7 +135,7 @@ def test_one_agent_is_plain_torch_ddpg(name):
                                   "string-stable"])
 def test_batched_equals_unbatched_step_for_step(name):
     """Three agents with different seeds, personalities, learning rates (two Adam groups),
-    gamma, tau, clipping, smoothing and string terms, trained together, are bit for bit the same at
+    gamma, tau, clipping, smoothing, TTC guard and string terms, trained together, are bit for bit the same at
     every step as each trained alone."""
     base = preset(name, seed=1)
     # with the string term, seeds whose first actors amplify (the term charged from the first update)
@@ -135,7 +143,7 @@ def test_batched_equals_unbatched_step_for_step(name):
     base = dataclasses.replace(base, seed=seeds[0])
     cfgs = [base,
             dataclasses.replace(base, seed=seeds[1], personality="relaxed", gamma=0.98, tau=0.01, smooth_weight=5.0,
-                                grad_clip_norm=0.5, **string),
+                                grad_clip_norm=0.5, ttc_guard_weight=10.0, **string),
             dataclasses.replace(base, seed=seeds[2], actor_lr=3e-4, critic_lr=2e-3, smooth_free_jerk_mps3=1.5)]
     pop = PopulationDDPG(cfgs)
     alone = [PopulationDDPG([c]) for c in cfgs]
