@@ -11,6 +11,7 @@
     cf-bench soak       hours of simulated driving over the CAN path, missed steps and memory
     cf-bench codegen-fuzz  hostile model metadata against the C generator (hypothesis, 10^4 examples)
     cf-bench mutation   mutants of the safety core against each module's own tests, surviving mutants
+    cf-bench string-frontier  the lowest NGSIM minimum-TTC share of a string-stable constant-time-gap law per time gap
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ SUBCOMMANDS = {
     "soak": ("train.bench.soak", "24 h of simulated driving over the CAN path: missed steps, memory growth"),
     "codegen-fuzz": ("train.bench.codegen_fuzz", "C generator vs hostile model metadata: refused or same C tokens"),
     "mutation": ("train.bench.mutation", "mutants of the safety core against each module's own tests: survivors"),
+    "string-frontier": ("train.bench.string_frontier",
+                        "string-stable constant-time-gap laws: the lowest NGSIM minimum-TTC share per time gap"),
 }
 
 

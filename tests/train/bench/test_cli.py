@@ -28,6 +28,7 @@ SMOKE_TESTS = {
     "fuzz": "tests/train/export/test_c_checks.py::test_short_fuzz_finds_nothing",
     "codegen-fuzz": "tests/train/export/test_codegen_c_hostile.py::test_hostile_metadata_is_refused_or_changes_no_token_of_the_c",
     "mutation": "tests/train/bench/test_mutation.py::test_cf_bench_mutation_kills_and_reports_on_a_small_module",
+    "string-frontier": "tests/train/bench/test_string_frontier.py::test_the_frontier_is_the_best_stable_law_on_the_split",
 }
 """Where each subcommand's smoke test is."""
 
