@@ -152,6 +152,11 @@ class TrainConfig:
     """Weight of the TTC guard of the actor's loss (train/rl/ttc_guard.py): the mean over the minibatch of
     relu(mu(s) + c^2 / g) at the replayed states closing in with a TTC in (0, 7 s], g the gap and c the
     closing speed, -c^2 / g the braking that stops the TTC from falling. Paper: none (0)."""
+    ttc_guard_leader: bool = False
+    """The TTC guard's braking needed takes the leader's acceleration over the replayed transition, a_l - c^2 / g,
+    instead of -c^2 / g (a leader at constant speed)."""
+    ttc_guard_ttc_s: float = 7.0
+    """The TTC under which the TTC guard charges, in seconds (the paper's F_TTC threshold by default)."""
     seed: int = 1
     """Seeds the agent's network initialisation (torch) and its own random streams (numpy):
     noise, replay sampling, event order."""
@@ -177,9 +182,9 @@ class TrainConfig:
              "accel_scale_mps2, obs_scale and delta_accel_max_mps2 must be > 0"),
             (self.seed >= 0, "seed must be >= 0"),
             (min(self.train_actuator_delay_s, self.train_actuator_lag_s, self.string_weight, self.string_delay_s,
-                 self.string_lag_s, self.ttc_guard_weight) >= 0,
+                 self.string_lag_s, self.ttc_guard_weight) >= 0 and self.ttc_guard_ttc_s > 0,
              "train_actuator_delay_s, train_actuator_lag_s, string_weight, string_delay_s, string_lag_s and "
-             "ttc_guard_weight must be >= 0"),
+             "ttc_guard_weight must be >= 0, and ttc_guard_ttc_s > 0"),
             (self.string_weight == 0 or self.action == "accel", "string_weight needs action 'accel'"),
         )
         for ok, message in checks:

@@ -38,7 +38,7 @@ from train.rl import replay_memory as R
 from train.rl.config import TrainConfig
 from train.rl.networks import OBS_DIM, Actor, BatchedMLP, Critic, mlp
 from train.rl.string_penalty import StringPenalty
-from train.rl.ttc_guard import excess_mps2
+from train.rl.ttc_guard import excess_mps2, leader_accel_mps2
 
 
 def actor_inputs(cfg: TrainConfig) -> int:
@@ -153,6 +153,9 @@ class PopulationDDPG:
                                     self.device) if any(w > 0 for w in field("string_weight")) else None
         self.ttc_guard = per_agent(field("ttc_guard_weight"))
         self.use_ttc_guard = any(w > 0 for w in field("ttc_guard_weight"))
+        self.ttc_guard_leader = per_agent([float(b) for b in field("ttc_guard_leader")])
+        self.use_ttc_guard_leader = any(field("ttc_guard_leader"))
+        self.ttc_guard_ttc = per_agent(field("ttc_guard_ttc_s"))
         self.updates = 0
 
     def _train_views(self) -> None:
@@ -266,7 +269,9 @@ class PopulationDDPG:
             actor_loss = (self.smooth * change.square()).sum() + actor_loss
         if self.use_ttc_guard:  # braking where the TTC falls under 7 s (train/rl/ttc_guard.py)
             obs = x * self._obs_scale_t + self._obs_offset_t
-            excess = excess_mps2(obs[..., :1], obs[..., 2:3], mu * self._accel_scale)
+            leader = leader_accel_mps2(obs, next_x * self._obs_scale_t + self._obs_offset_t) * self.ttc_guard_leader \
+                if self.use_ttc_guard_leader else 0.0
+            excess = excess_mps2(obs[..., :1], obs[..., 2:3], mu * self._accel_scale, leader, self.ttc_guard_ttc)
             actor_loss = (self.ttc_guard * excess).sum() + actor_loss
         actor_loss = actor_loss * self._inv_batch
         if self.string is not None:  # the car-to-car gain of mu's linearisation (train/rl/string_penalty.py)

@@ -12,11 +12,16 @@ With g the gap, c = -relative speed > 0 the closing speed and TTC = g / c, the T
 
     dTTC/dt = -1 - g (a_f - a_l) / c^2,
 
-a_f and a_l the follower's and the leader's accelerations. The state does not hold a_l; taking it
-as 0, the TTC stops falling when a_f <= -c^2 / g (van der Horst's TTC-derivative criterion with a
-floor of 0 on dTTC/dt; drivers brake at about -0.5, van der Horst 1990). The term is
+a_f and a_l the follower's and the leader's accelerations, so the TTC stops falling when
+a_f <= a_l - c^2 / g (van der Horst's TTC-derivative criterion with a floor of 0 on dTTC/dt; drivers
+brake at about -0.5, van der Horst 1990). The state does not hold a_l: the guard takes it as 0, or
+(``ttc_guard_leader``) as the leader's acceleration over the replayed transition s -> s', which the
+policy cannot see but which charges it, on average, for the leaders that brake in such states. The term is
 
-    ttc_guard_weight * mean over the minibatch of relu(mu(s) + c^2 / g) [0 < TTC <= 7 s],
+    ttc_guard_weight * mean over the minibatch of relu(mu(s) - a_l + c^2 / g) [0 < TTC <= ttc_guard_ttc_s],
+
+the paper's 7 s by default (a string-stable policy is under 7 s in fewer than 1 % of its steps, and
+already brakes -c^2 / g there, so a longer horizon lets the guard act where the low-TTC events begin),
 
 linear (an exact penalty, like the string term's hinge). It is 0 at every equilibrium (c = 0), so
 the string term's probes there see it only where they are closing. This is not in the paper, and no
@@ -31,17 +36,27 @@ import torch
 from runtime import constants as C
 
 
-def braking_needed_mps2(spacing_m: torch.Tensor, relative_speed_mps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(a_req, where) for physical states: a_req = -c^2 / g, the acceleration at or below which the
-    TTC stops falling (leader at constant speed), and ``where`` the states whose TTC is in (0, 7 s]."""
+def braking_needed_mps2(spacing_m: torch.Tensor, relative_speed_mps: torch.Tensor,
+                        leader_accel_mps2: torch.Tensor | float = 0.0,
+                        ttc_s: torch.Tensor | float = C.TTC_THRESHOLD_S) -> tuple[torch.Tensor, torch.Tensor]:
+    """(a_req, where) for physical states: a_req = a_l - c^2 / g, the acceleration at or below which the
+    TTC stops falling, and ``where`` the states whose TTC is in (0, ``ttc_s``] (default the paper's 7 s)."""
     closing_mps = torch.relu(-relative_speed_mps)
     gap_m = spacing_m.clamp(min=C.TTC_FLOOR_S)
-    where = (closing_mps > 0) & (gap_m <= C.TTC_THRESHOLD_S * closing_mps)
-    return -closing_mps.square() / gap_m, where
+    where = (closing_mps > 0) & (gap_m <= ttc_s * closing_mps)
+    return leader_accel_mps2 - closing_mps.square() / gap_m, where
 
 
-def excess_mps2(spacing_m: torch.Tensor, relative_speed_mps: torch.Tensor, accel_mps2: torch.Tensor) -> torch.Tensor:
-    """relu(a - a_req) where the TTC is in (0, 7 s], else 0: how many m/s^2 the command exceeds the
+def excess_mps2(spacing_m: torch.Tensor, relative_speed_mps: torch.Tensor, accel_mps2: torch.Tensor,
+                leader_accel_mps2: torch.Tensor | float = 0.0,
+                ttc_s: torch.Tensor | float = C.TTC_THRESHOLD_S) -> torch.Tensor:
+    """relu(a - a_req) where the TTC is in (0, ``ttc_s``], else 0: how many m/s^2 the command exceeds the
     braking that stops the TTC from falling (the term's per-state charge, differentiable in a)."""
-    needed, where = braking_needed_mps2(spacing_m, relative_speed_mps)
+    needed, where = braking_needed_mps2(spacing_m, relative_speed_mps, leader_accel_mps2, ttc_s)
     return torch.where(where, torch.relu(accel_mps2 - needed), torch.zeros_like(accel_mps2))
+
+
+def leader_accel_mps2(obs: torch.Tensor, next_obs: torch.Tensor, dt_s: float = C.DT_S) -> torch.Tensor:
+    """The leader's acceleration over a replayed transition, from the physical states [..., 3] before and
+    after it: its speed is v + dv, so a_l = ((v' + dv') - (v + dv)) / dt [..., 1]."""
+    return ((next_obs[..., 1:2] + next_obs[..., 2:3]) - (obs[..., 1:2] + obs[..., 2:3])) / dt_s

@@ -89,8 +89,9 @@ class _PlainDDPG:
             loss_a = loss_a + cfg.smooth_weight * (jerk ** 2 / 3600.0).mean()
         if cfg.ttc_guard_weight:  # closing in with a TTC of at most 7 s: brake at least c^2 / g
             gap, closing = s[:, :1], torch.relu(-s[:, 2:3])
-            inside = (closing > 0) & (gap <= 7.0 * closing)
-            charge = torch.where(inside, torch.relu(mu + closing ** 2 / gap), torch.zeros_like(mu))
+            inside = (closing > 0) & (gap <= cfg.ttc_guard_ttc_s * closing)
+            leader = ((s2[:, 1:2] + s2[:, 2:3]) - (s[:, 1:2] + s[:, 2:3])) / 0.1 if cfg.ttc_guard_leader else 0.0
+            charge = torch.where(inside, torch.relu(mu - leader + closing ** 2 / gap), torch.zeros_like(mu))
             loss_a = loss_a + cfg.ttc_guard_weight * charge.mean()
         self.opt_a.zero_grad()
         loss_a.backward()
@@ -103,7 +104,8 @@ class _PlainDDPG:
                     pt.lerp_(p, cfg.tau)
 
 
-VARIANTS = {"fast-hinge": dict(smooth_free_jerk_mps3=1.0), "fast-ttc-guard": dict(ttc_guard_weight=10.0)}
+VARIANTS = {"fast-hinge": dict(smooth_free_jerk_mps3=1.0), "fast-ttc-guard": dict(ttc_guard_weight=10.0),
+            "fast-ttc-guard-leader": dict(ttc_guard_weight=10.0, ttc_guard_leader=True, ttc_guard_ttc_s=12.0)}
 
 
 @pytest.mark.parametrize("name", ["paper", "fast", "td3", *VARIANTS])
@@ -144,7 +146,8 @@ def test_batched_equals_unbatched_step_for_step(name):
     cfgs = [base,
             dataclasses.replace(base, seed=seeds[1], personality="relaxed", gamma=0.98, tau=0.01, smooth_weight=5.0,
                                 grad_clip_norm=0.5, ttc_guard_weight=10.0, **string),
-            dataclasses.replace(base, seed=seeds[2], actor_lr=3e-4, critic_lr=2e-3, smooth_free_jerk_mps3=1.5)]
+            dataclasses.replace(base, seed=seeds[2], actor_lr=3e-4, critic_lr=2e-3, smooth_free_jerk_mps3=1.5,
+                                ttc_guard_weight=5.0, ttc_guard_leader=True)]
     pop = PopulationDDPG(cfgs)
     alone = [PopulationDDPG([c]) for c in cfgs]
     assert len(pop.actor.groups) == 2 and len(alone[0].actor.groups) == 1

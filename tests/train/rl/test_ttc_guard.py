@@ -12,7 +12,7 @@ import torch
 from train.rl import replay_memory as R
 from train.rl.config import preset
 from train.rl.ddpg import PopulationDDPG
-from train.rl.ttc_guard import braking_needed_mps2, excess_mps2
+from train.rl.ttc_guard import braking_needed_mps2, excess_mps2, leader_accel_mps2
 
 torch.set_num_threads(1)
 
@@ -31,6 +31,15 @@ def test_the_braking_needed_stops_the_ttc_from_falling():
     assert gap / closing == pytest.approx(4.0, abs=1e-6)
 
 
+def test_a_braking_leader_asks_for_its_braking_too():
+    """With the leader at -1 m/s^2, the follower must brake at 1.5 m/s^2 to keep a TTC of 4 s from falling; the
+    leader's acceleration is read off a transition from the leader's speed v + dv before and after it."""
+    needed, where = braking_needed_mps2(_t(8.0), _t(-2.0), _t(-1.0))
+    assert where.item() and needed.item() == pytest.approx(-1.5)
+    before, after = _t(8.0, 10.0, -2.0), _t(7.8, 10.05, -2.15)  # follower +0.5 m/s^2, leader -1.0 m/s^2
+    assert leader_accel_mps2(before, after).item() == pytest.approx(-1.0)
+
+
 @pytest.mark.parametrize("spacing_m, relative_speed_mps, charged", [
     (8.0, -2.0, True),     # TTC 4 s
     (14.0, -2.0, True),    # TTC 7 s, the paper's threshold: still inside
@@ -41,6 +50,11 @@ def test_the_braking_needed_stops_the_ttc_from_falling():
 def test_it_charges_inside_the_papers_ttc_threshold_only(spacing_m, relative_speed_mps, charged):
     assert bool(braking_needed_mps2(_t(spacing_m), _t(relative_speed_mps))[1].item()) is charged
     assert (excess_mps2(_t(spacing_m), _t(relative_speed_mps), _t(3.0)).item() > 0) is charged
+
+
+def test_a_longer_horizon_charges_earlier():
+    assert not braking_needed_mps2(_t(20.0), _t(-2.0))[1].item()  # TTC 10 s: outside the paper's 7 s
+    assert braking_needed_mps2(_t(20.0), _t(-2.0), ttc_s=12.0)[1].item()
 
 
 def test_the_charge_is_linear_in_the_command_above_the_braking_needed():
