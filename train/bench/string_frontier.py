@@ -131,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     part = list(split_for(events).part(events, args.split))[: args.max_events]
     out = {"split": args.split, "events": len(part), "delay_s": args.delay_s, "lag_s": args.lag_s,
-           "starts_in_danger_share": starts_in_danger_share(part), "rows": frontier(part, args.time_gaps, args.standstill_gaps_m, args.delay_s, args.lag_s)}
+           "starts_in_danger_share": starts_in_danger_share(part),
+           "rows": frontier(part, args.time_gaps, args.standstill_gaps_m, args.delay_s, args.lag_s)}
     _print(out)
     if args.json:
         write_text_atomic(args.json, json.dumps(out, indent=1) + "\n")

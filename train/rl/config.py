@@ -150,8 +150,9 @@ class TrainConfig:
     """First-order actuator lag of the car the string term assumes, in seconds (cf-platoon's default)."""
     ttc_guard_weight: float = 0.0
     """Weight of the TTC guard of the actor's loss (train/rl/ttc_guard.py): the mean over the minibatch of
-    relu(mu(s) + c^2 / g) at the replayed states closing in with a TTC in (0, 7 s], g the gap and c the
-    closing speed, -c^2 / g the braking that stops the TTC from falling. Paper: none (0)."""
+    relu(mu(s) - a_req) at the replayed states closing in with a TTC in (0, ttc_guard_ttc_s], a_req = -c^2 / g
+    (g the gap, c the closing speed; see ttc_guard_leader) the braking that stops the TTC from falling.
+    Paper: none (0)."""
     ttc_guard_leader: bool = False
     """The TTC guard's braking needed takes the leader's acceleration over the replayed transition, a_l - c^2 / g,
     instead of -c^2 / g (a leader at constant speed)."""

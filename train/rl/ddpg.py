@@ -196,6 +196,10 @@ class PopulationDDPG:
         """The network inputs x = (obs - obs_offset) / obs_scale of physical states, as tensors."""
         return (obs - self._obs_offset_t) / self._obs_scale_t
 
+    def _physical_states(self, x: torch.Tensor) -> torch.Tensor:
+        """Physical states obs = x * obs_scale + obs_offset of network inputs (``_physical_inputs`` inverted)."""
+        return x * self._obs_scale_t + self._obs_offset_t
+
     def physical_jacobian(self, weights: Sequence[torch.Tensor] | None = None):
         """d mu / d state of an "accel" actor at physical states [K, M, 3], exactly: the one-hidden-layer
         network's a = a_max tanh(u), u = w2 . relu(w1 x + b1) + b2 with x the scaled state, so
@@ -267,9 +271,9 @@ class PopulationDDPG:
             if self.use_smooth_free:  # only the jerk above the free part is charged
                 change = torch.relu(change.abs() - self.smooth_free)
             actor_loss = (self.smooth * change.square()).sum() + actor_loss
-        if self.use_ttc_guard:  # braking where the TTC falls under 7 s (train/rl/ttc_guard.py)
-            obs = x * self._obs_scale_t + self._obs_offset_t
-            leader = leader_accel_mps2(obs, next_x * self._obs_scale_t + self._obs_offset_t) * self.ttc_guard_leader \
+        if self.use_ttc_guard:  # braking where the TTC falls under the guard's horizon (train/rl/ttc_guard.py)
+            obs = self._physical_states(x)
+            leader = leader_accel_mps2(obs, self._physical_states(next_x)) * self.ttc_guard_leader \
                 if self.use_ttc_guard_leader else 0.0
             excess = excess_mps2(obs[..., :1], obs[..., 2:3], mu * self._accel_scale, leader, self.ttc_guard_ttc)
             actor_loss = (self.ttc_guard * excess).sum() + actor_loss

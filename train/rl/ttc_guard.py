@@ -1,6 +1,6 @@
 """A time-to-collision guard for the actor's loss: where the car closes in on its leader with a TTC
-under the paper's 7 s, the actor is charged for every m/s^2 it commands above the braking that
-stops the TTC from falling.
+under a horizon (the paper's 7 s by default), the actor is charged for every m/s^2 it commands above
+the braking that stops the TTC from falling.
 
 The paper's F_TTC reaches the actor only through the critic, as one reward among the headway's and
 the jerk's, and the string term (``train.rl.string_penalty``) pulls the other way: a policy held to
@@ -20,13 +20,13 @@ policy cannot see but which charges it, on average, for the leaders that brake i
 
     ttc_guard_weight * mean over the minibatch of relu(mu(s) - a_l + c^2 / g) [0 < TTC <= ttc_guard_ttc_s],
 
-the paper's 7 s by default (a string-stable policy is under 7 s in fewer than 1 % of its steps, and
-already brakes -c^2 / g there, so a longer horizon lets the guard act where the low-TTC events begin),
-
-linear (an exact penalty, like the string term's hinge). It is 0 at every equilibrium (c = 0), so
-the string term's probes there see it only where they are closing. This is not in the paper, and no
-preset uses it: with weights 10 and 100 it did not bring the short time gaps' minimum-TTC share under
-the bar (docs/string-stability.md, "What each way did").
+linear (an exact penalty, like the string term's hinge). The horizon is the paper's 7 s by default; a
+string-stable policy is under 7 s in fewer than 1 % of its steps and already brakes -c^2 / g there, so
+a longer one lets the guard act where the low-TTC events begin. It is 0 at every equilibrium (c = 0),
+so the string term's probes there see it only where they are closing. This is not in the paper, and no
+preset uses it: with a_l = 0 it changed nothing; with the leader's acceleration from 12 s it brings 7 of
+10 standard seeds inside their bar, and costs the shorter gaps reward and headway (docs/string-stability.md,
+"What each way did").
 """
 
 from __future__ import annotations
@@ -35,6 +35,9 @@ import torch
 
 from runtime import constants as C
 
+MIN_GAP_M: float = 0.01
+"""The gap is floored here before dividing by it (a collision's gap of 0 would divide by zero)."""
+
 
 def braking_needed_mps2(spacing_m: torch.Tensor, relative_speed_mps: torch.Tensor,
                         leader_accel_mps2: torch.Tensor | float = 0.0,
@@ -42,7 +45,7 @@ def braking_needed_mps2(spacing_m: torch.Tensor, relative_speed_mps: torch.Tenso
     """(a_req, where) for physical states: a_req = a_l - c^2 / g, the acceleration at or below which the
     TTC stops falling, and ``where`` the states whose TTC is in (0, ``ttc_s``] (default the paper's 7 s)."""
     closing_mps = torch.relu(-relative_speed_mps)
-    gap_m = spacing_m.clamp(min=C.TTC_FLOOR_S)
+    gap_m = spacing_m.clamp(min=MIN_GAP_M)
     where = (closing_mps > 0) & (gap_m <= ttc_s * closing_mps)
     return leader_accel_mps2 - closing_mps.square() / gap_m, where
 
