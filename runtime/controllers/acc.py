@@ -2,7 +2,11 @@
 
     e      = S - (s0 + T v)                  gap error to the desired gap at time gap T
     a_cmd  = k_gap e + k_speed dV            dV = v_leader - v (positive: gap opening)
-    a      = clip(a_cmd, -3, 3) m/s^2        the paper's action bounds
+    a      = clip(a_cmd + b, -3, 3) m/s^2    the paper's action bounds
+
+with b = k_brake min(dV + v_free, 0) an optional closing-speed brake (k_brake 0, off, by default): braking
+that starts only when the follower closes in faster than v_free. Off by default; ``cf-bench string-frontier``
+measures what it buys a string-stable law (``train.rl.closing_brake`` puts the same brake in a DDPG actor).
 
 This is the ACC model of Milanes and Shladover (2014), "Modeling cooperative and
 autonomous adaptive cruise control dynamic responses using experimental data",
@@ -28,6 +32,10 @@ from runtime.common.assets_path import asset_path
 from runtime.common.config_checks import check_numbers
 from runtime.controllers.params import ParamsController, ParamsMixin
 
+CLOSING_BRAKE_FREE_MPS: float = 1.2
+"""The closing speed v_free (m/s) up to which the closing-speed brake is silent by default: above the +-1 m/s of
+relative speed that cf-platoon's dip and sines take the cars off their leaders (and the DDPG string term's probes),
+so the brake stays outside what the string-stability certificate measures."""
 ACC_TUNED_FILE = asset_path("acc_tuned.json")
 """Gains and time gap tuned on the training split (written by train/calibration/baselines.py)."""
 
@@ -46,6 +54,10 @@ class AccParams(ParamsMixin):
     """k_gap (1/s^2): acceleration per metre of gap error."""
     speed_gain_per_s: float = 0.07
     """k_speed (1/s): acceleration per m/s of relative speed."""
+    closing_brake_gain_per_s: float = 0.0
+    """k_brake (1/s): braking per m/s of closing speed beyond ``closing_brake_free_mps``; 0: no brake."""
+    closing_brake_free_mps: float = CLOSING_BRAKE_FREE_MPS
+    """v_free (m/s): the closing speed up to which the brake is silent."""
 
     def __post_init__(self) -> None:
         check_numbers(self, non_negative=[f.name for f in fields(self)])
@@ -61,7 +73,8 @@ def acc_accel_mps2(obs: np.ndarray, params: AccParams) -> np.ndarray:
     obs = np.asarray(obs, dtype=np.float64).reshape(-1, 3)
     spacing_m, speed_mps, rel_mps = obs[:, 0], obs[:, 1], obs[:, 2]
     gap_error_m = spacing_m - (params.standstill_gap_m + params.time_gap_s * speed_mps)
-    accel = params.gap_gain_per_s2 * gap_error_m + params.speed_gain_per_s * rel_mps
+    accel = params.gap_gain_per_s2 * gap_error_m + params.speed_gain_per_s * rel_mps \
+        + params.closing_brake_gain_per_s * np.minimum(rel_mps + params.closing_brake_free_mps, 0.0)
     # NaN input -> 0 (hold speed), the same as act_one and the IDM
     return np.clip(np.nan_to_num(accel, nan=0.0), C.ACCEL_MIN_MPS2, C.ACCEL_MAX_MPS2)
 
@@ -88,7 +101,8 @@ class AccController(ParamsController):
         """One state -> acceleration in m/s^2 (the runtime's per-tick path, pure Python)."""
         p = self.params
         accel = (p.gap_gain_per_s2 * (float(spacing_m) - p.standstill_gap_m - p.time_gap_s * float(follower_speed_mps))
-                 + p.speed_gain_per_s * float(relative_speed_mps))
+                 + p.speed_gain_per_s * float(relative_speed_mps)
+                 + p.closing_brake_gain_per_s * min(float(relative_speed_mps) + p.closing_brake_free_mps, 0.0))
         if accel != accel:  # NaN input: hold speed rather than command garbage
             return 0.0
         return min(max(accel, C.ACCEL_MIN_MPS2), C.ACCEL_MAX_MPS2)

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Any
 
+from runtime.controllers.acc import CLOSING_BRAKE_FREE_MPS
 from runtime.scoring.reward import PERSONALITIES, RewardConfig, personality_reward
 
 
@@ -158,6 +159,12 @@ class TrainConfig:
     instead of -c^2 / g (a leader at constant speed)."""
     ttc_guard_ttc_s: float = 7.0
     """The TTC under which the TTC guard charges, in seconds (the paper's F_TTC threshold by default)."""
+    closing_brake_gain_per_s: float = 0.0
+    """Gain of the actor's closing-speed brake (train/rl/closing_brake.py): one of its hidden units set, and never
+    trained, so that it brakes this many m/s^2 more per m/s of closing speed beyond closing_brake_free_mps (before
+    the tanh bends it). Paper: none (0)."""
+    closing_brake_free_mps: float = CLOSING_BRAKE_FREE_MPS
+    """The closing speed up to which the closing-speed brake is silent, in m/s (above the string term's probes)."""
     seed: int = 1
     """Seeds the agent's network initialisation (torch) and its own random streams (numpy):
     noise, replay sampling, event order."""
@@ -183,9 +190,13 @@ class TrainConfig:
              "accel_scale_mps2, obs_scale and delta_accel_max_mps2 must be > 0"),
             (self.seed >= 0, "seed must be >= 0"),
             (min(self.train_actuator_delay_s, self.train_actuator_lag_s, self.string_weight, self.string_delay_s,
-                 self.string_lag_s, self.ttc_guard_weight) >= 0 and self.ttc_guard_ttc_s > 0,
-             "train_actuator_delay_s, train_actuator_lag_s, string_weight, string_delay_s, string_lag_s and "
-             "ttc_guard_weight must be >= 0, and ttc_guard_ttc_s > 0"),
+                 self.string_lag_s, self.ttc_guard_weight, self.closing_brake_gain_per_s,
+                 self.closing_brake_free_mps) >= 0 and self.ttc_guard_ttc_s > 0,
+             "train_actuator_delay_s, train_actuator_lag_s, string_weight, string_delay_s, string_lag_s, "
+             "ttc_guard_weight, closing_brake_gain_per_s and closing_brake_free_mps must be >= 0, and "
+             "ttc_guard_ttc_s > 0"),
+            (self.closing_brake_gain_per_s == 0 or self.action == "accel",
+             "closing_brake_gain_per_s needs action 'accel'"),
             (self.string_weight == 0 or self.action == "accel", "string_weight needs action 'accel'"),
         )
         for ok, message in checks:

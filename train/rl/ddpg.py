@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from torch.optim.adam import adam as functional_adam
 
 from runtime import constants as C
+from train.rl import closing_brake
 from train.rl import replay_memory as R
 from train.rl.config import TrainConfig
 from train.rl.networks import OBS_DIM, Actor, BatchedMLP, Critic, mlp
@@ -54,11 +55,15 @@ def critic_inputs(cfg: TrainConfig) -> int:
 
 def init_bodies(cfg: TrainConfig) -> list:
     """torch's default initialisation of [actor, critic(, second critic)], seeded by the
-    agent's seed (the same draws as ``Actor()`` then ``Critic()``)."""
+    agent's seed (the same draws as ``Actor()`` then ``Critic()``); with a closing-speed brake, the actor's
+    unit of it set afterwards (train/rl/closing_brake.py)."""
     torch.manual_seed(cfg.seed)
     bodies = [mlp(actor_inputs(cfg), cfg.hidden_units), mlp(critic_inputs(cfg), cfg.hidden_units)]
     if cfg.twin_critics:
         bodies.append(mlp(critic_inputs(cfg), cfg.hidden_units))
+    if cfg.closing_brake_gain_per_s:
+        closing_brake.set_brake(bodies[0], cfg.closing_brake_gain_per_s, cfg.closing_brake_free_mps, cfg.obs_offset,
+                                cfg.obs_scale)
     return bodies
 
 
@@ -156,7 +161,18 @@ class PopulationDDPG:
         self.ttc_guard_leader = per_agent([float(b) for b in field("ttc_guard_leader")])
         self.use_ttc_guard_leader = any(field("ttc_guard_leader"))
         self.ttc_guard_ttc = per_agent(field("ttc_guard_ttc_s"))
+        # The closing-speed brake's unit takes no gradient (train/rl/closing_brake.py): a 0/1 mask per actor group
+        self._actor_grad_masks = self._brake_masks() if any(field("closing_brake_gain_per_s")) else None
         self.updates = 0
+
+    def _brake_masks(self) -> list[torch.Tensor]:
+        """Per actor group [K_g, P]: 0 at the brake's entries of the agents that have one, else 1."""
+        mask = torch.ones_like(self.actor.flat(), requires_grad=False)
+        entries = closing_brake.frozen_entries(self.actor.n_in, self.actor.hidden)
+        for k, c in enumerate(self.configs):
+            if c.closing_brake_gain_per_s:
+                mask[k, entries] = 0.0
+        return [mask[a:b].detach().clone() for a, b in self.actor.bounds]
 
     def _train_views(self) -> None:
         """Actor and critic as the losses train them: views of the leaves, built once (a view's
@@ -283,6 +299,9 @@ class PopulationDDPG:
                                                        self.updates)
         _zero_grad(self.actor)
         actor_loss.backward()
+        if self._actor_grad_masks is not None:
+            for leaf, mask in zip(self.actor.groups, self._actor_grad_masks):
+                leaf.grad.mul_(mask)
         if self.use_clip:
             _clip_per_agent(self.actor, self.clip_actor)
         adam_step(self.actor_opt)

@@ -30,6 +30,20 @@ def test_law_matches_hand_computation_and_bounds():
         assert ctrl.act_one(*row) == pytest.approx(expected, abs=1e-6)
 
 
+def test_closing_brake_acts_only_beyond_its_free_closing_speed():
+    """k_brake min(dV + v_free, 0) on top of the linear law: silent while the follower closes in at most v_free,
+    then k_brake m/s^2 more per m/s of closing speed; batch and one-state paths agree."""
+    base = AccParams(time_gap_s=1.25, standstill_gap_m=0.0, gap_gain_per_s2=0.1, speed_gain_per_s=1.0)
+    braked = AccParams.from_dict(base.to_dict() | {"closing_brake_gain_per_s": 2.0, "closing_brake_free_mps": 1.2})
+    rel = np.array([1.0, 0.0, -1.0, -1.2, -1.7, -2.2])
+    obs = np.stack([np.full_like(rel, 40.0), np.full_like(rel, 20.0), rel], 1)  # 1.5 m/s^2 + dV: unclipped
+    extra = AccController(braked).act(obs) - AccController(base).act(obs)
+    np.testing.assert_allclose(extra, [0.0, 0.0, 0.0, 0.0, -1.0, -2.0], atol=1e-12)
+    for row, expected in zip(obs, AccController(braked).act(obs)):
+        assert AccController(braked).act_one(*row) == pytest.approx(expected, abs=1e-12)
+    assert AccParams().closing_brake_gain_per_s == 0.0  # off unless asked for
+
+
 @pytest.mark.parametrize("params", [AccParams(), AccParams(time_gap_s=2.0, standstill_gap_m=4.0,
                                                            gap_gain_per_s2=0.5, speed_gain_per_s=1.0)])
 def test_converges_to_the_desired_time_gap_behind_a_constant_speed_leader(params, event_from_leader):

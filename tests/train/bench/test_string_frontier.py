@@ -51,3 +51,19 @@ def test_the_frontier_is_the_best_stable_law_on_the_split(ngsim_files, tmp_path,
     assert "lowest min-TTC share" in capsys.readouterr().out
     assert frontier.main(["--time-gaps", "0"]) == 2
     assert frontier.main(["--max-events", "0"]) == 2
+
+
+@pytest.mark.ngsim
+def test_the_closing_brake_adds_rows_and_is_silent_below_its_free_speed(ngsim_files, tmp_path):
+    """One row per brake gain, the same string-stable laws in each (the brake is outside the linear filter); a
+    brake that never reaches its free closing speed gives the linear laws' figures exactly."""
+    out = tmp_path / "brake.json"
+    args = ["--time-gaps", "1.25", "--max-events", "12", "--json", str(out)]
+    assert frontier.main(args + ["--closing-brake-gains", "0", "2"]) == 0
+    linear, braked = json.loads(out.read_text())["rows"]
+    assert (linear["closing_brake_gain_per_s"], braked["closing_brake_gain_per_s"]) == (0.0, 2.0)
+    assert braked["closing_brake_free_mps"] == 1.2 and braked["stable_laws"] == linear["stable_laws"]
+    assert frontier.main(args + ["--closing-brake-gains", "2", "--closing-brake-free-mps", "100"]) == 0
+    (silent,) = json.loads(out.read_text())["rows"]
+    assert [dict(law) for law in silent["laws"]] == linear["laws"]
+    assert frontier.main(["--closing-brake-gains", "-1"]) == 2

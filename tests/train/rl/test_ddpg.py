@@ -95,6 +95,9 @@ class _PlainDDPG:
             loss_a = loss_a + cfg.ttc_guard_weight * charge.mean()
         self.opt_a.zero_grad()
         loss_a.backward()
+        if cfg.closing_brake_gain_per_s:  # the brake's unit 0 is never trained
+            body = self.actor.body
+            body[0].weight.grad[0], body[0].bias.grad[0], body[2].weight.grad[0, 0] = 0.0, 0.0, 0.0
         if cfg.grad_clip_norm:
             torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip_norm)
         self.opt_a.step()
@@ -105,7 +108,8 @@ class _PlainDDPG:
 
 
 VARIANTS = {"fast-hinge": dict(smooth_free_jerk_mps3=1.0), "fast-ttc-guard": dict(ttc_guard_weight=10.0),
-            "fast-ttc-guard-leader": dict(ttc_guard_weight=10.0, ttc_guard_leader=True, ttc_guard_ttc_s=12.0)}
+            "fast-ttc-guard-leader": dict(ttc_guard_weight=10.0, ttc_guard_leader=True, ttc_guard_ttc_s=12.0),
+            "fast-closing-brake": dict(closing_brake_gain_per_s=2.0, grad_clip_norm=0.5)}
 
 
 @pytest.mark.parametrize("name", ["paper", "fast", "td3", *VARIANTS])
@@ -137,8 +141,8 @@ def test_one_agent_is_plain_torch_ddpg(name):
                                   "string-stable"])
 def test_batched_equals_unbatched_step_for_step(name):
     """Three agents with different seeds, personalities, learning rates (two Adam groups),
-    gamma, tau, clipping, smoothing, TTC guard and string terms, trained together, are bit for bit the same at
-    every step as each trained alone."""
+    gamma, tau, clipping, smoothing, TTC guard and string terms and a closing brake, trained together, are bit for
+    bit the same at every step as each trained alone."""
     base = preset(name, seed=1)
     # with the string term, seeds whose first actors amplify (the term charged from the first update)
     seeds, string = ((5, 4, 1), {"string_weight": 3.0}) if base.string_weight else ((1, 2, 3), {})
@@ -147,7 +151,8 @@ def test_batched_equals_unbatched_step_for_step(name):
             dataclasses.replace(base, seed=seeds[1], personality="relaxed", gamma=0.98, tau=0.01, smooth_weight=5.0,
                                 grad_clip_norm=0.5, ttc_guard_weight=10.0, **string),
             dataclasses.replace(base, seed=seeds[2], actor_lr=3e-4, critic_lr=2e-3, smooth_free_jerk_mps3=1.5,
-                                ttc_guard_weight=5.0, ttc_guard_leader=True)]
+                                ttc_guard_weight=5.0, ttc_guard_leader=True,
+                                closing_brake_gain_per_s=0.0 if base.action == "delta" else 2.0)]
     pop = PopulationDDPG(cfgs)
     alone = [PopulationDDPG([c]) for c in cfgs]
     assert len(pop.actor.groups) == 2 and len(alone[0].actor.groups) == 1
