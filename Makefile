@@ -52,11 +52,16 @@ data: $(BASE_STAMP)
 	$(BIN)/cf-data download
 
 # Train the shipped models' recipes: the default preset, 5 seeds x (the paper's reward + 3 personalities),
-# one population in lockstep (the default, standard and aggressive models; docs/training.md has its wall
-# time on 2 cores), then the string-stable preset's 10 relaxed agents (the relaxed model; docs/string-stability.md).
+# one population in lockstep (the default model; docs/training.md has its wall time on 2 cores), then the
+# string-stable preset's 10 relaxed agents, and its 10 standard and 10 aggressive agents with the actor's
+# closing-speed brake (the three personality models; docs/string-stability.md).
 train: $(DEV_STAMP)
 	$(BIN)/cf-train --preset default --out runs/final --seed 1 2 3 4 5 --personality paper relaxed standard aggressive
 	$(BIN)/cf-train --preset string-stable --out runs/relaxed-string --seed 31 32 33 34 35 36 37 38 39 40 --personality relaxed
+	$(BIN)/cf-train --preset string-stable --out runs/standard-brake --seed 41 42 43 44 45 46 47 48 49 50 \
+		--personality standard --closing-brake-gain-per-s 3
+	$(BIN)/cf-train --preset string-stable --out runs/aggressive-brake --seed 41 42 43 44 45 46 47 48 49 50 \
+		--personality aggressive --closing-brake-gain-per-s 3
 
 # The paper's comparison on the test split: DDPG, classical controllers, humans.
 eval: $(DEV_STAMP)

@@ -44,6 +44,9 @@ from runtime.safety.envelope import add_envelope_arguments, envelope_from_args, 
 from runtime.scoring.reward import PERSONALITY_TARGET_GAP_S, personality_gaps_text
 from train.evaluation.evaluate import make
 
+PARAMS_CONTROLLERS: tuple[str, ...] = ("acc", "idm", "mpc")
+"""The controllers whose parameters ``--params`` reads (``runtime.controllers.params``)."""
+
 PROG = "cf-platoon"
 PLATOON_PLANT = PlantConfig(actuator_delay_s=0.2, actuator_lag_s=0.3)
 """The simulated car of every follower: the delay and lag of the string-stability test bench."""
@@ -60,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"with --controller ddpg: the shipped model of a driving personality (target gaps: "
                         f"{personality_gaps_text()})")
     p.add_argument("--model", type=Path, metavar="FILE.onnx", help="with --controller ddpg: this ONNX model")
+    p.add_argument("--params", type=Path, metavar="FILE.json",
+                   help="with --controller acc, idm or mpc: their parameters from this JSON file (the layout "
+                        "cf-calibrate writes, or a flat object of fields, e.g. the ACC's closing_brake_gain_per_s)")
     p.add_argument("--vehicles", type=int, default=8, metavar="N",
                    help=f"followers behind the leader, 1 to {MAX_VEHICLES} (default 8)")
     p.add_argument("--disturbances", default="dip,sine", metavar="LIST",
@@ -86,6 +92,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--markdown", type=Path, metavar="OUT", help="write the table as markdown here")
     p.add_argument("--figures", type=Path, metavar="DIR", help="write space_time.png and gain.png into this folder")
     return p
+
+
+def _with_params(name: str, path: Path):
+    """acc, idm or mpc with the parameters of a JSON file; a file that is not one is a usage error."""
+    from runtime.controllers import make_controller
+
+    try:
+        return make_controller(name, model_path=str(path))
+    except ValueError as exc:
+        raise UsageError(f"--params: {exc}") from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -117,8 +133,11 @@ def _check(args) -> tuple[list[str], tuple[float, ...]]:
                          "--controller ddpg")
     if args.personality and args.model:
         raise UsageError("--personality and --model both choose the model: give one")
-    if args.model is not None and not args.model.is_file():
-        raise UsageError(f"--model: {args.model}: no such file")
+    if args.params is not None and args.controller not in PARAMS_CONTROLLERS:
+        raise UsageError(f"--params: only with --controller {', '.join(PARAMS_CONTROLLERS)}")
+    for option, path in (("--model", args.model), ("--params", args.params)):
+        if path is not None and not path.is_file():
+            raise UsageError(f"{option}: {path}: no such file")
     if args.ngsim_events < 1:
         raise UsageError(f"--ngsim-events: must be >= 1, got {args.ngsim_events}")
     check_outputs({"--json": args.json, "--markdown": args.markdown}, folders={"--figures": args.figures})
@@ -146,7 +165,7 @@ def _main(args, command: str) -> int:
         raise UsageError(str(exc)) from None
     envelope = envelope_for_plant(envelope, plant) if envelope.enabled else None
     model = personality_model_path(args.personality) if args.personality else args.model
-    controller = make(args.controller, model)
+    controller = make(args.controller, model) if args.params is None else _with_params(args.controller, args.params)
     results: dict[str, X.Experiment] = {}
     if "dip" in chosen:
         results["dip"] = X.dip(controller, args.vehicles, plant, envelope, args.dip_speed_mps, args.dip_mps,

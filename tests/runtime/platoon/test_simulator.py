@@ -157,12 +157,30 @@ def test_cli_writes_the_certificate_keys(tmp_path, capsys):
     assert "| acc |" in (tmp_path / "p.md").read_text()
 
 
+def test_cli_reads_acc_parameters_and_the_closing_brake_stays_out_of_the_dip(tmp_path):
+    """--params gives the ACC its gains; a closing-speed brake from 1.2 m/s is never reached by the 6 mph dip
+    (the same dips bit for bit), while one from 0 m/s brakes in it and changes them."""
+    law = {"time_gap_s": 1.25, "standstill_gap_m": 0.0, "gap_gain_per_s2": 0.1, "speed_gain_per_s": 1.05}
+    dips = {}
+    for name, extra in (("linear", {}), ("brake", {"closing_brake_gain_per_s": 3.0}),
+                        ("early", {"closing_brake_gain_per_s": 3.0, "closing_brake_free_mps": 0.0})):
+        params, out = tmp_path / f"{name}.json", tmp_path / f"{name}-out.json"
+        params.write_text(json.dumps(law | extra))
+        assert platoon_cli.main(["--controller", "acc", "--params", str(params), "--vehicles", "3",
+                                 "--disturbances", "dip", "--json", str(out)]) == 0
+        dips[name] = json.loads(out.read_text())["dips_mps"]
+    assert dips["brake"] == dips["linear"] and dips["early"] != dips["linear"]
+    assert platoon_cli.main(["--controller", "idm", "--params", str(tmp_path / "linear.json")]) == 2  # ACC fields
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--vehicles", "101"], "--vehicles"),
     (["--controller", "acc", "--personality", "aggressive"], "--personality"),
     (["--disturbances", "dip,wave"], "--disturbances"),
     (["--equilibria", "5,x"], "--equilibria"),
     (["--controller", "nope"], "--controller"),
+    (["--params", "acc.json"], "--params: only with --controller acc, idm, mpc"),
+    (["--controller", "acc", "--params", "no-such.json"], "--params: no-such.json: no such file"),
     (["--actuator-lag-s", "-1"], "--actuator-lag-s"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, message, capsys):
