@@ -16,7 +16,7 @@ the frontier is a fact about the data that the test split never informs.
 
 ``--closing-brake-gains`` adds the ACC's closing-speed brake k_brake min(dv + v_free, 0) to every law
 (``runtime.controllers.acc``): a nonlinearity that starts beyond the closing speeds the certificate's experiments
-reach, so it leaves the linear laws' string stability alone (``cf-platoon --controller acc --model PARAMS.json``
+reach, so it leaves the linear laws' string stability alone (``cf-platoon --controller acc --params PARAMS.json``
 measures a law with it) and brakes harder than their damping in the fast closings of city traffic.
 """
 

@@ -14,7 +14,7 @@ What. Hidden unit :data:`UNIT` of the actor computes ``h = relu(-(dv + free_mps)
 speed v_l - v_f, negative when closing, read through the network's own input scaling) and enters the output with
 weight ``-gain / a_max``: before the tanh the actor adds ``gain * min(dv + free_mps, 0) / a_max``, so near a
 command of 0 it brakes ``gain`` m/s^2 more per m/s of closing speed beyond ``free_mps`` (less where the tanh
-bends). The unit's weights take no gradient (:func:`frozen_entries`; Adam then never moves them and the
+bends). The unit's weights take no gradient (``BatchedMLP.unit_entries(UNIT)``; Adam then never moves them and the
 targets keep them), so the other units learn around it. The exported ONNX graph and the generated C are the
 same network as ever: one hidden layer of the paper's 30 ReLU units, one of them this brake. Not in the paper
 (docs/deviations.md).
@@ -49,8 +49,3 @@ def set_brake(body: nn.Sequential, gain_per_s: float, free_mps: float, obs_offse
     first.bias[UNIT] = -(float(obs_offset[RELATIVE_SPEED_INPUT]) + free_mps)
     last.weight[0, UNIT] = -gain_per_s / accel_bound_mps2
 
-
-def frozen_entries(n_in: int, hidden: int) -> list[int]:
-    """The brake's entries in one agent's row of ``train.rl.networks.BatchedMLP``'s flat layout [w1 (in x hidden,
-    row-major), b1 (hidden), w2 (hidden x 2, row-major), b2 (2)]: its column of w1, its bias, its output weight."""
-    return [i * hidden + UNIT for i in range(n_in)] + [n_in * hidden + UNIT, n_in * hidden + hidden + 2 * UNIT]

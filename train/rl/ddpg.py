@@ -168,7 +168,7 @@ class PopulationDDPG:
     def _brake_masks(self) -> list[torch.Tensor]:
         """Per actor group [K_g, P]: 0 at the brake's entries of the agents that have one, else 1."""
         mask = torch.ones_like(self.actor.flat(), requires_grad=False)
-        entries = closing_brake.frozen_entries(self.actor.n_in, self.actor.hidden)
+        entries = self.actor.unit_entries(closing_brake.UNIT)
         for k, c in enumerate(self.configs):
             if c.closing_brake_gain_per_s:
                 mask[k, entries] = 0.0

@@ -113,6 +113,12 @@ class BatchedMLP:
         b2 = torch.cat([body[2].bias, torch.zeros_like(body[2].bias)])
         return torch.cat([body[0].weight.t().reshape(-1), body[0].bias, w2.reshape(-1), b2])
 
+    def unit_entries(self, unit: int) -> list[int]:
+        """The entries of hidden ``unit`` in one agent's row of the flat layout: its column of w1, its bias in b1
+        and its weight in w2's live column."""
+        b1_at, w2_at = self.sizes[0], self.sizes[0] + self.sizes[1]  # w1 [in, hidden] starts the row
+        return [i * self.hidden + unit for i in range(self.n_in)] + [b1_at + unit, w2_at + 2 * unit]
+
     def flat(self) -> torch.Tensor:
         """All agents' parameters [K, P]: the leaf itself for one group."""
         return self.groups[0] if len(self.groups) == 1 else torch.cat(self.groups)

@@ -48,7 +48,7 @@ def test_training_never_moves_the_brake_and_the_onnx_graph_carries_it():
     base = preset("string-stable", seed=3)
     cfgs = [dataclasses.replace(base, closing_brake_gain_per_s=2.0), base]
     learner = PopulationDDPG(cfgs)
-    entries = closing_brake.frozen_entries(learner.actor.n_in, learner.actor.hidden)
+    entries = learner.actor.unit_entries(closing_brake.UNIT)
     before = learner.actor.flat().detach().clone()
     assert before[0, entries].tolist() != before[1, entries].tolist()
     rng = np.random.default_rng(3)
